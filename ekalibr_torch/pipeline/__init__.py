@@ -1,0 +1,1 @@
+"""Command-line layer (the only place Hydra is imported)."""
