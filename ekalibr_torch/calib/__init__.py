@@ -1,0 +1,1 @@
+"""Calibration procedures (composing init, batch and intrinsics) and their result records."""

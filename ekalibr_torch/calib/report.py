@@ -1,0 +1,105 @@
+"""Human-readable calibration report: parameter table with standard deviations (and errors against a
+known truth when there is one), residual statistics in sigma units, diagnostics."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.lie import so3_log
+
+
+def _rotvec_deg(r: np.ndarray) -> np.ndarray:
+    return so3_log(torch.as_tensor(r, dtype=torch.float64)).numpy() * 180.0 / np.pi
+
+
+def _angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
+    return float(np.linalg.norm(_rotvec_deg(r_a.T @ r_b)))
+
+
+def parameter_errors(result: CalibrationResult, truth: CalibrationResult) -> dict:
+    """Per sensor: rotation error (deg), translation error (mm), offset error (ms); plus gravity (deg)."""
+    out = {}
+    for name, e in result.extrinsics.items():
+        if name not in truth.extrinsics or name == result.reference:
+            continue
+        t = truth.extrinsics[name]
+        out[name] = {"rot_deg": _angle_deg(e.R_br_s, t.R_br_s),
+                     "p_mm": float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3),
+                     "dt_ms": float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3)}
+    if result.gravity_w is not None and truth.gravity_w is not None:
+        g, gt = result.gravity_w, truth.gravity_w
+        c = float(np.dot(g, gt) / (np.linalg.norm(g) * np.linalg.norm(gt)))
+        out["gravity_deg"] = float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    for name, cam in result.cameras.items():
+        if name in truth.cameras:
+            tc = truth.cameras[name]
+            out.setdefault(name, {})
+            out[name]["f_pct"] = float(np.max(np.abs(cam.intrinsics[:2] / tc.intrinsics[:2] - 1)) * 100)
+            out[name]["c_px"] = float(np.max(np.abs(cam.intrinsics[2:] - tc.intrinsics[2:])))
+    return out
+
+
+def _fmt3(v, scale=1.0, prec=3) -> str:
+    return "[" + ", ".join(f"{x * scale:+.{prec}f}" for x in np.asarray(v).reshape(-1)) + "]"
+
+
+def format_parameter_table(result: CalibrationResult, truth: CalibrationResult | None = None) -> str:
+    """A fixed-width table: rotation vector (deg), translation (mm), time offset (ms) with 1-sigma, errors."""
+    errs = parameter_errors(result, truth) if truth is not None else {}
+    lines = [f"reference frame br = {result.reference!r}; R_br_s as rotation vector [deg], p_br_s [mm], "
+             f"dt_s_to_br [ms] (t_br = t_s + dt)"]
+    hdr = f"{'sensor':<18} {'rotation [deg]':<30} {'p [mm]':<30} {'dt [ms]':>9}"
+    lines += [hdr, "-" * len(hdr)]
+    for name, e in result.extrinsics.items():
+        if name == result.reference:
+            continue
+        lines.append(f"{name:<18} {_fmt3(_rotvec_deg(e.R_br_s)):<30} {_fmt3(e.p_br_s, 1e3, 2):<30} {e.dt_s_to_br * 1e3:+9.3f}")
+        if e.std_rot_deg is not None or e.std_p_mm is not None or e.std_dt_ms is not None:
+            s_r = _fmt3(e.std_rot_deg, 1.0, 4) if e.std_rot_deg is not None else "-"
+            s_p = _fmt3(e.std_p_mm, 1.0, 3) if e.std_p_mm is not None else "-"
+            s_t = f"{e.std_dt_ms:9.4f}" if e.std_dt_ms is not None else "        -"
+            lines.append(f"{'  ± 1 sigma':<18} {s_r:<30} {s_p:<30} {s_t}")
+        if name in errs and "rot_deg" in errs[name]:
+            er = errs[name]
+            lines.append(f"{'  error vs truth':<18} {er['rot_deg']:<30.4f} {er['p_mm']:<30.3f} {er['dt_ms']:9.4f}")
+    if result.gravity_w is not None:
+        g = result.gravity_w
+        lines.append(f"gravity in w [m/s^2]: {_fmt3(g, 1.0, 4)} (|g| = {np.linalg.norm(g):.4f})"
+                     + (f", direction error vs truth {errs['gravity_deg']:.4f} deg" if "gravity_deg" in errs else ""))
+    for name, cam in result.cameras.items():
+        std = f" ± {_fmt3(cam.std_intrinsics, 1.0, 3)}" if cam.std_intrinsics is not None else ""
+        err = ""
+        if name in errs and "f_pct" in errs[name]:
+            err = f"; error vs truth: f {errs[name]['f_pct']:.3f} %, c {errs[name]['c_px']:.3f} px"
+        lines.append(f"camera {name} ({cam.model}, {cam.width}x{cam.height}): fx, fy, cx, cy = "
+                     f"{_fmt3(cam.intrinsics, 1.0, 3)}{std}, dist = {_fmt3(cam.distortion, 1.0, 5)}{err}")
+    for name, imu in result.imus.items():
+        lines.append(f"imu {name}: gyro bias {_fmt3(imu.gyro_bias, 1.0, 5)} rad/s, accel bias "
+                     f"{_fmt3(imu.accel_bias, 1.0, 4)} m/s^2")
+    return "\n".join(lines)
+
+
+def format_report(result: CalibrationResult, truth: CalibrationResult | None = None) -> str:
+    parts = ["ekalibr_torch calibration report", "=" * 32, "", format_parameter_table(result, truth), ""]
+    if result.residual_stats:
+        parts.append("residuals (normalised = in units of the configured noise sigma; ~1 means the noise model fits)")
+        parts.append(f"{'group':<28} {'count':>8} {'rms':>12} {'normalised rms':>15}")
+        for g, st in result.residual_stats.items():
+            parts.append(f"{g:<28} {int(st.get('count', 0)):>8d} {st.get('rms', float('nan')):>12.5g} "
+                         f"{st.get('normalised_rms', float('nan')):>15.3f}")
+        parts.append("")
+    if result.diagnostics:
+        parts.append("diagnostics")
+        for k, v in result.diagnostics.items():
+            parts.append(f"  {k}: {v}")
+    return "\n".join(parts) + "\n"
+
+
+def write_report(result: CalibrationResult, path, truth: CalibrationResult | None = None,
+                 overwrite: bool = False) -> Path:
+    from ekalibr_torch.io.atomic import atomic_write_text
+
+    return atomic_write_text(path, format_report(result, truth), overwrite)

@@ -1,0 +1,229 @@
+"""Calibration result files: eKalibr's ``ekalibr_param`` YAML and Kalibr's camchain / imu YAML.
+
+eKalibr (pipeline.md §7): quaternions as {qx, qy, qz, qw}, vectors as {r0c0, r1c0, r2c0}, cereal's
+ptr_wrapper / polymorphic wrappers, distortion in veta order (k1, k2, k3, t1, t2) -- converted here from
+our OpenCV order (k1, k2, p1, p2, k3).
+
+Kalibr (formats_and_exports.md §5.1-5.2): ``T_cam_imu`` maps reference-IMU coordinates into the camera
+(= inverse of our T_br_cj), ``T_cn_cnm1`` maps camera n-1 into camera n, ``timeshift_cam_imu`` is
+t_imu = t_cam + shift (= our dt_cj_to_br). Kalibr's radtan has four coefficients: k3 is dropped (with a
+warning when it is not zero). ``imu.yaml``: ``T_i_b`` maps the reference IMU into IMU i (inverse of T_br_bi),
+``time_offset`` is our dt_bi_to_br (t_ref = t_imu + time_offset).
+
+Every writer is atomic and refuses to overwrite an existing file.
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io.atomic import atomic_write_text
+from ekalibr_torch.lie import matrix_to_quat, quat_to_matrix
+
+_PTR_ID = 2147483649  # cereal's first shared-pointer id
+
+
+def _q_xyzw(r: np.ndarray) -> dict:
+    q = matrix_to_quat(torch.as_tensor(r, dtype=torch.float64)).numpy()  # w, x, y, z
+    return {"qx": float(q[1]), "qy": float(q[2]), "qz": float(q[3]), "qw": float(q[0])}
+
+
+def _r_from_q(d: dict) -> np.ndarray:
+    q = torch.tensor([d["qw"], d["qx"], d["qy"], d["qz"]], dtype=torch.float64)
+    return quat_to_matrix(q).numpy()
+
+
+def _col(v) -> dict:
+    return {f"r{i}c0": float(x) for i, x in enumerate(np.asarray(v).reshape(-1))}
+
+
+def _from_col(d: dict, n: int) -> np.ndarray:
+    return np.array([float(d[f"r{i}c0"]) for i in range(n)])
+
+
+def _radtan_to_veta(d: np.ndarray) -> list[float]:
+    k1, k2, p1, p2, k3 = (float(x) for x in d)
+    return [k1, k2, k3, p1, p2]
+
+
+def _veta_to_radtan(d) -> np.ndarray:
+    k1, k2, k3, p1, p2 = (float(x) for x in d)
+    return np.array([k1, k2, p1, p2, k3])
+
+
+# ------------------------------------------------------------------------------------------ eKalibr
+def ekalibr_param_dict(result: CalibrationResult) -> dict:
+    """The ``CalibParam`` tree of eKalibr's ekalibr_param.all.yaml for a result."""
+    imus = [n for n in result.imus]
+    cams = [n for n in result.cameras]
+    ex = result.extrinsics
+    kv = lambda names, fn: [{"key": result.topic(n), "value": fn(n)} for n in names]  # noqa: E731
+    intri_imu = []
+    for i, n in enumerate(imus):
+        c = result.imus[n]
+        intri_imu.append({"key": result.topic(n), "value": {"ptr_wrapper": {"id": _PTR_ID + i, "data": {
+            "ACCE": {"BIAS": _col(c.accel_bias), "MAP_COEFF": _col(c.accel_map)},
+            "GYRO": {"BIAS": _col(c.gyro_bias), "MAP_COEFF": _col(c.gyro_map)},
+            "SO3_AtoG": _q_xyzw(c.R_g_a)}}}})
+    intri_cam = []
+    for j, n in enumerate(cams):
+        c = result.cameras[n]
+        if c.model != "pinhole-radtan":
+            raise DataFormatError(f"eKalibr's parameter file only holds pinhole_brown_t2 cameras; {n} is {c.model}")
+        fx, fy, cx, cy = (float(x) for x in c.intrinsics)
+        intri_cam.append({"key": result.topic(n), "value": {
+            "polymorphic_id": _PTR_ID, "polymorphic_name": "pinhole_brown_t2",
+            "ptr_wrapper": {"id": _PTR_ID + len(imus) + j, "data": {
+                "img_width": int(c.width), "img_height": int(c.height),
+                "focal_length_note": "[fx, fy]", "focal_length": [fx, fy],
+                "principal_point_note": "[cx, cy]", "principal_point": [cx, cy],
+                "disto_param_note": "k1, k2, k3, t1, t2", "disto_param": _radtan_to_veta(c.distortion)}}}})
+    tree = {
+        "Header": {"Software": "eKalibr", "Version": "1.0.0", "Address": "written by ekalibr_torch"},
+        "EXTRI": {
+            "SO3_BiToBr": kv(imus, lambda n: _q_xyzw(ex[n].R_br_s)),
+            "POS_BiInBr": kv(imus, lambda n: _col(ex[n].p_br_s)),
+            "SO3_CjToBr": kv(cams, lambda n: _q_xyzw(ex[n].R_br_s)),
+            "POS_CjInBr": kv(cams, lambda n: _col(ex[n].p_br_s)),
+        },
+        "TEMPORAL": {
+            "TO_BiToBr": kv(imus, lambda n: float(ex[n].dt_s_to_br)),
+            "TO_CjToBr": kv(cams, lambda n: float(ex[n].dt_s_to_br)),
+        },
+        "INTRI": {"IMU": intri_imu, "Camera": intri_cam},
+        "GRAVITY": _col(result.gravity_w if result.gravity_w is not None else np.array([0.0, 0.0, -9.81])),
+    }
+    return {"CalibParam": tree}
+
+
+def write_ekalibr_param(result: CalibrationResult, path, overwrite: bool = False) -> Path:
+    """Write eKalibr's ekalibr_param YAML (same field names and conventions as eKalibr)."""
+    return atomic_write_text(path, yaml.safe_dump(ekalibr_param_dict(result), sort_keys=False), overwrite)
+
+
+def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
+    """Read an ekalibr_param YAML (eKalibr's own or ours) into a CalibrationResult keyed by topic."""
+    path = Path(path)
+    try:
+        root = yaml.safe_load(path.read_text())["CalibParam"]
+        ex: dict[str, Extrinsic] = {}
+        imus, cams = {}, {}
+        def items(lst):
+            return {d["key"]: d["value"] for d in (lst or [])}
+        so3_b, pos_b = items(root["EXTRI"]["SO3_BiToBr"]), items(root["EXTRI"]["POS_BiInBr"])
+        so3_c, pos_c = items(root["EXTRI"]["SO3_CjToBr"]), items(root["EXTRI"]["POS_CjInBr"])
+        to_b, to_c = items(root["TEMPORAL"]["TO_BiToBr"]), items(root["TEMPORAL"]["TO_CjToBr"])
+        for k in so3_b:
+            ex[k] = Extrinsic(_r_from_q(so3_b[k]), _from_col(pos_b[k], 3), float(to_b.get(k, 0.0)))
+        for k in so3_c:
+            ex[k] = Extrinsic(_r_from_q(so3_c[k]), _from_col(pos_c[k], 3), float(to_c.get(k, 0.0)))
+        for k, v in items(root["INTRI"]["IMU"]).items():
+            d = v["ptr_wrapper"]["data"]
+            imus[k] = ImuCalibration(gyro_bias=_from_col(d["GYRO"]["BIAS"], 3), accel_bias=_from_col(d["ACCE"]["BIAS"], 3),
+                                     gyro_map=_from_col(d["GYRO"]["MAP_COEFF"], 6),
+                                     accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6), R_g_a=_r_from_q(d["SO3_AtoG"]))
+        for k, v in items(root["INTRI"]["Camera"]).items():
+            d = v["ptr_wrapper"]["data"]
+            cams[k] = CameraCalibration(int(d["img_width"]), int(d["img_height"]),
+                                        np.array(d["focal_length"] + d["principal_point"], dtype=np.float64),
+                                        _veta_to_radtan(d["disto_param"]))
+        gravity = _from_col(root["GRAVITY"], 3)
+    except (KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
+        raise DataFormatError(f"{path}: not an eKalibr parameter file ({type(exc).__name__}: {exc})") from None
+    if reference is None:
+        zero = [k for k, e in ex.items() if np.allclose(e.R_br_s, np.eye(3)) and not e.p_br_s.any() and k in imus]
+        reference = zero[0] if zero else (sorted(imus) or sorted(cams))[0]
+    return CalibrationResult(reference, ex, cams, imus, gravity)
+
+
+# ------------------------------------------------------------------------------------------- Kalibr
+def _mat(t: np.ndarray) -> list[list[float]]:
+    return [[float(x) for x in row] for row in t]
+
+
+def kalibr_camchain_dict(result: CalibrationResult) -> dict:
+    """Kalibr camchain(-imucam) tree: cam0, cam1, ... in the order of ``result.cameras``."""
+    out = {}
+    names = list(result.cameras)
+    has_imu = result.reference in result.imus
+    for j, n in enumerate(names):
+        c = result.cameras[n]
+        d = np.asarray(c.distortion, dtype=np.float64)
+        if c.model == "pinhole-radtan":
+            if abs(d[4]) > 0:
+                warnings.warn(f"Kalibr's radtan model has no k3: dropping k3 = {d[4]:.3g} of camera {n}", stacklevel=2)
+            dist, dmodel = [float(x) for x in d[:4]], "radtan"
+        else:
+            dist, dmodel = [float(x) for x in d], "equidistant"
+        entry = {"camera_model": "pinhole", "intrinsics": [float(x) for x in c.intrinsics],
+                 "distortion_model": dmodel, "distortion_coeffs": dist,
+                 "resolution": [int(c.width), int(c.height)], "rostopic": result.topic(n),
+                 "cam_overlaps": [i for i in range(len(names)) if i != j]}
+        if has_imu:
+            entry["T_cam_imu"] = _mat(np.linalg.inv(result.extrinsics[n].T_br_s()))
+            entry["timeshift_cam_imu"] = float(result.extrinsics[n].dt_s_to_br)
+        if j > 0:
+            entry["T_cn_cnm1"] = _mat(result.T_s1_s2(n, names[j - 1]))
+        out[f"cam{j}"] = entry
+    return out
+
+
+def kalibr_imu_dict(result: CalibrationResult) -> dict:
+    """Kalibr imu YAML tree: imu0 is the reference IMU, then the others."""
+    names = sorted(result.imus, key=lambda n: (n != result.reference, n))
+    out = {}
+    for i, n in enumerate(names):
+        c = result.imus[n]
+        e = result.extrinsics[n]
+        identity = np.allclose(c.gyro_map, [1, 1, 1, 0, 0, 0]) and np.allclose(c.accel_map, [1, 1, 1, 0, 0, 0])
+        entry = {"T_i_b": _mat(np.linalg.inv(e.T_br_s())), "accelerometer_noise_density": c.accel_noise_density,
+                 "accelerometer_random_walk": c.accel_random_walk, "gyroscope_noise_density": c.gyro_noise_density,
+                 "gyroscope_random_walk": c.gyro_random_walk, "model": "calibrated" if identity else "scale-misalignment",
+                 "rostopic": result.topic(n), "time_offset": float(e.dt_s_to_br), "update_rate": float(c.rate_hz)}
+        if not identity:
+            from ekalibr_torch.sensors.imu import upper_triangular
+            m = lambda v: _mat(upper_triangular(torch.as_tensor(v)).numpy())  # noqa: E731
+            entry["accelerometers"] = {"M": m(c.accel_map)}
+            entry["gyroscopes"] = {"M": m(c.gyro_map), "A": _mat(np.zeros((3, 3))), "C_gyro_i": _mat(c.R_g_a)}
+        out[f"imu{i}"] = entry
+    return out
+
+
+def write_kalibr_camchain(result: CalibrationResult, path, overwrite: bool = False) -> Path:
+    return atomic_write_text(path, yaml.safe_dump(kalibr_camchain_dict(result), sort_keys=False), overwrite)
+
+
+def write_kalibr_imu(result: CalibrationResult, path, overwrite: bool = False) -> Path:
+    return atomic_write_text(path, yaml.safe_dump(kalibr_imu_dict(result), sort_keys=False), overwrite)
+
+
+def read_kalibr_camchain(path, reference: str = "imu0") -> CalibrationResult:
+    """Read a Kalibr camchain(-imucam) YAML into a CalibrationResult (cameras named by rostopic)."""
+    path = Path(path)
+    try:
+        root = yaml.safe_load(path.read_text())
+        cams, ex = {}, {}
+        for key in sorted(root, key=lambda k: int(k[3:])):
+            e = root[key]
+            name = e.get("rostopic", key)
+            intr = np.array(e["intrinsics"], dtype=np.float64)
+            d = np.array(e["distortion_coeffs"], dtype=np.float64)
+            if e["distortion_model"] == "radtan":
+                cams[name] = CameraCalibration(int(e["resolution"][0]), int(e["resolution"][1]), intr, np.r_[d, 0.0])
+            elif e["distortion_model"] == "equidistant":
+                cams[name] = CameraCalibration(int(e["resolution"][0]), int(e["resolution"][1]), intr, d, "pinhole-equi")
+            else:
+                raise DataFormatError(f"{path}: {key}: unsupported distortion_model {e['distortion_model']!r}")
+            if "T_cam_imu" in e:
+                t = np.linalg.inv(np.array(e["T_cam_imu"], dtype=np.float64))
+                ex[name] = Extrinsic(t[:3, :3], t[:3, 3], float(e.get("timeshift_cam_imu", 0.0)))
+    except (KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
+        raise DataFormatError(f"{path}: not a Kalibr camchain file ({type(exc).__name__}: {exc})") from None
+    ex.setdefault(reference, Extrinsic())
+    return CalibrationResult(reference, ex, cams, {}, None)

@@ -1,0 +1,5 @@
+"""Visualisation: rerun recordings and matplotlib report plots (the only place rerun/matplotlib are imported)."""
+from ekalibr_torch.viz.plots import plot_residuals
+from ekalibr_torch.viz.rerun_log import log_calibration
+
+__all__ = ["log_calibration", "plot_residuals"]
