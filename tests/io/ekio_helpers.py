@@ -1,0 +1,146 @@
+"""Shared builders of synthetic recordings for the io tests (imported by the test modules)."""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+from ekalibr_torch.data import EventStream, Frames, ImuSamples, RigData
+
+T0 = 1_600_000_000_123_456_789  # an absolute ROS-like stamp (ns)
+SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def make_rig(n_events: int = 20000, seconds: float = 1.0, seed: int = 0, with_frames: bool = True,
+             bgr: bool = True) -> RigData:
+    """Synthetic rig: one 346x260 event camera, one 200 Hz IMU, mono (and bgr) 20 Hz frames."""
+    rng = np.random.default_rng(seed)
+    span = int(seconds * 1e9)
+    t = np.sort(rng.integers(T0, T0 + span, n_events))
+    t[5:9] = t[5]  # equal stamps inside and possibly across arrays
+    ev = EventStream(rng.integers(0, 346, n_events), rng.integers(0, 260, n_events), t,
+                     rng.random(n_events) < 0.5, 346, 260, "/dvs/events")
+    ti = T0 + np.arange(0, span, 5_000_000) + rng.integers(0, 1000)
+    imu = ImuSamples(ti, rng.normal(size=(len(ti), 3)), 0.05 * rng.normal(size=(len(ti), 3)) + [0.0, 0.0, 9.81],
+                     "/dvs/imu")
+    frames = {}
+    if with_frames:
+        tf = T0 + np.arange(0, span, 50_000_000) + 17
+        frames["/dvs/image_raw"] = Frames(tf, rng.integers(0, 256, (len(tf), 26, 34), dtype=np.uint8),
+                                          "/dvs/image_raw")
+        if bgr:
+            tc = T0 + np.arange(0, span, 100_000_000) + 3
+            frames["/cam1/image"] = Frames(tc, rng.integers(0, 256, (len(tc), 12, 16, 3), dtype=np.uint8),
+                                           "/cam1/image")
+    return RigData(imus={imu.name: imu}, events={ev.name: ev}, frames=frames)
+
+
+TOPICS = {"/dvs/events": "DVS_EVENT", "/dvs/imu": "SENSOR_IMU", "/dvs/image_raw": "SENSOR_IMAGE",
+          "/cam1/image": "SENSOR_IMAGE"}
+
+
+def assert_rig_equal(a: RigData, b: RigData) -> None:
+    """Bit-exact equality of events, IMU samples and frames."""
+    assert sorted(a.events) == sorted(b.events)
+    assert sorted(a.imus) == sorted(b.imus)
+    assert sorted(a.frames) == sorted(b.frames)
+    for k, e in a.events.items():
+        f = b.events[k]
+        assert (e.width, e.height) == (f.width, f.height)
+        for fld in ("x", "y", "t_ns", "polarity"):
+            x, y = getattr(e, fld), getattr(f, fld)
+            assert x.dtype == y.dtype and np.array_equal(x, y), (k, fld)
+    for k, i in a.imus.items():
+        j = b.imus[k]
+        for fld in ("t_ns", "gyro", "accel"):
+            assert np.array_equal(getattr(i, fld), getattr(j, fld)), (k, fld)
+    for k, fr in a.frames.items():
+        g = b.frames[k]
+        assert np.array_equal(fr.t_ns, g.t_ns) and fr.images.dtype == g.images.dtype
+        assert np.array_equal(fr.images, g.images), k
+
+
+def file_fingerprint(path: Path) -> list[tuple[str, int, str]]:
+    """(relative path, mtime_ns, sha256) of a file or of every file under a folder."""
+    path = Path(path)
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    return [(str(f.relative_to(path.parent)), f.stat().st_mtime_ns, hashlib.sha256(f.read_bytes()).hexdigest())
+            for f in files]
+
+
+# ------------------------------------------------------------------------------------ a minimal AEDAT4 writer
+def _fb_events(t_us, x, y, on) -> bytes:
+    """Size-prefixed EVTS flatbuffer: root -> table {elements: [Event 16 B]} (layout as DV writes it)."""
+    import struct
+
+    n = len(t_us)
+    body = bytearray()
+    body += struct.pack("<I", 16) + b"EVTS"            # root table at 16
+    body += struct.pack("<HHH", 6, 8, 4) + b"\x00\x00"  # vtable at 8: field 0 at table+4
+    body += struct.pack("<iI", 16 - 8, 28 - 20)         # table at 16 (vtable 8), field 0 -> vector at 28
+    body += b"\x00" * 4 + struct.pack("<I", n)          # pad, vector length at 28, elements at 32
+    ev = np.zeros(n, dtype=[("t", "<i8"), ("x", "<i2"), ("y", "<i2"), ("on", "u1"), ("pad", "V3")])
+    ev["t"], ev["x"], ev["y"], ev["on"] = t_us, x, y, on
+    body += ev.tobytes()
+    return struct.pack("<I", len(body)) + bytes(body)
+
+
+def _fb_imus(rows: np.ndarray) -> bytes:
+    """Size-prefixed IMUS flatbuffer; rows (n, 11): t_us, temperature, accel xyz g, gyro xyz deg/s, mag xyz."""
+    import struct
+
+    n = len(rows)
+    b = bytearray()
+    b += struct.pack("<I", 16) + b"IMUS"
+    b += struct.pack("<HHH", 6, 8, 4) + b"\x00\x00"                 # root vtable at 8
+    b += struct.pack("<iI", 8, 24 - 20)                              # root table at 16, vector at 24
+    vec = 24
+    vt = vec + 4 + 4 * n
+    vt += (-vt) % 4
+    tab0 = vt + 28
+    tab0 += (-tab0) % 8
+    b += struct.pack("<I", n)
+    for i in range(n):
+        pos = vec + 4 + 4 * i
+        b += struct.pack("<I", tab0 + 56 * i - pos)
+    b += b"\x00" * (vt - len(b))
+    b += struct.pack("<13H", 26, 56, 8, *[16 + 4 * k for k in range(10)]) + b"\x00\x00"  # Imu vtable
+    b += b"\x00" * (tab0 - len(b))
+    for i in range(n):
+        tpos = tab0 + 56 * i
+        b += struct.pack("<i", tpos - vt) + b"\x00" * 4 + struct.pack("<q", int(rows[i, 0]))
+        b += struct.pack("<10f", *rows[i, 1:])
+    return struct.pack("<I", len(b)) + bytes(b)
+
+
+def build_aedat4(t_us, x, y, on, imu_rows, width=64, height=48, compression=0, packets=3) -> bytes:
+    """A small AEDAT4 file with an event stream (id 0) and an IMU stream (id 1)."""
+    import struct
+
+    def comp(data: bytes) -> bytes:
+        if compression in (1, 2):
+            import lz4.frame
+
+            return lz4.frame.compress(data)
+        if compression in (3, 4):
+            from ekalibr_torch.io.aedat4 import _zstd_compress_for_tests
+
+            return _zstd_compress_for_tests(data)
+        return data
+
+    xml = ('<dv version="2.0"><node name="outInfo" path="/mainloop/Recorder/outInfo/">'
+           '<node name="0" path="/0/"><attr key="originalOutputName" type="string">events</attr>'
+           '<attr key="typeIdentifier" type="string">EVTS</attr><node name="info" path="/0/info/">'
+           f'<attr key="sizeX" type="int">{width}</attr><attr key="sizeY" type="int">{height}</attr></node></node>'
+           '<node name="1" path="/1/"><attr key="originalOutputName" type="string">imu</attr>'
+           '<attr key="typeIdentifier" type="string">IMUS</attr></node></node></dv>').encode()
+    hdr = bytearray(struct.pack("<I", 24) + b"IOHE" + struct.pack("<5H", 10, 20, 4, 8, 16) + b"\x00" * 6)
+    hdr += struct.pack("<iiqI", 16, compression, -1, 44 - 40) + struct.pack("<I", len(xml)) + xml + b"\x00"
+    out = bytearray(b"#!AER-DAT4.0\r\n" + struct.pack("<I", len(hdr)) + hdr)
+    ev_parts = np.array_split(np.arange(len(t_us)), packets)
+    imu_parts = np.array_split(np.arange(len(imu_rows)), packets)
+    for e, i in zip(ev_parts, imu_parts):
+        for sid, data in ((0, _fb_events(t_us[e], x[e], y[e], on[e])), (1, _fb_imus(imu_rows[i]))):
+            c = comp(data)
+            out += struct.pack("<iI", sid, len(c)) + c
+    return bytes(out)
