@@ -1,0 +1,171 @@
+"""Configuration and diagnostics of the event front end."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ekalibr_torch.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class FrontEndConfig:
+    """Parameters of the event front end. Defaults are eKalibr's (dataset configs, pipeline.md §1.1, §10).
+
+    Attributes:
+        decay_s: ``DecayTimeOfActiveEvents``: active window of the time surface and trigger period, seconds.
+        refractory_s: SAE same-polarity refractory period (eKalibr's FILTER_THD), seconds.
+        start_delay_s: no extraction before this long after the first event (eKalibr: 0.05 s), seconds.
+        cluster_dilate_size: ``ClusterDilateSize``: side of the square dilation that merges clusters, pixels.
+        valid_cluster_area_thd: ``ValidClusterAreaThd``: minimum pixel count of a cluster.
+        circle_cluster_pair_dir_thd_deg: ``CircleClusterPairDirThd``: max angle between the two clusters'
+            directions and the centre-to-centre vector, degrees.
+        point_to_circle_dist_thd_px: ``PointToCircleDistThd``: Huber scale; squared for the circle residual
+            (px^2) and to the fourth power for the ellipse residual.
+        win_size_in_plane_fit: ``WinSizeInPlaneFit``: half window of the local plane fit, pixels.
+        ransac_max_iterations: ``RansacMaxIterations``.
+        ransac_inlier_ratio_thd: ``RansacInlierRatioThd`` (0.8 in every eKalibr dataset config).
+        event_to_plane_time_dist_thd_s: ``EventToPlaneTimeDistThd``: RANSAC inlier threshold, seconds.
+        max_normal_flow_px_s: normal flows faster than this are rejected (plane parallel to the time axis).
+        circle_fit_iterations: LM iterations of the time-varying circle fit (eKalibr: 30).
+        ellipse_fit_iterations: LM iterations of the time-varying ellipse refinement (eKalibr: 50; 20 gives the
+            same centres to 1e-4 px on the synthetic and simulator tests, at ~2/3 of the cost).
+        min_radius_px, max_radius_px: accepted circle radii.
+        grid_prior: try the previous window's grid, moved by its fitted velocities, before the OpenCV grid
+            finder (our addition; see ``ekalibr_torch.events._grid``). False gives eKalibr's behaviour.
+        track_incomplete: run the incomplete-grid tracker (eKalibr-Stereo, pipeline.md §2.9).
+        refine_ellipses: refine grid circles into time-varying ellipses (pipeline.md §2.8).
+        keep_images: keep per-window intermediate images (time surface, flows, clusters, circles) in the
+            diagnostics, for visualisation. Costs memory (a few 100 kB per window).
+        seed: seed of the RANSAC sampler (results are deterministic for a given seed).
+        max_fit_events: at most this many events per circle/ellipse fit, evenly spaced in time (None: all, as
+            eKalibr). The fits cost O(events); 64 costs ~0.003 px RMS on the synthetic tests.
+        fit_chunk: maximum number of circles per batched fit call (bounds memory).
+        fit_threads: torch intra-op threads used during the batched fits (None: leave torch's setting). The
+            default 1 is much faster for these small batched problems on small or shared CPUs.
+        device: torch device of the batched fits (None: CPU).
+    """
+
+    decay_s: float = 0.02
+    refractory_s: float = 0.01
+    start_delay_s: float = 0.05
+    cluster_dilate_size: int = 3
+    valid_cluster_area_thd: int = 10
+    circle_cluster_pair_dir_thd_deg: float = 30.0
+    point_to_circle_dist_thd_px: float = 2.0
+    win_size_in_plane_fit: int = 1
+    ransac_max_iterations: int = 2
+    ransac_inlier_ratio_thd: float = 0.8
+    event_to_plane_time_dist_thd_s: float = 2e-3
+    max_normal_flow_px_s: float = 4000.0
+    circle_fit_iterations: int = 30
+    ellipse_fit_iterations: int = 20
+    min_radius_px: float = 1.0
+    max_radius_px: float = 500.0
+    grid_prior: bool = True
+    track_incomplete: bool = True
+    refine_ellipses: bool = True
+    keep_images: bool = False
+    seed: int = 0
+    max_fit_events: int | None = 64
+    fit_chunk: int = 4096
+    fit_threads: int | None = 1
+    device: str | None = None
+
+    def __post_init__(self) -> None:
+        def positive(name):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"FrontEndConfig.{name} must be a finite number > 0, got {v!r}")
+
+        for name in ("decay_s", "refractory_s", "valid_cluster_area_thd", "circle_cluster_pair_dir_thd_deg",
+                     "point_to_circle_dist_thd_px", "event_to_plane_time_dist_thd_s", "max_normal_flow_px_s",
+                     "min_radius_px", "max_radius_px"):
+            positive(name)
+        if self.decay_s < 1e-6:
+            raise ConfigError(f"FrontEndConfig.decay_s must be >= 1e-6 s, got {self.decay_s}")
+        if self.start_delay_s < 0:
+            raise ConfigError(f"FrontEndConfig.start_delay_s must be >= 0, got {self.start_delay_s}")
+        for name in ("cluster_dilate_size", "win_size_in_plane_fit", "ransac_max_iterations",
+                     "circle_fit_iterations", "ellipse_fit_iterations", "fit_chunk"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ConfigError(f"FrontEndConfig.{name} must be an integer >= 1, got {v!r}")
+        if not 0.0 < self.ransac_inlier_ratio_thd < 1.0:
+            raise ConfigError(
+                f"FrontEndConfig.ransac_inlier_ratio_thd must be in (0, 1), got {self.ransac_inlier_ratio_thd}")
+        if self.circle_cluster_pair_dir_thd_deg >= 90.0:
+            raise ConfigError("FrontEndConfig.circle_cluster_pair_dir_thd_deg must be < 90 degrees, got "
+                              f"{self.circle_cluster_pair_dir_thd_deg}")
+        if self.min_radius_px >= self.max_radius_px:
+            raise ConfigError(f"FrontEndConfig: min_radius_px ({self.min_radius_px}) must be < max_radius_px "
+                              f"({self.max_radius_px})")
+
+    @property
+    def decay_ns(self) -> int:
+        return int(round(self.decay_s * 1e9))
+
+
+@dataclass
+class WindowImages:
+    """Intermediate results of one extraction window (kept when ``FrontEndConfig.keep_images``).
+
+    Attributes:
+        t_ns: trigger time.
+        time_surface: (H, W) uint8 decayed time surface 255 exp(-(t - T)/decay) (0 where no event).
+        polarity: (H, W) bool, True where the latest accepted event is positive.
+        flows: (S, 4) float64 rows (x, y, nf_x, nf_y) of the accepted normal flows, px and px/s.
+        cluster_labels: (H, W) int32, cluster id of each normal-flow inlier pixel, -1 elsewhere.
+        cluster_types: (K,) int8, 0 RUN, 1 CHASE, 2 OTHER, per cluster id.
+        circles: (M, 3) float64 rows (cx, cy, r) at t_ns of the circles kept for grid search.
+        grid_found: whether the full grid was recognised in this window.
+    """
+
+    t_ns: int
+    time_surface: np.ndarray
+    polarity: np.ndarray
+    flows: np.ndarray
+    cluster_labels: np.ndarray
+    cluster_types: np.ndarray
+    circles: np.ndarray
+    grid_found: bool
+
+
+@dataclass
+class FrontEndDiagnostics:
+    """What the front end did, for logs, reports and tests.
+
+    Attributes:
+        num_events: events in the input stream.
+        num_accepted_events: events kept by the SAE refractory rule.
+        window_t_ns: (W,) trigger times of the extraction windows.
+        num_flows, num_clusters, num_pairs, num_circles: (W,) per-window counts.
+        window_status: (W,) int8: 0 no grid, 1 complete grid, 2 incomplete grid later tracked,
+            3 incomplete grid dropped (not trackable).
+        num_complete, num_tracked, num_dropped: grid counts.
+        num_grids_from_prior: complete grids recognised by the temporal prior instead of the OpenCV finder.
+        messages: human-readable warnings (empty stream, no board found, wrong board size suspected, ...).
+        timings_s: seconds spent per stage.
+        images: per-window intermediate results when ``keep_images`` was set, else None.
+    """
+
+    num_events: int = 0
+    num_accepted_events: int = 0
+    window_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    num_flows: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    num_clusters: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    num_pairs: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    num_circles: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    window_status: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))
+    num_complete: int = 0
+    num_tracked: int = 0
+    num_dropped: int = 0
+    num_grids_from_prior: int = 0
+    messages: list[str] = field(default_factory=list)
+    timings_s: dict[str, float] = field(default_factory=dict)
+    images: list[WindowImages] | None = None
+
+    @property
+    def num_windows(self) -> int:
+        return int(self.window_t_ns.shape[0])

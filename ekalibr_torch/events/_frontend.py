@@ -1,0 +1,318 @@
+"""The event front end: raw events -> board observations (pipeline.md §2.1-2.9).
+
+Stages per extraction window (one every ``decay_s`` of event time, after ``start_delay_s``):
+SAE with refractory rule -> normal flows (batched RANSAC plane fits) -> per-polarity dilation clustering ->
+RUN/CHASE/OTHER classification -> cluster pairing -> pixel-unique pair events. Then, across all windows at once:
+batched time-varying circle fits -> radius and overlap filters -> grid recognition per window
+(``cv2.findCirclesGrid`` on the point set) -> incomplete-grid tracking -> batched time-varying ellipse
+refinement of every grid circle -> ``GridDetections`` with centre, centre velocity and event span per point.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
+from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.events._clusters import cluster_flows, gather_pair_events, match_clusters
+from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages
+from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
+from ekalibr_torch.events._grid import find_grid_in_points, match_to_prediction
+from ekalibr_torch.events._normal_flow import estimate_normal_flows
+from ekalibr_torch.events._sae import SurfaceOfActiveEvents, decayed_surface, refractory_mask, trigger_indices
+from ekalibr_torch.events._tracking import track_incomplete
+
+
+@dataclass
+class _PairSet:
+    """Pair events of all windows, concatenated (pair ids are global)."""
+
+    window: np.ndarray  # (Q,) window of each pair
+    center0: np.ndarray  # (Q, 2)
+    radius0: np.ndarray  # (Q,)
+    ev_pair: np.ndarray  # (E,) sorted ascending
+    ev_x: np.ndarray
+    ev_y: np.ndarray
+    ev_t: np.ndarray  # seconds from the window's trigger time
+
+
+def _empty_detections(events: EventStream, board: CalibrationBoard) -> GridDetections:
+    P = board.num_points
+    return GridDetections(np.zeros(0, np.int64), np.zeros((0, P, 2)), np.zeros((0, P), bool), board.points(),
+                          events.width, events.height, events.name, np.zeros(0, bool), np.zeros((0, P, 2)),
+                          np.zeros((0, 2), np.int64))
+
+
+def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray | None, config: FrontEndConfig,
+                   width_out: int, iterations: int):
+    """Run ``fit`` on the pairs ``groups_sel`` (global ids), chunked and sorted by event count."""
+    out = np.full((groups_sel.shape[0], width_out), np.nan)
+    if groups_sel.shape[0] == 0:
+        return out
+    all_counts = np.bincount(ps.ev_pair, minlength=ps.window.shape[0])
+    starts = np.concatenate([[0], np.cumsum(all_counts)])
+    counts = all_counts[groups_sel]
+    cap = config.max_fit_events
+    used = counts if cap is None else np.minimum(counts, int(cap))
+    order = np.argsort(used, kind="stable")
+    budget = 2_000_000  # padded samples per chunk
+    i = 0
+    while i < order.shape[0]:
+        nmax = max(int(used[order[min(i + config.fit_chunk, order.shape[0]) - 1]]), 1)
+        n = max(1, min(config.fit_chunk, budget // nmax))
+        idx = order[i:i + n]
+        g = groups_sel[idx]
+        lens = used[idx]
+        local = np.repeat(np.arange(g.shape[0]), lens)
+        pos = np.arange(local.shape[0]) - np.repeat(np.cumsum(lens) - lens, lens)
+        # evenly spaced subsample (in time order) when a circle has more than ``cap`` events
+        ev = starts[g][local] + (pos * counts[idx][local]) // np.maximum(lens[local], 1)
+        mask, (x, y, t) = pad_groups(local, g.shape[0], ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev])
+        with torch_threads(config.fit_threads):
+            if extra is None:
+                res = fit(x, y, t, mask, ps.center0[g], ps.radius0[g], config.point_to_circle_dist_thd_px,
+                          iterations, device=config.device)
+            else:
+                res = fit(x, y, t, mask, extra[idx], config.point_to_circle_dist_thd_px, iterations,
+                          device=config.device)
+        out[idx] = res
+        i += n
+    return out
+
+
+def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEndConfig | None = None
+                  ) -> tuple[GridDetections, FrontEndDiagnostics]:
+    """Extract circle-grid observations from raw events (eKalibr's event front end).
+
+    Args:
+        events: the event stream of one camera (time-sorted, in-bounds: guaranteed by ``EventStream``).
+        board: the circle grid in view (asymmetric or symmetric).
+        config: front-end parameters (default ``FrontEndConfig()``, eKalibr's defaults).
+
+    Returns:
+        (detections, diagnostics). ``detections`` holds one observation per extraction window in which the
+        full grid was recognised (``complete``) or an incomplete grid was tracked; for every valid point the
+        time-varying ellipse centre at ``t_ns`` (pixels), its velocity (``center_velocity``, px/s) and the
+        span of the events behind the observation (``span_ns``). Never raises on data (empty stream, no
+        board, wrong board size): it returns zero observations and says why in ``diagnostics.messages``.
+
+    Raises:
+        ConfigError: ``board`` is a chessboard (events see circle grids only).
+    """
+    config = config or FrontEndConfig()
+    if not board.is_circle_grid:
+        raise ConfigError("extract_grids: board.type must be a circle grid for an event camera, got "
+                          f"{board.type.value}")
+    diag = FrontEndDiagnostics(num_events=len(events))
+    diag.images = [] if config.keep_images else None
+    timings = {k: 0.0 for k in ("sae", "normal_flow", "clusters", "circle_fit", "grid", "tracking", "ellipse_fit")}
+    diag.timings_s = timings
+    P = board.num_points
+    W, H = int(events.width), int(events.height)
+    if len(events) == 0:
+        diag.messages.append(f"{events.name}: the event stream is empty; no extraction window")
+        return _empty_detections(events, board), diag
+
+    tic = time.perf_counter()
+    acc = refractory_mask(events.x, events.y, events.t_ns, events.polarity, W, int(round(config.refractory_s * 1e9)))
+    diag.num_accepted_events = int(acc.sum())
+    trig = trigger_indices(events.t_ns, int(round(config.start_delay_s * 1e9)), config.decay_ns)
+    timings["sae"] += time.perf_counter() - tic
+    G = trig.shape[0]
+    diag.window_t_ns = events.t_ns[trig].copy()
+    diag.num_flows = np.zeros(G, np.int64)
+    diag.num_clusters = np.zeros(G, np.int64)
+    diag.num_pairs = np.zeros(G, np.int64)
+    diag.num_circles = np.zeros(G, np.int64)
+    diag.window_status = np.zeros(G, np.int8)
+    if G == 0:
+        diag.messages.append(
+            f"{events.name}: the stream spans {(events.t_ns[-1] - events.t_ns[0]) * 1e-9:.3f} s, shorter than the "
+            f"start delay {config.start_delay_s} s; no extraction window")
+        return _empty_detections(events, board), diag
+
+    sae = SurfaceOfActiveEvents(W, H)
+    rng = np.random.default_rng(config.seed)
+    cos_thd = config.circle_cluster_pair_dir_thd_deg
+    win_list, c0_list, r0_list = [], [], []
+    evp, evx, evy, evt = [], [], [], []
+    n_pairs_total = 0
+    # accepted events once; window k adds the accepted events in (trigger k-1, trigger k]
+    tic = time.perf_counter()
+    acc_idx = np.nonzero(acc)[0]
+    ax, ay, at, ap = events.x[acc_idx], events.y[acc_idx], events.t_ns[acc_idx], events.polarity[acc_idx]
+    acc_end = np.searchsorted(acc_idx, trig, side="right")
+    timings["sae"] += time.perf_counter() - tic
+    a0 = 0
+    for k in range(G):
+        tic = time.perf_counter()
+        i1 = int(trig[k])
+        a1 = int(acc_end[k])
+        sae.update(ax[a0:a1], ay[a0:a1], at[a0:a1], ap[a0:a1])
+        a0 = a1
+        t_now = int(events.t_ns[i1])
+        T, pol = sae.time_surface()
+        timings["sae"] += time.perf_counter() - tic
+        tic = time.perf_counter()
+        flows = estimate_normal_flows(T, t_now, config.decay_ns, config.win_size_in_plane_fit,
+                                      config.ransac_max_iterations, config.ransac_inlier_ratio_thd,
+                                      config.event_to_plane_time_dist_thd_s, config.max_normal_flow_px_s, rng)
+        timings["normal_flow"] += time.perf_counter() - tic
+        tic = time.perf_counter()
+        cl = cluster_flows(flows, pol, config.cluster_dilate_size, config.valid_cluster_area_thd,
+                           label_image=config.keep_images)
+        pairs = match_clusters(cl, cos_thd)
+        pid, x, y, t, _side = gather_pair_events(flows, cl, pairs, W)
+        timings["clusters"] += time.perf_counter() - tic
+        diag.num_flows[k] = len(flows)
+        diag.num_clusters[k] = len(cl)
+        diag.num_pairs[k] = pairs.shape[0]
+        if pairs.shape[0]:
+            cc, cr = cl.center[pairs[:, 0]], cl.center[pairs[:, 1]]
+            win_list.append(np.full(pairs.shape[0], k, np.int64))
+            c0_list.append(0.5 * (cc + cr))
+            r0_list.append(0.5 * np.linalg.norm(cc - cr, axis=1))
+            evp.append(pid + n_pairs_total)
+            evx.append(x.astype(np.float32))  # integer pixels: exact in float32, half the memory
+            evy.append(y.astype(np.float32))
+            evt.append(t)
+            n_pairs_total += pairs.shape[0]
+        if diag.images is not None:
+            fl = np.concatenate([flows.xy.astype(np.float64), flows.nf], 1) if len(flows) else np.zeros((0, 4))
+            diag.images.append(WindowImages(t_now, decayed_surface(T, t_now, config.decay_s), pol.copy(), fl,
+                                            cl.label_image, cl.kind.copy(), np.zeros((0, 3)), False))
+
+    cat = lambda lst, dt, shape=(0,): np.concatenate(lst) if lst else np.zeros(shape, dt)  # noqa: E731
+    ps = _PairSet(cat(win_list, np.int64), cat(c0_list, np.float64, (0, 2)), cat(r0_list, np.float64),
+                  cat(evp, np.int64), cat(evx, np.float32), cat(evy, np.float32), cat(evt, np.float64))
+    Q = ps.window.shape[0]
+
+    # batched time-varying circle fits over every pair of every window
+    tic = time.perf_counter()
+    counts = np.bincount(ps.ev_pair, minlength=Q)
+    fit_ok = counts >= 6
+    circ = _fit_in_chunks(fit_circles, np.nonzero(fit_ok)[0], ps, None, config, 6, config.circle_fit_iterations)
+    circles = np.full((Q, 6), np.nan)
+    circles[fit_ok] = circ
+    t_lo = np.full(Q, np.inf)
+    t_hi = np.full(Q, -np.inf)
+    np.minimum.at(t_lo, ps.ev_pair, ps.ev_t)
+    np.maximum.at(t_hi, ps.ev_pair, ps.ev_t)
+    t_mean = np.bincount(ps.ev_pair, ps.ev_t, Q) / np.maximum(counts, 1)
+    r_end = (circles[:, 2] + circles[:, 5] * t_hi) ** 2
+    r_mean = (circles[:, 2] + circles[:, 5] * t_mean) ** 2
+    good = (fit_ok & np.isfinite(circles).all(1) & (r_end >= config.min_radius_px) & (r_end <= config.max_radius_px)
+            & (r_mean >= config.min_radius_px) & (r_mean <= config.max_radius_px))
+    timings["circle_fit"] += time.perf_counter() - tic
+
+    # per window: overlap filter (drop the bigger of two overlapping circles), then grid search
+    tic = time.perf_counter()
+    win_circles: list[np.ndarray] = []  # global pair ids kept per window
+    complete = np.zeros(G, bool)
+    grid_ids = np.full((G, P), -1, np.int64)  # global pair id of each board point
+    n_prior = 0
+    win_bounds = np.searchsorted(ps.window, np.arange(G + 1))  # pairs are stored window by window
+    for k in range(G):
+        lo_k, hi_k = win_bounds[k], win_bounds[k + 1]
+        ids = lo_k + np.nonzero(good[lo_k:hi_k])[0]
+        if ids.shape[0] > 1:
+            c, r = circles[ids, 0:2], r_mean[ids]
+            d = np.linalg.norm(c[:, None] - c[None], axis=2)
+            ov = d < (r[:, None] + r[None, :])
+            np.fill_diagonal(ov, False)
+            rank = np.argsort(np.argsort(r, kind="stable"), kind="stable")
+            bigger = rank[None, :] > rank[:, None]  # [i, j]: j bigger than i
+            drop = (ov & bigger).any(0)
+            ids = ids[~drop]
+        win_circles.append(ids)
+        diag.num_circles[k] = ids.shape[0]
+        if ids.shape[0] >= P:
+            order = None
+            if config.grid_prior and k > 0 and complete[k - 1]:
+                prev = grid_ids[k - 1]
+                dt_s = (diag.window_t_ns[k] - diag.window_t_ns[k - 1]) * 1e-9
+                order = match_to_prediction(circles[prev, 0:2] + circles[prev, 3:5] * dt_s, circles[ids, 0:2])
+                n_prior += order is not None
+            if order is None:
+                order = find_grid_in_points(circles[ids, 0:2], board)
+            if order is not None:
+                complete[k] = True
+                grid_ids[k] = ids[order]
+        if diag.images is not None:
+            diag.images[k].circles = np.concatenate([circles[ids, 0:2], r_mean[ids, None]], 1)
+            diag.images[k].grid_found = bool(complete[k])
+    timings["grid"] += time.perf_counter() - tic
+    diag.num_grids_from_prior = int(n_prior)
+
+    # incomplete-grid tracking
+    tic = time.perf_counter()
+    tracked = complete.copy()
+    if config.track_incomplete and complete.any() and (~complete).any():
+        t_s = (diag.window_t_ns - diag.window_t_ns[0]) * 1e-9
+        ordered = np.full((G, P, 2), -1.0)
+        ordered[complete] = circles[grid_ids[complete], 0:2]
+        valid0 = complete[:, None] & np.ones((G, P), bool)
+        cands = [circles[ids, 0:2] for ids in win_circles]
+        slot, tracked = track_incomplete(t_s, complete, ordered, valid0, cands)
+        for k in np.nonzero(tracked & ~complete)[0]:
+            s = slot[k]
+            grid_ids[k] = np.where(s >= 0, win_circles[k][np.maximum(s, 0)], -1)
+    timings["tracking"] += time.perf_counter() - tic
+    diag.window_status[complete] = 1
+    diag.window_status[tracked & ~complete] = 2
+    incomplete_with_circles = (~complete) & (diag.num_circles > 0)
+    diag.window_status[incomplete_with_circles & ~tracked] = 3
+    diag.num_complete = int(complete.sum())
+    diag.num_tracked = int((tracked & ~complete).sum())
+    diag.num_dropped = int((incomplete_with_circles & ~tracked).sum())
+
+    # time-varying ellipse refinement of every circle used by an observation
+    tic = time.perf_counter()
+    sel = np.nonzero(tracked)[0]
+    used = grid_ids[sel]
+    uq = np.unique(used[used >= 0])
+    centers = circles[:, 0:2].copy()
+    vel = circles[:, 3:5].copy()
+    if config.refine_ellipses and uq.shape[0]:
+        ell = _fit_in_chunks(fit_ellipses, uq, ps, circles[uq], config, 9, config.ellipse_fit_iterations)
+        shift = np.linalg.norm(ell[:, 0:2] - circles[uq, 0:2], axis=1)
+        # a diverged refinement (non-finite, or centre moved by more than max(2 px, r / 2)) keeps the circle
+        ok = np.isfinite(ell).all(1) & (shift < np.maximum(2.0, 0.5 * r_mean[uq]))
+        centers[uq[ok]] = ell[ok, 0:2]
+        vel[uq[ok]] = ell[ok, 4:6]
+    timings["ellipse_fit"] += time.perf_counter() - tic
+
+    _messages(diag, board, complete, tracked, events.name)
+    if sel.shape[0] == 0:
+        return _empty_detections(events, board), diag
+    valid = used >= 0
+    u0 = np.maximum(used, 0)
+    pixels = np.where(valid[..., None], centers[u0], -1.0)
+    velocity = np.where(valid[..., None], vel[u0], 0.0)
+    t_ns = diag.window_t_ns[sel]
+    lo = np.where(valid, t_lo[u0], np.inf).min(1)
+    hi = np.where(valid, t_hi[u0], -np.inf).max(1)
+    span = np.stack([t_ns + np.rint(lo * 1e9).astype(np.int64), t_ns + np.rint(hi * 1e9).astype(np.int64)], 1)
+    det = GridDetections(t_ns, pixels, valid, board.points(), W, H, events.name, complete[sel], velocity, span)
+    return det, diag
+
+
+def _messages(diag: FrontEndDiagnostics, board: CalibrationBoard, complete, tracked, name: str) -> None:
+    P = board.num_points
+    size = f"{board.cols}x{board.rows} {board.type.value}"
+    if diag.num_circles.sum() == 0:
+        diag.messages.append(f"{name}: no circle was found in any of {diag.num_windows} windows; is a circle "
+                             "board in view and moving?")
+        return
+    if not complete.any():
+        med = int(np.median(diag.num_circles[diag.num_circles > 0]))
+        mx = int(diag.num_circles.max())
+        diag.messages.append(
+            f"{name}: no complete {size} grid ({P} circles) was recognised in {diag.num_windows} windows; windows "
+            f"hold a median of {med} and at most {mx} circles. Check board.cols/rows/type (wrong board size?)")
+        return
+    frac = complete.mean()
+    if frac < 0.5:
+        diag.messages.append(f"{name}: the full grid was recognised in only {100 * frac:.0f}% of the windows")

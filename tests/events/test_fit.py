@@ -1,0 +1,72 @@
+"""Batched time-varying circle and ellipse fits against exact synthetic samples (pipeline.md §2.7-2.8)."""
+import numpy as np
+import torch
+
+from ekalibr_torch.events import fit_circles, fit_ellipses
+from ekalibr_torch.events._fit import _circle_fn, _ellipse_fn, pad_groups
+
+
+def _moving_circles(rng, B, n=120, noise=0.05, outliers=0.05, aspect=1.0, theta=0.0):
+    c0 = rng.uniform(50, 250, (B, 2))
+    v = rng.uniform(-300, 300, (B, 2))
+    r = rng.uniform(4, 12, B)
+    t = rng.uniform(-0.02, 0.0, (B, n))
+    ang = rng.uniform(0, 2 * np.pi, (B, n))
+    ex = r[:, None] * np.cos(ang)
+    ey = r[:, None] * aspect * np.sin(ang)
+    c, s = np.cos(theta), np.sin(theta)
+    x = c0[:, 0:1] + v[:, 0:1] * t + c * ex - s * ey + rng.normal(0, noise, (B, n))
+    y = c0[:, 1:2] + v[:, 1:2] * t + s * ex + c * ey + rng.normal(0, noise, (B, n))
+    out = rng.random((B, n)) < outliers
+    x[out] += rng.uniform(-8, 8, out.sum())
+    y[out] += rng.uniform(-8, 8, out.sum())
+    return c0, v, r, x, y, t
+
+
+def test_circle_fit_recovers_centre_velocity_radius():
+    rng = np.random.default_rng(0)
+    B = 64
+    c0, v, r, x, y, t = _moving_circles(rng, B)
+    mask = np.ones_like(x, bool)
+    mask[:, 100:] = rng.random((B, 20)) < 0.5  # ragged sizes
+    init = c0 + rng.normal(0, 1.5, c0.shape)
+    p = fit_circles(x, y, t, mask, init, r * 0.8)
+    assert np.abs(p[:, 0:2] - c0).max() < 0.15
+    assert np.sqrt(((p[:, 0:2] - c0) ** 2).sum(1).mean()) < 0.05
+    assert np.abs(p[:, 3:5] - v).max() < 15.0
+    r_fit = (p[:, 2] + p[:, 5] * -0.01) ** 2
+    assert np.abs(r_fit - r).max() < 0.08
+
+
+def test_ellipse_fit_recovers_centre_and_shape():
+    rng = np.random.default_rng(1)
+    B = 16
+    c0, v, r, x, y, t = _moving_circles(rng, B, aspect=0.7, theta=0.5, outliers=0.0)
+    mask = np.ones_like(x, bool)
+    circ = fit_circles(x, y, t, mask, c0, r)
+    p = fit_ellipses(x, y, t, mask, circ)
+    assert np.abs(p[:, 0:2] - c0).max() < 0.05
+    assert np.abs(p[:, 4:6] - v).max() < 10.0
+    ax = np.sort(np.stack([p[:, 2] ** 2, p[:, 3] ** 2], 1), 1)
+    np.testing.assert_allclose(ax[:, 0], 0.7 * r, atol=0.1)
+    np.testing.assert_allclose(ax[:, 1], r, atol=0.1)
+
+
+def test_analytic_jacobians_match_autograd():
+    rng = np.random.default_rng(2)
+    X, Y, T = (torch.as_tensor(rng.normal(0, 5, (3, 7)) + 10) for _ in range(3))
+    T = T * 0.01
+    for fn, P in ((_circle_fn, 6), (_ellipse_fn, 9)):
+        p = torch.as_tensor(rng.normal(0, 1, (3, P))) + torch.tensor([10.0, 10.0, 2.0, 2.0] + [0.1] * (P - 4))[:P]
+        _, J = fn(p, X, Y, T)
+        for b in range(1):
+            Jb = torch.autograd.functional.jacobian(lambda q: fn(q[None], X[b:b + 1], Y[b:b + 1], T[b:b + 1],
+                                                                 jacobian=False)[0][0], p[b])
+            torch.testing.assert_close(J[b], Jb, rtol=1e-9, atol=1e-9)
+
+
+def test_pad_groups_layout():
+    g = np.array([0, 0, 2, 2, 2])
+    mask, (a,) = pad_groups(g, 3, np.arange(5.0))
+    np.testing.assert_array_equal(mask, [[1, 1, 0], [0, 0, 0], [1, 1, 1]])
+    np.testing.assert_array_equal(a[2], [2, 3, 4])
