@@ -17,7 +17,9 @@ import torch
 
 from ekalibr_torch.spline.basis import blending_matrix, cumulative_blending_matrix, derivative_matrix
 
-_BACKEND = os.environ.get("EKALIBR_SPLINE_BACKEND", "auto")  # "eager" | "compiled" | "auto"
+# Eager by default: the first torch.compile of a kernel costs tens of seconds (minutes on a busy 2-core
+# machine), which only pays off for long benchmark-style runs; opt in with set_backend("compiled"/"auto").
+_BACKEND = os.environ.get("EKALIBR_SPLINE_BACKEND", "eager")  # "eager" | "compiled" | "auto"
 _COMPILE_MIN_QUERIES = 50_000
 _lock = threading.Lock()
 _compile_failed: set = set()
