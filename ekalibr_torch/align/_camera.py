@@ -1,0 +1,425 @@
+"""Camera rotation extrinsic and time offset against the gyro spline (pipeline §5.2-5.5).
+
+* ``board_poses`` : PnP (cv2.solvePnP, IPPE + LM refinement) of every board observation -> CameraPoses.
+* ``camera_angular_velocity`` : body angular velocity from consecutive poses (central rotation difference).
+* ``align_camera_rotation`` : FFT cross-correlation of |omega| against the spline for dt_cj_to_br, the
+  quaternion hand-eye with eKalibr's excitation check, then Gauss-Newton on eKalibr's continuous hand-eye
+  residual (factor H) for (R_br_cj, dt_cj_to_br) with the spline fixed.
+* ``rotate_spline_to_world`` / ``refine_world_spline`` : pipeline §5.5 (spline frame b0 -> board frame w).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ekalibr_torch.align._gyro import _gyro_blocks, angular_speed_on_grid, fd_knot_jacobian
+from ekalibr_torch.align._handeye import handeye_residuals, relative_quaternions, solve_handeye_rotation
+from ekalibr_torch.align._xcorr import xcorr_time_offset
+from ekalibr_torch.data import GridDetections
+from ekalibr_torch.errors import InvalidValueError, UnobservableError
+from ekalibr_torch.lie import (hat, matrix_to_quat, quat_conjugate, quat_log, quat_multiply, so3_exp,
+                              so3_left_jacobian_inv, so3_log)
+from ekalibr_torch.spline import SO3Spline, solve_banded_normal_equations
+
+Tensor = torch.Tensor
+
+
+@dataclass
+class CameraPoses:
+    """Board poses of one camera: T_w_c at its stamps (camera clock).
+
+    Attributes:
+        t_ns: (P,) int64 stamps. R_w_c: (P, 3, 3). p_w_c: (P, 3) metres (camera centre in the board frame).
+        name: camera name. reprojection_rms: optional (P,) px of the PnP fits.
+    """
+
+    t_ns: Tensor
+    R_w_c: Tensor
+    p_w_c: Tensor
+    name: str = "cam"
+    reprojection_rms: Tensor | None = None
+
+    def __post_init__(self):
+        self.t_ns = torch.as_tensor(self.t_ns, dtype=torch.int64)
+        self.R_w_c = torch.as_tensor(self.R_w_c, dtype=torch.float64) if not isinstance(self.R_w_c, Tensor) else self.R_w_c
+        self.p_w_c = torch.as_tensor(self.p_w_c, dtype=torch.float64) if not isinstance(self.p_w_c, Tensor) else self.p_w_c
+        p = self.t_ns.shape[0]
+        if self.R_w_c.shape != (p, 3, 3) or self.p_w_c.shape != (p, 3):
+            raise InvalidValueError(f"CameraPoses[{self.name}]: expected R_w_c ({p}, 3, 3) and p_w_c ({p}, 3), got "
+                                    f"{tuple(self.R_w_c.shape)}, {tuple(self.p_w_c.shape)}")
+
+    def __len__(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    def select(self, mask) -> "CameraPoses":
+        rr = None if self.reprojection_rms is None else self.reprojection_rms[mask]
+        return CameraPoses(self.t_ns[mask], self.R_w_c[mask], self.p_w_c[mask], self.name, rr)
+
+
+def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms_px: float = 3.0,
+                refine_iterations: int = 5) -> CameraPoses:
+    """PnP pose of every observation with >= min_points points.
+
+    Initial poses by cv2.solvePnP (IPPE for planar boards, on undistorted points for KannalaBrandt4), then
+    a Gauss-Newton refinement of the reprojection error of *all* observations at once (batched torch,
+    the camera model's own projection), replacing OpenCV's per-frame LM (3x slower here, and model-bound).
+
+    Args:
+        detections: GridDetections of one camera. camera: a sensors.camera model (PinholeRadtan or
+            KannalaBrandt4) with its intrinsics. max_rms_px: drop poses whose reprojection RMS exceeds it.
+    """
+    import cv2
+
+    K, dist = camera.to_opencv()
+    n_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # per-frame PnP is tiny: OpenCV's thread pool only adds overhead (3x here)
+    try:
+        g_idx, R0, t0 = _initial_poses(cv2, detections, K, dist, camera, min_points)
+    finally:
+        cv2.setNumThreads(n_threads)
+    if len(g_idx) < 2:
+        raise UnobservableError(f"board_poses[{detections.name}]: only {len(g_idx)} usable board observations",
+                                {"num_poses": len(g_idx)})
+    gi = torch.as_tensor(np.array(g_idx))
+    obj = torch.as_tensor(detections.board_points, dtype=torch.float64)
+    uv = torch.as_tensor(detections.pixels[g_idx], dtype=torch.float64)
+    mask = torch.as_tensor(detections.valid[g_idx])
+    R, t, rms = refine_poses(camera, obj, uv, mask, torch.as_tensor(np.array(R0)), torch.as_tensor(np.array(t0)),
+                             refine_iterations)
+    ok = rms <= max_rms_px
+    R_w_c = R.transpose(-1, -2)[ok]
+    p_w_c = -(R_w_c @ t[ok][..., None])[..., 0]
+    if int(ok.sum()) < 2:
+        raise UnobservableError(f"board_poses[{detections.name}]: only {int(ok.sum())} poses with reprojection RMS "
+                                f"<= {max_rms_px} px", {"num_poses": int(ok.sum())})
+    return CameraPoses(torch.as_tensor(detections.t_ns)[gi[ok]], R_w_c, p_w_c, detections.name, rms[ok])
+
+
+def _initial_poses(cv2, detections, K, dist, camera, min_points):
+    fisheye = type(camera).__name__ == "KannalaBrandt4"
+    planar = bool(np.ptp(detections.board_points[:, 2]) < 1e-9)
+    flag = cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_ITERATIVE
+    g_idx, Rs, ts = [], [], []
+    counts = detections.valid.sum(axis=1)
+    for g in np.nonzero(counts >= max(min_points, 4))[0]:
+        m = detections.valid[g]
+        obj = detections.board_points[m]
+        img = detections.pixels[g][m]
+        if fisheye:
+            und = cv2.fisheye.undistortPoints(img[:, None, :], K, dist).reshape(-1, 2)
+            ok, rvec, tvec = cv2.solvePnP(obj, und, np.eye(3), np.zeros(5), flags=flag)
+        else:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=flag)
+        if not ok:
+            continue
+        g_idx.append(int(g))
+        Rs.append(cv2.Rodrigues(rvec)[0])
+        ts.append(tvec.reshape(3))
+    return g_idx, Rs, ts
+
+
+def refine_poses(camera, obj: Tensor, uv: Tensor, mask: Tensor, R_c_w: Tensor, t_c_w: Tensor,
+                 iterations: int = 5, h: float = 1e-7):
+    """Batched Gauss-Newton on the reprojection error of G board observations.
+
+    Args:
+        camera: camera model (its ``project``). obj: (P, 3) board points. uv: (G, P, 2) pixels.
+        mask: (G, P) valid points. R_c_w, t_c_w: (G, 3, 3), (G, 3) initial poses (p_c = R p_w + t).
+    Returns:
+        (R_c_w, t_c_w, rms_px (G,)). Update R <- Exp(dphi) R, t <- t + dt; projection Jacobian w.r.t.
+        p_c by forward differences (3 extra projections of all points per iteration).
+    """
+    w = mask.to(obj.dtype)[..., None]
+    with torch.no_grad():
+        intr, dist = camera.intrinsics.detach(), camera.distortion.detach()
+        proj = lambda p: type(camera)._project_fn(p, intr, dist)[0]  # noqa: E731
+        R, t = R_c_w.clone(), t_c_w.clone()
+        for _ in range(iterations):
+            rx = torch.einsum("gij,pj->gpi", R, obj)
+            pc = rx + t[:, None]
+            r = (proj(pc) - uv) * w
+            jp = []
+            for a in range(3):
+                d = torch.zeros(3, dtype=obj.dtype)
+                d[a] = h * torch.clamp(pc[..., 2].abs().mean(), min=1e-3)
+                jp.append((proj(pc + d) - proj(pc)) / d[a])
+            jpc = torch.stack(jp, dim=-1) * w[..., None]  # (G, P, 2, 3)
+            jac = torch.cat([-jpc @ hat(rx), jpc], dim=-1)  # d p_c / d phi = -hat(R p_w)
+            hmat = torch.einsum("gpki,gpkj->gij", jac, jac)
+            gvec = torch.einsum("gpki,gpk->gi", jac, r)
+            dx = -torch.linalg.solve(hmat + 1e-9 * torch.eye(6, dtype=obj.dtype), gvec)
+            R = so3_exp(dx[:, :3]) @ R
+            t = t + dx[:, 3:]
+            if float(dx.abs().max()) < 1e-10:
+                break
+        pc = torch.einsum("gij,pj->gpi", R, obj) + t[:, None]
+        r = (proj(pc) - uv) * w
+        rms = (r.pow(2).sum(-1).sum(-1) / mask.sum(-1).clamp_min(1)).sqrt()
+    return R, t, rms
+
+
+def camera_angular_velocity(t_ns: Tensor, R_w_c: Tensor, max_gap_s: float | None = None):
+    """Body angular velocity of the camera from poses i-1, i+1: Log(R_{i-1}^T R_{i+1}) / (t_{i+1} - t_{i-1}).
+
+    Returns (t_mid_s (Q,), omega (Q, 3)); triples with a neighbour gap above max_gap_s (default 2.5 x the
+    median spacing) are skipped (eKalibr skips gaps > 0.1 s).
+    """
+    t = t_ns.double() * 1e-9
+    d = t[1:] - t[:-1]
+    if max_gap_s is None:
+        max_gap_s = 2.5 * float(d.median())
+    ok = (d[:-1] <= max_gap_s) & (d[1:] <= max_gap_s)
+    phi = so3_log(R_w_c[:-2].transpose(-1, -2) @ R_w_c[2:])
+    span = (t[2:] - t[:-2])
+    w = phi / span[:, None]
+    tm = 0.5 * (t[2:] + t[:-2])
+    return tm[ok], w[ok]
+
+
+def make_pairs(t_ns: Tensor, step: int, min_dt_s: float = 1e-3, max_dt_s: float = 0.5) -> Tensor:
+    """(Q, 2) index pairs (i, i + step) with min_dt <= t_e - t_s <= max_dt (eKalibr: step 5, [1 ms, 0.5 s])."""
+    n = t_ns.shape[0]
+    if n <= step:
+        return torch.zeros(0, 2, dtype=torch.int64)
+    i = torch.arange(n - step)
+    dt = (t_ns[step:] - t_ns[:-step]).double() * 1e-9
+    ok = (dt >= min_dt_s) & (dt <= max_dt_s)
+    return torch.stack([i[ok], i[ok] + step], dim=-1)
+
+
+def default_pair_step(t_ns: Tensor, pair_dt_s: float = 0.1) -> int:
+    """Pose step giving pairs ~pair_dt_s apart (eKalibr: 5 poses at 50 Hz = 0.1 s)."""
+    med = float((t_ns[1:] - t_ns[:-1]).double().median()) * 1e-9
+    return max(1, int(round(pair_dt_s / med)))
+
+
+def _in_window(spline: SO3Spline, t_s: Tensor, pad_s: float) -> Tensor:
+    return (t_s >= spline.t_min_ns * 1e-9 + pad_s) & (t_s < spline.t_max_ns * 1e-9 - pad_s)
+
+
+def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float | None = None,
+                          estimate_time_offset: bool = True, pair_step: int | None = None,
+                          pair_dt_s: float = 0.1, max_lag_s: float = 0.5, pad_s: float = 0.1,
+                          iterations: int = 8, min_pairs: int = 15, min_sv3: float = 0.25,
+                          min_sv_ratio: float = 0.01, refine_max_pair_dt_s: float = 1.0,
+                          estimate_gyro_bias: bool = False, R_init: Tensor | None = None) -> tuple[Tensor, Tensor, dict]:
+    """R_br_c and dt_c_to_br of one camera with the spline fixed (pipeline §5.2-5.4).
+
+    Steps: (1) dt from the FFT cross-correlation of |omega_c| (poses) against |omega_b| (spline);
+    (2) closed-form quaternion hand-eye on pairs (i, i + step) with the spline queried at t + dt (eKalibr
+    queries it without dt, quirk 5; fixed here knowingly); (3) Gauss-Newton on (R_br_c, dt) with eKalibr's
+    continuous hand-eye residual H.
+
+    estimate_gyro_bias: also estimate a constant bias b of the gyro the spline was fitted to. The spline's
+        relative rotation then moves by Exp(-K b) with K = int_ts^te R(te)^T R(tau) dtau (first order), so
+        the estimate is exact only for a small |b| (te - ts): refit the spline to gyro - b and call again
+        (``initialize`` does). Returned in diagnostics["gyro_bias"] (rad/s, reference-IMU frame).
+    R_init: skip the cross-correlation-free hand-eye and start the refinement from this rotation.
+    Returns (R_br_c (3, 3), dt 0-d tensor, diagnostics incl. "handeye_singular_values").
+    """
+    diag: dict = {}
+    if dt_init is None and estimate_time_offset:
+        tm, w_c = camera_angular_velocity(poses.t_ns, poses.R_w_c.detach())
+        t_a, s_a = angular_speed_on_grid(spline, step_s=0.002)
+        dt0, xc = xcorr_time_offset(t_a, s_a, tm, w_c.norm(dim=-1), max_lag_s=max_lag_s, step_s=0.002)
+        diag["xcorr"] = xc
+    else:
+        dt0 = 0.0 if dt_init is None else float(dt_init)
+    diag["dt_xcorr"] = dt0
+    step = default_pair_step(poses.t_ns, pair_dt_s) if pair_step is None else int(pair_step)
+    pairs = make_pairs(poses.t_ns, step)
+    t_s = poses.t_ns.double() * 1e-9
+    ok = _in_window(spline, t_s[pairs[:, 0]] + dt0, pad_s) & _in_window(spline, t_s[pairs[:, 1]] + dt0, pad_s)
+    pairs = pairs[ok]
+    diag.update({"pair_step": step, "num_pairs": int(pairs.shape[0])})
+    R_c_rel = poses.R_w_c[pairs[:, 0]].transpose(-1, -2) @ poses.R_w_c[pairs[:, 1]]
+    with torch.no_grad():
+        R_b_s = spline.rotation(t_s[pairs[:, 0]], dt0)
+        R_b_e = spline.rotation(t_s[pairs[:, 1]], dt0)
+    q_b = relative_quaternions(R_b_s, R_b_e)
+    q_c = matrix_to_quat(R_c_rel)
+    if R_init is None:
+        R, hd = solve_handeye_rotation(q_b, q_c, min_pairs=min_pairs, min_sv3=min_sv3, min_sv_ratio=min_sv_ratio)
+        diag["handeye_singular_values"] = hd["singular_values"]
+        diag["R_handeye"] = R.detach().clone()
+    else:
+        R = torch.as_tensor(R_init, dtype=torch.float64)
+    # continuous refinement on pairs of several strides (longer pairs carry more rotation, hence more
+    # information on R_br_c; estimate_gyro_bias keeps the longer ones free of the gyro bias)
+    all_pairs = [pairs]
+    mult = 2
+    while True:
+        sp = make_pairs(poses.t_ns, step * mult, max_dt_s=refine_max_pair_dt_s)
+        if sp.shape[0] == 0 or mult * step * float((poses.t_ns[1:] - poses.t_ns[:-1]).double().median()) * 1e-9 > refine_max_pair_dt_s:
+            break
+        okp = _in_window(spline, t_s[sp[:, 0]] + dt0, pad_s) & _in_window(spline, t_s[sp[:, 1]] + dt0, pad_s)
+        all_pairs.append(sp[okp])
+        mult *= 2
+    rp = torch.cat(all_pairs)
+    diag["num_refine_pairs"] = int(rp.shape[0])
+    ts, te = t_s[rp[:, 0]], t_s[rp[:, 1]]
+    R_c_rel = poses.R_w_c[rp[:, 0]].transpose(-1, -2) @ poses.R_w_c[rp[:, 1]]
+    npar = 3 + int(estimate_time_offset) + 3 * int(estimate_gyro_bias)
+    kmat = None
+    if estimate_gyro_bias:
+        with torch.no_grad():
+            kmat = _rotation_integral(spline, ts + dt0, te + dt0)
+
+    used, inv = torch.unique(rp.reshape(-1), return_inverse=True)  # evaluate each pose time once
+    inv = inv.reshape(-1, 2)
+    t_used = t_s[used]
+
+    def eval_at(dt_0):
+        ev = spline.evaluate(t_used, dt_0, derivatives=1)
+        return ev.R[inv[:, 0]], ev.omega_b[inv[:, 0]], ev.R[inv[:, 1]], ev.omega_b[inv[:, 1]]
+
+    def residual(R0, ev, bias=None):
+        R_s, _, R_e, _ = ev
+        r = handeye_residuals(R_s, R_e, R_c_rel, R0)
+        if bias is not None:  # first-order effect of a gyro bias on the spline's relative rotation
+            r = r + (so3_left_jacobian_inv(r.detach()) @ (R0.T @ (kmat @ bias)[..., None]))[..., 0]
+        return r
+
+    def jacobian(R0, ev, r):
+        """Analytic (P*3, npar) Jacobian of the residual w.r.t. (R0 Exp(phi), dt + d).
+
+        With M = R0^T R_b_rel^T R0 and Q0 = M R_c_rel: Q(phi) ~ Exp((M - I) phi) Q0 and, from
+        R(t + d) ~ R(t) Exp(omega_b d), Q(d) ~ Exp(-M R0^T (R_rel omega_e - omega_s) d) Q0; the residual
+        Log(Q) then moves by J_l^-1(r) times those tangents."""
+        R_s, w_s, R_e, w_e = ev
+        R_rel = R_s.transpose(-1, -2) @ R_e
+        m = R0.T @ R_rel.transpose(-1, -2) @ R0
+        jl = so3_left_jacobian_inv(r)
+        cols = [jl @ (m - torch.eye(3, dtype=m.dtype))]
+        if estimate_time_offset:
+            u = (R_rel @ w_e[..., None])[..., 0] - w_s
+            cols.append(-(jl @ m @ (R0.T @ u[..., None])))
+        if estimate_gyro_bias:
+            cols.append(jl @ R0.T @ kmat)
+        jac = torch.cat(cols, dim=-1)
+        return jac.reshape(-1, jac.shape[-1])
+
+    R_it, dt_it = R.detach(), torch.tensor(dt0, dtype=torch.float64)
+    b_it = torch.zeros(3, dtype=torch.float64) if estimate_gyro_bias else None
+    ib = 3 + int(estimate_time_offset)
+    it = 0
+    for it in range(1, iterations + 1):
+        with torch.no_grad():
+            ev = eval_at(dt_it)
+            r = residual(R_it, ev, b_it)
+            jac = jacobian(R_it, ev, r)
+            dx = -torch.linalg.solve(jac.T @ jac, jac.T @ r.reshape(-1))
+        R_it = R_it @ so3_exp(dx[:3])
+        if estimate_time_offset:
+            dt_it = dt_it + dx[3]
+        if estimate_gyro_bias:
+            b_it = b_it + dx[ib:ib + 3]
+        if float(dx.abs().max()) < 1e-9:
+            break
+    # one differentiable Gauss-Newton step at the solution: its derivative w.r.t. the poses and the
+    # spline is the implicit-function derivative of the least-squares estimate
+    ev = eval_at(dt_it)
+    r = residual(R_it, ev, b_it).reshape(-1)
+    with torch.no_grad():
+        jac = jacobian(R_it, ev, r.detach().reshape(-1, 3))
+    dx = -torch.linalg.solve(jac.T @ jac, jac.T @ r)
+    R = R_it @ so3_exp(dx[:3])
+    dt = dt_it + dx[3] if estimate_time_offset else dt_it
+    if estimate_gyro_bias:
+        diag["gyro_bias"] = (b_it + dx[ib:ib + 3]).detach()
+    with torch.no_grad():
+        res = r.detach().reshape(-1, 3)
+        cov = torch.linalg.inv(jac.T @ jac) * float(res.pow(2).mean()) * 3.0
+    diag["std_rot_rad"] = cov.diagonal()[:3].sqrt().tolist()
+    if estimate_time_offset:
+        diag["std_dt_s"] = float(cov[3, 3].sqrt())
+    if estimate_gyro_bias:
+        diag["std_gyro_bias"] = cov.diagonal()[ib:ib + 3].sqrt().tolist()
+        diag["gyro_bias_information"] = (jac.T @ jac)[ib:ib + 3, ib:ib + 3] / (float(res.pow(2).mean()) * 3.0)
+    diag.update({"rms_rad": float(res.pow(2).sum(-1).mean().sqrt()), "iterations": it + 1})
+    return R, dt, diag
+
+
+def _rotation_integral(spline: SO3Spline, ts: Tensor, te: Tensor, n_gauss: int = 5) -> Tensor:
+    """(P, 3, 3) K = int_ts^te R(te)^T R(tau) dtau (Gauss-Legendre): d Log-rotation / d gyro bias."""
+    import numpy as np
+
+    x, w = np.polynomial.legendre.leggauss(n_gauss)
+    half = 0.5 * (te - ts)
+    mid = 0.5 * (te + ts)
+    tq = (mid[:, None] + half[:, None] * torch.as_tensor(x)[None]).reshape(-1)
+    r_q = spline.rotation(tq).reshape(ts.shape[0], n_gauss, 3, 3)
+    r_e = spline.rotation(te)
+    k = torch.einsum("pji,pgjk,g->pik", r_e, r_q, torch.as_tensor(w, dtype=r_q.dtype))
+    return k * half[:, None, None]
+
+
+def world_rotation(spline: SO3Spline, poses: CameraPoses, R_br_c: Tensor, dt_c_to_br: float,
+                   pad_s: float = 0.1) -> Tensor:
+    """R_w_b0 (chordal L2 mean) with R_w_c(t) = R_w_b0 R_b0_br(t + dt) R_br_c over all poses of one camera."""
+    t_s = poses.t_ns.double() * 1e-9 + dt_c_to_br
+    ok = _in_window(spline, t_s, pad_s)
+    with torch.no_grad():
+        R_b = spline.rotation(t_s[ok])
+    m = (poses.R_w_c[ok].detach() @ R_br_c.detach().T @ R_b.transpose(-1, -2)).sum(0)
+    u, _, vh = torch.linalg.svd(m)
+    d = torch.sign(torch.linalg.det(u @ vh))
+    return u @ torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d])) @ vh
+
+
+def rotate_spline(spline: SO3Spline, R_new_old: Tensor) -> SO3Spline:
+    """A copy of the spline with every knot left-multiplied by R_new_old (frame change of the world)."""
+    knots = R_new_old[None] @ spline.knot_rotations().detach()
+    return SO3Spline(knots, spline.t0_ns, spline.dt_ns, spline.order)
+
+
+def refine_world_spline(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, cams: list, sigma_gyro: float,
+                        sigma_rot: float = 2e-3, iterations: int = 4, tol: float = 1e-7, pad_s: float = 0.1):
+    """Joint refit of the world-frame spline to the reference gyro and the camera rotations (pipeline §5.5).
+
+    cams: list of (CameraPoses, R_br_c, dt_c_to_br). Residuals: (omega_b(t) - gyro) / sigma_gyro and
+    Log(R_target^T R(t + dt)) / sigma_rot with R_target = R_w_c R_br_c^T (eKalibr weights 0.1 / 10).
+    Returns (spline (in place), diagnostics).
+    """
+    keep = (t_ns >= spline.t_min_ns) & (t_ns < spline.t_max_ns)
+    t_g, g = t_ns[keep], gyro[keep]
+    targets, times = [], []
+    for poses, R_br_c, dt in cams:
+        t_s = poses.t_ns.double() * 1e-9 + float(dt)
+        ok = _in_window(spline, t_s, pad_s)
+        targets.append(poses.R_w_c[ok].detach() @ R_br_c.detach().T)
+        times.append(t_s[ok])
+    tgt = torch.cat(targets)
+    tc = torch.cat(times)
+    q_tgt_inv = quat_conjugate(matrix_to_quat(tgt))
+
+    def rot_fn(spl):
+        ev = spl.evaluate(tc, derivatives=0)
+        return quat_log(quat_multiply(q_tgt_inv, ev.q)), ev.first_index
+
+    n_it = 0
+    jg = jc = None
+    step = float("inf")
+    with torch.no_grad():
+        for n_it in range(1, iterations + 1):
+            if jg is None or step > 1e-3:  # chord Gauss-Newton (see fit_gyro_spline)
+                rg, jg, sg = _gyro_blocks(spline, t_g, g)
+                rc, jc, sc = fd_knot_jacobian(spline, rot_fn)
+            else:
+                rg = spline.evaluate(t_g, derivatives=1).omega_b - g
+                rc, _ = rot_fn(spline)
+            w = torch.cat([torch.full((rg.shape[0],), 1.0 / sigma_gyro ** 2, dtype=g.dtype),
+                           torch.full((rc.shape[0],), 1.0 / sigma_rot ** 2, dtype=g.dtype)])
+            dx = solve_banded_normal_equations(torch.cat([jg, jc]), torch.cat([rg, rc]), torch.cat([sg, sc]),
+                                               spline.num_knots, 3, weights=w, prior=1e-9)
+            spline.delta.copy_(dx)
+            spline.retract_()
+            step = float(dx.abs().max())
+            if step < tol:
+                break
+        rg = spline.evaluate(t_g, derivatives=1).omega_b - g
+        rc, _ = rot_fn(spline)
+    return spline, {"iterations": n_it, "gyro_rms_rad_s": float(rg.pow(2).mean().sqrt()),
+                    "camera_rotation_rms_rad": float(rc.pow(2).sum(-1).mean().sqrt())}
