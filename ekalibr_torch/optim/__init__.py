@@ -25,6 +25,7 @@ from ekalibr_torch.optim._solver import SolverConfig as SolverConfig
 from ekalibr_torch.optim._solver import SolveSummary as SolveSummary
 from ekalibr_torch.optim._solver import solve as solve
 from ekalibr_torch.optim._variables import KnotVariable as KnotVariable
+from ekalibr_torch.optim._visual import VisualProjectionCost as VisualProjectionCost
 from ekalibr_torch.optim._variables import NuisanceBlocks as NuisanceBlocks
 from ekalibr_torch.optim._variables import RnKnots as RnKnots
 from ekalibr_torch.optim._variables import S2Var as S2Var
@@ -40,6 +41,7 @@ from ekalibr_torch.optim.spline_jacobians import rn_local_basis as rn_local_basi
 from ekalibr_torch.optim.spline_jacobians import so3_local_jacobians as so3_local_jacobians
 
 __all__ = [
+    "VisualProjectionCost",
     "AccelCost", "AutoDiffCost", "Cost", "GyroCost", "KnotRegularization", "Linearization", "PositionCost",
     "PriorCost", "SO3Cost", "Covariance", "ResidualStats", "estimate_covariance", "residual_statistics",
     "Factorization", "NormalEquations", "Problem", "CauchyLoss", "HuberLoss", "irls_weights", "Solution",

@@ -1,0 +1,4 @@
+defaults:
+  - full
+  - _self_
+run: [intrinsics, init]

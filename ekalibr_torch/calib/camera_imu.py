@@ -1,0 +1,365 @@
+"""Camera-IMU (any number of cameras and IMUs) calibration: initialisation then continuous-time batch.
+
+    init  = initialize(rig, cameras, config)           # ekalibr_torch.align (pipeline §5.1-5.6)
+    out   = batch_optimize(rig, cameras, init, config) # ekalibr_torch.optim (pipeline §5.7-6.5)
+    out.result                                          # CalibrationResult with std devs
+
+Frames: w = board, br = reference IMU. Cameras' observations come from GridDetections (any source).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.data import RigData
+from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.sensors import PinholeRadtan
+
+
+@dataclass
+class CameraImuConfig:
+    """Settings of the camera-IMU procedure (defaults = eKalibr's).
+
+    knot_dt_s: spline knot spacing (2.5 x decay = 0.05 s). quadrature: alignment integration rule.
+    batch_stages: 1..3 cumulative batch stages (0: splines, gravity, camera extrinsics/offsets; 1: + IMU
+    extrinsics/offsets/biases; 2: + IMU scale/misalignment maps). max_iterations per stage.
+    huber_px: robust loss on reprojection. time_offset_padding_s: box bound on offsets around their value
+    at the start of each stage. optimize_time_offsets: eKalibr OptTemporalParams.
+    camera_sigma_px: reprojection noise (eKalibr: 1/1.25 = 0.8 px). imu_rate_hz: IMU factors downsampled to this.
+    estimate_gyro_rotation: also estimate each IMU's accelerometer-to-gyroscope rotation R_g_a in the last
+    stage. Off by default, as in eKalibr (which never enables OPT_SO3_AtoG): next to the free gyro map it is
+    weakly observable (0.1-0.2 deg std from 10-30 s of hand-held motion). Without it, an IMU whose triads
+    are not aligned biases the rotation extrinsics by that misalignment (the spline follows the gyro triad).
+    """
+
+    knot_dt_s: float = 0.05
+    quadrature: str = "cubic"
+    batch_stages: int = 3
+    max_iterations: int = 50
+    huber_px: float = 3.0
+    time_offset_padding_s: float = 0.1
+    optimize_time_offsets: bool = True
+    camera_sigma_px: float = 0.8
+    imu_rate_hz: float = 100.0
+    knot_regularization: float = 1e-3
+    estimate_gyro_rotation: bool = False
+
+    @classmethod
+    def from_mapping(cls, stages) -> "CameraImuConfig":
+        """From the Hydra ``stages`` group (init / batch sub-sections)."""
+        init = stages.get("init", {}) or {}
+        batch = stages.get("batch", {}) or {}
+        return cls(knot_dt_s=float(batch.get("knot_dt_s", init.get("knot_dt_s", 0.05))),
+                   quadrature=str(init.get("quadrature", "cubic")),
+                   batch_stages=int(batch.get("stages", 3)), max_iterations=int(batch.get("max_iterations", 50)),
+                   huber_px=float(batch.get("huber_px", 3.0)),
+                   time_offset_padding_s=float(batch.get("time_offset_padding_s", 0.1)),
+                   optimize_time_offsets=bool(batch.get("optimize_time_offsets", True)))
+
+
+@dataclass
+class InitialState:
+    """The initial estimate as a CalibrationResult plus the objects the batch stage starts from."""
+
+    result: CalibrationResult
+    estimate: object | None = None  # align.InitialEstimate when computed in this run
+    extras: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_result(cls, result: CalibrationResult, rig: RigData, cameras: dict, cfg: CameraImuConfig,
+                    folder=None):
+        """Resume from a saved initial estimate: the parameters and the world-frame rotation spline that
+        :func:`save_initial_state` wrote into ``folder``."""
+        from pathlib import Path
+        from types import SimpleNamespace
+
+        from ekalibr_torch.spline import SO3Spline
+
+        missing = [n for n in list(rig.imus) + list(rig.detections) if n not in result.extrinsics]
+        if missing:
+            raise ConfigError(f"resume_from: the saved initial estimate has no parameters for {missing}")
+        f = Path(folder) / "so3_spline.npz" if folder is not None else None
+        if f is None or not f.exists():
+            raise ConfigError(f"resume_from: {f} is missing (the rotation spline of the init stage)")
+        z = np.load(f)
+        spline = SO3Spline(torch.as_tensor(z["q_wxyz"]), int(z["t0_ns"]), int(z["dt_ns"]), int(z["order"]))
+        return cls(result, SimpleNamespace(spline=spline, poses={}))
+
+
+def save_initial_state(state: InitialState, folder) -> None:
+    """Write the init stage's world-frame rotation spline (so3_spline.npz) next to its parameter file."""
+    import io
+    from pathlib import Path
+
+    from ekalibr_torch.io.atomic import atomic_write_bytes
+
+    sp = state.estimate.spline
+    buf = io.BytesIO()
+    np.savez(buf, q_wxyz=sp.knot_quaternions().detach().cpu().numpy(), t0_ns=sp.t0_ns, dt_ns=sp.dt_ns, order=sp.order)
+    atomic_write_bytes(Path(folder) / "so3_spline.npz", buf.getvalue())
+
+
+def _np(x) -> np.ndarray:
+    return x.detach().cpu().double().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
+
+
+def camera_calibration(model) -> CameraCalibration:
+    kind = "pinhole-radtan" if isinstance(model, PinholeRadtan) else "pinhole-equi"
+    return CameraCalibration(int(model.width), int(model.height), _np(model.intrinsics), _np(model.distortion), kind)
+
+
+def estimate_to_result(est, rig: RigData, cameras: dict) -> CalibrationResult:
+    """align.InitialEstimate -> CalibrationResult."""
+    ref = rig.reference_imu
+    ex, imus, cams = {}, {}, {}
+    for n, s in rig.imus.items():
+        ex[n] = Extrinsic(_np(est.R_br_bi.get(n, torch.eye(3))), _np(est.p_br_bi.get(n, torch.zeros(3))),
+                          float(est.dt_bi_to_br.get(n, 0.0)))
+        imus[n] = ImuCalibration(gyro_bias=_np(est.gyro_bias.get(n, torch.zeros(3))),
+                                 accel_bias=_np(est.accel_bias.get(n, torch.zeros(3))),
+                                 gyro_noise_density=s.gyro_noise_density, accel_noise_density=s.accel_noise_density,
+                                 gyro_random_walk=s.gyro_random_walk, accel_random_walk=s.accel_random_walk,
+                                 rate_hz=s.rate_hz)
+    for c in rig.detections:
+        ex[c] = Extrinsic(_np(est.R_br_cj[c]), _np(est.p_br_cj.get(c, torch.zeros(3))), float(est.dt_cj_to_br[c]))
+        if cameras.get(c) is not None:
+            cams[c] = camera_calibration(cameras[c])
+    g = None if est.gravity_w is None else _np(est.gravity_w)
+    diag = {"init": _summarise(est.diagnostics)}
+    return CalibrationResult(ref, ex, cams, imus, g, {}, diag)
+
+
+def _summarise(d, depth: int = 0):
+    """Keep the numbers of a diagnostics tree that fit in a report (drop tensors of more than a few values)."""
+    if isinstance(d, dict):
+        return {k: _summarise(v, depth + 1) for k, v in d.items()}
+    if isinstance(d, torch.Tensor):
+        d = d.detach().cpu().numpy()
+    if isinstance(d, np.ndarray):
+        return d.round(6).tolist() if d.size <= 12 else f"array{tuple(d.shape)}"
+    if isinstance(d, (list, tuple)) and len(d) > 12:
+        return f"list[{len(d)}]"
+    if isinstance(d, float):
+        return round(d, 6)
+    return d
+
+
+def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, device=None,
+               dtype=torch.float64) -> InitialState:
+    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections."""
+    from ekalibr_torch.align import InitConfig, initialize as align_initialize
+
+    cfg = cfg or CameraImuConfig()
+    missing = [c for c in rig.detections if cameras.get(c) is None]
+    if missing:
+        raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
+    icfg = InitConfig(knot_dt_s=cfg.knot_dt_s, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
+                      time_padding_s=cfg.time_offset_padding_s)
+    est = align_initialize(rig, None, icfg, cameras)
+    return InitialState(estimate_to_result(est, rig, cameras), est)
+
+
+# --------------------------------------------------------------------------------------------- batch
+@dataclass
+class BatchOutput:
+    """Result of :func:`batch_optimize`: the CalibrationResult (with std devs and residual statistics) and
+    extras for outputs: splines (R_w_br, p_w_br), residuals per group (t_ns, values) for plots, sigmas."""
+
+    result: CalibrationResult
+    extras: dict = field(default_factory=dict)
+    summaries: list = field(default_factory=list)
+
+
+def _projector(model):
+    """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
+    from ekalibr_torch.sensors import project_kb4, project_radtan
+
+    intr, dist = model.intrinsics.detach(), model.distortion.detach()
+    fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
+    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+
+
+def _camera_position_samples(est_poses, R_br_c, p_br_c, dt_c, so3_spline):
+    """p_w_br at tau = t_c + dt from the board poses: p_w_br = p_w_c - R_w_c R_br_c^T p_br_c."""
+    t = est_poses.t_ns
+    p = est_poses.p_w_c - (est_poses.R_w_c @ (R_br_c.T @ p_br_c))
+    return t, p
+
+
+def _stats_dict(stats) -> dict:
+    return {n: {"count": s.count, "rms": s.rms, "normalised_rms": s.rms, "chi2_per_dof": s.chi2_per_dof,
+                "max_norm": s.max_norm} for n, s in stats.items()}
+
+
+def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraImuConfig | None = None,
+                   device=None, dtype=torch.float64, progress=None) -> BatchOutput:
+    """eKalibr's continuous-time batch optimisation (pipeline §5.9, §6): position-spline initialisation, then
+    ``cfg.batch_stages`` cumulative stages over splines, gravity and every extrinsic / offset / IMU intrinsic.
+
+    Uses one spline pair over the reference IMU's span (eKalibr's segmentation only matters for recordings
+    with long gaps in the board observations; here knot regularisation keeps unobserved knots determined).
+    """
+    from ekalibr_torch.align import board_poses
+    from ekalibr_torch.optim import (AccelCost, GyroCost, HuberLoss, KnotRegularization, PositionCost, Problem,
+                                     RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar, VectorVar,
+                                     VisualProjectionCost, estimate_covariance, residual_statistics, solve)
+    from ekalibr_torch.spline import RnSpline
+
+    cfg = cfg or CameraImuConfig()
+    say = progress or (lambda m: None)
+    est, res0 = init.estimate, init.result
+    if est is None or getattr(est, "spline", None) is None:
+        raise ConfigError("batch_optimize: needs the initial rotation spline (run the init stage in this run)")
+    ref = rig.reference_imu
+    imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
+    cam_names = sorted(rig.detections)
+    so3_spline = est.spline
+    t0_ns, dt_ns = so3_spline.t0_ns, so3_spline.dt_ns
+    # position spline initialisation (§5.9): camera-derived positions + reference accelerometer
+    so3_fixed = SO3Knots.from_spline(so3_spline, fixed=True)
+    pos0 = RnKnots(torch.zeros(so3_spline.num_knots, 3, dtype=dtype), t0_ns, dt_ns, so3_spline.order, name="pos_knots")
+    g0 = torch.as_tensor(res0.gravity_w, dtype=dtype)
+    pos_costs = []
+    sig = {}
+    for c in cam_names:
+        ex = res0.extrinsics[c]
+        poses = est.poses.get(c) if est.poses else None
+        if poses is None:
+            poses = board_poses(rig.detections[c], cameras[c])
+        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s), torch.as_tensor(ex.p_br_s),
+                                            ex.dt_s_to_br, so3_spline)
+        pos_costs.append(PositionCost(t_c + int(round(ex.dt_s_to_br * 1e9)), p_c, pos0, weight=10.0,
+                                      name=f"position {c}"))
+    imu = {n: rig.imus[n] for n in imu_names}
+    step = {n: max(1, int(imu[n].rate_hz // cfg.imu_rate_hz)) for n in imu_names}
+    data = {}
+    for n in imu_names:
+        t, g, a = imu[n].to_torch(dtype)
+        sl = slice(None, None, step[n])
+        data[n] = (t[sl], g[sl], a[sl])
+        sig[f"gyro {n}"] = imu[n].gyro_noise_density * imu[n].rate_hz ** 0.5
+        sig[f"accel {n}"] = imu[n].accel_noise_density * imu[n].rate_hz ** 0.5
+    t_r, _, a_r = data[ref]
+    ab_ref = torch.as_tensor(res0.imus[ref].accel_bias, dtype=dtype)
+    pos_costs.append(AccelCost(t_r, a_r - ab_ref, so3_fixed, pos0, g0, weight=1.0 / sig[f"accel {ref}"], name="accel init"))
+    pos_costs.append(KnotRegularization(pos0, 1e-3))
+    sol = solve(Problem(pos_costs), config=SolverConfig(max_iterations=20))
+    pos_knots = sol[pos0]
+    say(f"batch: position spline initialised ({sol.summary.brief()})")
+
+    # current values of everything, carried across stages
+    cur = {"so3": so3_spline.knot_quaternions().detach().to(dtype), "pos": pos_knots.detach(), "g": g0}
+    for n in imu_names:
+        e, ic = res0.extrinsics[n], res0.imus[n]
+        cur[("R", n)] = torch.as_tensor(e.R_br_s, dtype=dtype)
+        cur[("p", n)] = torch.as_tensor(e.p_br_s, dtype=dtype)
+        cur[("dt", n)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
+        cur[("bg", n)] = torch.as_tensor(ic.gyro_bias, dtype=dtype)
+        cur[("ba", n)] = torch.as_tensor(ic.accel_bias, dtype=dtype)
+        cur[("mg", n)] = torch.as_tensor(ic.gyro_map, dtype=dtype)
+        cur[("ma", n)] = torch.as_tensor(ic.accel_map, dtype=dtype)
+        cur[("Rga", n)] = torch.as_tensor(ic.R_g_a, dtype=dtype)
+    for c in cam_names:
+        e = res0.extrinsics[c]
+        cur[("R", c)] = torch.as_tensor(e.R_br_s, dtype=dtype)
+        cur[("p", c)] = torch.as_tensor(e.p_br_s, dtype=dtype)
+        cur[("dt", c)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
+    obs = {}
+    for c in cam_names:
+        _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
+        obs[c] = (t_obs, uv, pts)
+    pad = cfg.time_offset_padding_s
+    summaries = []
+    sol = None
+    for stage in range(max(1, min(3, cfg.batch_stages))):
+        imu_free = stage >= 1
+        map_free = stage >= 2
+        so3 = SO3Knots(cur["so3"], t0_ns, dt_ns, so3_spline.order, name="so3_knots")
+        pos = RnKnots(cur["pos"], t0_ns, dt_ns, so3_spline.order, name="pos_knots")
+        grav = S2Var(cur["g"], name="gravity")
+        V = {}
+        for n in imu_names:
+            is_ref = n == ref
+            V[("R", n)] = SO3Var(cur[("R", n)], fixed=is_ref or not imu_free, name=f"R_br_bi {n}")
+            V[("p", n)] = VectorVar(cur[("p", n)], fixed=is_ref or not imu_free, name=f"p_br_bi {n}")
+            V[("dt", n)] = TimeOffsetVar(cur[("dt", n)], fixed=is_ref or not imu_free or not cfg.optimize_time_offsets,
+                                         padding=pad, name=f"dt_bi_to_br {n}")
+            V[("bg", n)] = VectorVar(cur[("bg", n)], fixed=not imu_free, name=f"gyro_bias {n}")
+            V[("ba", n)] = VectorVar(cur[("ba", n)], fixed=not imu_free, name=f"accel_bias {n}")
+            V[("mg", n)] = VectorVar(cur[("mg", n)], fixed=not map_free, name=f"gyro_map {n}")
+            V[("ma", n)] = VectorVar(cur[("ma", n)], fixed=not map_free, name=f"accel_map {n}")
+            V[("Rga", n)] = SO3Var(cur[("Rga", n)], fixed=not (map_free and cfg.estimate_gyro_rotation),
+                                   name=f"R_g_a {n}")
+        for c in cam_names:
+            V[("R", c)] = SO3Var(cur[("R", c)], name=f"R_br_cj {c}")
+            V[("p", c)] = VectorVar(cur[("p", c)], name=f"p_br_cj {c}")
+            V[("dt", c)] = TimeOffsetVar(cur[("dt", c)], fixed=not cfg.optimize_time_offsets, padding=pad,
+                                         name=f"dt_cj_to_br {c}")
+        costs = []
+        for n in imu_names:
+            t, g, a = data[n]
+            costs.append(GyroCost(t, g, so3, 1.0 / sig[f"gyro {n}"], V[("bg", n)], V[("mg", n)], V[("Rga", n)], V[("R", n)],
+                                  V[("dt", n)], name=f"gyro {n}"))
+            costs.append(AccelCost(t, a, so3, pos, grav, 1.0 / sig[f"accel {n}"], V[("ba", n)], V[("ma", n)],
+                                   V[("R", n)], V[("p", n)], V[("dt", n)], name=f"accel {n}"))
+        for c in cam_names:
+            t_obs, uv, pts = obs[c]
+            costs.append(VisualProjectionCost(t_obs, uv, pts, so3, pos, _projector(cameras[c]), V[("R", c)],
+                                              V[("p", c)], V[("dt", c)], weight=1.0 / cfg.camera_sigma_px,
+                                              loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}"))
+            sig[f"reprojection {c}"] = cfg.camera_sigma_px
+        costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
+        costs.append(KnotRegularization(pos, cfg.knot_regularization, name="pos regularisation"))
+        problem = Problem(costs)
+        sol = solve(problem, config=SolverConfig(max_iterations=cfg.max_iterations))
+        summaries.append(sol.summary)
+        say(f"batch stage {stage}: {sol.summary.brief()}")
+        cur["so3"], cur["pos"], cur["g"] = sol[so3], sol[pos], sol[grav]
+        for key, var in V.items():
+            cur[key] = sol[var]
+    # uncertainty and statistics of the last stage
+    cov = None
+    try:
+        cov = estimate_covariance(sol)
+    except Exception as exc:  # reported, not fatal: the estimate itself is still valid
+        say(f"batch: covariance not available ({exc})")
+    stats = residual_statistics(sol)
+    ex, imus_out, cams_out = {}, {}, {}
+    deg = 180.0 / np.pi
+
+    def std(var, scale=1.0):
+        if cov is None or var.fixed or var not in cov.offsets:
+            return None
+        return _np(cov.stddev(var)) * scale
+
+    for n in imu_names:
+        s_r, s_p, s_t = std(V[("R", n)], deg), std(V[("p", n)], 1e3), std(V[("dt", n)], 1e3)
+        ex[n] = Extrinsic(_np(cur[("R", n)]), _np(cur[("p", n)]), float(cur[("dt", n)]), s_r, s_p,
+                          None if s_t is None else float(s_t[0]))
+        r = rig.imus[n]
+        imus_out[n] = ImuCalibration(_np(cur[("bg", n)]), _np(cur[("ba", n)]), _np(cur[("mg", n)]), _np(cur[("ma", n)]),
+                                     _np(cur[("Rga", n)]), r.gyro_noise_density, r.accel_noise_density, r.gyro_random_walk,
+                                     r.accel_random_walk, r.rate_hz)
+    for c in cam_names:
+        s_r, s_p, s_t = std(V[("R", c)], deg), std(V[("p", c)], 1e3), std(V[("dt", c)], 1e3)
+        ex[c] = Extrinsic(_np(cur[("R", c)]), _np(cur[("p", c)]), float(cur[("dt", c)]), s_r, s_p,
+                          None if s_t is None else float(s_t[0]))
+        cams_out[c] = camera_calibration(cameras[c])
+    diag = dict(res0.diagnostics)
+    diag["batch"] = [{"termination": s.termination, "iterations": s.iterations, "initial_cost": round(s.initial_cost, 3),
+                      "final_cost": round(s.final_cost, 3), "seconds": round(s.total_time, 3)} for s in summaries]
+    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats), diag)
+    # residuals for plots, in physical units
+    residuals = {}
+    with torch.no_grad():
+        for cst in sol.problem.costs:
+            if cst.name in sig:
+                r = cst.residual(sol.values) * sig[cst.name]
+                residuals[cst.name] = (cst.t.cpu().numpy(), r.cpu().numpy())
+    extras = {"so3_spline": SO3Knots.to_spline(so3, cur["so3"]), "pos_spline": RnSpline(cur["pos"], t0_ns, dt_ns,
+                                                                                      so3_spline.order),
+              "residuals": residuals, "sigmas": {k: v for k, v in sig.items() if k in residuals}}
+    return BatchOutput(result, extras, summaries)

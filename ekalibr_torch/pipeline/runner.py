@@ -1,0 +1,148 @@
+"""Stage orchestration of the `ekalibr-torch` app (plain Python below the Hydra layer).
+
+Stages, in order: ``intrinsics`` (per camera, from its detections), ``init`` (gyro spline, rotation
+extrinsics, time offsets, inertial and visual-inertial alignment), ``batch`` (continuous-time batch
+optimisation). A stage that is not run but needed is loaded from ``resume_from`` (a previous run
+directory). Every stage's result is written to ``<run>/stages/<stage>/ekalibr_param.yaml`` as soon as it
+exists, so a failure later keeps what was computed so far.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
+from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
+                                          write_kalibr_imu)
+from ekalibr_torch.pipeline.data_sources import load_data
+
+log = logging.getLogger("ekalibr_torch")
+
+STAGES = ("intrinsics", "init", "batch")
+
+
+def _say(msg: str) -> None:
+    # stdout only: Hydra's console log handler would print every line twice
+    print(msg, flush=True)
+
+
+def _load_stage(resume_from, stage: str) -> CalibrationResult:
+    if not resume_from:
+        raise ConfigError(f"stage {stage!r} is needed but not in stages.run, and resume_from is not set "
+                          f"(give a previous run directory holding stages/{stage}/ekalibr_param.yaml)")
+    p = Path(resume_from) / "stages" / stage / "ekalibr_param.yaml"
+    if not p.exists():
+        raise ConfigError(f"resume_from: {p} does not exist (did that run finish stage {stage!r}?)")
+    return read_ekalibr_param(p)
+
+
+def run_pipeline(cfg, out_dir: Path) -> dict:
+    """Run the configured stages and write every output into ``out_dir``. Returns a summary dict."""
+    from ekalibr_torch.calib import camera_imu
+
+    run = list(cfg.stages.run)
+    unknown = [s for s in run if s not in STAGES]
+    if unknown:
+        raise ConfigError(f"stages.run: unknown stage(s) {unknown}; known stages are {list(STAGES)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(int(cfg.seed))
+    device = torch.device(cfg.device)
+    dtype = getattr(torch, cfg.dtype)
+    t_start = time.perf_counter()
+    data = load_data(cfg.data, int(cfg.seed))
+    _say(f"data: {data.description}; IMUs {sorted(data.rig.imus)}, cameras {sorted(data.rig.detections)} "
+         f"({time.perf_counter() - t_start:.1f} s)")
+    timings = {"load_s": time.perf_counter() - t_start}
+
+    # ---------------------------------------------------------------------------------- intrinsics
+    cameras = dict(data.cameras)
+    if "intrinsics" in run and not data.fixed_intrinsics:
+        from ekalibr_torch.calib.intrinsics import calibrate_intrinsics
+
+        t0 = time.perf_counter()
+        for name, det in data.rig.detections.items():
+            res = calibrate_intrinsics(det)
+            cameras[name] = res.camera
+            _say(f"intrinsics {name}: fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()}, "
+                 f"RMS {res.rms_px:.3f} px")
+        timings["intrinsics_s"] = time.perf_counter() - t0
+    missing = [n for n, c in cameras.items() if c is None]
+    if missing:
+        prev = _load_stage(cfg.resume_from, "intrinsics")
+        from ekalibr_torch.sensors import PinholeRadtan
+
+        for n in missing:
+            c = prev.cameras[n]
+            cameras[n] = PinholeRadtan(c.width, c.height, *c.intrinsics, dist=tuple(c.distortion))
+
+    ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
+    sigma = cfg.stages.batch.get("camera_sigma_px") if cfg.stages.get("batch") else None
+    if sigma is None and cfg.data.get("detection_noise_px"):
+        sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
+    if sigma is not None:
+        ccfg.camera_sigma_px = float(sigma)
+    # -------------------------------------------------------------------------------------- init
+    if "init" in run:
+        t0 = time.perf_counter()
+        init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype)
+        timings["init_s"] = time.perf_counter() - t0
+        write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml")
+        camera_imu.save_initial_state(init, out_dir / "stages" / "init")
+        _say(f"init: done in {timings['init_s']:.2f} s")
+        if data.truth is not None:
+            _say(format_parameter_table(init.result, data.truth))
+    else:
+        init = camera_imu.InitialState.from_result(_load_stage(cfg.resume_from, "init"), data.rig, cameras, ccfg,
+                                                   Path(cfg.resume_from) / "stages" / "init")
+
+    final = init.result
+    extras: dict = {}
+    # ------------------------------------------------------------------------------------- batch
+    if "batch" in run:
+        t0 = time.perf_counter()
+        out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
+                                        progress=_say)
+        timings["batch_s"] = time.perf_counter() - t0
+        final = out.result
+        extras = out.extras
+        write_ekalibr_param(final, out_dir / "stages" / "batch" / "ekalibr_param.yaml")
+
+    final.diagnostics.setdefault("timings_s", {k: round(v, 3) for k, v in timings.items()})
+    _write_outputs(cfg, out_dir, final, data, extras)
+    if cfg.print_table:
+        _say("\n" + format_parameter_table(final, data.truth))
+    _say(f"outputs written to {out_dir}")
+    summary = {"out_dir": str(out_dir), "timings": timings}
+    if data.truth is not None:
+        summary["errors"] = parameter_errors(final, data.truth)
+    return summary
+
+
+def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict) -> None:
+    o = cfg.output
+    if o.ekalibr_param:
+        write_ekalibr_param(result, out_dir / "ekalibr_param.yaml")
+    if o.kalibr and result.cameras:
+        write_kalibr_camchain(result, out_dir / "camchain-imucam.yaml")
+    if o.kalibr and result.imus:
+        write_kalibr_imu(result, out_dir / "imu.yaml")
+    if o.report:
+        write_report(result, out_dir / "report.txt", data.truth)
+    residuals = extras.get("residuals") or {}
+    if o.plots and residuals:
+        from ekalibr_torch.viz import plot_residuals
+
+        plot_residuals(out_dir / "residuals.png", residuals, extras.get("sigmas"))
+    if o.rerun or o.viz == "rerun":
+        from ekalibr_torch.viz import log_calibration
+
+        board = next(iter(data.rig.detections.values())).board_points if data.rig.detections else None
+        log_calibration(out_dir / "calibration.rrd", result, extras.get("so3_spline"), extras.get("pos_spline"),
+                        board, data.rig.detections, residuals, spawn=(o.viz == "rerun"))

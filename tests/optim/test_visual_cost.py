@@ -1,0 +1,75 @@
+"""Continuous-time reprojection cost: residual equals an independent projection through the library's
+spline and camera modules; Jacobian blocks equal central differences of the residuals."""
+import numpy as np
+import pytest
+import torch
+
+from ekalibr_torch.lie import so3_exp
+from ekalibr_torch.optim import Problem, RnKnots, SO3Knots, SO3Var, TimeOffsetVar, Values, VectorVar
+from ekalibr_torch.optim._visual import VisualProjectionCost
+from ekalibr_torch.sensors import PinholeRadtan, project_radtan
+from ekalibr_torch.spline import RnSpline, SO3Spline
+
+DT_NS = 50_000_000
+
+
+@pytest.fixture
+def setup():
+    g = torch.Generator().manual_seed(3)
+    n = 14
+    # camera looks along +z of w from z = -1 (board at z = 0 in front)
+    phi = 0.05 * torch.randn(n, 3, dtype=torch.float64, generator=g)
+    so3 = SO3Spline(so3_exp(phi), 0, DT_NS)
+    pos = RnSpline(torch.tensor([0.1, 0.05, -0.8], dtype=torch.float64) + 0.02 * torch.randn(n, 3, dtype=torch.float64, generator=g), 0, DT_NS)
+    cam = PinholeRadtan(346, 260, 300.0, 301.0, 173.0, 130.0, (-0.2, 0.05, 1e-3, -1e-3, 0.0))
+    R_br_c = so3_exp(torch.tensor([0.02, -0.03, 0.01], dtype=torch.float64))
+    p_br_c = torch.tensor([0.01, -0.02, 0.005], dtype=torch.float64)
+    m = 40
+    t = 0.05 + torch.rand(m, dtype=torch.float64, generator=g) * 0.45
+    pts = torch.cat([0.3 * torch.rand(m, 2, dtype=torch.float64, generator=g), torch.zeros(m, 1, dtype=torch.float64)], 1)
+    uv_obs = torch.rand(m, 2, dtype=torch.float64, generator=g) * 100 + 100
+    return so3, pos, cam, R_br_c, p_br_c, t, pts, uv_obs
+
+
+def _cost(setup, free_offset=True):
+    so3, pos, cam, R_br_c, p_br_c, t, pts, uv = setup
+    vs = SO3Knots.from_spline(so3)
+    vp = RnKnots.from_spline(pos)
+    rv = SO3Var(R_br_c, name="R_br_c")
+    pv = VectorVar(p_br_c, name="p_br_c")
+    tv = TimeOffsetVar(0.004, fixed=not free_offset, padding=0.01, name="dt")
+    intr, dist = cam.intrinsics.detach(), cam.distortion.detach()
+    cost = VisualProjectionCost(t, uv, pts, vs, vp, lambda x: project_radtan(x, intr, dist), rv, pv, tv, weight=1.25)
+    return cost, (vs, vp, rv, pv, tv)
+
+
+def test_residual_matches_modules(setup):
+    so3, pos, cam, R_br_c, p_br_c, t, pts, uv = setup
+    cost, vars_ = _cost(setup)
+    vals = Values({v: v.init for v in vars_})
+    r = cost.residual(vals)
+    tau = t + 0.004
+    R = so3.rotation(tau).detach()
+    p = pos.evaluate(tau).detach()
+    y = (R.transpose(-1, -2) @ (pts - p)[..., None])[..., 0]
+    x_c = (R_br_c.T @ (y - p_br_c)[..., None])[..., 0]
+    ref, valid = cam.project(x_c)
+    assert bool(valid.all())
+    np.testing.assert_allclose(r.detach().numpy(), (1.25 * (ref - uv)).detach().numpy(), atol=1e-10)
+
+
+def test_jacobian_blocks_match_central_differences(setup):
+    cost, vars_ = _cost(setup)
+    prob = Problem([cost])
+    vals = Values({v: v.init for v in vars_})
+    _, jac = prob.dense_jacobian(vals)
+    n = prob.num_parameters
+    num = torch.zeros_like(jac)
+    h = 1e-6
+    for i in range(n):
+        dx = torch.zeros(n, dtype=torch.float64)
+        dx[i] = h
+        rp = prob.dense_jacobian(prob.retract(vals, dx))[0]
+        rm = prob.dense_jacobian(prob.retract(vals, -dx))[0]
+        num[:, i] = (rp - rm) / (2 * h)
+    np.testing.assert_allclose(jac.numpy(), num.numpy(), atol=2e-5 * float(num.abs().max()))
