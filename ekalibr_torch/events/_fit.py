@@ -14,31 +14,14 @@ Huber scales: thd^2 for the circle, thd^4 for the ellipse (eKalibr's choices, th
 """
 from __future__ import annotations
 
-from contextlib import contextmanager
-from typing import Callable, Iterator
+from ekalibr_torch._threads import torch_threads  # noqa: F401  (re-exported for the front end)
+
+from typing import Callable
 
 import numpy as np
 import torch
 
 TIME_SCALE_S = 0.01
-
-
-@contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
-    """Temporarily set torch's intra-op thread count (None: leave it).
-
-    The fits are many small batched ops; on a small, shared CPU torch's thread pool costs far more than it
-    gains (measured here on 2 shared cores: 1.4 s with 2 threads vs 0.1 s with 1 for the same circle fits).
-    """
-    if n is None:
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def pad_groups(group: np.ndarray, num_groups: int, *arrays: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:

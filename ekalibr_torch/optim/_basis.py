@@ -1,8 +1,5 @@
-"""Small private copies of the uniform-spline time mapping and polynomial basis helpers.
-
-Kept here (instead of importing the private kernels of ``ekalibr_torch.spline``) so the solver only depends
-on the public spline API; the formulas are the same (CTraj/Basalt layout, pipeline.md §4).
-"""
+"""Uniform-spline time mapping (shared with ``ekalibr_torch.spline``) and the polynomial basis in the
+tuple form the solver's SoA kernels use (CTraj/Basalt layout, pipeline.md §4)."""
 from __future__ import annotations
 
 from functools import lru_cache
@@ -36,17 +33,7 @@ def horner(c, u: torch.Tensor) -> torch.Tensor:
 
 
 def map_time(t: torch.Tensor, t0_ns: int, offset, dt_ns: int, dtype):
-    """(s int64, u float) with t + offset = t0 + (s + u) dt; t int64 ns or float seconds."""
-    if t.dtype == torch.int64:
-        rel = t - int(t0_ns)
-        s0 = torch.div(rel, dt_ns, rounding_mode="floor")
-        x = (rel - s0 * dt_ns).to(dtype) * (1.0 / dt_ns)
-    else:
-        xf = (t.to(dtype) - t0_ns * 1e-9) * (1e9 / dt_ns)
-        s0f = torch.floor(xf)
-        s0 = s0f.to(torch.int64)
-        x = xf - s0f
-    if offset is not None:
-        x = x + offset * (1e9 / dt_ns)
-    fl = torch.floor(x)
-    return s0 + fl.to(torch.int64), x - fl
+    """(s int64, u float) with t + offset = t0 + (s + u) dt; t int64 ns or float seconds (the spline's mapping)."""
+    from ekalibr_torch.spline._kernels import _map_time
+
+    return _map_time(t, torch.tensor(int(t0_ns), dtype=torch.int64, device=t.device), offset, int(dt_ns), dtype)

@@ -71,3 +71,36 @@ def segment_and_u(t, offset_s, t0_ns: int, dt_ns: int, n_segments: int, dtype: t
     if check:
         check_segments(s, t, off, t0_ns, dt_ns, n_segments, what, n_knots)
     return s, u
+
+
+class UniformGrid:
+    """Time layout shared by the uniform splines: knots on t0_ns + i dt_ns, order k, ``num_knots`` knots.
+
+    Subclasses set ``t0_ns``, ``dt_ns``, ``order`` and provide ``num_knots``.
+    """
+
+    t0_ns: int
+    dt_ns: int
+    order: int
+
+    @property
+    def num_segments(self) -> int:
+        return self.num_knots - self.order + 1
+
+    @property
+    def t_min_ns(self) -> int:
+        return self.t0_ns
+
+    @property
+    def t_max_ns(self) -> int:
+        """Exclusive end of the valid range."""
+        return self.t0_ns + self.num_segments * self.dt_ns
+
+    @property
+    def dt_s(self) -> float:
+        return self.dt_ns * 1e-9
+
+    def knot_times_ns(self) -> torch.Tensor:
+        """(n,) int64 time at which each knot's (non-cumulative) basis function peaks: t0 + (i - (k-2)/2) dt."""
+        i = torch.arange(self.num_knots, dtype=torch.int64)
+        return self.t0_ns + ((2 * i - (self.order - 2)) * self.dt_ns) // 2

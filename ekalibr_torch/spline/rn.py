@@ -6,7 +6,7 @@ from torch import nn
 
 from ekalibr_torch.errors import InvalidValueError, ShapeError
 from ekalibr_torch.spline._kernels import run_rn
-from ekalibr_torch.spline._time import check_segments, prepare_query, segment_and_u
+from ekalibr_torch.spline._time import UniformGrid, check_segments, prepare_query, segment_and_u
 from ekalibr_torch.spline.basis import blending_matrix, derivative_matrix
 
 
@@ -25,7 +25,7 @@ def n_knots_for_range(t_start_ns: int, t_end_ns: int, dt_ns: int, order: int) ->
     return (int(t_end_ns) - int(t_start_ns)) // int(dt_ns) + int(order)
 
 
-class RnSpline(nn.Module):
+class RnSpline(UniformGrid, nn.Module):
     """Uniform B-spline p(t) = sum_j B_j(u) P_{s+j} in R^d.
 
     For t in [t0 + s dt, t0 + (s+1) dt) the knots s..s+k-1 are active and u = (t - t0)/dt - s; the valid
@@ -70,28 +70,6 @@ class RnSpline(nn.Module):
     @property
     def dim(self) -> int:
         return int(self.knots.shape[1])
-
-    @property
-    def num_segments(self) -> int:
-        return self.num_knots - self.order + 1
-
-    @property
-    def t_min_ns(self) -> int:
-        return self.t0_ns
-
-    @property
-    def t_max_ns(self) -> int:
-        """Exclusive end of the valid range."""
-        return self.t0_ns + self.num_segments * self.dt_ns
-
-    @property
-    def dt_s(self) -> float:
-        return self.dt_ns * 1e-9
-
-    def knot_times_ns(self) -> torch.Tensor:
-        """(n,) int64 time at which each knot's basis function peaks: t0 + (i - (k-2)/2) dt (rounded down)."""
-        i = torch.arange(self.num_knots, dtype=torch.int64)
-        return self.t0_ns + ((2 * i - (self.order - 2)) * self.dt_ns) // 2
 
     # ----------------------------------------------------------------------------------------------- #
     def _t0(self, device) -> torch.Tensor:

@@ -16,7 +16,7 @@ from torch import nn
 from ekalibr_torch.errors import InvalidValueError, ShapeError
 from ekalibr_torch.lie import matrix_to_quat, quat_exp, quat_log, quat_multiply, quat_conjugate, quat_to_matrix
 from ekalibr_torch.spline._kernels import run_so3
-from ekalibr_torch.spline._time import check_segments, prepare_query, segment_and_u
+from ekalibr_torch.spline._time import UniformGrid, check_segments, prepare_query, segment_and_u
 from ekalibr_torch.spline.rn import _check_time_base, n_knots_for_range
 
 
@@ -35,7 +35,7 @@ class SO3Eval(NamedTuple):
     q: torch.Tensor
 
 
-class SO3Spline(nn.Module):
+class SO3Spline(UniformGrid, nn.Module):
     """Uniform cumulative B-spline of rotations R_w_b(t) (same time layout as :class:`RnSpline`).
 
     Args:
@@ -79,28 +79,6 @@ class SO3Spline(nn.Module):
     @property
     def num_knots(self) -> int:
         return int(self.q_ref.shape[0])
-
-    @property
-    def num_segments(self) -> int:
-        return self.num_knots - self.order + 1
-
-    @property
-    def t_min_ns(self) -> int:
-        return self.t0_ns
-
-    @property
-    def t_max_ns(self) -> int:
-        """Exclusive end of the valid range."""
-        return self.t0_ns + self.num_segments * self.dt_ns
-
-    @property
-    def dt_s(self) -> float:
-        return self.dt_ns * 1e-9
-
-    def knot_times_ns(self) -> torch.Tensor:
-        """(n,) int64 time at which each knot's (non-cumulative) basis peaks."""
-        i = torch.arange(self.num_knots, dtype=torch.int64)
-        return self.t0_ns + ((2 * i - (self.order - 2)) * self.dt_ns) // 2
 
     def knot_quaternions(self) -> torch.Tensor:
         """(n, 4) current knot quaternions (w, x, y, z), differentiable w.r.t. ``delta``."""
