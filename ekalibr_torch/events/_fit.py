@@ -14,12 +14,12 @@ Huber scales: thd^2 for the circle, thd^4 for the ellipse (eKalibr's choices, th
 """
 from __future__ import annotations
 
-from ekalibr_torch._threads import torch_threads  # noqa: F401  (re-exported for the front end)
-
 from typing import Callable
 
 import numpy as np
 import torch
+
+from ekalibr_torch._threads import torch_threads  # noqa: F401  (re-exported for the front end)
 
 TIME_SCALE_S = 0.01
 
