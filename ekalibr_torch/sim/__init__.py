@@ -12,6 +12,7 @@ from ekalibr_torch.sim._config import EventSpec as EventSpec
 from ekalibr_torch.sim._config import FrameSpec as FrameSpec
 from ekalibr_torch.sim._config import ImuSpec as ImuSpec
 from ekalibr_torch.sim._config import Scenario as Scenario
+from ekalibr_torch.sim._config import TextureSpec as TextureSpec
 from ekalibr_torch.sim._config import TrajectorySpec as TrajectorySpec
 from ekalibr_torch.sim._config import default_scenario as default_scenario
 from ekalibr_torch.sim._config import load_scenario as load_scenario
@@ -26,6 +27,7 @@ from ekalibr_torch.sim._simulate import GroundTruth as GroundTruth
 from ekalibr_torch.sim._simulate import SimResult as SimResult
 from ekalibr_torch.sim._simulate import prepare as prepare
 from ekalibr_torch.sim._simulate import simulate as simulate
+from ekalibr_torch.sim._texture import texture_scenario as texture_scenario
 from ekalibr_torch.sim._writers import read_truth_splines as read_truth_splines
 from ekalibr_torch.sim._writers import truth_to_dict as truth_to_dict
 from ekalibr_torch.sim._writers import write_result as write_result
@@ -33,7 +35,7 @@ from ekalibr_torch.sim._writers import write_truth as write_truth
 
 __all__ = [
     "CameraSpec", "CameraTruth", "EventGenerator", "EventSpec", "FrameSpec", "GroundTruth", "ImuSpec", "ImuTruth",
-    "Scenario", "SimResult", "TrajectorySpec", "default_scenario", "load_scenario", "prepare", "read_truth_splines",
-    "scenario_from_dict", "scenario_to_dict", "simulate", "synthesize_imu", "truth_to_dict", "validate_scenario",
+    "Scenario", "SimResult", "TextureSpec", "TrajectorySpec", "default_scenario", "load_scenario", "prepare", "read_truth_splines",
+    "scenario_from_dict", "scenario_to_dict", "simulate", "synthesize_imu", "texture_scenario", "truth_to_dict", "validate_scenario",
     "write_result", "write_truth",
 ]

@@ -26,6 +26,7 @@ TRAJECTORY_MODES = ("handheld", "pure_rotation", "single_axis", "constant_veloci
 VIEW_MODES = ("full", "partial", "leave")
 CAMERA_KINDS = ("event", "frame")
 CAMERA_MODELS = ("pinhole_radtan", "kb4")
+SCENE_KINDS = ("board", "texture")
 IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)
 
 
@@ -200,6 +201,33 @@ class TrajectorySpec:
 
 
 @dataclass
+class TextureSpec:
+    """Random smooth texture at infinity (scene kind "texture"; rendered by ``_texture.py``).
+
+    The texture is painted on the sphere of directions of the board frame w (an environment map at infinite
+    distance), so the images depend on the camera rotation only: the pure-rotation warp of contrast
+    maximisation is then exact. A smooth Gaussian random field F (unit variance, correlation length
+    ``feature_deg``) is stored on a longitude/latitude grid (poles on the w y axis, i.e. up/down) and the
+    intensity is ``low + (high - low) * sigmoid(sharpness * F)``: blobs with soft edges.
+
+    Attributes:
+        feature_deg: standard deviation of the Gaussian smoothing of the white noise, degrees (> 0).
+        resolution_deg: grid spacing of F, degrees (0 < value <= feature_deg / 2).
+        sharpness: slope of the sigmoid (> 0); larger gives sharper edges (150: about 0.4 px at f = 200 px).
+            Soft edges bias contrast maximisation: the level-crossing events of a soft edge lag behind it
+            (in texture_scenario, about -2.5 ms of apparent time offset at sharpness 6, -0.5 ms at 60,
+            -0.2 ms at 150).
+        low, high: intensities in [0, 1] of the dark and bright parts (low < high).
+    """
+
+    feature_deg: float = 2.5
+    resolution_deg: float = 0.25
+    sharpness: float = 150.0
+    low: float = 0.1
+    high: float = 0.7
+
+
+@dataclass
 class Scenario:
     """A complete simulated recording.
 
@@ -221,6 +249,9 @@ class Scenario:
             keeps the exact centres), pixels (>= 0).
         min_visible_fraction: a camera whose board is completely visible in less than this fraction of
             the detection times is refused (0 disables the check except for "never visible").
+        scene: "board" (the calibration board, with detections) or "texture" (a random smooth texture at
+            infinity, ``texture``; event cameras only, no detections; for targetless refinement).
+        texture: the texture of the "texture" scene.
     """
 
     name: str = "davis346_stereo_imu"
@@ -239,6 +270,8 @@ class Scenario:
     detection_rate_hz: float = 50.0
     detection_noise_px: float = 0.3
     min_visible_fraction: float = 0.0
+    scene: str = "board"
+    texture: TextureSpec = field(default_factory=TextureSpec)
 
     @property
     def reference_imu_name(self) -> str | None:
@@ -437,6 +470,20 @@ def validate_scenario(sc: Scenario) -> None:
             _finite(f"{q}.max_blur_step_px", fr.max_blur_step_px, lo=0, lo_strict=True)
     if not sc.imus and not sc.cameras:
         raise ConfigError("imus/cameras: the scenario has no sensor")
+    if sc.scene not in SCENE_KINDS:
+        raise ConfigError(f"scene: unknown scene kind {sc.scene!r}; expected one of {list(SCENE_KINDS)}")
+    if sc.scene == "texture":
+        tx = sc.texture
+        _finite("texture.feature_deg", tx.feature_deg, lo=0, lo_strict=True, hi=90)
+        _finite("texture.resolution_deg", tx.resolution_deg, lo=0, lo_strict=True, hi=0.5 * tx.feature_deg)
+        _finite("texture.sharpness", tx.sharpness, lo=0, lo_strict=True)
+        _finite("texture.low", tx.low, lo=0, hi=1)
+        _finite("texture.high", tx.high, lo=0, hi=1)
+        if not tx.low < tx.high:
+            raise ConfigError(f"texture.low: must be below texture.high, got {tx.low} >= {tx.high}")
+        for j, c in enumerate(sc.cameras):
+            if c.kind != "event":
+                raise ConfigError(f"cameras[{j}].kind: the texture scene renders event cameras only, got {c.kind!r}")
 
 
 def _name(path: str, name, names: dict) -> None:
@@ -486,7 +533,8 @@ def _build(cls, d: Any, path: str):
             raise ConfigError(f"{path + '.' if path else ''}{k}: unknown field of {cls.__name__}; "
                               f"expected one of {sorted(fields)}")
         v = d[k]
-        sub = {"events": EventSpec, "frames": FrameSpec, "trajectory": TrajectorySpec}.get(k)
+        sub = {"events": EventSpec, "frames": FrameSpec, "trajectory": TrajectorySpec,
+               "texture": TextureSpec}.get(k)
         if sub is not None and cls in (CameraSpec, Scenario):
             v = _build(sub, v, f"{path + '.' if path else ''}{k}")
         elif isinstance(v, list) or (hasattr(v, "__iter__") and not isinstance(v, (str, bytes)) and not hasattr(v, "keys")):

@@ -1,7 +1,6 @@
 """simulate(): scenario -> RigData (what the sensors recorded) + GroundTruth (what really happened)."""
 from __future__ import annotations
 
-import contextlib
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -9,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ekalibr_torch._threads import torch_threads as _torch_threads
 from ekalibr_torch.data.board import CalibrationBoard
 from ekalibr_torch.data.detections import GridDetections
 from ekalibr_torch.data.rig import RigData
@@ -102,19 +102,6 @@ class SimResult:
     stats: dict = field(default_factory=dict)
 
 
-@contextlib.contextmanager
-def _torch_threads(n: int | None):
-    if n is None:
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(int(n))
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
-
-
 def _rng(seed: int, tag: str) -> np.random.Generator:
     """Independent generator per (seed, stream name): adding a sensor never changes another's data."""
     return np.random.default_rng(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, zlib.crc32(tag.encode())]))
@@ -146,6 +133,8 @@ def prepare(scenario: Scenario, seed: int = 0):
     t = float(sc.start_s) + np.linspace(0.0, float(sc.duration_s), max(2, int(sc.duration_s * 10) + 1))
     ring = circle_boundary(sc.board, 8)  # (P, 8, 3)
     for j, (name, cam) in enumerate(cams.items()):
+        if sc.scene == "texture":  # the texture at infinity fills every view
+            continue
         uv, ok = cam.project_world(t, ring.reshape(-1, 3))
         inside = ok & (uv[..., 0] >= -0.5) & (uv[..., 0] < cam.W - 0.5) & (uv[..., 1] >= -0.5) & \
             (uv[..., 1] < cam.H - 0.5)
@@ -166,6 +155,15 @@ def _camera_outputs(sc: Scenario, seed: int, cam: CameraRig, render: bool = True
     spec = cam.spec
     tc = time.perf_counter()
     rng = _rng(seed, "camera/" + spec.name)
+    if sc.scene == "texture":  # no board: events of the texture at infinity, no detections
+        from ekalibr_torch.sim._texture import SphereTexture, simulate_texture_events
+
+        data, st = None, {}
+        if render:
+            data, st = simulate_texture_events(cam, sc, SphereTexture(sc.texture, _rng(seed, "texture")), rng)
+            st["events_per_second"] = st["events"] / float(sc.duration_s)
+        st["seconds"] = time.perf_counter() - tc
+        return data, None, None, st
     if not render:
         data, st = None, {}
     elif spec.kind == "event":
@@ -241,9 +239,10 @@ def simulate(scenario: Scenario, seed: int = 0, *, num_threads: int | None = 1, 
             data, det, proj, st = outputs[spec.name]
             if data is not None:
                 (events if spec.kind == "event" else frames)[spec.name] = data
-            truth.detections[spec.name] = det
-            truth.projected_centers[spec.name] = proj
-            dets[spec.name] = _noisy(det, float(sc.detection_noise_px), _rng(seed, "detections/" + spec.name))
+            if det is not None:  # the texture scene has no board, hence no detections
+                truth.detections[spec.name] = det
+                truth.projected_centers[spec.name] = proj
+                dets[spec.name] = _noisy(det, float(sc.detection_noise_px), _rng(seed, "detections/" + spec.name))
             per_cam[spec.name] = st
         rig = RigData(imus=imus, events=events, frames=frames, detections=dets,
                       reference_imu=sc.reference_imu_name, time_origin_ns=0)
