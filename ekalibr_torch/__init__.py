@@ -3,7 +3,7 @@
 Subpackages (one concept each): ``lie`` (SO(3) maths), ``spline`` (uniform cumulative B-splines),
 ``sensors`` (IMU and camera models), ``data`` (in-memory containers), ``io`` (readers/writers),
 ``events`` / ``frames`` (front ends), ``align`` (closed-form initialisers), ``optim`` (sparse batch
-solver), ``calib`` (calibration procedures), ``sim`` (ground-truth simulator), ``viz`` (rerun,
+solver), ``calib`` (calibration procedures), ``sim`` (ground-truth simulator), ``refine`` (targetless contrast maximisation), ``viz`` (rerun,
 matplotlib), ``pipeline`` (Hydra CLI), ``testing`` (numerical helpers for tests).
 """
 from ekalibr_torch.errors import (
