@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ekalibr_torch.lie import hat, so3_exp, so3_log
-from ekalibr_torch.sensors.camera import project_kb4, project_radtan
+from ekalibr_torch.sensors.camera import _radtan_with_jacobian, project_kb4, project_radtan
 
 Tensor = torch.Tensor
 
@@ -33,18 +33,12 @@ _KB_SMALL_R = 1e-3  # below this normalised radius the KB4 Jacobian uses its Tay
 def _radtan_jacobians(xy: Tensor, intr: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
     """d uv / d xy (M,2,2) and d uv / d [fx, fy, cx, cy, k1, k2, p1, p2, k3] (M,2,9) of the radtan model."""
     x, y = xy.unbind(-1)
-    k1, k2, p1, p2, k3 = dist.unbind(-1)
     fx, fy = intr[0], intr[1]
     r2 = x * x + y * y
     r4, r6 = r2 * r2, r2 * r2 * r2
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r^2
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    j00 = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
-    j11 = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
-    j01 = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
-    j_xy = torch.stack([fx * j00, fx * j01, fy * j01, fy * j11], -1).reshape(x.shape + (2, 2))
+    xy_d, j_d = _radtan_with_jacobian(xy, dist)  # distorted point and d xy_d / d xy, shared with the camera model
+    xd, yd = xy_d.unbind(-1)
+    j_xy = j_d * torch.stack([fx, fy]).reshape(2, 1)
     one, zero = torch.ones_like(x), torch.zeros_like(x)
     row_u = [xd, zero, one, zero, fx * x * r2, fx * x * r4, fx * 2.0 * x * y, fx * (r2 + 2.0 * x * x), fx * x * r6]
     row_v = [zero, yd, zero, one, fy * y * r2, fy * y * r4, fy * (r2 + 2.0 * y * y), fy * 2.0 * x * y, fy * y * r6]
