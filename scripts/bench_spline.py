@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.interpolate import BSpline
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from ekalibr_torch.lie import quat_to_matrix, quat_xyzw_to_wxyz, so3_log

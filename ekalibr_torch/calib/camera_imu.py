@@ -182,7 +182,7 @@ def _projector(model):
     return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
 
 
-def _camera_position_samples(est_poses, R_br_c, p_br_c, dt_c, so3_spline):
+def _camera_position_samples(est_poses, R_br_c, p_br_c):
     """p_w_br at tau = t_c + dt from the board poses: p_w_br = p_w_c - R_w_c R_br_c^T p_br_c."""
     t = est_poses.t_ns
     p = est_poses.p_w_c - (est_poses.R_w_c @ (R_br_c.T @ p_br_c))
@@ -229,8 +229,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         poses = est.poses.get(c) if est.poses else None
         if poses is None:
             poses = board_poses(rig.detections[c], cameras[c])
-        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s), torch.as_tensor(ex.p_br_s),
-                                            ex.dt_s_to_br, so3_spline)
+        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s), torch.as_tensor(ex.p_br_s))
         pos_costs.append(PositionCost(t_c + int(round(ex.dt_s_to_br * 1e9)), p_c, pos0, weight=10.0,
                                       name=f"position {c}"))
     imu = {n: rig.imus[n] for n in imu_names}

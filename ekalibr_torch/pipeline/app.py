@@ -12,14 +12,10 @@ Hydra is imported here only; the library below takes plain arguments.
 """
 from __future__ import annotations
 
-import logging
 import sys
-import time
 from pathlib import Path
 
 from ekalibr_torch.errors import EkalibrError
-
-log = logging.getLogger("ekalibr_torch")
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 

@@ -8,7 +8,6 @@ exists, so a failure later keeps what was computed so far.
 """
 from __future__ import annotations
 
-import logging
 import time
 from pathlib import Path
 
@@ -21,8 +20,6 @@ from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
 from ekalibr_torch.pipeline.data_sources import load_data
-
-log = logging.getLogger("ekalibr_torch")
 
 STAGES = ("intrinsics", "init", "batch")
 

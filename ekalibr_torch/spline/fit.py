@@ -39,7 +39,6 @@ def solve_banded_normal_equations(jac: Tensor, res: Tensor, first_knot: Tensor, 
         dx (n_knots, p).
     """
     n_res, m, kp = jac.shape
-    k = kp // p
     w = torch.ones(n_res, dtype=jac.dtype, device=jac.device) if weights is None else weights
     jw = jac * w[:, None, None]
     h_blocks = torch.einsum("nmi,nmj->nij", jw, jac)  # (N, kp, kp)

@@ -7,7 +7,7 @@ from torch import nn
 from ekalibr_torch.errors import InvalidValueError, ShapeError
 from ekalibr_torch.spline._kernels import run_rn
 from ekalibr_torch.spline._time import UniformGrid, check_segments, prepare_query, segment_and_u
-from ekalibr_torch.spline.basis import blending_matrix, derivative_matrix
+from ekalibr_torch.spline.local import rn_local_weights
 
 
 def _check_time_base(owner: str, t0_ns, dt_ns, order: int) -> tuple[int, int, int]:
@@ -51,8 +51,6 @@ class RnSpline(UniformGrid, nn.Module):
             raise InvalidValueError("RnSpline.knots: contains NaN/Inf")
         self.t0_ns, self.dt_ns, self.order = t0_ns, dt_ns, order
         self.knots = nn.Parameter(knots.clone())
-        self.register_buffer("_m", torch.as_tensor(blending_matrix(order), dtype=knots.dtype, device=knots.device),
-                             persistent=False)
 
     # ----------------------------------------------------------------------------------------------- #
     @classmethod
@@ -82,13 +80,7 @@ class RnSpline(UniformGrid, nn.Module):
 
     def basis(self, u: torch.Tensor, derivative: int = 0) -> torch.Tensor:
         """(N, k) weights of the active knots for the given derivative order w.r.t. time."""
-        k = self.order
-        powers = torch.stack([u ** i for i in range(k)], dim=-1) if k > 1 else u[..., None] ** 0
-        m = self._m
-        if derivative:
-            d = torch.as_tensor(derivative_matrix(k, derivative), dtype=m.dtype, device=m.device)
-            m = d @ m / self.dt_s ** derivative
-        return powers @ m
+        return rn_local_weights(u, self.order, self.dt_s, derivative)
 
     def evaluate(self, t, offset_s=None, derivative: int = 0) -> torch.Tensor:
         """Value (derivative=0) or the derivative of that order w.r.t. time (units per s^n). (N,) -> (N, d)."""
