@@ -34,7 +34,8 @@ def main() -> None:
     sc.detection_noise_px = args.noise_px
     sim = simulate(sc, seed=args.seed, render=False)
     cams = {n: c.model for n, c in sim.truth.cameras.items()}
-    cfg = CameraImuConfig(batch_stages=args.stages, camera_sigma_px=max(args.noise_px, 1e-3))
+    cfg = CameraImuConfig(batch_stages=args.stages, camera_sigma_px=max(args.noise_px, 1e-3),
+                          circle_radius_m=sc.board.spacing / sc.board.radius_rate)
     t0 = time.perf_counter()
     init = initialize(sim.rig, cams, cfg)
     t_init = time.perf_counter() - t0

@@ -6,8 +6,9 @@ Counted per scalar: each rotation-vector component of R_br_s^T R_true (deg), eac
 (mm) and each time offset (ms), for every non-reference sensor. Detections = the simulator's true ellipse
 centres + noise; the reprojection sigma is set to that noise.
 
-Usage: python scripts/bench_consistency.py [--seeds 20] [--duration 30] [--stages 3]
-Ends with one JSON line: fraction_within_3sigma, seeds (plus per-kind fractions).
+Usage: python scripts/bench_consistency.py [--seeds 20] [--duration 30] [--stages 3] [--workers 2]
+Ends with one JSON line: fraction_within_3sigma, seeds (plus per-kind fractions, the worst errors over the
+seeds and the fraction of seeds within the issue's targets: rotation < 0.02 deg, p < 1 mm, dt < 0.05 ms).
 """
 from __future__ import annotations
 
@@ -19,9 +20,37 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.camera_imu import CameraImuConfig, batch_optimize, initialize
+from ekalibr_torch.calib.report import parameter_errors
 from ekalibr_torch.lie import so3_log
 from ekalibr_torch.pipeline.data_sources import truth_to_result
 from ekalibr_torch.sim import default_scenario, simulate
+
+
+def run_seed(seed: int, duration: float, stages: int, noise_px: float) -> dict:
+    """Calibrate one simulated recording; per-scalar 3-sigma flags and the error summary of that seed."""
+    torch.set_num_threads(1)
+    sc = default_scenario(duration)
+    sc.detection_noise_px = noise_px
+    sim = simulate(sc, seed=seed, render=False)
+    cams = {n: c.model for n, c in sim.truth.cameras.items()}
+    cfg = CameraImuConfig(batch_stages=stages, camera_sigma_px=noise_px,
+                          circle_radius_m=sc.board.spacing / sc.board.radius_rate)
+    out = batch_optimize(sim.rig, cams, initialize(sim.rig, cams, cfg), cfg)
+    truth = truth_to_result(sim.truth)
+    inside = {"rot": [], "p": [], "dt": []}
+    for name, e in out.result.extrinsics.items():
+        if name == out.result.reference or e.std_rot_deg is None:
+            continue
+        t = truth.extrinsics[name]
+        d_rot = so3_log(torch.as_tensor(t.R_br_s.T @ e.R_br_s)).numpy() * 180 / np.pi
+        inside["rot"] += [bool(x) for x in np.abs(d_rot) <= 3 * e.std_rot_deg]
+        inside["p"] += [bool(x) for x in np.abs((e.p_br_s - t.p_br_s) * 1e3) <= 3 * e.std_p_mm]
+        inside["dt"].append(bool(abs((e.dt_s_to_br - t.dt_s_to_br) * 1e3) <= 3 * e.std_dt_ms))
+    err = parameter_errors(out.result, truth)
+    sensors = [k for k in err if isinstance(err[k], dict) and "rot_deg" in err[k]]
+    return {"seed": seed, "inside": inside, "rot": max(err[k]["rot_deg"] for k in sensors),
+            "p": max(err[k]["p_mm"] for k in sensors), "dt": max(err[k]["dt_ms"] for k in sensors),
+            "g": err.get("gravity_deg")}
 
 
 def main() -> None:
@@ -30,30 +59,31 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--stages", type=int, default=3)
     ap.add_argument("--noise-px", type=float, default=0.2)
+    ap.add_argument("--workers", type=int, default=1, help="parallel processes (one seed each)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     inside = {"rot": [], "p": [], "dt": []}
+    rows = []
     t0 = time.perf_counter()
-    for seed in range(args.seeds):
-        sc = default_scenario(args.duration)
-        sc.detection_noise_px = args.noise_px
-        sim = simulate(sc, seed=seed, render=False)
-        cams = {n: c.model for n, c in sim.truth.cameras.items()}
-        cfg = CameraImuConfig(batch_stages=args.stages, camera_sigma_px=args.noise_px)
-        out = batch_optimize(sim.rig, cams, initialize(sim.rig, cams, cfg), cfg)
-        truth = truth_to_result(sim.truth)
-        for name, e in out.result.extrinsics.items():
-            if name == out.result.reference or e.std_rot_deg is None:
-                continue
-            t = truth.extrinsics[name]
-            d_rot = so3_log(torch.as_tensor(t.R_br_s.T @ e.R_br_s)).numpy() * 180 / np.pi
-            inside["rot"] += list(np.abs(d_rot) <= 3 * e.std_rot_deg)
-            inside["p"] += list(np.abs((e.p_br_s - t.p_br_s) * 1e3) <= 3 * e.std_p_mm)
-            inside["dt"].append(abs((e.dt_s_to_br - t.dt_s_to_br) * 1e3) <= 3 * e.std_dt_ms)
-        frac = np.mean(sum(inside.values(), []))
-        print(f"seed {seed}: running fraction within 3 sigma {frac:.3f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    jobs = [(s, args.duration, args.stages, args.noise_px) for s in range(args.seeds)]
+    if args.workers > 1:
+        import multiprocessing as mp
+        with mp.get_context("spawn").Pool(args.workers) as pool:
+            results = pool.starmap(run_seed, jobs)
+    else:
+        results = [run_seed(*j) for j in jobs]
+    for r in results:
+        for k in inside:
+            inside[k] += r["inside"][k]
+        rows.append(r)
+        print(f"seed {r['seed']:2d}: max rot {r['rot']:.4f} deg, p {r['p']:.3f} mm, dt {r['dt']:.4f} ms, "
+              f"gravity {r['g']:.4f} deg; within 3 sigma {np.mean(sum(r['inside'].values(), [])):.3f}", flush=True)
+    ok = [r["rot"] < 0.02 and r["p"] < 1.0 and r["dt"] < 0.05 for r in rows]
     res = {"fraction_within_3sigma": float(np.mean(sum(inside.values(), []))), "seeds": args.seeds,
-           **{f"fraction_{k}": float(np.mean(v)) for k, v in inside.items()}}
+           **{f"fraction_{k}": float(np.mean(v)) for k, v in inside.items()},
+           "rot_err_deg_max": max(r["rot"] for r in rows), "p_err_mm_max": max(r["p"] for r in rows),
+           "dt_err_ms_max": max(r["dt"] for r in rows), "gravity_err_deg_max": max(r["g"] for r in rows),
+           "fraction_seeds_within_targets": float(np.mean(ok)), "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(res))
 
 

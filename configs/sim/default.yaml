@@ -1,5 +1,6 @@
 # Default simulated scenario (mirrors ekalibr_torch.sim.Scenario; load with ekalibr_torch.sim.load_scenario).
-# DAVIS346-like stereo event rig with two IMUs, 4x11 asymmetric circle grid (50 mm, radius 20 mm), 30 s hand-held.
+# DAVIS346-like stereo event rig with two IMUs, 4x11 asymmetric circle grid (50 mm, radius 20 mm), 30 s hand-held
+# at 1 rad/s RMS; IMU triads aligned (SO3_AtoG = I, as eKalibr models them; see misaligned_triads.yaml).
 # Conventions: q_* are (w, x, y, z); p_* metres; dt_s_to_br seconds with t_br = t_s + dt; dist in OpenCV order.
 name: davis346_stereo_imu
 duration_s: 30.0
@@ -24,7 +25,7 @@ imus:
   accel_bias: [0.04, -0.03, 0.05]
   gyro_map: [1.002, 0.998, 1.001, 0.0008, -0.0005, 0.0006]
   accel_map: [0.997, 1.003, 1.001, -0.0007, 0.0004, 0.0009]
-  q_g_a_wxyz: [0.9999996001896632, 0.0004363322548485245, -0.0006981316077576392, 0.0003490658038788196]
+  q_g_a_wxyz: [1.0, 0.0, 0.0, 0.0]
   add_noise: true
 - name: imu_right
   rate_hz: 200.0
@@ -39,7 +40,7 @@ imus:
   accel_bias: [-0.05, 0.02, 0.03]
   gyro_map: [0.999, 1.001, 1.002, -0.0004, 0.0007, -0.0003]
   accel_map: [1.002, 0.998, 0.999, 0.0005, -0.0006, 0.0003]
-  q_g_a_wxyz: [0.999999642074553, -0.0005235987131285221, 0.00026179935656426103, 0.0006108651653166092]
+  q_g_a_wxyz: [1.0, 0.0, 0.0, 0.0]
   add_noise: true
 cameras:
 - name: cam_left
@@ -82,9 +83,9 @@ trajectory:
   view: full
   distance_m: 1.0
   roll_deg: 90.0
-  angular_rate_rms: 0.5
+  angular_rate_rms: 1.0
   acceleration_rms: 1.0
-  rotation_amplitude_deg: 12.0
+  rotation_amplitude_deg: 20.0
   position_amplitude_m: [0.15, 0.12, 0.2]
   num_harmonics: 3
   axis_v: [0.0, 0.0, 1.0]

@@ -11,3 +11,15 @@ batch:
   time_offset_padding_s: 0.1
   optimize_time_offsets: true
   camera_sigma_px: null      # reprojection noise [px]; null: the data source's (simulator) or eKalibr's 0.8
+  imu_rate_hz: 400.0         # IMU factors use every sample up to this rate (higher-rate IMUs are decimated)
+  bias_knot_dt_s: 0.0        # 0: constant IMU biases (eKalibr); > 0: piecewise-linear biases tied by the random walk
+  estimate_gyro_rotation: false  # free each IMU's accel-to-gyro rotation R_g_a in the last stage (weak)
+  circle_centre_correction: true  # circle grids: correct imaged-ellipse centres to projected circle centres
+  priors_path: null          # eKalibr spat-temp-priori.yaml (fixed relative to the reference IMU, 1e4 soft otherwise)
+multi_camera:              # rigs without an IMU and >= 2 cameras (eKalibr-Stereo); unset keys fall back to batch.*
+  reference_camera: null   # null: the camera whose continuous segments cover the longest time
+  segment_max_gap_s: 0.1
+  segment_min_length_s: 1.0
+  rough_knot_dt_s: 0.2
+  knot_dt_s: 0.05
+  covariance_from_residuals: true

@@ -33,6 +33,12 @@ class CameraPoses:
     Attributes:
         t_ns: (P,) int64 stamps. R_w_c: (P, 3, 3). p_w_c: (P, 3) metres (camera centre in the board frame).
         name: camera name. reprojection_rms: optional (P,) px of the PnP fits.
+        p_cov: optional (P, 3, 3) covariance of p_w_c [m^2] predicted by the PnP fit (Gauss-Newton Hessian
+            scaled by the fit's own residual variance). A planar board seen small in the image has a strongly
+            anisotropic position error (depth / tilt ambiguity), which is why a full 3x3 is kept.
+        R_cov: optional (P, 3, 3) covariance [rad^2] of the rotation error phi in the camera frame
+            (R_c_w = Exp(phi) R_c_w_true), from the same fit: tilts about the image axes are poorly determined,
+            the roll about the optical axis well.
     """
 
     t_ns: Tensor
@@ -40,6 +46,8 @@ class CameraPoses:
     p_w_c: Tensor
     name: str = "cam"
     reprojection_rms: Tensor | None = None
+    p_cov: Tensor | None = None
+    R_cov: Tensor | None = None
 
     def __post_init__(self):
         self.t_ns = torch.as_tensor(self.t_ns, dtype=torch.int64)
@@ -55,7 +63,9 @@ class CameraPoses:
 
     def select(self, mask) -> "CameraPoses":
         rr = None if self.reprojection_rms is None else self.reprojection_rms[mask]
-        return CameraPoses(self.t_ns[mask], self.R_w_c[mask], self.p_w_c[mask], self.name, rr)
+        pc = None if self.p_cov is None else self.p_cov[mask]
+        rc = None if self.R_cov is None else self.R_cov[mask]
+        return CameraPoses(self.t_ns[mask], self.R_w_c[mask], self.p_w_c[mask], self.name, rr, pc, rc)
 
 
 def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms_px: float = 3.0,
@@ -86,15 +96,34 @@ def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms
     obj = torch.as_tensor(detections.board_points, dtype=torch.float64)
     uv = torch.as_tensor(detections.pixels[g_idx], dtype=torch.float64)
     mask = torch.as_tensor(detections.valid[g_idx])
-    R, t, rms = refine_poses(camera, obj, uv, mask, torch.as_tensor(np.array(R0)), torch.as_tensor(np.array(t0)),
-                             refine_iterations)
+    R, t, rms, hmat = refine_poses(camera, obj, uv, mask, torch.as_tensor(np.array(R0)),
+                                   torch.as_tensor(np.array(t0)), refine_iterations, return_hessian=True)
     ok = rms <= max_rms_px
     R_w_c = R.transpose(-1, -2)[ok]
     p_w_c = -(R_w_c @ t[ok][..., None])[..., 0]
+    p_cov, R_cov = _pose_covariances(R[ok], t[ok], hmat[ok], rms[ok], mask[ok].sum(-1))
     if int(ok.sum()) < 2:
         raise UnobservableError(f"board_poses[{detections.name}]: only {int(ok.sum())} poses with reprojection RMS "
                                 f"<= {max_rms_px} px", {"num_poses": int(ok.sum())})
-    return CameraPoses(torch.as_tensor(detections.t_ns)[gi[ok]], R_w_c, p_w_c, detections.name, rms[ok])
+    return CameraPoses(torch.as_tensor(detections.t_ns)[gi[ok]], R_w_c, p_w_c, detections.name, rms[ok], p_cov,
+                       R_cov)
+
+
+def _pose_covariances(R_c_w: Tensor, t_c_w: Tensor, hmat: Tensor, rms: Tensor, n_points: Tensor):
+    """(G, 3, 3) covariances of the camera centre p_w_c = -R^T t and of the camera-frame rotation error,
+    from the PnP Gauss-Newton Hessian (G, 6, 6) in (dphi, dt).
+
+    sigma^2 per pixel coordinate from the fit itself (rms is per point, over 2 coordinates, with 6 dof used);
+    with the update R <- Exp(dphi) R, t <- t + dt: d p_w_c = -R^T hat(t) dphi - R^T dt.
+    """
+    dof = (2 * n_points - 6).clamp_min(1).to(rms.dtype)
+    sig2 = (rms ** 2 * n_points.to(rms.dtype) / dof).clamp_min(1e-12)
+    cov6 = torch.linalg.inv(hmat + 1e-12 * torch.eye(6, dtype=hmat.dtype)) * sig2[:, None, None]
+    rt = R_c_w.transpose(-1, -2)
+    jac = torch.cat([-rt @ hat(t_c_w), -rt], dim=-1)  # (G, 3, 6)
+    cov = jac @ cov6 @ jac.transpose(-1, -2)
+    rot = cov6[:, :3, :3]
+    return 0.5 * (cov + cov.transpose(-1, -2)), 0.5 * (rot + rot.transpose(-1, -2))
 
 
 def _initial_poses(cv2, detections, K, dist, camera, min_points):
@@ -121,15 +150,16 @@ def _initial_poses(cv2, detections, K, dist, camera, min_points):
 
 
 def refine_poses(camera, obj: Tensor, uv: Tensor, mask: Tensor, R_c_w: Tensor, t_c_w: Tensor,
-                 iterations: int = 5, h: float = 1e-7):
+                 iterations: int = 5, h: float = 1e-7, return_hessian: bool = False):
     """Batched Gauss-Newton on the reprojection error of G board observations.
 
     Args:
         camera: camera model (its ``project``). obj: (P, 3) board points. uv: (G, P, 2) pixels.
         mask: (G, P) valid points. R_c_w, t_c_w: (G, 3, 3), (G, 3) initial poses (p_c = R p_w + t).
     Returns:
-        (R_c_w, t_c_w, rms_px (G,)). Update R <- Exp(dphi) R, t <- t + dt; projection Jacobian w.r.t.
-        p_c by forward differences (3 extra projections of all points per iteration).
+        (R_c_w, t_c_w, rms_px (G,)) and, with ``return_hessian``, the (G, 6, 6) Gauss-Newton Hessian J^T J
+        in (dphi, dt) at the last linearisation. Update R <- Exp(dphi) R, t <- t + dt; projection Jacobian
+        w.r.t. p_c by forward differences (3 extra projections of all points per iteration).
     """
     w = mask.to(obj.dtype)[..., None]
     with torch.no_grad():
@@ -157,6 +187,8 @@ def refine_poses(camera, obj: Tensor, uv: Tensor, mask: Tensor, R_c_w: Tensor, t
         pc = torch.einsum("gij,pj->gpi", R, obj) + t[:, None]
         r = (proj(pc) - uv) * w
         rms = (r.pow(2).sum(-1).sum(-1) / mask.sum(-1).clamp_min(1)).sqrt()
+    if return_hessian:
+        return R, t, rms, hmat
     return R, t, rms
 
 
@@ -204,7 +236,9 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
                           pair_dt_s: float = 0.1, max_lag_s: float = 0.5, pad_s: float = 0.1,
                           iterations: int = 8, min_pairs: int = 15, min_sv3: float = 0.25,
                           min_sv_ratio: float = 0.01, refine_max_pair_dt_s: float = 1.0,
-                          estimate_gyro_bias: bool = False, R_init: Tensor | None = None) -> tuple[Tensor, Tensor, dict]:
+                          estimate_gyro_bias: bool = False, R_init: Tensor | None = None,
+                          use_pose_covariance: bool = True,
+                          spline_rotation_sigma: float = 2e-4) -> tuple[Tensor, Tensor, dict]:
     """R_br_c and dt_c_to_br of one camera with the spline fixed (pipeline §5.2-5.4).
 
     Steps: (1) dt from the FFT cross-correlation of |omega_c| (poses) against |omega_b| (spline);
@@ -217,6 +251,9 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
         the estimate is exact only for a small |b| (te - ts): refit the spline to gyro - b and call again
         (``initialize`` does). Returned in diagnostics["gyro_bias"] (rad/s, reference-IMU frame).
     R_init: skip the cross-correlation-free hand-eye and start the refinement from this rotation.
+    use_pose_covariance: whiten each pair's residual by the PnP rotation covariances of its two poses
+        (``poses.R_cov``) plus ``spline_rotation_sigma`` [rad] of the spline's relative rotation: the tilt
+        of a small board is 10x less certain than its roll, and unit weights let the tilt noise dominate.
     Returns (R_br_c (3, 3), dt 0-d tensor, diagnostics incl. "handeye_singular_values").
     """
     diag: dict = {}
@@ -267,6 +304,19 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
         with torch.no_grad():
             kmat = _rotation_integral(spline, ts + dt0, te + dt0)
 
+    wmat = None
+    if use_pose_covariance and poses.R_cov is not None:
+        # residual noise ~ M (phi_s - R_c_rel phi_e), M ~ R0^T R_b_rel^T R0 (near a rotation) -> whiten with
+        # the covariance in the residual's frame, evaluated once at the hand-eye start
+        with torch.no_grad():
+            R_b_rel = spline.rotation(ts, dt0).transpose(-1, -2) @ spline.rotation(te, dt0)
+            m = R.T @ R_b_rel.transpose(-1, -2) @ R
+            cs, ce = poses.R_cov[rp[:, 0]].to(R_c_rel.dtype), poses.R_cov[rp[:, 1]].to(R_c_rel.dtype)
+            cov = cs + R_c_rel @ ce @ R_c_rel.transpose(-1, -2)
+            cov = m @ cov @ m.transpose(-1, -2) + spline_rotation_sigma ** 2 * torch.eye(3, dtype=cov.dtype)
+            wmat = torch.linalg.inv(torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2))))
+        diag["pose_covariance_weighting"] = True
+
     used, inv = torch.unique(rp.reshape(-1), return_inverse=True)  # evaluate each pose time once
     inv = inv.reshape(-1, 2)
     t_used = t_s[used]
@@ -281,6 +331,14 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
         if bias is not None:  # first-order effect of a gyro bias on the spline's relative rotation
             r = r + (so3_left_jacobian_inv(r.detach()) @ (R0.T @ (kmat @ bias)[..., None]))[..., 0]
         return r
+
+    def whiten(r, jac):
+        """Whitened residual (P*3,) and Jacobian (P*3, npar) (unit weights without pose covariances)."""
+        if wmat is None:
+            return r.reshape(-1), jac
+        rw = (wmat @ r.reshape(-1, 3)[..., None])[..., 0].reshape(-1)
+        jw = (wmat @ jac.reshape(-1, 3, jac.shape[-1])).reshape(-1, jac.shape[-1])
+        return rw, jw
 
     def jacobian(R0, ev, r):
         """Analytic (P*3, npar) Jacobian of the residual w.r.t. (R0 Exp(phi), dt + d).
@@ -309,8 +367,8 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
         with torch.no_grad():
             ev = eval_at(dt_it)
             r = residual(R_it, ev, b_it)
-            jac = jacobian(R_it, ev, r)
-            dx = -torch.linalg.solve(jac.T @ jac, jac.T @ r.reshape(-1))
+            rw, jac = whiten(r, jacobian(R_it, ev, r))
+            dx = -torch.linalg.solve(jac.T @ jac, jac.T @ rw)
         R_it = R_it @ so3_exp(dx[:3])
         if estimate_time_offset:
             dt_it = dt_it + dx[3]
@@ -321,9 +379,10 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
     # one differentiable Gauss-Newton step at the solution: its derivative w.r.t. the poses and the
     # spline is the implicit-function derivative of the least-squares estimate
     ev = eval_at(dt_it)
-    r = residual(R_it, ev, b_it).reshape(-1)
+    r0 = residual(R_it, ev, b_it)
     with torch.no_grad():
-        jac = jacobian(R_it, ev, r.detach().reshape(-1, 3))
+        jac0 = jacobian(R_it, ev, r0.detach())
+    r, jac = whiten(r0, jac0)
     dx = -torch.linalg.solve(jac.T @ jac, jac.T @ r)
     R = R_it @ so3_exp(dx[:3])
     dt = dt_it + dx[3] if estimate_time_offset else dt_it

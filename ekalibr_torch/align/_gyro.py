@@ -266,7 +266,10 @@ def align_imu_rotation(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, dt_init: f
             dt = dt + dx[3]
         if estimate_gyro_bias:
             bias = bias + dx[ib:ib + 3]
-        if float(dx.detach().abs().max()) < 1e-12:
+        # while a graph is recorded keep iterating: every step contracts the error of the unrolled derivative,
+        # so it reaches the implicit-function derivative; stopping at the first tiny step (e.g. Kabsch at a
+        # converged dt_init is already the optimum) left an O(residual) gradient error (0.1-3 % per entry)
+        if float(dx.detach().abs().max()) < 1e-12 and not dx.requires_grad:
             break
     with torch.no_grad():
         w = spline.evaluate(t_k, offset_s=dt.detach(), derivatives=1).omega_b

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import torch
 
-from ekalibr_torch.errors import UnobservableError
+from ekalibr_torch.errors import ShapeError, UnobservableError
 from ekalibr_torch.lie import matrix_to_quat, quat_log, quat_multiply, quat_conjugate, quat_to_matrix
 
 Tensor = torch.Tensor
@@ -64,7 +64,11 @@ class _SmallestEigenvector(torch.autograd.Function):
 
 
 def smallest_eigenvector(a: Tensor, gradient_eps: float = 1e-12) -> tuple[Tensor, Tensor]:
-    """(eigenvalues ascending (n,), unit eigenvector of the smallest one (n,)) of a symmetric (n, n) matrix."""
+    """(eigenvalues ascending (n,), unit eigenvector of the smallest one (n,)) of a symmetric (n, n) matrix.
+
+    One matrix only (no leading batch dimension; loop or stack the problems yourself)."""
+    if a.ndim != 2 or a.shape[0] != a.shape[1]:
+        raise ShapeError(f"smallest_eigenvector: expected one square (n, n) matrix, got {tuple(a.shape)}")
     lam, v, _ = _SmallestEigenvector.apply(a, gradient_eps)
     return lam, v
 

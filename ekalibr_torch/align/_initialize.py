@@ -56,6 +56,8 @@ class InitConfig:
             the spline is refitted to gyro - bias; others: in their rotation alignment). Not in eKalibr's
             initialiser, whose spline silently absorbs the bias (EuRoC's ADIS16448 has ~0.08 rad/s, which
             costs 0.4 deg of hand-eye rotation there); needs >= 1 camera.
+        use_pose_covariance: weight the camera hand-eye refinement by each PnP pose's own rotation
+            covariance (tilt of a small board ~10x less certain than its roll).
         max_position_std: lever arms with a larger predicted std [m] are unobservable (raise).
         pnp_min_points, pnp_max_rms_px: PnP acceptance.
     """
@@ -77,6 +79,7 @@ class InitConfig:
     camera_position_sigma: float = 2e-3
     estimate_accel_bias: bool = True
     estimate_gyro_bias: bool = True
+    use_pose_covariance: bool = True
     max_position_std: float = 0.02
     pnp_min_points: int = 8
     pnp_max_rms_px: float = 3.0
@@ -158,7 +161,8 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     cam_kw = dict(estimate_time_offset=cfg.estimate_time_offsets, pair_dt_s=cfg.pair_dt_s, max_lag_s=cfg.max_lag_s,
                   pad_s=cfg.time_padding_s, min_pairs=cfg.handeye_min_pairs, min_sv3=cfg.handeye_min_sv3,
                   min_sv_ratio=cfg.handeye_min_sv_ratio, refine_max_pair_dt_s=cfg.refine_max_pair_dt_s,
-                  estimate_gyro_bias=cfg.estimate_gyro_bias and bool(cam_names))
+                  estimate_gyro_bias=cfg.estimate_gyro_bias and bool(cam_names),
+                  use_pose_covariance=cfg.use_pose_covariance)
     n_pass = 2 if cam_kw["estimate_gyro_bias"] else 1
     g_ref = g_r
     for npass in range(n_pass):

@@ -8,6 +8,7 @@ Frames: w = board, br = reference IMU. Cameras' observations come from GridDetec
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,11 +29,20 @@ class CameraImuConfig:
     extrinsics/offsets/biases; 2: + IMU scale/misalignment maps). max_iterations per stage.
     huber_px: robust loss on reprojection. time_offset_padding_s: box bound on offsets around their value
     at the start of each stage. optimize_time_offsets: eKalibr OptTemporalParams.
-    camera_sigma_px: reprojection noise (eKalibr: 1/1.25 = 0.8 px). imu_rate_hz: IMU factors downsampled to this.
+    camera_sigma_px: reprojection noise (eKalibr: 1/1.25 = 0.8 px). imu_rate_hz: IMU factors downsampled to
+    at most this rate (every sample at <= 400 Hz, as eKalibr; the gyro noise sets the rotation extrinsics' floor).
     estimate_gyro_rotation: also estimate each IMU's accelerometer-to-gyroscope rotation R_g_a in the last
     stage. Off by default, as in eKalibr (which never enables OPT_SO3_AtoG): next to the free gyro map it is
     weakly observable (0.1-0.2 deg std from 10-30 s of hand-held motion). Without it, an IMU whose triads
     are not aligned biases the rotation extrinsics by that misalignment (the spline follows the gyro triad).
+    bias_knot_dt_s: 0 keeps each IMU bias constant over the recording (eKalibr); > 0 makes the biases
+    piecewise linear in time with knots at most this far apart, tied by the IMU's random-walk densities
+    (needs gyro/accel_random_walk > 0), which removes the bias drift's pull on lever arms and gravity.
+    priors: :class:`ekalibr_torch.calib.priors.SpatTempPrior` s (eKalibr spat-temp-priori semantics: fixed
+    when relative to the reference IMU, weight-1e4 soft factors otherwise).
+    circle_radius_m: radius of the board's circles; when given, every detection is corrected from the
+    imaged-ellipse centre to the projected circle centre (``calib.circle_bias``) before init and batch. None
+    (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
     """
 
     knot_dt_s: float = 0.05
@@ -43,9 +53,12 @@ class CameraImuConfig:
     time_offset_padding_s: float = 0.1
     optimize_time_offsets: bool = True
     camera_sigma_px: float = 0.8
-    imu_rate_hz: float = 100.0
+    imu_rate_hz: float = 400.0
     knot_regularization: float = 1e-3
     estimate_gyro_rotation: bool = False
+    bias_knot_dt_s: float = 0.0
+    priors: tuple = ()
+    circle_radius_m: float | None = None
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -57,7 +70,11 @@ class CameraImuConfig:
                    batch_stages=int(batch.get("stages", 3)), max_iterations=int(batch.get("max_iterations", 50)),
                    huber_px=float(batch.get("huber_px", 3.0)),
                    time_offset_padding_s=float(batch.get("time_offset_padding_s", 0.1)),
-                   optimize_time_offsets=bool(batch.get("optimize_time_offsets", True)))
+                   optimize_time_offsets=bool(batch.get("optimize_time_offsets", True)),
+                   imu_rate_hz=float(batch.get("imu_rate_hz", cls.imu_rate_hz)),
+                   bias_knot_dt_s=float(batch.get("bias_knot_dt_s", cls.bias_knot_dt_s)),
+                   estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
+                   circle_radius_m=batch.get("circle_radius_m"))
 
 
 @dataclass
@@ -147,6 +164,23 @@ def _summarise(d, depth: int = 0):
     return d
 
 
+def debias_rig(rig: RigData, cameras: dict, radius_m: float, poses: dict | None = None) -> tuple[RigData, dict]:
+    """A copy of ``rig`` whose circle detections are corrected to projected circle centres
+    (:func:`ekalibr_torch.calib.circle_bias.debias_detections`), with PnP poses computed when not given."""
+    import dataclasses
+
+    from ekalibr_torch.align import board_poses
+    from ekalibr_torch.calib.circle_bias import debias_detections
+
+    dets, info = {}, {}
+    for c, det in rig.detections.items():
+        pc = (poses or {}).get(c)
+        if pc is None:
+            pc = board_poses(det, cameras[c])
+        dets[c], info[c] = debias_detections(det, cameras[c], radius_m, pc)
+    return dataclasses.replace(rig, detections=dets), info
+
+
 def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, device=None,
                dtype=torch.float64) -> InitialState:
     """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections."""
@@ -156,9 +190,14 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
+    bias_info = None
+    if cfg.circle_radius_m:
+        rig, bias_info = debias_rig(rig, cameras, float(cfg.circle_radius_m))
     icfg = InitConfig(knot_dt_s=cfg.knot_dt_s, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
                       time_padding_s=cfg.time_offset_padding_s)
     est = align_initialize(rig, None, icfg, cameras)
+    if bias_info is not None:
+        est.diagnostics["circle_centre_correction"] = bias_info
     return InitialState(estimate_to_result(est, rig, cameras), est)
 
 
@@ -194,6 +233,49 @@ def _stats_dict(stats) -> dict:
                 "max_norm": s.max_norm} for n, s in stats.items()}
 
 
+_PRIOR_KEY = {"rotation": "R", "position": "p", "time_offset": "dt"}
+
+
+def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) -> set:
+    """Priors relative to the reference IMU set the first sensor's parameter and fix it; returns the keys."""
+    from ekalibr_torch.calib.priors import check_priors
+
+    check_priors(priors, sensors, ref)
+    fixed = set()
+    for p in priors:
+        if p.second == ref:
+            key = (_PRIOR_KEY[p.kind], p.first)
+            cur[key] = torch.as_tensor(p.value, dtype=dtype)
+            fixed.add(key)
+    return fixed
+
+
+def _prior_costs(priors, V: dict, ref: str) -> list:
+    """eKalibr's soft PR / PP / PT factors (weight 1e4) for priors between two non-reference sensors."""
+    from functools import partial
+
+    from ekalibr_torch.calib import priors as pri
+    from ekalibr_torch.optim import AutoDiffCost
+
+    out = []
+    w = pri.PRIOR_WEIGHT
+    for p in priors:
+        if p.second == ref:
+            continue
+        a, b = p.first, p.second
+        name = f"prior {p.kind} {a}->{b}"
+        if p.kind == "rotation":
+            fn = partial(pri.rotation_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64), w=w)
+            out.append(AutoDiffCost(fn, [V[("R", a)], V[("R", b)]], name=name))
+        elif p.kind == "position":
+            fn = partial(pri.position_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64), w=w)
+            out.append(AutoDiffCost(fn, [V[("R", b)], V[("p", a)], V[("p", b)]], name=name))
+        else:
+            fn = partial(pri.time_prior_residual, prior=torch.tensor(float(p.value), dtype=torch.float64), w=w)
+            out.append(AutoDiffCost(fn, [V[("dt", a)], V[("dt", b)]], name=name))
+    return out
+
+
 def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraImuConfig | None = None,
                    device=None, dtype=torch.float64, progress=None) -> BatchOutput:
     """eKalibr's continuous-time batch optimisation (pipeline §5.9, §6): position-spline initialisation, then
@@ -203,9 +285,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     with long gaps in the board observations; here knot regularisation keeps unobserved knots determined).
     """
     from ekalibr_torch.align import board_poses
-    from ekalibr_torch.optim import (AccelCost, GyroCost, HuberLoss, KnotRegularization, PositionCost, Problem,
-                                     RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar, VectorVar,
-                                     VisualProjectionCost, estimate_covariance, residual_statistics, solve)
+    from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
+                                     Problem, RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar, VectorVar,
+                                     VisualProjectionCost, bias_interpolation, bias_knot_count, estimate_covariance,
+                                     residual_statistics, solve)
     from ekalibr_torch.spline import RnSpline
 
     cfg = cfg or CameraImuConfig()
@@ -213,6 +296,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     est, res0 = init.estimate, init.result
     if est is None or getattr(est, "spline", None) is None:
         raise ConfigError("batch_optimize: needs the initial rotation spline (run the init stage in this run)")
+    if cfg.circle_radius_m:
+        # the same correction as the init's, from its (already corrected-detection) PnP poses
+        rig, _ = debias_rig(rig, cameras, float(cfg.circle_radius_m), est.poses if est.poses else None)
     ref = rig.reference_imu
     imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
     cam_names = sorted(rig.detections)
@@ -249,6 +335,19 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     pos_knots = sol[pos0]
     say(f"batch: position spline initialised ({sol.summary.brief()})")
 
+    # time-varying biases: K knots per IMU over its own samples (K = 1: constant, as eKalibr)
+    bias_w, bias_dt = {}, {}
+    for n in imu_names:
+        t_n = data[n][0]
+        r = rig.imus[n]
+        rw_ok = r.gyro_random_walk > 0 and r.accel_random_walk > 0
+        if cfg.bias_knot_dt_s > 0 and not rw_ok:
+            say(f"batch: {n} declares no bias random walk (gyro/accel_random_walk = 0); its biases stay constant")
+        if cfg.bias_knot_dt_s > 0 and rw_ok and t_n.numel() > 1:
+            t_first, t_last = int(t_n[0]), int(t_n[-1])
+            k = bias_knot_count(t_first, t_last, cfg.bias_knot_dt_s)
+            bias_w[n] = bias_interpolation(t_n, t_first, t_last, k).to(dtype)
+            bias_dt[n] = (t_last - t_first) * 1e-9 / (k - 1)
     # current values of everything, carried across stages
     cur = {"so3": so3_spline.knot_quaternions().detach().to(dtype), "pos": pos_knots.detach(), "g": g0}
     for n in imu_names:
@@ -256,8 +355,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         cur[("R", n)] = torch.as_tensor(e.R_br_s, dtype=dtype)
         cur[("p", n)] = torch.as_tensor(e.p_br_s, dtype=dtype)
         cur[("dt", n)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
-        cur[("bg", n)] = torch.as_tensor(ic.gyro_bias, dtype=dtype)
-        cur[("ba", n)] = torch.as_tensor(ic.accel_bias, dtype=dtype)
+        nk = bias_w[n].shape[1] if n in bias_w else 1
+        cur[("bg", n)] = torch.as_tensor(ic.gyro_bias, dtype=dtype).repeat(nk)
+        cur[("ba", n)] = torch.as_tensor(ic.accel_bias, dtype=dtype).repeat(nk)
         cur[("mg", n)] = torch.as_tensor(ic.gyro_map, dtype=dtype)
         cur[("ma", n)] = torch.as_tensor(ic.accel_map, dtype=dtype)
         cur[("Rga", n)] = torch.as_tensor(ic.R_g_a, dtype=dtype)
@@ -266,6 +366,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         cur[("R", c)] = torch.as_tensor(e.R_br_s, dtype=dtype)
         cur[("p", c)] = torch.as_tensor(e.p_br_s, dtype=dtype)
         cur[("dt", c)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
+    fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype)
+    if fixed_by_prior:
+        say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")
     obs = {}
     for c in cam_names:
         _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
@@ -297,23 +400,37 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
             V[("p", c)] = VectorVar(cur[("p", c)], name=f"p_br_cj {c}")
             V[("dt", c)] = TimeOffsetVar(cur[("dt", c)], fixed=not cfg.optimize_time_offsets, padding=pad,
                                          name=f"dt_cj_to_br {c}")
+        for key in fixed_by_prior:
+            V[key].fixed = True
         costs = []
         for n in imu_names:
             t, g, a = data[n]
+            bw = bias_w.get(n)
             costs.append(GyroCost(t, g, so3, 1.0 / sig[f"gyro {n}"], V[("bg", n)], V[("mg", n)], V[("Rga", n)], V[("R", n)],
-                                  V[("dt", n)], name=f"gyro {n}"))
+                                  V[("dt", n)], bias_weights=bw, name=f"gyro {n}"))
             costs.append(AccelCost(t, a, so3, pos, grav, 1.0 / sig[f"accel {n}"], V[("ba", n)], V[("ma", n)],
-                                   V[("R", n)], V[("p", n)], V[("dt", n)], name=f"accel {n}"))
+                                   V[("R", n)], V[("p", n)], V[("dt", n)], bias_weights=bw, name=f"accel {n}"))
+            if bw is not None and imu_free:
+                r = rig.imus[n]
+                costs.append(BiasRandomWalk(V[("bg", n)], r.gyro_random_walk, bias_dt[n], name=f"gyro bias walk {n}"))
+                costs.append(BiasRandomWalk(V[("ba", n)], r.accel_random_walk, bias_dt[n], name=f"accel bias walk {n}"))
         for c in cam_names:
             t_obs, uv, pts = obs[c]
             costs.append(VisualProjectionCost(t_obs, uv, pts, so3, pos, _projector(cameras[c]), V[("R", c)],
                                               V[("p", c)], V[("dt", c)], weight=1.0 / cfg.camera_sigma_px,
                                               loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}"))
             sig[f"reprojection {c}"] = cfg.camera_sigma_px
+        costs += _prior_costs(cfg.priors, V, ref)
         costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
         costs.append(KnotRegularization(pos, cfg.knot_regularization, name="pos regularisation"))
         problem = Problem(costs)
-        sol = solve(problem, config=SolverConfig(max_iterations=cfg.max_iterations))
+        t_stage = time.perf_counter()
+
+        def tick(it, cost, accepted, sec, stage=stage):
+            say(f"  stage {stage} iteration {it}/{cfg.max_iterations}: cost {cost:.6g} "
+                f"({'accepted' if accepted else 'rejected'}, {sec:.2f} s; {time.perf_counter() - t_stage:.0f} s in stage)")
+
+        sol = solve(problem, config=SolverConfig(max_iterations=cfg.max_iterations, callback=tick if progress else None))
         summaries.append(sol.summary)
         say(f"batch stage {stage}: {sol.summary.brief()}")
         cur["so3"], cur["pos"], cur["g"] = sol[so3], sol[pos], sol[grav]
@@ -339,7 +456,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         ex[n] = Extrinsic(_np(cur[("R", n)]), _np(cur[("p", n)]), float(cur[("dt", n)]), s_r, s_p,
                           None if s_t is None else float(s_t[0]))
         r = rig.imus[n]
-        imus_out[n] = ImuCalibration(_np(cur[("bg", n)]), _np(cur[("ba", n)]), _np(cur[("mg", n)]), _np(cur[("ma", n)]),
+        # a time-varying bias is reported by its time average (the knots are in the diagnostics)
+        imus_out[n] = ImuCalibration(_np(cur[("bg", n)]).reshape(-1, 3).mean(0), _np(cur[("ba", n)]).reshape(-1, 3).mean(0), _np(cur[("mg", n)]), _np(cur[("ma", n)]),
                                      _np(cur[("Rga", n)]), r.gyro_noise_density, r.accel_noise_density, r.gyro_random_walk,
                                      r.accel_random_walk, r.rate_hz)
     for c in cam_names:
@@ -350,6 +468,13 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     diag = dict(res0.diagnostics)
     diag["batch"] = [{"termination": s.termination, "iterations": s.iterations, "initial_cost": round(s.initial_cost, 3),
                       "final_cost": round(s.final_cost, 3), "seconds": round(s.total_time, 3)} for s in summaries]
+    if cov is not None and grav in cov.offsets:
+        # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
+        diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
+    if bias_w:
+        diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
+                                  "gyro_bias": _np(cur[("bg", n)]).reshape(-1, 3).round(7).tolist(),
+                                  "accel_bias": _np(cur[("ba", n)]).reshape(-1, 3).round(6).tolist()} for n in bias_w}
     result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats), diag)
     # residuals for plots, in physical units
     residuals = {}

@@ -67,7 +67,9 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
             lines.append(f"{'  error vs truth':<18} {er['rot_deg']:<30.4f} {er['p_mm']:<30.3f} {er['dt_ms']:9.4f}")
     if result.gravity_w is not None:
         g = result.gravity_w
+        sg = (result.diagnostics or {}).get("gravity_std_deg")
         lines.append(f"gravity in w [m/s^2]: {_fmt3(g, 1.0, 4)} (|g| = {np.linalg.norm(g):.4f})"
+                     + (f", direction 1 sigma {float(np.linalg.norm(sg)):.4f} deg" if sg is not None else "")
                      + (f", direction error vs truth {errs['gravity_deg']:.4f} deg" if "gravity_deg" in errs else ""))
     for name, cam in result.cameras.items():
         std = f" ± {_fmt3(cam.std_intrinsics, 1.0, 3)}" if cam.std_intrinsics is not None else ""

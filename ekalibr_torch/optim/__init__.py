@@ -2,6 +2,9 @@
 equations with a dense border (Schur complement) and eliminated nuisance blocks, dogleg /
 Levenberg-Marquardt, covariance, implicit gradients. See docs/solver.md."""
 from ekalibr_torch.optim._costs import AccelCost as AccelCost
+from ekalibr_torch.optim._bias import BiasRandomWalk as BiasRandomWalk
+from ekalibr_torch.optim._bias import bias_interpolation as bias_interpolation
+from ekalibr_torch.optim._bias import bias_knot_count as bias_knot_count
 from ekalibr_torch.optim._generic_costs import AutoDiffCost as AutoDiffCost
 from ekalibr_torch.optim._costs import Cost as Cost
 from ekalibr_torch.optim._costs import GyroCost as GyroCost

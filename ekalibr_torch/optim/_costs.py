@@ -82,6 +82,39 @@ def _wb(w: Tensor, ndim: int) -> Tensor:
     return w if w.ndim == 0 else w.reshape((-1,) + (1,) * (ndim - 1))
 
 
+def _check_bias_weights(bias_weights, bias, n: int, like: Tensor, what: str):
+    """Validate a (N, K) bias interpolation matrix against a VectorVar(3K) bias (time-varying biases)."""
+    if bias_weights is None:
+        return None
+    w = torch.as_tensor(bias_weights, dtype=like.dtype, device=like.device)
+    if bias is None:
+        raise ShapeError(f"{what}: bias_weights given without a bias variable")
+    if w.ndim != 2 or w.shape[0] != n or 3 * w.shape[1] != bias.dof:
+        raise ShapeError(f"{what}: bias_weights must be (N={n}, K) with the bias a VectorVar(3K={bias.dof}), "
+                         f"got {tuple(w.shape)}")
+    return w
+
+
+def _bias_per_sample(values: Values, bias, bias_weights, like: Tensor) -> Tensor:
+    """(3, N) bias at every sample ((3, 1) for a constant bias; zeros without a bias variable)."""
+    if bias is None:
+        return torch.zeros(3, 1, dtype=like.dtype, device=like.device)
+    b = values[bias]
+    if bias_weights is None:
+        return b[:, None]
+    return (bias_weights @ b.reshape(-1, 3)).T
+
+
+def _bias_jacobian(wj: Tensor, bias_weights, n: int, like: Tensor) -> Tensor:
+    """(N, 3, dof) whitened Jacobian of the residual by the bias (constant, or K interpolated knots)."""
+    eye = torch.eye(3, dtype=like.dtype, device=like.device)
+    if bias_weights is None:
+        return (wj * eye).expand(n, 3, 3)
+    k = bias_weights.shape[1]
+    j = (bias_weights[:, None, :, None] * eye[None, :, None, :]).reshape(n, 3, 3 * k)
+    return wj * j
+
+
 def _bmv(m: Tensor, v: Tensor) -> Tensor:
     """Matrix (..., 3, 3) (or (3, 3)) times vectors (..., 3)."""
     return (m * v.unsqueeze(-2)).sum(-1)
@@ -208,6 +241,9 @@ class GyroCost(_SplineCost):
         gyro: (N, 3) rad/s. so3: SO3Knots of R_w_br. weight: scalar or (N,) (e.g. 1/sigma).
         bias, gyro_map, R_g_a, R_br_bi, time_offset: optional variables (VectorVar(3), VectorVar(6),
             SO3Var, SO3Var, TimeOffsetVar); omitted ones are zero / identity.
+        bias_weights: optional (N, K) interpolation matrix for a time-varying bias: the bias is then a
+            VectorVar(3K) of K knots (row-major (K, 3)) and sample n sees sum_k W[n, k] b_k (e.g. piecewise
+            linear in time, see :func:`ekalibr_torch.optim.bias_interpolation`).
     """
 
     t: Tensor
@@ -219,6 +255,7 @@ class GyroCost(_SplineCost):
     R_g_a: SO3Var | None = None
     R_br_bi: SO3Var | None = None
     time_offset: TimeOffsetVar | None = None
+    bias_weights: Tensor | None = None
     loss: object = None
     name: str = "gyro"
     dim: int = 3
@@ -228,12 +265,16 @@ class GyroCost(_SplineCost):
         self.gyro = torch.as_tensor(self.gyro, dtype=self.so3.init.dtype)
         if self.gyro.ndim != 2 or self.gyro.shape[1] != 3:
             raise ShapeError(f"{self.name}: gyro must be (N, 3), got {tuple(self.gyro.shape)}")
+        self.bias_weights = _check_bias_weights(self.bias_weights, self.bias, self.gyro.shape[0], self.gyro,
+                                                self.name)
         t, keep = self._setup_time(self.t, self.so3, self.time_offset, self.gyro.shape[0])
         self.weight = _weight(self.weight, self.gyro.shape[0], self.gyro, self.name)
         if not bool(keep.all()):
             t, self.gyro = t[keep], self.gyro[keep]
             if self.weight.ndim:
                 self.weight = self.weight[keep]
+            if self.bias_weights is not None:
+                self.bias_weights = self.bias_weights[keep]
         self.t = t
 
     @property
@@ -253,7 +294,7 @@ class GyroCost(_SplineCost):
     def _params(self, values):
         dt, dev = self.gyro.dtype, self.gyro.device
         eye = torch.eye(3, dtype=dt, device=dev)
-        b = values[self.bias] if self.bias is not None else torch.zeros(3, dtype=dt, device=dev)
+        b = _bias_per_sample(values, self.bias, self.bias_weights, self.gyro)
         ident = torch.tensor([1.0, 1, 1, 0, 0, 0], dtype=dt, device=dev)
         v = values[self.gyro_map] if self.gyro_map is not None else ident
         rga = values[self.R_g_a] if self.R_g_a is not None else eye
@@ -269,7 +310,7 @@ class GyroCost(_SplineCost):
         need_alpha = jacobians and self.time_offset is not None and not self.time_offset.fixed
         s, u = self._segments(self.so3, self.t, off, self.gyro.dtype)
         _, om, al, _, jw, _ = self._so3_shared(values, cache, s, u, 2 if need_alpha else 1, jacobians, False)
-        r = w * ((soa.const_mm(c, om) + b[:, None]).T - self.gyro)
+        r = w * ((soa.const_mm(c, om) + b).T - self.gyro)
         lin = Linearization(r, s)
         if not jacobians:
             return lin
@@ -278,7 +319,7 @@ class GyroCost(_SplineCost):
             lin.knot_jac_soa[self.so3] = self.weight * soa.const_mm(c, jw)
         n = r.shape[0]
         if self.bias is not None and not self.bias.fixed:
-            lin.border_jac[self.bias] = (wj * torch.eye(3, dtype=r.dtype, device=r.device)).expand(n, 3, 3)
+            lin.border_jac[self.bias] = _bias_jacobian(wj, self.bias_weights, n, r)
         x = om.T @ rbi  # (R_br_bi^T omega)^T, (N, 3)
         if self.gyro_map is not None and not self.gyro_map.fixed:
             lin.border_jac[self.gyro_map] = wj * _map_derivative(x @ rga.T)
@@ -303,6 +344,7 @@ class AccelCost(_SplineCost):
         t: (N,) stamps. accel: (N, 3) m/s^2. so3, pos: SO3Knots of R_w_br and RnKnots (d=3) of p_w_br on the
             same grid. gravity: S2Var (free, norm kept) or VectorVar / tensor (3,) (fixed).
         bias, accel_map, R_br_bi, p_br_bi, time_offset: optional variables.
+        bias_weights: optional (N, K) interpolation matrix of a time-varying bias (as in :class:`GyroCost`).
     """
 
     t: Tensor
@@ -316,6 +358,7 @@ class AccelCost(_SplineCost):
     R_br_bi: SO3Var | None = None
     p_br_bi: VectorVar | None = None
     time_offset: TimeOffsetVar | None = None
+    bias_weights: Tensor | None = None
     loss: object = None
     name: str = "accel"
     dim: int = 3
@@ -329,12 +372,16 @@ class AccelCost(_SplineCost):
             raise ShapeError(f"{self.name}: pos must be a 3-D RnKnots on the same knot grid as so3")
         if not isinstance(self.gravity, Variable):
             self.gravity = torch.as_tensor(self.gravity, dtype=self.accel.dtype)
+        self.bias_weights = _check_bias_weights(self.bias_weights, self.bias, self.accel.shape[0], self.accel,
+                                                self.name)
         t, keep = self._setup_time(self.t, self.so3, self.time_offset, self.accel.shape[0])
         self.weight = _weight(self.weight, self.accel.shape[0], self.accel, self.name)
         if not bool(keep.all()):
             t, self.accel = t[keep], self.accel[keep]
             if self.weight.ndim:
                 self.weight = self.weight[keep]
+            if self.bias_weights is not None:
+                self.bias_weights = self.bias_weights[keep]
         self.t = t
 
     @property
@@ -357,7 +404,7 @@ class AccelCost(_SplineCost):
         dt_, dev = self.accel.dtype, self.accel.device
         eye = torch.eye(3, dtype=dt_, device=dev)
         g = values[self.gravity] if isinstance(self.gravity, Variable) else self.gravity
-        b = values[self.bias] if self.bias is not None else torch.zeros(3, dtype=dt_, device=dev)
+        b = _bias_per_sample(values, self.bias, self.bias_weights, self.accel)
         ident = torch.tensor([1.0, 1, 1, 0, 0, 0], dtype=dt_, device=dev)
         v = values[self.accel_map] if self.accel_map is not None else ident
         rbi = values[self.R_br_bi] if self.R_br_bi is not None else eye
@@ -383,7 +430,7 @@ class AccelCost(_SplineCost):
             pe = p[:, None].expand_as(y)
             wxp = soa.cross(om, pe)
             f = y + soa.cross(al, pe) + soa.cross(om, wxp)
-        r = w * ((soa.const_mm(c, f) + b[:, None]).T - self.accel)
+        r = w * ((soa.const_mm(c, f) + b).T - self.accel)
         lin = Linearization(r, s)
         if not jacobians:
             return lin
@@ -408,7 +455,7 @@ class AccelCost(_SplineCost):
             jg = soa.const_mm(c, torch.einsum("lin,lj->ijn", rot, dg))  # (3, dof, N)
             lin.border_jac[self.gravity] = (wt * jg).permute(2, 0, 1)
         if self.bias is not None and not self.bias.fixed:
-            lin.border_jac[self.bias] = (wj * eye).expand(n, 3, 3)
+            lin.border_jac[self.bias] = _bias_jacobian(wj, self.bias_weights, n, r)
         fi = f.T @ rbi  # (R_br_bi^T f)^T
         if self.accel_map is not None and not self.accel_map.fixed:
             lin.border_jac[self.accel_map] = wj * _map_derivative(fi)

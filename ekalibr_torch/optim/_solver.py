@@ -39,6 +39,8 @@ class SolverConfig:
     max_consecutive_invalid_steps: non-finite or failed trial steps tolerated in a row.
     check_finite: raise InvalidValueError (naming the residual group) for non-finite initial residuals.
     verbose: print one line per iteration.
+    callback: optional ``f(iteration, cost, accepted, seconds)`` called after every iteration (progress
+        displays; an exception raised in it stops the solve and propagates).
     """
 
     strategy: str = "dogleg"
@@ -55,6 +57,7 @@ class SolverConfig:
     max_consecutive_invalid_steps: int = 5
     check_finite: bool = True
     verbose: bool = False
+    callback: object = None
 
 
 @dataclass
@@ -305,6 +308,8 @@ def solve(problem: Problem, initial: Values | None = None, config: SolverConfig 
                 if cfg.verbose:
                     print(f"  it {it + 1:3d}  cost {cost:.10g}  radius {strat.radius:.3g}  "
                           f"{'ok' if accepted else 'rejected'}  {summary.iteration_times[-1] * 1e3:.1f} ms")
+                if cfg.callback is not None:
+                    cfg.callback(it + 1, cost, accepted, summary.iteration_times[-1])
                 if stop is not None:
                     summary.termination, summary.success = stop, True
                     break

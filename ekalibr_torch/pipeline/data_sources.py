@@ -26,6 +26,7 @@ class LoadedData:
     sim: object | None = None
     description: str = ""
     extra: dict = field(default_factory=dict)
+    board: object | None = None  # CalibrationBoard when known (circle grids get the ellipse-centre correction)
 
 
 def truth_to_result(truth) -> CalibrationResult:
@@ -43,7 +44,10 @@ def truth_to_result(truth) -> CalibrationResult:
         model = "pinhole-radtan" if isinstance(m, PinholeRadtan) else "pinhole-equi"
         cams[name] = CameraCalibration(int(m.width), int(m.height), m.intrinsics.detach().numpy(),
                                        m.distortion.detach().numpy(), model, is_event_camera=(c.kind == "event"))
-    return CalibrationResult(truth.reference_imu, ex, cams, imus, np.asarray(truth.gravity_w, dtype=np.float64))
+    # without an IMU the truth's frame br is the simulator's virtual body frame; name the first camera as the
+    # reference (consumers re-express it relative to the sensor they need: calib.multi_camera.relative_to)
+    ref = truth.reference_imu if truth.reference_imu is not None else next(iter(truth.cameras))
+    return CalibrationResult(ref, ex, cams, imus, np.asarray(truth.gravity_w, dtype=np.float64))
 
 
 def _no_render_kwargs() -> dict:
@@ -62,6 +66,8 @@ def load_sim(cfg, seed: int) -> LoadedData:
     if cfg.scenario not in (None, "default"):
         scen.duration_s = float(cfg.duration_s)
     scen.detection_noise_px = float(cfg.detection_noise_px)
+    if not cfg.get("imus", True):  # a camera-only rig (multi-camera calibration without IMU)
+        scen.imus, scen.reference_imu = [], None
     use_events = cfg.detections == "events"
     res = simulate(scen, seed=seed, **({} if use_events else _no_render_kwargs()))
     rig = res.rig
@@ -76,7 +82,7 @@ def load_sim(cfg, seed: int) -> LoadedData:
     fixed = cfg.intrinsics == "truth"
     cams = {n: (c.model.copy() if fixed else None) for n, c in res.truth.cameras.items()}
     return LoadedData(rig, cams, fixed, truth_to_result(res.truth), res,
-                      f"simulated scenario {scen.name!r}, {scen.duration_s:.0f} s, seed {seed}")
+                      f"simulated scenario {scen.name!r}, {scen.duration_s:.0f} s, seed {seed}", board=res.truth.board)
 
 
 def _camera_from_sensor_yaml(path: Path) -> PinholeRadtan:

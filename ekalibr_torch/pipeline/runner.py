@@ -5,6 +5,11 @@ extrinsics, time offsets, inertial and visual-inertial alignment), ``batch`` (co
 optimisation). A stage that is not run but needed is loaded from ``resume_from`` (a previous run
 directory). Every stage's result is written to ``<run>/stages/<stage>/ekalibr_param.yaml`` as soon as it
 exists, so a failure later keeps what was computed so far.
+
+A rig without an IMU (eKalibr's branch, pipeline.md §0): one camera gets its intrinsics only; two or more run
+the multi-camera calibration (``calib.multi_camera``, eKalibr-Stereo): ``init`` = reference camera, splines,
+hand-eye and spline refit; ``batch`` = the bundle adjustment. Extrinsics are then relative to the
+reference camera, and the simulator's truth is re-expressed relative to it for the error tables.
 """
 from __future__ import annotations
 
@@ -79,12 +84,26 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             c = prev.cameras[n]
             cameras[n] = PinholeRadtan(c.width, c.height, *c.intrinsics, dist=tuple(c.distortion))
 
-    ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     sigma = cfg.stages.batch.get("camera_sigma_px") if cfg.stages.get("batch") else None
     if sigma is None and cfg.data.get("detection_noise_px"):
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
+    if not data.rig.imus:
+        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
+    ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
+    board = getattr(data, "board", None)
+    correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
+    if correct and board is not None and getattr(board.type, "value", board.type) != "chessboard":
+        ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
+        _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
+    priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None
+    if priors_path:
+        from ekalibr_torch.calib.priors import check_priors, read_spat_temp_priori
+
+        ccfg.priors = tuple(read_spat_temp_priori(priors_path))
+        check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
+        _say(f"priors: {len(ccfg.priors)} spatiotemporal priors from {priors_path}")
     # -------------------------------------------------------------------------------------- init
     if "init" in run:
         t0 = time.perf_counter()
@@ -111,27 +130,68 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         extras = out.extras
         write_ekalibr_param(final, out_dir / "stages" / "batch" / "ekalibr_param.yaml")
 
+    return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
+
+
+def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, timings: dict, truth) -> dict:
     final.diagnostics.setdefault("timings_s", {k: round(v, 3) for k, v in timings.items()})
-    _write_outputs(cfg, out_dir, final, data, extras)
+    _write_outputs(cfg, out_dir, final, data, extras, truth)
     if cfg.print_table:
-        _say("\n" + format_parameter_table(final, data.truth))
+        _say("\n" + format_parameter_table(final, truth))
     _say(f"outputs written to {out_dir}")
     summary = {"out_dir": str(out_dir), "timings": timings}
-    if data.truth is not None:
-        summary["errors"] = parameter_errors(final, data.truth)
+    if truth is not None:
+        summary["errors"] = parameter_errors(final, truth)
     return summary
 
 
-def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict) -> None:
+def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict) -> dict:
+    """No IMU: intrinsics only (one camera) or the multi-camera calibration (>= 2 cameras, eKalibr-Stereo)."""
+    from ekalibr_torch.calib.camera_imu import camera_calibration
+    from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
+
+    names = sorted(data.rig.detections)
+    if not names:
+        raise ConfigError("the recording has neither an IMU nor camera detections: nothing to calibrate")
+    if len(names) == 1:
+        _say(f"no IMU and one camera ({names[0]!r}): intrinsics only")
+        final = CalibrationResult(names[0], cameras={names[0]: camera_calibration(cameras[names[0]])})
+        truth = relative_to(data.truth, names[0]) if data.truth is not None else None
+        return _finish(cfg, out_dir, final, data, {}, timings, truth)
+    mcfg = MultiCameraConfig.from_mapping(cfg.stages)
+    if sigma is not None and (cfg.stages.get("multi_camera") or {}).get("camera_sigma_px") is None:
+        mcfg.camera_sigma_px = float(sigma)
+    initial = None
+    if "init" not in run:
+        if "batch" not in run:  # intrinsics only
+            final = CalibrationResult(names[0], cameras={n: camera_calibration(cameras[n]) for n in names})
+            return _finish(cfg, out_dir, final, data, {}, timings, None)
+        initial = _load_stage(cfg.resume_from, "init")
+    mcfg.bundle_adjustment = "batch" in run
+    _say(f"no IMU and {len(names)} cameras: multi-camera calibration (eKalibr-Stereo)")
+    t0 = time.perf_counter()
+    out = calibrate_multi_camera(data.rig, cameras, mcfg, progress=_say, initial=initial)
+    timings["multi_camera_s"] = time.perf_counter() - t0
+    truth = relative_to(data.truth, out.reference) if data.truth is not None else None
+    if out.initial is not None and initial is None:
+        write_ekalibr_param(out.initial, out_dir / "stages" / "init" / "ekalibr_param.yaml")
+        if truth is not None:
+            _say(format_parameter_table(out.initial, truth))
+    if mcfg.bundle_adjustment:
+        write_ekalibr_param(out, out_dir / "stages" / "batch" / "ekalibr_param.yaml")
+    return _finish(cfg, out_dir, out, data, out.extras, timings, truth)
+
+
+def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict, truth=None) -> None:
     o = cfg.output
     if o.ekalibr_param:
         write_ekalibr_param(result, out_dir / "ekalibr_param.yaml")
     if o.kalibr and result.cameras:
-        write_kalibr_camchain(result, out_dir / "camchain-imucam.yaml")
+        write_kalibr_camchain(result, out_dir / ("camchain-imucam.yaml" if result.imus else "camchain.yaml"))
     if o.kalibr and result.imus:
         write_kalibr_imu(result, out_dir / "imu.yaml")
     if o.report:
-        write_report(result, out_dir / "report.txt", data.truth)
+        write_report(result, out_dir / "report.txt", truth)
     residuals = extras.get("residuals") or {}
     if o.plots and residuals:
         from ekalibr_torch.viz import plot_residuals

@@ -294,20 +294,26 @@ def default_scenario(duration_s: float = 30.0) -> Scenario:
 
     Two event cameras 346x260 (pinhole + radtan, f about 300 px), two IMUs at 200 Hz with
     sigma_a = 1.86e-3 m/s^2/sqrt(Hz), sigma_g = 1.87e-4 rad/s/sqrt(Hz), non-zero extrinsics and time
-    offsets of a few ms to tens of ms, 30 s of hand-held motion.
+    offsets of a few ms to tens of ms, 30 s of hand-held motion at 1 rad/s RMS (the excitation of a real
+    calibration recording: EuRoC's imu_april has 1.19 rad/s RMS), orientation wobble 20 deg. The wobble is
+    what separates accelerometer biases from the gravity direction (at 12 deg the initial gravity error
+    is up to 1.1 deg, at 20 deg <= 0.35 deg); the price is that the board is whole in the images only
+    75-85 % of the time (partly visible otherwise).
+
+    The IMUs carry biases and upper-triangular scale/misalignment maps (estimated by the batch stage 2) but
+    aligned accelerometer and gyroscope triads (SO3_AtoG = I), the model eKalibr fits (it never frees
+    SO3_AtoG). ``configs/sim/misaligned_triads.yaml`` is the variant with 0.1 deg triad misalignments.
     """
     imu0 = ImuSpec(
         name="imu_left", gyro_bias=(2e-3, -1.5e-3, 1e-3), accel_bias=(0.04, -0.03, 0.05),
         gyro_map=(1.002, 0.998, 1.001, 0.0008, -0.0005, 0.0006),
         accel_map=(0.997, 1.003, 1.001, -0.0007, 0.0004, 0.0009),
-        q_g_a_wxyz=_q_from_rotvec_deg(0.05, -0.08, 0.04),
     )
     imu1 = ImuSpec(
         name="imu_right", q_br_bi_wxyz=_q_from_rotvec_deg(1.5, -2.0, 1.0), p_br_bi=(0.06, 0.004, -0.003),
         dt_bi_to_br=0.004, gyro_bias=(-1e-3, 2.5e-3, -0.5e-3), accel_bias=(-0.05, 0.02, 0.03),
         gyro_map=(0.999, 1.001, 1.002, -0.0004, 0.0007, -0.0003),
         accel_map=(1.002, 0.998, 0.999, 0.0005, -0.0006, 0.0003),
-        q_g_a_wxyz=_q_from_rotvec_deg(-0.06, 0.03, 0.07),
     )
     # camera axes vs IMU axes: DAVIS IMU is nearly aligned with the sensor; add small mounting errors
     cam0 = CameraSpec(
@@ -318,7 +324,8 @@ def default_scenario(duration_s: float = 30.0) -> Scenario:
         name="cam_right", fx=298.7, fy=298.1, cx=170.2, cy=131.6, dist=(-0.30, 0.095, -2e-4, 5e-4, 0.0),
         q_br_cj_wxyz=_q_from_rotvec_deg(-1.2, 2.4, -0.7), p_br_cj=(0.068, -0.003, 0.009), dt_cj_to_br=-0.008,
     )
-    return Scenario(duration_s=float(duration_s), imus=[imu0, imu1], cameras=[cam0, cam1])
+    return Scenario(duration_s=float(duration_s), imus=[imu0, imu1], cameras=[cam0, cam1],
+                    trajectory=TrajectorySpec(angular_rate_rms=1.0, rotation_amplitude_deg=20.0))
 
 
 # ------------------------------------------------------------------------------------------------ validation

@@ -128,3 +128,46 @@ def test_offset_bounds_drop_residuals(gen):
     t = torch.tensor([0.01, 0.2, 0.47], dtype=torch.float64)
     cost = optim.GyroCost(t, torch.zeros(3, 3, dtype=torch.float64), so3, time_offset=dt)
     assert cost.num_residuals == 1 and cost.num_dropped == 2
+
+
+def test_time_varying_bias_costs(gen):
+    """Piecewise-linear bias knots: Jacobians vs central differences, and the residual equals the constant-bias
+    residual evaluated with the interpolated bias of each sample (independent computation)."""
+    n = 9
+    q, p = random_knots(n, gen)
+    so3 = optim.SO3Knots(q, 0, DT_NS)
+    pos = optim.RnKnots(p, 0, DT_NS)
+    c = _calib(gen)
+    t = sample_times(n, 25, gen, margin=0.03)
+    t_ns = (t * 1e9).round().long()
+    k = 4
+    w = optim.bias_interpolation(t_ns, int(t_ns.min()), int(t_ns.max()), k)
+    torch.testing.assert_close(w.sum(1), torch.ones(25, dtype=torch.float64))
+    knots = torch.randn(k, 3, generator=gen, dtype=torch.float64) * 0.05
+    bg = optim.VectorVar(knots.reshape(-1), name="bg knots")
+    ba = optim.VectorVar(-knots.reshape(-1), name="ba knots")
+    meas = torch.randn(25, 3, generator=gen, dtype=torch.float64)
+    gyro = optim.GyroCost(t, meas, so3, 2.0, bg, c["map"], c["R_g_a"], c["R_br_bi"], c["dt"], bias_weights=w)
+    acc = optim.AccelCost(t, meas, so3, pos, c["g"], 1.5, ba, c["map"], c["R_br_bi"], c["p_br_bi"], c["dt"],
+                          bias_weights=w, name="accel")
+    walk = optim.BiasRandomWalk(bg, sigma_rw=0.01, knot_dt_s=0.1)
+    problem = _check([gyro, acc, walk])
+    values = problem.initial_values()
+    b_n = w @ knots
+    zero = optim.VectorVar(torch.zeros(3, dtype=torch.float64), name="zero")
+    g0 = optim.GyroCost(t, meas - b_n, so3, 2.0, zero, c["map"], c["R_g_a"], c["R_br_bi"], c["dt"])
+    torch.testing.assert_close(gyro.residual(values), g0.residual(optim.Problem([g0]).initial_values()),
+                               atol=1e-10, rtol=0)
+    # random-walk residual: (b_{k+1} - b_k) / (sigma sqrt(dt))
+    torch.testing.assert_close(walk.residual(values), (knots[1:] - knots[:-1]) / (0.01 * 0.1 ** 0.5))
+
+
+def test_bias_interpolation_is_linear_in_time():
+    t = torch.tensor([0, 5_000_000_000, 7_500_000_000, 10_000_000_000, 12_000_000_000])
+    w = optim.bias_interpolation(t, 0, 10_000_000_000, 3)
+    expect = torch.tensor([[1, 0, 0], [0, 1, 0], [0, 0.5, 0.5], [0, 0, 1], [0, 0, 1]], dtype=torch.float64)
+    torch.testing.assert_close(w, expect)
+    assert optim.bias_knot_count(0, 30_000_000_000, 10.0) == 4
+    assert optim.bias_knot_count(0, 29_000_000_000, 10.0) == 4
+    with pytest.raises(Exception, match="bias knot spacing"):
+        optim.bias_knot_count(0, 1, 0.0)

@@ -30,9 +30,14 @@ def _motion(mode, view="full", duration=10.0, **tr):
 
 
 def test_handheld_excitation_reaches_the_configured_levels():
-    w, _, a, stats = _motion("handheld", angular_rate_rms=0.7, acceleration_rms=1.2)
+    # 12 deg wobble: at 0.7 rad/s the position amplitudes (<= the configured maxima) can reach 1.2 m/s^2
+    w, _, a, stats = _motion("handheld", angular_rate_rms=0.7, acceleration_rms=1.2, rotation_amplitude_deg=12.0)
     assert np.sqrt((w ** 2).sum(1).mean()) == pytest.approx(0.7, rel=0.1)
     assert np.sqrt((a ** 2).sum(1).mean()) == pytest.approx(1.2, rel=0.15)
+    # the default scenario's own targets (1 rad/s, 1 m/s^2) are met
+    w, _, a, _ = _motion("handheld")
+    assert np.sqrt((w ** 2).sum(1).mean()) == pytest.approx(1.0, rel=0.1)
+    assert np.sqrt((a ** 2).sum(1).mean()) == pytest.approx(1.0, rel=0.15)
     assert all(v > 0.95 for v in stats["visible_fraction"].values())
     assert np.abs(w).max(0).min() > 0.1  # all three axes are excited
 
@@ -54,9 +59,11 @@ def test_degenerate_motions():
 
 
 def test_view_modes_take_the_board_partly_or_completely_out_of_view():
-    *_, full = _motion("handheld", "full", duration=20.0)
-    *_, part = _motion("handheld", "partial", duration=20.0)
-    *_, leave = _motion("handheld", "leave", duration=20.0)
+    # a 12 deg wobble (the TrajectorySpec default) keeps the board whole in "full" view; the default
+    # scenario's 20 deg lets it leave the image partly for 15-25 % of the time
+    *_, full = _motion("handheld", "full", duration=20.0, rotation_amplitude_deg=12.0)
+    *_, part = _motion("handheld", "partial", duration=20.0, rotation_amplitude_deg=12.0)
+    *_, leave = _motion("handheld", "leave", duration=20.0, rotation_amplitude_deg=12.0)
     for name in full["visible_fraction"]:
         assert full["visible_fraction"][name] > 0.95
         assert 0.2 < part["visible_fraction"][name] < 0.9

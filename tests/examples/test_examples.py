@@ -1,0 +1,195 @@
+"""The examples (examples/*.py) in reduced size, and central-difference checks of every gradient they use.
+
+Every check compares against an independent reference: the simulator's truth (calibration errors), central
+differences of the very function that is differentiated (float64), or the library layer the example
+re-implements (batched alignment).
+"""
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+sys.path.insert(0, str(EXAMPLES))
+
+import batched_alignment as ba  # noqa: E402
+import refine_end_to_end as e2e  # noqa: E402
+import train_imu_correction as tic  # noqa: E402
+
+F64 = torch.float64
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One intra-op thread (the 2-core box is shared), module-wide so the module fixtures get it too."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _central_gradient(fn, x: torch.Tensor, h: float) -> torch.Tensor:
+    """d fn / d x (x flat (n,), fn -> 0-d) by central differences."""
+    g = torch.zeros_like(x)
+    for i in range(x.numel()):
+        e = torch.zeros_like(x)
+        e[i] = h
+        with torch.no_grad():
+            g[i] = (fn(x + e) - fn(x - e)) / (2 * h)
+    return g
+
+
+def _assert_gradient_close(an: torch.Tensor, fd: torch.Tensor, rtol: float = 1e-4):
+    """Norm-wise relative error < rtol, and every entry within rtol of the gradient's norm."""
+    scale = float(fd.norm())
+    assert scale > 0
+    err = (an - fd).abs()
+    assert float(err.norm()) / scale < rtol, f"relative error {float(err.norm()) / scale:.2e}"
+    assert float(err.max()) / scale < rtol, f"worst entry {int(err.argmax())}: {float(err.max()) / scale:.2e}"
+
+
+# ------------------------------------------------------------------------------------ train_imu_correction
+def test_training_through_calibration_halves_the_error():
+    rep = tic.train(tic.Config.small(), verbose=False)
+    for k in ("rotation_deg", "position_mm"):
+        assert rep.errors_before[k] > 2.0 * rep.errors_after[k], (k, rep.errors_before[k], rep.errors_after[k])
+    # the systematic error is far above the noise: the start is really biased (0.1 deg, 1 mm)
+    assert rep.errors_before["rotation_deg"] > 0.1 and rep.errors_before["position_mm"] > 1.0
+    assert rep.test_loss_after < rep.test_loss_before / 4
+    assert rep.train_loss_after < rep.train_loss_before / 10
+    assert all(math.isfinite(v) for v in rep.loss_curve)
+    # the loss never saw the IMU model, yet the learned maps moved toward its exact inverse
+    assert tic.correction_error(rep.correction) < 0.5 * tic.correction_error(None)
+
+
+def test_training_cli_and_adam_path():
+    rep = tic.main(["--size", "small", "--optimizer", "adam", "--steps", "3", "--train-rigs", "2", "--test-rigs", "1"])
+    assert len(rep.loss_curve) == 3 and rep.loss_curve[-1] < rep.loss_curve[0]
+
+
+def test_training_gradient_matches_central_differences():
+    """d(mean calibration loss)/d(correction parameters): autograd through align_imu_rotation (unrolled
+    Gauss-Newton) and InertialAlignment (closed form) vs central differences of the same function."""
+    rigs = [tic.prepare(tic.simulate_rig(s, 4.0, 50.0)) for s in (7, 8)]
+    corr = tic.ImuCorrection()
+    names = [n for n, _ in corr.named_parameters()]
+    shapes = [p.shape for p in corr.parameters()]
+    x0 = 0.5 * torch.randn(sum(p.numel() for p in corr.parameters()), generator=torch.Generator().manual_seed(3),
+                           dtype=F64)
+
+    def loss_at(x):
+        off = 0
+        with torch.no_grad():
+            for p in corr.parameters():
+                p.copy_(x[off: off + p.numel()].reshape(p.shape))
+                off += p.numel()
+        return tic.batch_loss(rigs, corr)
+
+    assert len(names) == 4 and [tuple(s) for s in shapes] == [(3, 3), (3,), (3, 3), (3,)]
+    # a generic point, and the identity correction, where the rotation stage starts at its optimum (Kabsch at
+    # the converged dt_init): the hard case for an unrolled derivative that stops early
+    for x in (x0, torch.zeros_like(x0)):
+        grads = torch.autograd.grad(loss_at(x), list(corr.parameters()))
+        an = torch.cat([g.reshape(-1) for g in grads])
+        _assert_gradient_close(an, _central_gradient(loss_at, x, 1e-5))
+
+
+# ----------------------------------------------------------------------------------------- refine_end_to_end
+def test_end_to_end_refinement_and_batch_resolve():
+    rep = e2e.run(e2e.Config.small(), verbose=False)
+    s, r, b = rep.start, rep.end_to_end, rep.batch
+    assert s["rotation_deg"] == pytest.approx(2.0) and s["position_mm"] == pytest.approx(20.0)
+    # the downstream loss fell, and with it the error against the simulator's truth and on unseen frames (the
+    # lever arm is the weakly observed part: one 0.4 s held-out gap at this size)
+    assert rep.loss_curve[-1] < rep.loss_curve[0] / 20
+    assert r["held_out_rms_px"] < s["held_out_rms_px"] / 4 and r["test_rms_px"] < s["test_rms_px"] / 2
+    assert r["rotation_deg"] < s["rotation_deg"] / 4 and r["position_mm"] < 0.75 * s["position_mm"]
+    # the reference re-solve recovers the extrinsic (0.3 px detections)
+    assert b["rotation_deg"] < 0.2 and b["position_mm"] < 2.0
+    assert b["test_rms_px"] < s["test_rms_px"] / 4
+
+
+def test_end_to_end_gradient_matches_central_differences():
+    """d(held-out loss)/d(extrinsic coordinates) through the batch solve's implicit gradients (exact Hessian)
+    and the continuous-time reprojection vs central differences with re-solved inner problems."""
+    from dataclasses import replace
+
+    scene = e2e.simulate_scene(0, 3.0, 50.0, 15.0)
+    R0, p0 = e2e.wrong_start(scene, e2e.Config.small())
+    inner = e2e.TrajectoryProblem(scene, R0, p0)
+    held = e2e.HeldOutReprojection(scene, inner.so3, inner.pos)
+    assert scene.held_out.sum() >= 4 and scene.train.sum() >= 20
+    # tight inner solves for the differences (their noise floor is ~1e-5 relative at this step)
+    tight = replace(e2e.TIGHT, function_tolerance=0.0, parameter_tolerance=1e-18, gradient_tolerance=1e-13,
+                    max_iterations=12)
+    x0 = torch.tensor([0.3, -0.2, 0.5, 0.4, -0.1, 0.2], dtype=F64)
+    with torch.no_grad():
+        inner.solve(*e2e.extrinsic(R0, p0, x0), differentiable=False, config=replace(tight, max_iterations=60))
+
+    def loss_at(x):
+        R, p = e2e.extrinsic(R0, p0, x)
+        return held(inner.solve(R, p, config=tight, differentiable=torch.is_grad_enabled()).values, R, p)
+
+    x = x0.clone().requires_grad_(True)
+    loss_at(x).backward()
+    fd = _central_gradient(loss_at, x0, 1e-2)  # 1e-4 rad / 1e-4 m
+    _assert_gradient_close(x.grad, fd)
+
+
+# ----------------------------------------------------------------------------------------- batched_alignment
+@pytest.fixture(scope="module")
+def small_batch():
+    rigs = [tic.prepare(tic.simulate_rig(1000 + i, 4.0, 50.0)) for i in range(3)]
+    return rigs, ba.stack_rigs(rigs)
+
+
+def test_batched_alignment_equals_the_layer(small_batch):
+    rigs, batch = small_batch
+    with torch.no_grad():
+        R_b, dt_b = ba.batched_rotation_and_offset(batch)
+        R_l, dt_l = ba.looped_rotation_and_offset(rigs)
+    from ekalibr_torch.lie import so3_log
+
+    assert float(so3_log(R_l.transpose(-1, -2) @ R_b).norm(dim=-1).max()) < 1e-10
+    assert float((dt_l - dt_b).abs().max()) < 1e-12
+    # and both are close to the truth up to the IMU's systematic error (~0.5 deg), far from a random rotation
+    truth = torch.stack([r.R_br_bi for r in rigs])
+    assert float(so3_log(truth.transpose(-1, -2) @ R_b).norm(dim=-1).max()) < math.radians(1.5)
+    out = ba.run(n_rigs=3, duration_s=4.0, rate_hz=50.0, verbose=False)
+    assert out["max_rotation_diff_rad"] < 1e-10 and out["grad_rel_diff"] < 1e-9
+    assert set(out["vmap_refusals"]) == {"align_imu_rotation", "InertialAlignment"}
+
+
+def test_batched_alignment_gradient_matches_central_differences(small_batch):
+    """d loss / d gyro through the vmapped estimator (and through the layer) vs central differences."""
+    rigs, batch = small_batch
+    w = torch.randn(len(rigs), 4, generator=torch.Generator().manual_seed(5), dtype=F64)
+
+    def loss(R, dt):
+        from ekalibr_torch.lie import so3_log
+
+        truth = torch.stack([r.R_br_bi for r in rigs])
+        e = so3_log(truth.transpose(-1, -2) @ R)
+        return (w[:, :3] * e).sum() * 1e2 + (w[:, 3] * dt).sum() * 1e3
+
+    # 4 random samples of each rig inside its window (those outside carry no gradient), in the full tensor
+    gen = torch.Generator().manual_seed(6)
+    rows = []
+    for b in range(len(rigs)):
+        inside = torch.nonzero(batch.window[b] > 0)[:, 0]
+        rows.append(inside[torch.randperm(inside.numel(), generator=gen)[:4]])
+    sub0 = torch.stack([batch.gyro[b, rows[b]] for b in range(len(rigs))]).reshape(-1)
+
+    def full_gyro(sub):
+        s = sub.reshape(len(rigs), -1, 3)
+        return torch.stack([batch.gyro[b].index_put((rows[b],), s[b]) for b in range(len(rigs))])
+
+    f_vmap = lambda sub: loss(*ba.batched_rotation_and_offset(batch, full_gyro(sub)))  # noqa: E731
+    f_layer = lambda sub: loss(*ba.looped_rotation_and_offset(rigs, list(full_gyro(sub))))  # noqa: E731
+    for f in (f_vmap, f_layer):
+        fd = _central_gradient(f, sub0, 1e-6)
+        x = sub0.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(f(x), x)
+        _assert_gradient_close(g, fd)
