@@ -90,19 +90,29 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     x0, x1 = max(int(ix.min()) - m, 0), min(int(ix.max()) + m + 1, w)
     union = np.zeros((y1 - y0, x1 - x0), bool)
     union[iy - y0, ix - x0] = True
-    pol_crop = polarity_map[y0:y1, x0:x1]
-    lab_img = np.full(union.shape, -1, np.int64)
-    offset = 0
+    pol_crop = np.ascontiguousarray(polarity_map[y0:y1, x0:x1])
+    cw = x1 - x0
+    labs, offsets, offset = [], [], 0
     for pol in (False, True):
         mask = union & (pol_crop == pol)
         lab, n = _components(mask, dilate)
-        lab_img[mask] = lab[mask] - 1 + offset  # component 0 is background
-        offset += n - 1
+        labs.append(lab.reshape(-1))
+        offsets.append(offset)
+        offset += n - 1  # component 0 is background
     if offset == 0:
         return empty
-    area = np.bincount(lab_img[union], minlength=offset)
+
+    def classes(flat: np.ndarray) -> np.ndarray:
+        """Class of union pixels (flat crop indices): polarity-0 components first, then polarity 1."""
+        pw = pol_crop.reshape(-1)[flat]
+        return np.where(pw, labs[1][flat] - 1 + offsets[1], labs[0][flat] - 1)
+
+    upix = np.flatnonzero(union)
+    ucls = classes(upix)
+    area = np.bincount(ucls, minlength=offset)
     # each flow takes the class of its first inlier pixel whose class is large enough
-    L = lab_img[flows.win_y - y0, flows.win_x - x0]
+    wflat = (flows.win_y - y0) * cw + (flows.win_x - x0)
+    L = np.where(union.reshape(-1)[wflat], classes(wflat), -1)
     good = flows.inliers & (L >= 0)
     good &= area[np.where(L >= 0, L, 0)] >= min_area
     first = np.argmax(good, axis=1)
@@ -118,9 +128,7 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     K = used.shape[0]
     if K == 0:
         return empty
-    pol_of_lab = np.zeros(offset, bool)
-    pol_of_lab[lab_img[union & pol_crop]] = True
-    polarity = pol_of_lab[used]
+    polarity = used >= offsets[1]
 
     # descriptors: centre = mean of all inlier pixels of the cluster's flows, direction = count-weighted mean
     sel = fc >= 0
@@ -157,9 +165,9 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
 
     if label_image:
         lab_full = np.full((h, w), -1, np.int32)
-        sel_px = lab_img >= 0
-        crop = lab_full[y0:y1, x0:x1]
-        crop[sel_px] = remap[lab_img[sel_px]]
+        lab_crop = np.full((y1 - y0) * cw, -1, np.int32)
+        lab_crop[upix] = remap[ucls]
+        lab_full[y0:y1, x0:x1] = lab_crop.reshape(y1 - y0, cw)
     else:
         lab_full = np.zeros((0, 0), np.int32)
     return Clusters(fc, center, direction, polarity, kind, lab_full)
@@ -290,29 +298,38 @@ def gather_pair_events(flows: NormalFlows, cl: Clusters, pairs: np.ndarray, widt
     pair_of[pairs[:, 1]] = np.arange(Q)
     side_of[pairs[:, 1]] = 1
     fpair = np.where(cl.flow_cluster >= 0, pair_of[np.maximum(cl.flow_cluster, 0)], -1)
-    fsel = fpair >= 0
+    fsel = np.nonzero(fpair >= 0)[0]
     inl = flows.inliers[fsel]
-    P = np.broadcast_to(fpair[fsel][:, None], inl.shape)[inl]
-    Sd = np.broadcast_to(side_of[cl.flow_cluster[fsel]][:, None], inl.shape)[inl]
-    X = flows.win_x[fsel][inl]
-    Y = flows.win_y[fsel][inl]
-    T = flows.win_t[fsel][inl]
-    # each pixel used once, first come first served in pair order
-    order = np.lexsort((Sd, P))
-    P, Sd, X, Y, T = P[order], Sd[order], X[order], Y[order], T[order]
+    fi, wi = np.nonzero(inl)  # flow (row of fsel) and window slot of every inlier sample, flow order
+    f_idx = fsel[fi]
+    P = fpair[f_idx]
+    Sd = side_of[cl.flow_cluster[f_idx]]
+    # each pixel used once, first come first served in (pair, side) order (stable: flow order inside)
+    order = stable_argsort_u32(P * 2 + Sd)
+    f_idx, wi, P, Sd = f_idx[order], wi[order], P[order], Sd[order]
+    X = flows.win_x[f_idx, wi]
+    Y = flows.win_y[f_idx, wi]
     key = Y * width + X
     o = stable_argsort_u32(key)
     ks = key[o]
     run_start = np.ones(o.shape[0], bool)
     run_start[1:] = ks[1:] != ks[:-1]
-    first = np.sort(o[run_start])  # first occurrence of every pixel, in pair order
-    P, Sd, X, Y, T = P[first], Sd[first], X[first], Y[first], T[first]
-    # trim both clusters of a pair to start at the later of their first timestamps
-    big = np.inf
-    tmin = np.full((Q, 2), big)
-    np.minimum.at(tmin, (P, Sd.astype(np.int64)), T)
+    first = np.sort(o[run_start])  # first occurrence of every pixel, in (pair, side) order
+    f_idx, wi, P, Sd, X, Y = f_idx[first], wi[first], P[first], Sd[first], X[first], Y[first]
+    T = flows.win_t[f_idx, wi]
+    # trim both clusters of a pair to start at the later of their first timestamps ((pair, side) segments are
+    # contiguous: segment minima by reduceat)
+    ps_key = P * 2 + Sd
+    seg = np.flatnonzero(np.r_[True, ps_key[1:] != ps_key[:-1]])
+    tmin = np.full((Q, 2), -np.inf)  # a side without samples does not constrain the start
+    tmin[P[seg], Sd[seg].astype(np.int64)] = np.minimum.reduceat(T, seg)
     start = tmin.max(1)
-    keep = T >= start[P]
-    order = np.lexsort((T[keep], P[keep]))
-    return (P[keep][order], X[keep][order].astype(np.float64), Y[keep][order].astype(np.float64),
-            T[keep][order], Sd[keep][order])
+    keep = np.flatnonzero(T >= start[P])
+    P, Sd, X, Y, T = P[keep], Sd[keep], X[keep], Y[keep], T[keep]
+    # time order inside each pair (pairs are contiguous and ascending): one stable sort on pair + scaled time
+    if T.shape[0]:
+        lo, span = float(T.min()), float(T.max() - T.min()) + 1.0
+        order = np.argsort(P + (T - lo) / (span * 1.0001), kind="stable")
+    else:
+        order = np.zeros(0, np.int64)
+    return (P[order], X[order].astype(np.float64), Y[order].astype(np.float64), T[order], Sd[order])

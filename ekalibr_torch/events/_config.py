@@ -25,12 +25,27 @@ class FrontEndConfig:
             (px^2) and to the fourth power for the ellipse residual.
         win_size_in_plane_fit: ``WinSizeInPlaneFit``: half window of the local plane fit, pixels.
         ransac_max_iterations: ``RansacMaxIterations``.
-        ransac_inlier_ratio_thd: ``RansacInlierRatioThd`` (0.8 in every eKalibr dataset config).
+        ransac_inlier_ratio_thd: ``RansacInlierRatioThd``. Default 0.6, eKalibr's config template value (its
+            dataset configs use 0.8): a plane fit then needs 5 instead of 7 active pixels of its 3x3 window, so
+            edges moving at < ~150 px/s still give flows; on the project simulator's 30 s default scenario this
+            raises the grid rate from 0.85 to 0.98 (0.30 to 0.89 at 0.5 rad/s), with the same centre accuracy,
+            for ~20% more CPU (docs/frontend.md).
         event_to_plane_time_dist_thd_s: ``EventToPlaneTimeDistThd``: RANSAC inlier threshold, seconds.
         max_normal_flow_px_s: normal flows faster than this are rejected (plane parallel to the time axis).
         circle_fit_iterations: LM iterations of the time-varying circle fit (eKalibr: 30).
-        ellipse_fit_iterations: LM iterations of the time-varying ellipse refinement (eKalibr: 50; 20 gives the
-            same centres to 1e-4 px on the synthetic and simulator tests, at ~2/3 of the cost).
+        ellipse_fit_iterations: LM iterations of the time-varying ellipse refinement (eKalibr: 50; the radial
+            model converges in < 8 on the synthetic and simulator tests: 10 gives the same centres to 1e-4 px).
+        ellipse_model: "radial" (default: distance along the ray from the centre, with the edge offset below) or
+            "algebraic" (eKalibr's residual v_x^2 r_y^2 + v_y^2 r_x^2 - r_x^2 r_y^2, no edge offset).
+        ellipse_huber_px: Huber scale of the radial ellipse residual, px.
+        edge_offset_px: e, the radial offset between the leading (RUN) and trailing (CHASE) edges of a moving
+            disc in the event surface (see ``ekalibr_torch.events._fit``): the leading arc is fitted at r + e,
+            the trailing one at r - e. None (default): estimated from the stream (median of per-ellipse
+            estimates); a number fixes it (0: no correction, eKalibr's single ellipse).
+        edge_offset_circles: at most this many grid circles (evenly spread over the stream) estimate e.
+        edge_offset_grazing_px: the estimate leaves out trailing-edge events of pixels the disc only grazed
+            (farther than radius - this from the line of the centre's motion), which never reached full
+            coverage and follow another offset.
         min_radius_px, max_radius_px: accepted circle radii.
         grid_prior: try the previous window's grid, moved by its fitted velocities, before the OpenCV grid
             finder (our addition; see ``ekalibr_torch.events._grid``). False gives eKalibr's behaviour.
@@ -41,7 +56,12 @@ class FrontEndConfig:
         seed: seed of the RANSAC sampler (results are deterministic for a given seed).
         max_fit_events: at most this many events per circle/ellipse fit, evenly spaced in time (None: all, as
             eKalibr). The fits cost O(events); 64 costs ~0.003 px RMS on the synthetic tests.
+        max_circle_fit_events: the same for the circle fits of every pair (they only propose grid candidates
+            and start the ellipse refinement, which uses ``max_fit_events``).
         fit_chunk: maximum number of circles per batched fit call (bounds memory).
+        window_batch: extraction windows whose normal flows, clusters and pair events are computed in one
+            vectorised pass (their time surfaces stacked; same results as one window at a time, up to the RANSAC
+            draws). 1: window by window. Memory ~ 1 MB per window.
         fit_threads: torch intra-op threads used during the batched fits (None: leave torch's setting). The
             default 1 is much faster for these small batched problems on small or shared CPUs.
         device: torch device of the batched fits (None: CPU).
@@ -56,11 +76,16 @@ class FrontEndConfig:
     point_to_circle_dist_thd_px: float = 2.0
     win_size_in_plane_fit: int = 1
     ransac_max_iterations: int = 2
-    ransac_inlier_ratio_thd: float = 0.8
+    ransac_inlier_ratio_thd: float = 0.6
     event_to_plane_time_dist_thd_s: float = 2e-3
     max_normal_flow_px_s: float = 4000.0
     circle_fit_iterations: int = 30
-    ellipse_fit_iterations: int = 20
+    ellipse_fit_iterations: int = 10
+    ellipse_model: str = "radial"
+    ellipse_huber_px: float = 0.1
+    edge_offset_px: float | None = None
+    edge_offset_circles: int = 1024
+    edge_offset_grazing_px: float = 1.5
     min_radius_px: float = 1.0
     max_radius_px: float = 500.0
     grid_prior: bool = True
@@ -69,7 +94,9 @@ class FrontEndConfig:
     keep_images: bool = False
     seed: int = 0
     max_fit_events: int | None = 64
+    max_circle_fit_events: int | None = 64
     fit_chunk: int = 4096
+    window_batch: int = 16
     fit_threads: int | None = 1
     device: str | None = None
 
@@ -88,7 +115,7 @@ class FrontEndConfig:
         if self.start_delay_s < 0:
             raise ConfigError(f"FrontEndConfig.start_delay_s must be >= 0, got {self.start_delay_s}")
         for name in ("cluster_dilate_size", "win_size_in_plane_fit", "ransac_max_iterations",
-                     "circle_fit_iterations", "ellipse_fit_iterations", "fit_chunk"):
+                     "circle_fit_iterations", "ellipse_fit_iterations", "fit_chunk", "window_batch"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ConfigError(f"FrontEndConfig.{name} must be an integer >= 1, got {v!r}")
@@ -98,6 +125,18 @@ class FrontEndConfig:
         if self.circle_cluster_pair_dir_thd_deg >= 90.0:
             raise ConfigError("FrontEndConfig.circle_cluster_pair_dir_thd_deg must be < 90 degrees, got "
                               f"{self.circle_cluster_pair_dir_thd_deg}")
+        if self.ellipse_model not in ("radial", "algebraic"):
+            raise ConfigError(f"FrontEndConfig.ellipse_model must be 'radial' or 'algebraic', got {self.ellipse_model!r}")
+        for name in ("ellipse_huber_px", "edge_offset_grazing_px"):
+            positive(name)
+        if self.edge_offset_px is not None and not (isinstance(self.edge_offset_px, (int, float))
+                                                    and math.isfinite(self.edge_offset_px)
+                                                    and abs(self.edge_offset_px) < 2.0):
+            raise ConfigError(f"FrontEndConfig.edge_offset_px must be None or a finite number in (-2, 2) px, got "
+                              f"{self.edge_offset_px!r}")
+        if int(self.edge_offset_circles) != self.edge_offset_circles or self.edge_offset_circles < 1:
+            raise ConfigError(f"FrontEndConfig.edge_offset_circles must be an integer >= 1, got "
+                              f"{self.edge_offset_circles!r}")
         if self.min_radius_px >= self.max_radius_px:
             raise ConfigError(f"FrontEndConfig: min_radius_px ({self.min_radius_px}) must be < max_radius_px "
                               f"({self.max_radius_px})")
@@ -145,6 +184,8 @@ class FrontEndDiagnostics:
             3 incomplete grid dropped (not trackable).
         num_complete, num_tracked, num_dropped: grid counts.
         num_grids_from_prior: complete grids recognised by the temporal prior instead of the OpenCV finder.
+        edge_offset_px: the edge offset used by the radial ellipse refinement (estimated or configured); None
+            when no ellipse was refined.
         messages: human-readable warnings (empty stream, no board found, wrong board size suspected, ...).
         timings_s: seconds spent per stage.
         images: per-window intermediate results when ``keep_images`` was set, else None.
@@ -162,6 +203,7 @@ class FrontEndDiagnostics:
     num_tracked: int = 0
     num_dropped: int = 0
     num_grids_from_prior: int = 0
+    edge_offset_px: float | None = None
     messages: list[str] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
     images: list[WindowImages] | None = None

@@ -8,9 +8,25 @@ Time is measured from a per-problem reference stamp (the window's trigger time) 
 ``TIME_SCALE_S`` (10 ms) inside the solver for conditioning; the returned slopes are per second.
 
 Circle (per event, px^2):     (x - cx)^2 + (y - cy)^2 - r^2,   c(t) = a t + b,  r(t) = m(t)^2,  m = a_m t + b_m
-Ellipse (per event, px^4):    v_x^2 r_y^2 + v_y^2 r_x^2 - r_x^2 r_y^2,  v = R(theta) (p - c(t)),
-                              r_x = m_x(t)^2, r_y = m_y(t)^2 (linear m_x, m_y), theta constant.
-Huber scales: thd^2 for the circle, thd^4 for the ellipse (eKalibr's choices, thd = PointToCircleDistThd).
+                              (eKalibr's; Huber scale thd^2, thd = PointToCircleDistThd).
+Ellipse, "radial" (default, per event, px):
+                              |v| - s(t) |v| / sqrt(v^T Q v) - side * e,   v = p - c(t),  s(t) = 1 + k t,
+                              Q = symmetric positive definite (the centred conic v^T Q v = 1 at t = 0),
+                              side = +1 for the events of the pair's RUN cluster (the disc's leading edge), -1
+                              for its CHASE cluster (trailing edge); e = the edge offset (px).
+                              The residual is the signed distance from the ellipse along the ray from its centre
+                              (exact for circles); Huber scale ``ellipse_huber_px``.
+Ellipse, "algebraic" (eKalibr's, per event, px^4):
+                              v_x^2 r_y^2 + v_y^2 r_x^2 - r_x^2 r_y^2,  v = R(theta) (p - c(t)),
+                              r_x = m_x(t)^2, r_y = m_y(t)^2 (linear m_x, m_y), theta constant; Huber thd^4.
+
+Why the edge offset: a DVS pixel fires when the log intensity has changed by a contrast threshold, i.e. when a
+moving edge already covers part of the pixel, not when it reaches the pixel centre. The event surface of an edge
+therefore runs ahead of the edge by (1/2 - f) px, f = the covered fraction at the first event, which differs
+between darkening and brightening edges (log response). On a dark disc the leading (RUN, darkening) arc is seen
+at radius R + a and the trailing (CHASE, brightening) arc at R - b: a single circle or ellipse fitted to both is
+displaced along the motion by ~(a + b) / 2 (0.26 px on the project simulator, independent of speed). The radial
+model with a per-side offset e = (a + b) / 2 (and radius R + (a - b) / 2) puts the centre back on the disc.
 """
 from __future__ import annotations
 
@@ -72,15 +88,14 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
     d = data
     m = mask
     p = out
-    r, _ = fn(p, *d, jacobian=False)
+    r, J = fn(p, *d, jacobian=True)
     cost = _huber_cost(r, m, huber)
     lam = torch.full((B,), lam0, dtype=p.dtype, device=p.device)
     eye = torch.eye(P, dtype=p.dtype, device=p.device)
     tol = torch.as_tensor(step_tol, dtype=p.dtype, device=p.device)
-    need_j = True
+    need_h = True
     for _ in range(int(iterations)):
-        if need_j:
-            r, J = fn(p, *d, jacobian=True)
+        if need_h:
             w = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp_min(1e-300)) * m
             Jw = J * w[..., None]
             H = Jw.transpose(1, 2) @ J
@@ -91,14 +106,19 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
         step = -torch.linalg.solve(Hd, g[..., None])[..., 0]
         step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
         p_new = p + step
-        r_new, _ = fn(p_new, *d, jacobian=False)
+        # residuals and Jacobian at the candidate at once: most steps are accepted, and then the Jacobian is the
+        # next iteration's
+        r_new, J_new = fn(p_new, *d, jacobian=True)
         cost_new = _huber_cost(r_new, m, huber)
         better = (cost_new < cost) & torch.isfinite(cost_new)
         p = torch.where(better[:, None], p_new, p)
         rel = (cost - cost_new) / cost.clamp_min(1e-300)
         cost = torch.where(better, cost_new, cost)
         lam = torch.where(better, lam * 0.3, lam * 4.0).clamp(1e-9, 1e9)
-        need_j = bool(better.any())
+        need_h = bool(better.any())
+        if need_h:
+            r = torch.where(better[:, None], r_new, r)
+            J = torch.where(better[:, None, None], J_new, J)
         # converged: small step relative to the parameters, tiny relative improvement, or damping exhausted
         small = (step.abs() <= tol).all(1)
         active = ~((better & ((rel < rel_tol) | small)) | (lam >= 1e4))
@@ -110,6 +130,7 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
         # shrink the working set to the problems still iterating (H, g, diag are per problem: keep them)
         idx, p, cost, lam = idx[active], p[active], cost[active], lam[active]
         H, g, diag, floor = H[active], g[active], diag[active], floor[active]
+        r, J = r[active], J[active]
         d = tuple(x[active] for x in d)
         m = m[active]
     out[idx] = p
@@ -160,6 +181,7 @@ def fit_circles(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray,
 
 
 def _ellipse_fn(p, x, y, t, jacobian=True):
+    """eKalibr's algebraic time-varying ellipse residual (px^4) and its Jacobian (9 parameters)."""
     bx, by, bmx, bmy, ax, ay, amx, amy, th = p.unbind(1)
     cx = bx[:, None] + ax[:, None] * t
     cy = by[:, None] + ay[:, None] * t
@@ -184,18 +206,49 @@ def _ellipse_fn(p, x, y, t, jacobian=True):
     return res, J
 
 
-def _conic_init(p0: torch.Tensor, X, Y, T, M) -> None:
-    """Replace the circle's (m_x, m_y, theta) by a centred-conic fit where it is an ellipse (in place).
+def _ellipse_radial_fn(p, x, y, t, side, e_fixed, qscale, jacobian=True):
+    """Radial residual (px) of the time-varying ellipse with per-side edge offset, and its Jacobian.
 
-    With the centre motion of the circle removed, A u^2 + B u v + C v^2 = 1 is linear in (A, B, C); its
-    eigen-decomposition gives the semi-axes and orientation. Starting there instead of at theta = 0 and equal
-    axes (eKalibr's start, where theta is unobservable) cuts the LM iterations several-fold; the LM result is
-    the same minimum. Samples far off the circle get Huber-like weights; non-elliptic fits keep the circle.
+    Parameters per row: (bx, by, ax, ay, qa, qb, qc, k) and, when p has 9 columns, the edge offset e (else
+    ``e_fixed`` (b, 1)). c(t) = b + a t, Q = qscale [[qa, qb], [qb, qc]], s(t) = 1 + k t.
+    Residual |v| - s |v| / sqrt(v^T Q v) - side e with v = (x, y) - c(t).
     """
-    cx = p0[:, 0:1] + p0[:, 4:5] * T
-    cy = p0[:, 1:2] + p0[:, 5:6] * T
+    bx, by, ax, ay, qa, qb, qc, k = p[:, :8].unbind(1)
+    e = p[:, 8:9] if p.shape[1] > 8 else e_fixed
+    vx = x - (bx[:, None] + ax[:, None] * t)
+    vy = y - (by[:, None] + ay[:, None] * t)
+    qa_, qb_, qc_ = qa[:, None] * qscale, qb[:, None] * qscale, qc[:, None] * qscale
+    Qvx = qa_ * vx + qb_ * vy
+    Qvy = qb_ * vx + qc_ * vy
+    w = (vx * Qvx + vy * Qvy).clamp_min(1e-12)
+    n = torch.sqrt(vx * vx + vy * vy).clamp_min(1e-9)
+    rho = torch.sqrt(w)
+    s = 1.0 + k[:, None] * t
+    sr = s / rho  # 1 / (radius along v)
+    res = n - n * sr - side * e
+    if not jacobian:
+        return res, None
+    a = (1.0 - sr) / n  # d res / d v = v (1 - s / rho) / n + s n Q v / rho^3
+    g = n * sr / w  # = s n / rho^3
+    gx = a * vx + g * Qvx
+    gy = a * vy + g * Qvy
+    hq = 0.5 * g * qscale
+    cols = [-gx, -gy, -gx * t, -gy * t, hq * vx * vx, 2.0 * hq * vx * vy, hq * vy * vy, -n * t / rho]
+    if p.shape[1] > 8:
+        cols.append(-side.expand_as(res))
+    return res, torch.stack(cols, -1)
+
+
+def _centred_conic(p0c: torch.Tensor, X, Y, T, M) -> tuple[torch.Tensor, torch.Tensor]:
+    """Weighted centred-conic fit A u^2 + B u v + C v^2 = 1 of the events with the circle's motion removed.
+
+    Returns (abc (B, 3), ok (B,)): ok where the conic is a plausible ellipse (positive definite, semi-axes
+    within [0.5, 2] x the circle radius). Samples far off the circle get Huber-like weights.
+    """
+    cx = p0c[:, 0:1] + p0c[:, 3:4] * T
+    cy = p0c[:, 1:2] + p0c[:, 4:5] * T
     u, v = X - cx, Y - cy
-    r = (p0[:, 2:3] + p0[:, 6:7] * T) ** 2
+    r = (p0c[:, 2:3] + p0c[:, 5:6] * T) ** 2
     dr = (torch.sqrt(u * u + v * v) - r).abs()
     w = M * torch.where(dr < 1.0, torch.ones_like(dr), 1.0 / dr.clamp_min(1e-9))
     F = torch.stack([u * u, u * v, v * v], -1)  # (B, N, 3)
@@ -204,26 +257,80 @@ def _conic_init(p0: torch.Tensor, X, Y, T, M) -> None:
     g = Fw.sum(1)
     abc = torch.linalg.solve(H, g[..., None])[..., 0]
     Q = torch.stack([abc[:, 0], 0.5 * abc[:, 1], 0.5 * abc[:, 1], abc[:, 2]], -1).reshape(-1, 2, 2)
-    lam, V = torch.linalg.eigh(Q)  # ascending: lam[0] = 1 / r_major^2
+    lam = torch.linalg.eigvalsh(Q)  # ascending: lam[0] = 1 / r_major^2
+    r0 = p0c[:, 2] ** 2
     ok = torch.isfinite(lam).all(1) & (lam[:, 0] > 0)
     lam = torch.where(ok[:, None], lam, torch.ones_like(lam))
-    rx, ry = lam[:, 0].rsqrt(), lam[:, 1].rsqrt()  # v_x along eigenvector 0
+    ok &= (lam[:, 0].rsqrt() / r0 < 2.0) & (lam[:, 1].rsqrt() / r0 > 0.5)
+    return abc, ok
+
+
+def _conic_init(p0: torch.Tensor, X, Y, T, M) -> None:
+    """(Algebraic model) replace the circle's (m_x, m_y, theta) by the centred conic where it is an ellipse.
+
+    eKalibr starts at theta = 0 and equal axes (where theta is unobservable); starting at the conic cuts the LM
+    iterations several-fold and reaches the same minimum.
+    """
+    p0c = torch.stack([p0[:, 0], p0[:, 1], p0[:, 2], p0[:, 4], p0[:, 5], p0[:, 6]], 1)
+    abc, ok = _centred_conic(p0c, X, Y, T, M)
+    Q = torch.stack([abc[:, 0], 0.5 * abc[:, 1], 0.5 * abc[:, 1], abc[:, 2]], -1).reshape(-1, 2, 2)
+    lam, V = torch.linalg.eigh(torch.where(ok[:, None, None], Q, torch.eye(2, dtype=Q.dtype, device=Q.device)))
+    rx, ry = lam[:, 0].clamp_min(1e-12).rsqrt(), lam[:, 1].clamp_min(1e-12).rsqrt()  # v_x along eigenvector 0
     # v = R(theta) (p - c) with R(theta)^T = [e0 e1]: e0 = (cos theta, -sin theta)
     theta = torch.atan2(-V[:, 1, 0], V[:, 0, 0])
-    r0 = p0[:, 2] ** 2
-    ok &= (rx / r0 < 2.0) & (ry / r0 > 0.5)  # keep the circle when the conic is implausible
     p0[:, 2] = torch.where(ok, rx.sqrt(), p0[:, 2])
     p0[:, 3] = torch.where(ok, ry.sqrt(), p0[:, 3])
     p0[:, 8] = torch.where(ok, theta, p0[:, 8])
 
 
+def _grazing(p0: torch.Tensor, X, Y, T, S, radius: torch.Tensor, margin_px: float) -> torch.Tensor:
+    """Trailing-edge (side < 0) samples of pixels the disc only grazed: farther than radius - margin from the
+    line of the centre's motion (such pixels never reached full coverage, so their brightening events do not
+    follow the leading-edge / trailing-edge offsets of the model)."""
+    ux = X - (p0[:, 0:1] + p0[:, 2:3] * T)
+    uy = Y - (p0[:, 1:2] + p0[:, 3:4] * T)
+    vn = torch.sqrt(p0[:, 2:3] ** 2 + p0[:, 3:4] ** 2).clamp_min(1e-12)
+    lateral = (ux * p0[:, 3:4] - uy * p0[:, 2:3]).abs() / vn
+    return (S < 0) & (lateral > radius[:, None] - margin_px)
+
+
+def _radial_to_output(p: torch.Tensor, qscale: torch.Tensor, e: torch.Tensor) -> torch.Tensor:
+    """(B, 10) rows (cx, cy, mx, my, vx, vy, mx_rate, my_rate, theta, e) from radial-model parameters (time
+    still scaled): semi-axes r_x = m_x^2 along (cos theta, -sin theta), r_y = m_y^2 (as the algebraic model)."""
+    q = p[:, 4:7] * qscale
+    Q = torch.stack([q[:, 0], q[:, 1], q[:, 1], q[:, 2]], -1).reshape(-1, 2, 2)
+    lam, V = torch.linalg.eigh(Q)
+    lam = lam.clamp_min(1e-12)
+    rx, ry = lam[:, 0].rsqrt(), lam[:, 1].rsqrt()
+    theta = torch.atan2(-V[:, 1, 0], V[:, 0, 0])
+    k = p[:, 7]
+    out = torch.stack([p[:, 0], p[:, 1], rx.sqrt(), ry.sqrt(), p[:, 2], p[:, 3], 0.5 * rx.sqrt() * k,
+                       0.5 * ry.sqrt() * k, theta, e], 1)
+    return out
+
+
 def fit_ellipses(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, circles: np.ndarray,
-                 huber_px: float = 2.0, iterations: int = 50, device=None) -> np.ndarray:
+                 huber_px: float = 2.0, iterations: int = 50, device=None, side: np.ndarray | None = None,
+                 edge_offset: np.ndarray | float | None = 0.0, model: str = "radial",
+                 grazing_px: float | None = None) -> np.ndarray:
     """Time-varying ellipses initialised from fitted circles (rows of ``fit_circles``).
 
+    Args:
+        x, y, t_s, mask: (B, N) padded samples (t_s seconds from each problem's reference time).
+        circles: (B, 6) rows of ``fit_circles``.
+        huber_px: Huber scale: px for the radial model, PointToCircleDistThd (scale thd^4) for the algebraic one.
+        iterations: maximum LM iterations.
+        side: (B, N) +1 (RUN cluster: leading edge) / -1 (CHASE: trailing edge) per sample (radial model; None:
+            all 0, no edge offset).
+        edge_offset: e in px, fixed: scalar or (B,); None: estimated per ellipse (radial model).
+        model: "radial" (default) or "algebraic" (eKalibr's residual, no edge offset).
+        grazing_px: with ``side``, leave out the trailing-edge samples farther than radius - grazing_px from the
+            line of the centre's motion (pixels the disc only grazed; see ``_grazing``). None: keep all.
+
     Returns:
-        (B, 9) rows (cx, cy, mx, my, vx, vy, mx_rate, my_rate, theta) at the reference time (rates per second);
-        semi-axes r_x = m_x(t)^2, r_y = m_y(t)^2 along the axes rotated by -theta.
+        (B, 10) rows (cx, cy, mx, my, vx, vy, mx_rate, my_rate, theta, e) at the reference time (rates per
+        second); semi-axes r_x = m_x(t)^2, r_y = m_y(t)^2 along the axes rotated by -theta (for the radial
+        model: at t = 0, both scaled by s(t) = 1 + k t, i.e. m_rate = m k / 2); e = the edge offset (px).
     """
     dt = torch.float64
     X = torch.as_tensor(x, dtype=dt, device=device)
@@ -231,15 +338,50 @@ def fit_ellipses(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray
     T = torch.as_tensor(t_s, dtype=dt, device=device) / TIME_SCALE_S
     M = torch.as_tensor(mask, dtype=dt, device=device)
     C = torch.as_tensor(circles, dtype=dt, device=device)
-    p0 = torch.zeros((x.shape[0], 9), dtype=dt, device=device)
+    B = x.shape[0]
+    if model == "algebraic":
+        p0 = torch.zeros((B, 9), dtype=dt, device=device)
+        p0[:, 0:2] = C[:, 0:2]
+        p0[:, 2] = C[:, 2]
+        p0[:, 3] = C[:, 2]
+        p0[:, 4:6] = C[:, 3:5] * TIME_SCALE_S
+        p0[:, 6] = C[:, 5] * TIME_SCALE_S
+        p0[:, 7] = C[:, 5] * TIME_SCALE_S
+        _conic_init(p0, X, Y, T, M)
+        tol = torch.tensor([1e-3, 1e-3, 1e-4, 1e-4, 1e-3, 1e-3, 1e-4, 1e-4, 1e-3], dtype=dt, device=device)
+        p = robust_lm(p0, _ellipse_fn, (X, Y, T), M, huber_px ** 4, iterations, step_tol=tol)
+        out = torch.cat([p, torch.zeros((B, 1), dtype=dt, device=device)], 1)
+        out[:, 4:8] /= TIME_SCALE_S
+        return out.cpu().numpy()
+    if model != "radial":
+        raise ValueError(f"fit_ellipses: unknown model {model!r}")
+    S = torch.zeros_like(X) if side is None else torch.as_tensor(side, dtype=dt, device=device)
+    free_e = side is not None and edge_offset is None
+    E = torch.as_tensor(np.broadcast_to(np.asarray(0.0 if edge_offset is None else edge_offset, dtype=np.float64),
+                                        (B,)).copy()[:, None], dtype=dt, device=device)
+    r0 = (C[:, 2] ** 2).clamp_min(1e-3)
+    qscale = (1.0 / (r0 * r0))[:, None]  # Q parameters are ~1 for the circle
+    p0c = C.clone()
+    p0c[:, 3:6] *= TIME_SCALE_S
+    abc, ok = _centred_conic(p0c, X, Y, T, M)
+    p0 = torch.zeros((B, 9 if free_e else 8), dtype=dt, device=device)
     p0[:, 0:2] = C[:, 0:2]
-    p0[:, 2] = C[:, 2]
-    p0[:, 3] = C[:, 2]
-    p0[:, 4:6] = C[:, 3:5] * TIME_SCALE_S
-    p0[:, 6] = C[:, 5] * TIME_SCALE_S
-    p0[:, 7] = C[:, 5] * TIME_SCALE_S
-    _conic_init(p0, X, Y, T, M)
-    tol = torch.tensor([1e-3, 1e-3, 1e-4, 1e-4, 1e-3, 1e-3, 1e-4, 1e-4, 1e-3], dtype=dt)
-    p = robust_lm(p0, _ellipse_fn, (X, Y, T), M, huber_px ** 4, iterations, step_tol=tol)
-    p[:, 4:8] /= TIME_SCALE_S
-    return p.cpu().numpy()
+    p0[:, 2:4] = C[:, 3:5] * TIME_SCALE_S
+    q0 = abc / qscale
+    q0[:, 1] *= 0.5
+    circle_q = torch.tensor([1.0, 0.0, 1.0], dtype=dt, device=device)
+    p0[:, 4:7] = torch.where(ok[:, None], q0, circle_q)
+    p0[:, 7] = 2.0 * C[:, 5] * TIME_SCALE_S / C[:, 2]  # r = m^2: dr / r = 2 dm / m
+    if side is not None and grazing_px is not None:
+        M = M * ~_grazing(p0, X, Y, T, S, C[:, 2] ** 2, float(grazing_px))
+    tol = [1e-3, 1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-4] + ([1e-3] if free_e else [])
+    tol = torch.tensor(tol, dtype=dt, device=device)
+
+    def fn(q, xx, yy, tt, ss, ee, kk, jacobian=True):
+        return _ellipse_radial_fn(q, xx, yy, tt, ss, ee, kk, jacobian)
+
+    p = robust_lm(p0, fn, (X, Y, T, S, E, qscale.expand(B, 1).contiguous()), M, huber_px, iterations, step_tol=tol)
+    e_out = p[:, 8] if free_e else E[:, 0]
+    out = _radial_to_output(p, qscale, e_out)
+    out[:, 4:8] /= TIME_SCALE_S
+    return out.cpu().numpy()

@@ -6,6 +6,10 @@ RUN/CHASE/OTHER classification -> cluster pairing -> pixel-unique pair events. T
 batched time-varying circle fits -> radius and overlap filters -> grid recognition per window
 (``cv2.findCirclesGrid`` on the point set) -> incomplete-grid tracking -> batched time-varying ellipse
 refinement of every grid circle -> ``GridDetections`` with centre, centre velocity and event span per point.
+
+Windows go through normal flows, clustering and pair events in batches of ``window_batch`` (their time surfaces
+stacked in one image); pairing runs per window. The ellipse refinement models the edge offset between the
+leading and trailing arcs of a moving disc (``ekalibr_torch.events._fit``), estimated once per stream.
 """
 from __future__ import annotations
 
@@ -16,12 +20,13 @@ import numpy as np
 
 from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.events._clusters import cluster_flows, gather_pair_events, match_clusters
+from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
 from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages
 from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
 from ekalibr_torch.events._grid import find_grid_in_points, match_to_prediction
 from ekalibr_torch.events._normal_flow import estimate_normal_flows
-from ekalibr_torch.events._sae import SurfaceOfActiveEvents, decayed_surface, refractory_mask, trigger_indices
+from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, decayed_surface, refractory_mask,
+                                      trigger_indices)
 from ekalibr_torch.events._tracking import track_incomplete
 
 
@@ -36,6 +41,7 @@ class _PairSet:
     ev_x: np.ndarray
     ev_y: np.ndarray
     ev_t: np.ndarray  # seconds from the window's trigger time
+    ev_s: np.ndarray  # (E,) int8 side: +1 RUN cluster (leading edge), -1 CHASE cluster (trailing edge)
 
 
 def _empty_detections(events: EventStream, board: CalibrationBoard) -> GridDetections:
@@ -46,7 +52,7 @@ def _empty_detections(events: EventStream, board: CalibrationBoard) -> GridDetec
 
 
 def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray | None, config: FrontEndConfig,
-                   width_out: int, iterations: int):
+                   width_out: int, iterations: int, **fit_kw):
     """Run ``fit`` on the pairs ``groups_sel`` (global ids), chunked and sorted by event count."""
     out = np.full((groups_sel.shape[0], width_out), np.nan)
     if groups_sel.shape[0] == 0:
@@ -54,7 +60,7 @@ def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray 
     all_counts = np.bincount(ps.ev_pair, minlength=ps.window.shape[0])
     starts = np.concatenate([[0], np.cumsum(all_counts)])
     counts = all_counts[groups_sel]
-    cap = config.max_fit_events
+    cap = config.max_fit_events if extra is not None else config.max_circle_fit_events
     used = counts if cap is None else np.minimum(counts, int(cap))
     order = np.argsort(used, kind="stable")
     budget = 2_000_000  # padded samples per chunk
@@ -69,17 +75,33 @@ def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray 
         pos = np.arange(local.shape[0]) - np.repeat(np.cumsum(lens) - lens, lens)
         # evenly spaced subsample (in time order) when a circle has more than ``cap`` events
         ev = starts[g][local] + (pos * counts[idx][local]) // np.maximum(lens[local], 1)
-        mask, (x, y, t) = pad_groups(local, g.shape[0], ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev])
+        mask, (x, y, t, sd) = pad_groups(local, g.shape[0], ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev], ps.ev_s[ev])
         with torch_threads(config.fit_threads):
             if extra is None:
                 res = fit(x, y, t, mask, ps.center0[g], ps.radius0[g], config.point_to_circle_dist_thd_px,
                           iterations, device=config.device)
             else:
-                res = fit(x, y, t, mask, extra[idx], config.point_to_circle_dist_thd_px, iterations,
-                          device=config.device)
+                kw = dict(fit_kw)
+                if "side" in kw:
+                    kw["side"] = sd
+                huber = (config.ellipse_huber_px if kw.get("model", "radial") == "radial"
+                         else config.point_to_circle_dist_thd_px)
+                res = fit(x, y, t, mask, extra[idx], huber, iterations, device=config.device, **kw)
         out[idx] = res
         i += n
     return out
+
+
+def _estimate_edge_offset(uq: np.ndarray, ps: _PairSet, circles: np.ndarray, config: FrontEndConfig) -> float:
+    """Edge offset e of the stream: median of per-ellipse estimates on (at most) ``edge_offset_circles``
+    ellipses evenly spread over the stream (e is a property of the sensor and the board contrast)."""
+    n = min(uq.shape[0], int(config.edge_offset_circles))
+    sub = uq[np.linspace(0, uq.shape[0] - 1, n).round().astype(np.int64)] if n < uq.shape[0] else uq
+    ell = _fit_in_chunks(fit_ellipses, sub, ps, circles[sub], config, 10, config.ellipse_fit_iterations, side=True,
+                         edge_offset=None, model="radial", grazing_px=config.edge_offset_grazing_px)
+    e = ell[:, 9]
+    e = e[np.isfinite(e)]
+    return float(np.median(e)) if e.shape[0] else 0.0
 
 
 def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEndConfig | None = None
@@ -137,7 +159,7 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
     rng = np.random.default_rng(config.seed)
     cos_thd = config.circle_cluster_pair_dir_thd_deg
     win_list, c0_list, r0_list = [], [], []
-    evp, evx, evy, evt = [], [], [], []
+    evp, evx, evy, evt, evs = [], [], [], [], []
     n_pairs_total = 0
     # accepted events once; window k adds the accepted events in (trigger k-1, trigger k]
     tic = time.perf_counter()
@@ -145,48 +167,87 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
     ax, ay, at, ap = events.x[acc_idx], events.y[acc_idx], events.t_ns[acc_idx], events.polarity[acc_idx]
     acc_end = np.searchsorted(acc_idx, trig, side="right")
     timings["sae"] += time.perf_counter() - tic
+    # windows are processed in batches: their time surfaces (relative to their own trigger times) are stacked
+    # every `period` rows (blank rows between), so that normal flows, clustering and pair events run once per
+    # batch instead of once per window; pairing stays per window
+    gap = max(int(config.cluster_dilate_size), 2 * int(config.win_size_in_plane_fit)) + 1
+    step = 2 * int(config.win_size_in_plane_fit)
+    period = -(-(H + gap) // step) * step
+    nb = max(1, int(config.window_batch))
     a0 = 0
-    for k in range(G):
+    for k0 in range(0, G, nb):
+        ks = range(k0, min(G, k0 + nb))
+        nk = len(ks)
         tic = time.perf_counter()
-        i1 = int(trig[k])
-        a1 = int(acc_end[k])
-        sae.update(ax[a0:a1], ay[a0:a1], at[a0:a1], ap[a0:a1])
-        a0 = a1
-        t_now = int(events.t_ns[i1])
-        T, pol = sae.time_surface()
+        T_all = np.full((nk * period, W), NO_EVENT, np.int64)
+        pol_all = np.zeros((nk * period, W), bool)
+        t_nows = []
+        for j, k in enumerate(ks):
+            a1 = int(acc_end[k])
+            sae.update(ax[a0:a1], ay[a0:a1], at[a0:a1], ap[a0:a1])
+            a0 = a1
+            t_now = int(events.t_ns[int(trig[k])])
+            t_nows.append(t_now)
+            T, pol = sae.time_surface()
+            tile = T_all[j * period:j * period + H]
+            np.subtract(T, t_now, out=tile, where=T != NO_EVENT)
+            pol_all[j * period:j * period + H] = pol
         timings["sae"] += time.perf_counter() - tic
         tic = time.perf_counter()
-        flows = estimate_normal_flows(T, t_now, config.decay_ns, config.win_size_in_plane_fit,
+        flows = estimate_normal_flows(T_all, 0, config.decay_ns, config.win_size_in_plane_fit,
                                       config.ransac_max_iterations, config.ransac_inlier_ratio_thd,
-                                      config.event_to_plane_time_dist_thd_s, config.max_normal_flow_px_s, rng)
+                                      config.event_to_plane_time_dist_thd_s, config.max_normal_flow_px_s, rng,
+                                      tile_period=period, tile_height=H)
         timings["normal_flow"] += time.perf_counter() - tic
         tic = time.perf_counter()
-        cl = cluster_flows(flows, pol, config.cluster_dilate_size, config.valid_cluster_area_thd,
+        cl = cluster_flows(flows, pol_all, config.cluster_dilate_size, config.valid_cluster_area_thd,
                            label_image=config.keep_images)
-        pairs = match_clusters(cl, cos_thd)
-        pid, x, y, t, _side = gather_pair_events(flows, cl, pairs, W)
+        cl_win = (cl.center[:, 1] // period).astype(np.int64) if len(cl) else np.zeros(0, np.int64)
+        fl_win = flows.xy[:, 1] // period
+        pair_list = []
+        for j, k in enumerate(ks):
+            idx = np.nonzero(cl_win == j)[0]
+            sub = Clusters(cl.flow_cluster[:0], cl.center[idx], cl.direction[idx], cl.polarity[idx], cl.kind[idx],
+                           cl.label_image[:0, :0])
+            pr = match_clusters(sub, cos_thd)
+            pair_list.append(idx[pr])
+            diag.num_clusters[k] = idx.shape[0]
+            diag.num_pairs[k] = pr.shape[0]
+        diag.num_flows[k0:k0 + nk] = np.bincount(fl_win, minlength=nk)[:nk]
+        pairs = np.concatenate(pair_list) if pair_list else np.zeros((0, 2), np.int64)
+        pid, x, y, t, side = gather_pair_events(flows, cl, pairs, W)
         timings["clusters"] += time.perf_counter() - tic
-        diag.num_flows[k] = len(flows)
-        diag.num_clusters[k] = len(cl)
-        diag.num_pairs[k] = pairs.shape[0]
         if pairs.shape[0]:
-            cc, cr = cl.center[pairs[:, 0]], cl.center[pairs[:, 1]]
-            win_list.append(np.full(pairs.shape[0], k, np.int64))
+            pwin = np.repeat(np.arange(nk), [len(p_) for p_ in pair_list])
+            cc, cr = cl.center[pairs[:, 0]].copy(), cl.center[pairs[:, 1]].copy()
+            cc[:, 1] -= pwin * period
+            cr[:, 1] -= pwin * period
+            win_list.append(k0 + pwin)
             c0_list.append(0.5 * (cc + cr))
             r0_list.append(0.5 * np.linalg.norm(cc - cr, axis=1))
             evp.append(pid + n_pairs_total)
             evx.append(x.astype(np.float32))  # integer pixels: exact in float32, half the memory
-            evy.append(y.astype(np.float32))
+            evy.append((y - pwin[pid] * period).astype(np.float32))
             evt.append(t)
+            evs.append((2 * side.astype(np.int8) - 1).astype(np.int8))
             n_pairs_total += pairs.shape[0]
         if diag.images is not None:
-            fl = np.concatenate([flows.xy.astype(np.float64), flows.nf], 1) if len(flows) else np.zeros((0, 4))
-            diag.images.append(WindowImages(t_now, decayed_surface(T, t_now, config.decay_s), pol.copy(), fl,
-                                            cl.label_image, cl.kind.copy(), np.zeros((0, 3)), False))
+            for j, k in enumerate(ks):
+                fm = fl_win == j
+                xy = flows.xy[fm].astype(np.float64)
+                xy[:, 1] -= j * period
+                fl = np.concatenate([xy, flows.nf[fm]], 1) if fm.any() else np.zeros((0, 4))
+                idx = np.nonzero(cl_win == j)[0]
+                lab = cl.label_image[j * period:j * period + H]
+                lab = np.where(lab >= 0, np.searchsorted(idx, np.maximum(lab, 0)), -1).astype(np.int32)
+                T_rel = T_all[j * period:j * period + H]
+                diag.images.append(WindowImages(t_nows[j], decayed_surface(T_rel, 0, config.decay_s),
+                                                pol_all[j * period:j * period + H].copy(), fl, lab,
+                                                cl.kind[idx].copy(), np.zeros((0, 3)), False))
 
     cat = lambda lst, dt, shape=(0,): np.concatenate(lst) if lst else np.zeros(shape, dt)  # noqa: E731
     ps = _PairSet(cat(win_list, np.int64), cat(c0_list, np.float64, (0, 2)), cat(r0_list, np.float64),
-                  cat(evp, np.int64), cat(evx, np.float32), cat(evy, np.float32), cat(evt, np.float64))
+                  cat(evp, np.int64), cat(evx, np.float32), cat(evy, np.float32), cat(evt, np.float64), cat(evs, np.int8))
     Q = ps.window.shape[0]
 
     # batched time-varying circle fits over every pair of every window
@@ -276,7 +337,15 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
     centers = circles[:, 0:2].copy()
     vel = circles[:, 3:5].copy()
     if config.refine_ellipses and uq.shape[0]:
-        ell = _fit_in_chunks(fit_ellipses, uq, ps, circles[uq], config, 9, config.ellipse_fit_iterations)
+        ell_kw = {}
+        if config.ellipse_model == "radial":
+            e = config.edge_offset_px
+            if e is None:
+                e = _estimate_edge_offset(uq, ps, circles, config)
+            diag.edge_offset_px = float(e)
+            ell_kw = dict(side=True, edge_offset=float(e))
+        ell_kw["model"] = config.ellipse_model
+        ell = _fit_in_chunks(fit_ellipses, uq, ps, circles[uq], config, 10, config.ellipse_fit_iterations, **ell_kw)
         shift = np.linalg.norm(ell[:, 0:2] - circles[uq, 0:2], axis=1)
         # a diverged refinement (non-finite, or centre moved by more than max(2 px, r / 2)) keeps the circle
         ok = np.isfinite(ell).all(1) & (shift < np.maximum(2.0, 0.5 * r_mean[uq]))

@@ -23,7 +23,7 @@ NO_EVENT = np.iinfo(np.int64).min
 def stable_argsort_u32(key: np.ndarray) -> np.ndarray:
     """Stable argsort of non-negative integer keys < 2^32 by two 16-bit radix passes (numpy sorts 16-bit
     integers with radix sort: ~3x faster than its stable sort of int64 keys on millions of events)."""
-    k = np.asarray(key, dtype=np.int64)
+    k = np.asarray(key)
     if k.shape[0] and int(k.max()) < 1 << 16:
         return np.argsort(k.astype(np.uint16), kind="stable")
     o = np.argsort((k & 0xFFFF).astype(np.uint16), kind="stable")
@@ -31,7 +31,7 @@ def stable_argsort_u32(key: np.ndarray) -> np.ndarray:
 
 
 def refractory_mask(x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np.ndarray, width: int,
-                    refractory_ns: int) -> np.ndarray:
+                    refractory_ns: int, chunk: int = 1 << 16) -> np.ndarray:
     """Events accepted by the SAE refractory rule.
 
     Args:
@@ -40,45 +40,77 @@ def refractory_mask(x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np
         polarity: (N,) bool.
         width: image width (pixel index = y * width + x).
         refractory_ns: same-polarity refractory period, ns.
+        chunk: events per vectorised block (the state between blocks is eKalibr's per-pixel saeLatest maps;
+            blocks keep the sorts in cache: ~4x faster than one global sort on tens of millions of events).
 
     Returns:
         (N,) bool, True for events that update the SAE.
+
+    Inside a block, in pixel-sorted (stable: time-ordered) order, an event whose previous event at the pixel has
+    the same polarity is accepted iff it comes more than the refractory period after it (that previous event is
+    the latest of its polarity, and the other polarity did not fire since). Otherwise the latest raw times of
+    both polarities at that moment (from the block, or from the maps for the first event of a pixel in the
+    block) decide: accept when there is no earlier same-polarity event, when the other polarity fired strictly
+    more recently, or when the same-polarity event is older than the refractory period.
     """
     n = t_ns.shape[0]
+    acc = np.zeros(n, bool)
     if n == 0:
-        return np.zeros(0, bool)
-    pix = y.astype(np.int64) * int(width) + x.astype(np.int64)
+        return acc
+    pix_all = y.astype(np.int64) * int(width) + x.astype(np.int64)
+    npix = int(pix_all.max()) + 1
+    latest = np.full((2, npix), NO_EVENT, np.int64)  # eKalibr's saeLatest[p], raw event times
+    for c0 in range(0, n, int(chunk)):
+        sl = slice(c0, min(n, c0 + int(chunk)))
+        acc[sl] = _refractory_block(pix_all[sl], t_ns[sl], polarity[sl], refractory_ns, latest)
+    return acc
+
+
+def _refractory_block(pix: np.ndarray, t_in: np.ndarray, pol: np.ndarray, refractory_ns: int,
+                      latest: np.ndarray) -> np.ndarray:
+    """One block of ``refractory_mask``; updates ``latest`` (2, npix) in place."""
+    n = t_in.shape[0]
     order = stable_argsort_u32(pix)  # stable: time order inside a pixel
-    p, t, q = pix[order], t_ns[order], polarity[order]
-    same_pix = np.zeros(n, bool)
-    same_pix[1:] = p[1:] == p[:-1]
-    # runs of equal (pixel, polarity) in pixel-sorted order; inside a pixel, runs alternate polarity
-    run_start = ~same_pix.copy()
-    run_start[1:] |= q[1:] != q[:-1]
-    run_id = np.cumsum(run_start) - 1
-    run_first = np.nonzero(run_start)[0]
-    run_last = np.append(run_first[1:] - 1, n - 1)
-    run_pix = p[run_first]
-    # time of the previous same-polarity event at the pixel (latest[p] before the event):
-    #  inside a run the previous event; at a run start the last event of the run two back, if same pixel
-    has_same = np.zeros(n, bool)
-    t_same = np.zeros(n, np.int64)
-    inner = ~run_start
-    has_same[inner] = True
-    t_same[inner] = t[np.nonzero(inner)[0] - 1]
-    r = run_id[run_start]
-    two_back = r >= 2
-    ok2 = np.zeros(r.shape[0], bool)
-    ok2[two_back] = run_pix[r[two_back] - 2] == run_pix[r[two_back]]
-    idx_start = run_first
-    has_same[idx_start[ok2]] = True
-    t_same[idx_start[ok2]] = t[run_last[r[ok2] - 2]]
-    # the previous event at the pixel has the other polarity (a run start inside a pixel) and fired strictly
-    # after latest[p]: the opposite polarity fired more recently
-    t_prev = np.zeros(n, np.int64)
-    t_prev[1:] = t[:-1]
-    opp_later = run_start & same_pix & (~has_same | (t_prev > t_same))
-    acc_s = ~has_same | (t - t_same > refractory_ns) | opp_later
+    p, t, q = pix[order], t_in[order], pol[order]
+    qi = q.astype(np.int64)
+    same_pix = p[1:] == p[:-1]  # event i + 1 has the same pixel as event i
+    same_pol = q[1:] == q[:-1]
+    inner = same_pix & same_pol
+    acc_s = np.empty(n, bool)
+    acc_s[0] = True
+    acc_s[1:] = t[1:] - t[:-1] > refractory_ns  # (only kept where inner)
+    # the other events: the first of a pixel in the block, and polarity switches inside a pixel
+    other = np.ones(n, bool)
+    other[1:] = ~inner
+    oi = np.flatnonzero(other)
+    first_of_pix = np.ones(n, bool)
+    first_of_pix[1:] = ~same_pix
+    # latest same-polarity and opposite-polarity raw times before each of these events
+    lp = latest[qi[oi], p[oi]]  # from the maps (valid for the first event of a pixel)
+    lq = latest[1 - qi[oi], p[oi]]
+    sw = ~first_of_pix[oi]  # polarity switch inside a pixel: the previous event has the other polarity
+    if sw.any():
+        i = oi[sw]
+        lq_sw = t[i - 1]
+        # the latest same-polarity event: the end of the run two back if it lies in the same pixel, else the map
+        k = np.searchsorted(oi, i)  # rank among the "other" events: oi[k - 1] starts the opposite run
+        j = oi[k - 1] - 1
+        in_pix = (j >= 0) & (p[np.maximum(j, 0)] == p[i])
+        lp_sw = np.where(in_pix, t[np.maximum(j, 0)], latest[qi[i], p[i]])
+        lp[sw], lq[sw] = lp_sw, lq_sw
+    acc_s[oi] = (lp == NO_EVENT) | (t[oi] - lp > refractory_ns) | (lq > lp)
+    # maps after the block: the last raw time of each polarity at each pixel (the last occurrence in sorted order)
+    last = np.ones(n, bool)
+    last[:-1] = (p[1:] != p[:-1]) | (q[1:] != q[:-1])  # end of a (pixel, polarity) run
+    li = np.flatnonzero(last)
+    # runs alternate polarity inside a pixel: the last event of each polarity ends one of the pixel's last two runs
+    pl = p[li]
+    last_of_pix = np.ones(li.shape[0], bool)
+    last_of_pix[:-1] = pl[1:] != pl[:-1]
+    keep = last_of_pix.copy()
+    keep[:-1] |= last_of_pix[1:] & (pl[1:] == pl[:-1])
+    li = li[keep]
+    latest[qi[li], p[li]] = t[li]  # (pixel, polarity) pairs are now unique
     acc = np.empty(n, bool)
     acc[order] = acc_s
     return acc

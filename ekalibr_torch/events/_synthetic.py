@@ -126,6 +126,7 @@ def generate_sequence(
     noise_rate_hz: float = 0.05,
     seed: int = 0,
     name: str = "synthetic_events",
+    edge_lead_px: tuple[float, float] = (0.0, 0.0),
 ) -> SyntheticSequence:
     """Events of a moving circle-grid board with exact disc-centre ground truth.
 
@@ -140,6 +141,10 @@ def generate_sequence(
         burst_prob: probability that a crossing emits a second same-polarity event 0.2-3 ms later.
         noise_rate_hz: background-activity noise per pixel, events/s.
         seed: RNG seed.
+        edge_lead_px: (a, b): a pixel fires when a disc's boundary is still a px (entering, darkening) or already
+            b px (leaving, brightening) from its centre, i.e. the leading edge is seen at radius R + a and the
+            trailing one at R - b, as a DVS does (``ekalibr_torch.events._fit``); (0, 0): crossings of the pixel
+            centre.
 
     Returns:
         SyntheticSequence with the (time-sorted) events and ground-truth accessors.
@@ -162,6 +167,8 @@ def generate_sequence(
     r_lo = R * motion.px_per_m * (1 - abs(motion.scale_amp)) * (1 - abs(motion.aniso)) * 0.85 - speed - 1.5
     r_hi = R * scale_max + speed + 1.5
     dq_max = 1.5 * speed / scale_min + 1e-4  # board-frame motion of a pixel within one segment, metres
+    lead_a, lead_b = (float(v) / motion.px_per_m for v in edge_lead_px)  # board metres (approximately)
+    dq_max += max(abs(lead_a), abs(lead_b))
     off = np.arange(-half, half + 1)
     oy, ox = np.meshgrid(off, off, indexing="ij")
     ox, oy = ox.ravel(), oy.ravel()
@@ -193,12 +200,12 @@ def generate_sequence(
         d = q1 - q0
         a = (d * d).sum(1)
         b = 2.0 * (w * d).sum(1)
-        c = (w * w).sum(1) - R * R
-        disc = b * b - 4 * a * c
-        ok = (disc > 0) & (a > 0)
-        sq = np.sqrt(np.where(ok, disc, 0.0))
         a_safe = np.where(a > 0, a, 1.0)
-        for sign, pol in ((-1.0, False), (1.0, True)):  # entering -> darker -> negative
+        for sign, pol, r_cross in ((-1.0, False, R + lead_a), (1.0, True, R - lead_b)):  # entering: negative
+            c = (w * w).sum(1) - r_cross * r_cross
+            disc = b * b - 4 * a * c
+            ok = (disc > 0) & (a > 0)
+            sq = np.sqrt(np.where(ok, disc, 0.0))
             u = (-b + sign * sq) / (2 * a_safe)
             hit = ok & (u >= 0) & (u < 1)
             t_hit = t_knots[seg[hit]] + u[hit] * segment_s

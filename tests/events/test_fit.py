@@ -3,7 +3,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.events import fit_circles, fit_ellipses
-from ekalibr_torch.events._fit import _circle_fn, _ellipse_fn, pad_groups
+from ekalibr_torch.events._fit import _circle_fn, _ellipse_fn, _ellipse_radial_fn, pad_groups
 
 
 def _moving_circles(rng, B, n=120, noise=0.05, outliers=0.05, aspect=1.0, theta=0.0):
@@ -63,6 +63,57 @@ def test_analytic_jacobians_match_autograd():
             Jb = torch.autograd.functional.jacobian(lambda q: fn(q[None], X[b:b + 1], Y[b:b + 1], T[b:b + 1],
                                                                  jacobian=False)[0][0], p[b])
             torch.testing.assert_close(J[b], Jb, rtol=1e-9, atol=1e-9)
+
+
+def test_radial_jacobian_matches_autograd():
+    rng = np.random.default_rng(3)
+    B, N = 3, 9
+    ang = rng.uniform(0, 2 * np.pi, (B, N))
+    X = torch.as_tensor(10 + 5 * np.cos(ang) + rng.normal(0, 0.3, (B, N)))
+    Y = torch.as_tensor(10 + 4 * np.sin(ang) + rng.normal(0, 0.3, (B, N)))
+    T = torch.as_tensor(rng.uniform(-1, 0, (B, N)))
+    S = torch.as_tensor(np.sign(rng.normal(size=(B, N))))
+    E = torch.full((B, 1), 0.2, dtype=torch.float64)
+    K = torch.full((B, 1), 1 / 400.0, dtype=torch.float64)
+    for P in (8, 9):  # e fixed, e free
+        p = torch.as_tensor(rng.normal(0, 0.05, (B, P))) + torch.tensor([10.0, 10.0, 0.1, 0.1, 16.0, 0.5, 25.0, 0.05,
+                                                                         0.1][:P])
+        _, J = _ellipse_radial_fn(p, X, Y, T, S, E, K)
+        for b in range(B):
+            Jb = torch.autograd.functional.jacobian(
+                lambda q: _ellipse_radial_fn(q[None], X[b:b + 1], Y[b:b + 1], T[b:b + 1], S[b:b + 1], E[b:b + 1],
+                                             K[b:b + 1], jacobian=False)[0][0], p[b])
+            torch.testing.assert_close(J[b], Jb, rtol=1e-8, atol=1e-9)
+
+
+def test_radial_ellipse_with_edge_offset():
+    """Leading-edge samples on r + e, trailing ones on r - e: the centre is recovered and e estimated."""
+    rng = np.random.default_rng(4)
+    B, n, e_true = 32, 128, 0.25
+    c0 = rng.uniform(50, 250, (B, 2))
+    v = rng.uniform(-300, 300, (B, 2))
+    r = rng.uniform(5, 10, B)
+    t = rng.uniform(-0.02, 0.0, (B, n))
+    ang = rng.uniform(0, 2 * np.pi, (B, n))
+    u = np.stack([np.cos(ang), np.sin(ang)], -1)
+    side = np.where((u * v[:, None]).sum(-1) > 0, 1.0, -1.0)  # leading half: ahead of the motion
+    rad = r[:, None] + side * e_true + rng.normal(0, 0.03, (B, n))
+    x = c0[:, 0:1] + v[:, 0:1] * t + rad * u[..., 0]
+    y = c0[:, 1:2] + v[:, 1:2] * t + rad * u[..., 1]
+    mask = np.ones_like(x, bool)
+    circ = fit_circles(x, y, t, mask, c0 + rng.normal(0, 0.5, c0.shape), r)
+    # one circle through both edges is displaced along the motion by ~ 4 e / pi
+    vdir = v / np.linalg.norm(v, axis=1, keepdims=True)
+    assert np.median(((circ[:, 0:2] - c0) * vdir).sum(1)) > 0.2
+    free = fit_ellipses(x, y, t, mask, circ, 0.1, 20, side=side, edge_offset=None)
+    assert abs(np.median(free[:, 9]) - e_true) < 0.03
+    fixed = fit_ellipses(x, y, t, mask, circ, 0.1, 20, side=side, edge_offset=e_true)
+    assert np.abs(fixed[:, 0:2] - c0).max() < 0.05
+    assert np.abs(fixed[:, 4:6] - v).max() < 10.0
+    np.testing.assert_allclose(np.sqrt(fixed[:, 2] ** 2 * fixed[:, 3] ** 2), r, atol=0.05)
+    # eKalibr's algebraic residual keeps the displacement
+    alg = fit_ellipses(x, y, t, mask, circ, 2.0, 50, model="algebraic")
+    assert np.median(((alg[:, 0:2] - c0) * vdir).sum(1)) > 0.2
 
 
 def test_pad_groups_layout():

@@ -75,6 +75,34 @@ def test_intermediate_images(asym_run):
     assert diag.num_accepted_events < diag.num_events  # the bursts were suppressed
 
 
+def test_edge_offset_is_estimated_and_removed():
+    """A DVS-like lead (leading edge seen 0.1 px outside the disc, trailing edge 0.4 px inside) displaces a single
+    fitted ellipse along the motion; the radial model with the estimated edge offset (0.25 px) removes it."""
+    seq = generate_sequence(duration_s=0.4, seed=5, edge_lead_px=(0.1, 0.4))
+    det, diag = extract_grids(seq.events, seq.board)
+    assert abs(diag.edge_offset_px - 0.25) < 0.03
+    rms, wrong, _ = _score(seq, det)
+    assert rms <= 0.1 and wrong == 0
+    det0, diag0 = extract_grids(seq.events, seq.board, FrontEndConfig(edge_offset_px=0.0))
+    rms0, _, _ = _score(seq, det0)
+    assert diag0.edge_offset_px == 0.0 and rms0 > 0.2
+
+
+def test_window_batches_match_single_windows(asym_run):
+    """Stacking windows for the vectorised stages changes nothing but the RANSAC draws."""
+    seq, det, diag = asym_run
+    ev = seq.events.slice_time(seq.t0_ns, seq.t0_ns + 300_000_000)
+    d1, g1 = extract_grids(ev, seq.board, FrontEndConfig(window_batch=1))
+    d16, g16 = extract_grids(ev, seq.board, FrontEndConfig(window_batch=16))
+    np.testing.assert_array_equal(g1.window_t_ns, g16.window_t_ns)
+    assert abs(g1.num_complete - g16.num_complete) <= 1
+    np.testing.assert_allclose(g1.num_flows, g16.num_flows, rtol=0.05)
+    common, i1, i16 = np.intersect1d(d1.t_ns, d16.t_ns, return_indices=True)
+    assert common.shape[0] >= 0.9 * len(d1)
+    ok = d1.valid[i1] & d16.valid[i16]
+    assert np.abs(d1.pixels[i1] - d16.pixels[i16])[ok].max() < 0.1
+
+
 def test_partial_board_is_tracked():
     """Board partly outside the image: incomplete grids are tracked from complete neighbours."""
     seq = generate_sequence(motion=SyntheticMotion(center_px=(280.0, 130.0), rot_amp_rad=0.05), duration_s=0.5,
@@ -143,7 +171,9 @@ def test_chessboard_refused_and_config_checked():
     with pytest.raises(ConfigError):
         extract_grids(ev, CalibrationBoard(BoardType.CHESSBOARD, 9, 6, 0.025))
     for bad in (dict(decay_s=0.0), dict(ransac_inlier_ratio_thd=1.0), dict(cluster_dilate_size=0),
-                dict(circle_cluster_pair_dir_thd_deg=95.0), dict(min_radius_px=600.0)):
+                dict(circle_cluster_pair_dir_thd_deg=95.0), dict(min_radius_px=600.0), dict(ellipse_model="conic"),
+                dict(edge_offset_px=float("nan")), dict(ellipse_huber_px=0.0), dict(window_batch=0),
+                dict(edge_offset_circles=0)):
         with pytest.raises(ConfigError):
             FrontEndConfig(**bad)
 
