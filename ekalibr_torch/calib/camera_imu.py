@@ -40,8 +40,8 @@ class CameraImuConfig:
     (needs gyro/accel_random_walk > 0), which removes the bias drift's pull on lever arms and gravity.
     priors: :class:`ekalibr_torch.calib.priors.SpatTempPrior` s (eKalibr spat-temp-priori semantics: fixed
     when relative to the reference IMU, weight-1e4 soft factors otherwise).
-    circle_radius_m: radius of the board's circles; when given, every detection is corrected from the
-    imaged-ellipse centre to the projected circle centre (``calib.circle_bias``) before init and batch. None
+    circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
+    imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
     """
 
@@ -190,14 +190,10 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
-    bias_info = None
-    if cfg.circle_radius_m:
-        rig, bias_info = debias_rig(rig, cameras, float(cfg.circle_radius_m))
+
     icfg = InitConfig(knot_dt_s=cfg.knot_dt_s, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
                       time_padding_s=cfg.time_offset_padding_s)
     est = align_initialize(rig, None, icfg, cameras)
-    if bias_info is not None:
-        est.diagnostics["circle_centre_correction"] = bias_info
     return InitialState(estimate_to_result(est, rig, cameras), est)
 
 
@@ -234,6 +230,22 @@ def _stats_dict(stats) -> dict:
 
 
 _PRIOR_KEY = {"rotation": "R", "position": "p", "time_offset": "dt"}
+MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged, or its noise settings are wrong
+
+
+def _health_warnings(summaries, stats, sigmas) -> list[str]:
+    """Divergence / misfit checks of the batch solve (reported, never silently passed)."""
+    out = []
+    for k, s in enumerate(summaries):
+        if not s.success:
+            out.append(f"stage {k} did not converge ({s.termination}: {s.message})")
+        elif s.final_cost > s.initial_cost * (1 + 1e-9):
+            out.append(f"stage {k} ended above its initial cost ({s.initial_cost:.6g} -> {s.final_cost:.6g})")
+    for name, st in stats.items():
+        if name in sigmas and st.rms > MAX_NORMALISED_RMS:
+            out.append(f"{name}: residual RMS {st.rms:.3g} sigma (> {MAX_NORMALISED_RMS:g}): the solve diverged or the "
+                       f"noise setting of this sensor is far too small; do not trust the result")
+    return out
 
 
 def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) -> set:
@@ -296,9 +308,12 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     est, res0 = init.estimate, init.result
     if est is None or getattr(est, "spline", None) is None:
         raise ConfigError("batch_optimize: needs the initial rotation spline (run the init stage in this run)")
+    bias_info = None
     if cfg.circle_radius_m:
-        # the same correction as the init's, from its (already corrected-detection) PnP poses
-        rig, _ = debias_rig(rig, cameras, float(cfg.circle_radius_m), est.poses if est.poses else None)
+        # imaged-ellipse centres -> projected circle centres, with the init's PnP poses (the offset varies
+        # slowly with the pose: their mm-level errors do not matter); the init itself is not sensitive to it
+        rig, bias_info = debias_rig(rig, cameras, float(cfg.circle_radius_m), est.poses if est.poses else None)
+        say("batch: circle-centre correction " + ", ".join(f"{c} {i['rms_px']:.3f} px RMS" for c, i in bias_info.items()))
     ref = rig.reference_imu
     imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
     cam_names = sorted(rig.detections)
@@ -443,6 +458,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     except Exception as exc:  # reported, not fatal: the estimate itself is still valid
         say(f"batch: covariance not available ({exc})")
     stats = residual_statistics(sol)
+    warnings = _health_warnings(summaries, stats, sig)
+    for w in warnings:
+        say(f"batch: WARNING: {w}")
     ex, imus_out, cams_out = {}, {}, {}
     deg = 180.0 / np.pi
 
@@ -468,6 +486,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     diag = dict(res0.diagnostics)
     diag["batch"] = [{"termination": s.termination, "iterations": s.iterations, "initial_cost": round(s.initial_cost, 3),
                       "final_cost": round(s.final_cost, 3), "seconds": round(s.total_time, 3)} for s in summaries]
+    if warnings:
+        diag["warnings"] = warnings
+    if bias_info is not None:
+        diag["circle_centre_correction"] = bias_info
     if cov is not None and grav in cov.offsets:
         # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
         diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()

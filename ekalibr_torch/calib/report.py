@@ -85,7 +85,11 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
 
 
 def format_report(result: CalibrationResult, truth: CalibrationResult | None = None) -> str:
-    parts = ["ekalibr_torch calibration report", "=" * 32, "", format_parameter_table(result, truth), ""]
+    parts = ["ekalibr_torch calibration report", "=" * 32, ""]
+    warnings = (result.diagnostics or {}).get("warnings", [])
+    if warnings:
+        parts += [f"WARNING: {w}" for w in warnings] + [""]
+    parts += [format_parameter_table(result, truth), ""]
     if result.residual_stats:
         parts.append("residuals (normalised = in units of the configured noise sigma; ~1 means the noise model fits)")
         parts.append(f"{'group':<28} {'count':>8} {'rms':>12} {'normalised rms':>15}")

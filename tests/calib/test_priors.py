@@ -113,3 +113,4 @@ def test_prior_residuals_vanish_at_the_stated_relation():
                                      prior=torch.tensor(0.009, dtype=d), w=1.0).abs().max()) < 1e-12
     r = rotation_prior_residual(so3_exp(torch.tensor([0.0, 0.0, 1e-3], dtype=d)) @ R1, R2, prior=R21, w=1.0)
     assert abs(float(r.norm()) - 1e-3) < 1e-9
+
