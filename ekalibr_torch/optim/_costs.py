@@ -185,6 +185,23 @@ class _SplineCost(Cost):
         self.num_dropped = int((~keep).sum())
         return t, keep
 
+    def _setup_imu_samples(self, field: str) -> None:
+        """Validate the (N, 3) IMU samples in ``field``, its weight and bias weights; drop the samples outside
+        the knot grid (allowing for the offset bounds) from all of them, and set ``self.t``."""
+        meas = getattr(self, field)
+        n = meas.shape[0]
+        self.bias_weights = _check_bias_weights(self.bias_weights, self.bias, n, meas, self.name)
+        t, keep = self._setup_time(self.t, self.so3, self.time_offset, n)
+        self.weight = _weight(self.weight, n, meas, self.name)
+        if not bool(keep.all()):
+            t = t[keep]
+            setattr(self, field, meas[keep])
+            if self.weight.ndim:
+                self.weight = self.weight[keep]
+            if self.bias_weights is not None:
+                self.bias_weights = self.bias_weights[keep]
+        self.t = t
+
     def _offset(self, values: Values, var: TimeOffsetVar | None):
         return None if var is None else values[var]
 
@@ -265,17 +282,7 @@ class GyroCost(_SplineCost):
         self.gyro = torch.as_tensor(self.gyro, dtype=self.so3.init.dtype)
         if self.gyro.ndim != 2 or self.gyro.shape[1] != 3:
             raise ShapeError(f"{self.name}: gyro must be (N, 3), got {tuple(self.gyro.shape)}")
-        self.bias_weights = _check_bias_weights(self.bias_weights, self.bias, self.gyro.shape[0], self.gyro,
-                                                self.name)
-        t, keep = self._setup_time(self.t, self.so3, self.time_offset, self.gyro.shape[0])
-        self.weight = _weight(self.weight, self.gyro.shape[0], self.gyro, self.name)
-        if not bool(keep.all()):
-            t, self.gyro = t[keep], self.gyro[keep]
-            if self.weight.ndim:
-                self.weight = self.weight[keep]
-            if self.bias_weights is not None:
-                self.bias_weights = self.bias_weights[keep]
-        self.t = t
+        self._setup_imu_samples("gyro")
 
     @property
     def num_residuals(self) -> int:
@@ -372,17 +379,7 @@ class AccelCost(_SplineCost):
             raise ShapeError(f"{self.name}: pos must be a 3-D RnKnots on the same knot grid as so3")
         if not isinstance(self.gravity, Variable):
             self.gravity = torch.as_tensor(self.gravity, dtype=self.accel.dtype)
-        self.bias_weights = _check_bias_weights(self.bias_weights, self.bias, self.accel.shape[0], self.accel,
-                                                self.name)
-        t, keep = self._setup_time(self.t, self.so3, self.time_offset, self.accel.shape[0])
-        self.weight = _weight(self.weight, self.accel.shape[0], self.accel, self.name)
-        if not bool(keep.all()):
-            t, self.accel = t[keep], self.accel[keep]
-            if self.weight.ndim:
-                self.weight = self.weight[keep]
-            if self.bias_weights is not None:
-                self.bias_weights = self.bias_weights[keep]
-        self.t = t
+        self._setup_imu_samples("accel")
 
     @property
     def num_residuals(self) -> int:
