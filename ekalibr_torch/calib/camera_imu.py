@@ -30,7 +30,8 @@ class CameraImuConfig:
     huber_px: robust loss on reprojection. time_offset_padding_s: box bound on offsets around their value
     at the start of each stage. optimize_time_offsets: eKalibr OptTemporalParams.
     camera_sigma_px: reprojection noise (eKalibr: 1/1.25 = 0.8 px). imu_rate_hz: IMU factors downsampled to
-    at most this rate (every sample at <= 400 Hz, as eKalibr; the gyro noise sets the rotation extrinsics' floor).
+    at most this rate (default: every sample of an IMU up to 400 Hz; eKalibr decimates to ~100 Hz, which
+    costs sqrt(2) in the gyro-noise floor of the rotation extrinsics and time offsets at 200 Hz).
     estimate_gyro_rotation: also estimate each IMU's accelerometer-to-gyroscope rotation R_g_a in the last
     stage. Off by default, as in eKalibr (which never enables OPT_SO3_AtoG): next to the free gyro map it is
     weakly observable (0.1-0.2 deg std from 10-30 s of hand-held motion). Without it, an IMU whose triads
@@ -190,7 +191,6 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
-
     icfg = InitConfig(knot_dt_s=cfg.knot_dt_s, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
                       time_padding_s=cfg.time_offset_padding_s)
     est = align_initialize(rig, None, icfg, cameras)
