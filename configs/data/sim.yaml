@@ -2,7 +2,8 @@
 source: sim
 scenario: default          # "default" or a path to a scenario YAML (see configs/sim/)
 duration_s: 30.0
-detections: truth          # truth: the simulator's true ellipse centres + detection_noise_px; events: run the event front end
+detections: events         # events: run the event front end on the simulated events (default, ~3 min for 30 s);
+                           # truth: the simulator's true imaged-ellipse centres + detection_noise_px (fast)
 detection_noise_px: 0.2
-intrinsics: truth          # truth: cameras start from (and keep) the true intrinsics; estimate: run the intrinsics stage
+intrinsics: estimate       # estimate: run the intrinsics stage (default); truth: start from and keep the true intrinsics
 imus: true                 # false: simulate the cameras only (no IMU: the multi-camera calibration runs)

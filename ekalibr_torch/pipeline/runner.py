@@ -69,12 +69,15 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         from ekalibr_torch.calib.intrinsics import calibrate_intrinsics
 
         t0 = time.perf_counter()
+        estimated = []
         for name, det in data.rig.detections.items():
             res = calibrate_intrinsics(det)
             cameras[name] = res.camera
+            estimated.append(name)
             _say(f"intrinsics {name}: fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()}, "
                  f"RMS {res.rms_px:.3f} px")
         timings["intrinsics_s"] = time.perf_counter() - t0
+        _write_intrinsics(out_dir, {n: cameras[n] for n in estimated})
     missing = [n for n, c in cameras.items() if c is None]
     if missing:
         prev = _load_stage(cfg.resume_from, "intrinsics")
@@ -182,6 +185,26 @@ def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, 
     return _finish(cfg, out_dir, out, data, out.extras, timings, truth)
 
 
+def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
+    """The intrinsics stage's outputs: stages/intrinsics/ekalibr_param.yaml (for resume_from) and one
+    <camera>_sensor.yaml per camera in the EuRoC sensor.yaml layout (readable by data.intrinsics=file)."""
+    if not cameras:
+        return
+    from ekalibr_torch.calib.camera_imu import camera_calibration
+    from ekalibr_torch.io.atomic import atomic_write_text
+
+    cams = {n: camera_calibration(m) for n, m in cameras.items()}
+    write_ekalibr_param(CalibrationResult(next(iter(cams)), cameras=cams), out_dir / "stages" / "intrinsics" /
+                        "ekalibr_param.yaml")
+    for n, c in cams.items():
+        fmt = lambda v: "[" + ", ".join(f"{float(x):.10g}" for x in v) + "]"  # noqa: E731
+        text = (f"# {n}: intrinsics estimated by ekalibr_torch ({c.model})\nsensor_type: camera\n"
+                f"camera_model: pinhole\nresolution: [{c.width}, {c.height}]\nintrinsics: {fmt(c.intrinsics)}\n"
+                f"distortion_model: {'radial-tangential' if c.model == 'pinhole-radtan' else 'equidistant'}\n"
+                f"distortion_coefficients: {fmt(c.distortion)}\n")
+        atomic_write_text(out_dir / "intrinsics" / f"{n}_sensor.yaml", text)
+
+
 def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict, truth=None) -> None:
     o = cfg.output
     if o.ekalibr_param:
@@ -197,6 +220,13 @@ def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: 
         from ekalibr_torch.viz import plot_residuals
 
         plot_residuals(out_dir / "residuals.png", residuals, extras.get("sigmas"))
+    if o.get("detection_images", True) and data.rig.events and data.rig.detections:
+        from ekalibr_torch.viz.detection_images import write_detection_images
+
+        for name, det in data.rig.detections.items():
+            if name in data.rig.events:
+                write_detection_images(out_dir / "detections", data.rig.events[name], det,
+                                       every=int(o.get("detection_image_every", 50)))
     if o.rerun or o.viz == "rerun":
         from ekalibr_torch.viz import log_calibration
 

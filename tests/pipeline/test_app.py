@@ -57,3 +57,19 @@ def test_bad_config_gives_one_readable_error(tmp_path):
 def test_detections_source_missing_folder(tmp_path):
     proc, _ = _run(tmp_path, "data=detections", f"data.path={tmp_path / 'nope'}", name="bad3", sim=False)
     assert proc.returncode == 2 and "is not a folder" in proc.stderr
+
+
+def test_intrinsics_outputs_round_trip(tmp_path):
+    """The intrinsics stage's per-camera sensor.yaml reads back (data.intrinsics=file) to the same camera,
+    and its stage file serves resume_from."""
+    from ekalibr_torch.pipeline.data_sources import _camera_from_sensor_yaml
+    from ekalibr_torch.pipeline.runner import _write_intrinsics
+    from ekalibr_torch.sensors import PinholeRadtan
+
+    cam = PinholeRadtan(346, 260, 301.2, 300.4, 175.3, 128.1, dist=(-0.32, 0.11, 4e-4, -3e-4, 7e-4))
+    _write_intrinsics(tmp_path, {"cam_left": cam})
+    back = _camera_from_sensor_yaml(tmp_path / "intrinsics" / "cam_left_sensor.yaml")
+    np.testing.assert_allclose(back.intrinsics.detach().numpy(), cam.intrinsics.detach().numpy(), rtol=1e-10)
+    np.testing.assert_allclose(back.distortion.detach().numpy(), cam.distortion.detach().numpy(), rtol=1e-9)
+    res = read_ekalibr_param(tmp_path / "stages" / "intrinsics" / "ekalibr_param.yaml")
+    np.testing.assert_allclose(res.cameras["cam_left"].intrinsics, [301.2, 300.4, 175.3, 128.1], rtol=1e-10)
