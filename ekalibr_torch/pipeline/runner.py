@@ -65,6 +65,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
 
     # ---------------------------------------------------------------------------------- intrinsics
     cameras = dict(data.cameras)
+    intr_std: dict = {}
     if "intrinsics" in run and not data.fixed_intrinsics:
         from ekalibr_torch.calib.intrinsics import calibrate_intrinsics
 
@@ -74,8 +75,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             res = calibrate_intrinsics(det)
             cameras[name] = res.camera
             estimated.append(name)
-            _say(f"intrinsics {name}: fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()}, "
-                 f"RMS {res.rms_px:.3f} px")
+            intr_std[name] = (np.asarray(res.std_intrinsics, dtype=float), np.asarray(res.std_distortion, dtype=float))
+            _say(f"intrinsics {name}: fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
+                 f"(1 sigma {np.round(intr_std[name][0], 3).tolist()}), RMS {res.rms_px:.3f} px")
         timings["intrinsics_s"] = time.perf_counter() - t0
         _write_intrinsics(out_dir, {n: cameras[n] for n in estimated})
     missing = [n for n, c in cameras.items() if c is None]
@@ -133,6 +135,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         extras = out.extras
         write_ekalibr_param(final, out_dir / "stages" / "batch" / "ekalibr_param.yaml")
 
+    for n, (si, sd) in intr_std.items():  # the intrinsics stage's std devs travel to the final outputs
+        if n in final.cameras:
+            final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
     return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
 
 
