@@ -39,14 +39,12 @@ class SpatTempPrior:
 
 
 def _entries(section, where: str) -> list:
-    """eKalibr/cereal maps are lists of {key: {first, second}, value: ...}; a plain mapping is accepted too."""
+    """eKalibr/cereal maps are lists of {key: {first, second}, value: ...}."""
     if section is None:
         return []
-    if isinstance(section, dict):
-        section = [{"key": {"first": a, "second": b}, "value": v} for a, sub in section.items()
-                   for b, v in (sub or {}).items()] if all(isinstance(v, dict) for v in section.values()) else []
     if not isinstance(section, list):
-        raise ConfigError(f"{where}: expected a list of {{key: {{first, second}}, value}} entries")
+        raise ConfigError(f"{where}: expected a list of {{key: {{first, second}}, value}} entries, "
+                          f"got {type(section).__name__}")
     return section
 
 

@@ -21,6 +21,7 @@ import torch
 
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
 from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.data.board import BoardType
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
@@ -99,7 +100,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         ccfg.camera_sigma_px = float(sigma)
     board = getattr(data, "board", None)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
-    if correct and board is not None and getattr(board.type, "value", board.type) != "chessboard":
+    if correct and board is not None and board.type != BoardType.CHESSBOARD:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
         _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
     priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None
@@ -201,8 +202,10 @@ def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
     cams = {n: camera_calibration(m) for n, m in cameras.items()}
     write_ekalibr_param(CalibrationResult(next(iter(cams)), cameras=cams), out_dir / "stages" / "intrinsics" /
                         "ekalibr_param.yaml")
+    def fmt(v) -> str:
+        return "[" + ", ".join(f"{float(x):.10g}" for x in v) + "]"
+
     for n, c in cams.items():
-        fmt = lambda v: "[" + ", ".join(f"{float(x):.10g}" for x in v) + "]"  # noqa: E731
         text = (f"# {n}: intrinsics estimated by ekalibr_torch ({c.model})\nsensor_type: camera\n"
                 f"camera_model: pinhole\nresolution: [{c.width}, {c.height}]\nintrinsics: {fmt(c.intrinsics)}\n"
                 f"distortion_model: {'radial-tangential' if c.model == 'pinhole-radtan' else 'equidistant'}\n"
