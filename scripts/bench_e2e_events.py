@@ -1,8 +1,8 @@
 #!/usr/bin/env python
 """End-to-end camera-IMU calibration from raw simulated events (issue 6): event front end -> intrinsics ->
-init -> batch, through the pipeline itself (``data.detections=events data.intrinsics=estimate``, i.e.
-``ekalibr_torch.pipeline.data_sources.load_sim`` runs ``ekalibr_torch.events.extract_grids`` with its default
-``FrontEndConfig`` on every simulated event camera, then ``runner.run_pipeline`` runs the three stages).
+init -> batch, through the pipeline itself (``data.detections=events data.intrinsics=estimate``: the pipeline's
+``frontend`` stage runs ``ekalibr_torch.events.extract_grids`` with its default ``FrontEndConfig`` on every
+simulated event camera, then ``runner.run_pipeline`` runs the other three stages).
 
 Too slow for CI: the default scenario (30 s, 2 event cameras of ~1.4 M events/s each, 2 IMUs) takes minutes to
 simulate and about a minute of front end per camera. ``--duration`` gives a shorter (different) recording;
@@ -64,7 +64,7 @@ def _install_cache(cache_dir: Path | None, stats: dict) -> None:
 
 
 def _install_frontend_probe(stats: dict) -> None:
-    """Record the front end's per-camera diagnostics and time (load_sim discards them)."""
+    """Record the front end's per-camera diagnostics and wall/CPU time."""
     import ekalibr_torch.events as events
 
     original = events.extract_grids

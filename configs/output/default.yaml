@@ -6,3 +6,4 @@ rerun: true               # writes calibration.rrd in the run directory
 viz: none                 # none | rerun (spawns the viewer when a display exists)
 detection_images: true     # event front end: detections/<camera>_<t_ns>.png (SAE map + detected centres)
 detection_image_every: 50  # one image per this many observations
+frontend_image_every: 75  # rerun recording: the front end's intermediate images of every 75th window

@@ -1,5 +1,7 @@
 # Which stages run, in order. A stage left out is loaded from `resume_from` when it is needed.
-run: [intrinsics, init, batch]
+run: [frontend, intrinsics, init, batch]
+frontend: {}               # FrontEndConfig overrides for the event front end, e.g.
+                           #   +stages.frontend.ransac_inlier_ratio_thd=0.8 +stages.frontend.decay_s=0.015
 init:
   knot_dt_s: 0.05
   quadrature: cubic

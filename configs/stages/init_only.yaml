@@ -1,4 +1,4 @@
 defaults:
   - full
   - _self_
-run: [intrinsics, init]
+run: [frontend, intrinsics, init]

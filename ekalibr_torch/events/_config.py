@@ -51,8 +51,12 @@ class FrontEndConfig:
             finder (our addition; see ``ekalibr_torch.events._grid``). False gives eKalibr's behaviour.
         track_incomplete: run the incomplete-grid tracker (eKalibr-Stereo, pipeline.md §2.9).
         refine_ellipses: refine grid circles into time-varying ellipses (pipeline.md §2.8).
-        keep_images: keep per-window intermediate images (time surface, flows, clusters, circles) in the
-            diagnostics, for visualisation. Costs memory (a few 100 kB per window).
+        keep_images: keep per-window intermediate images (time surface, polarity, flows, cluster labels and
+            types, circles) in ``FrontEndDiagnostics.images``, for visualisation (``ekalibr_torch.viz``). Costs
+            memory: 6 bytes per pixel (uint8 surface, bool polarity, int32 labels) plus 32 bytes per normal flow,
+            ~0.6 MB per kept window at 346x260. Detections do not depend on it.
+        keep_images_every: keep the images of every N-th extraction window only (window indices 0, N, 2N, ...),
+            so that a long stream fits in memory (30 s = 1500 windows: N = 50 keeps 30 windows, ~17 MB).
         seed: seed of the RANSAC sampler (results are deterministic for a given seed).
         max_fit_events: at most this many events per circle/ellipse fit, evenly spaced in time (None: all, as
             eKalibr). The fits cost O(events); 64 costs ~0.003 px RMS on the synthetic tests.
@@ -92,6 +96,7 @@ class FrontEndConfig:
     track_incomplete: bool = True
     refine_ellipses: bool = True
     keep_images: bool = False
+    keep_images_every: int = 1
     seed: int = 0
     max_fit_events: int | None = 64
     max_circle_fit_events: int | None = 64
@@ -115,7 +120,8 @@ class FrontEndConfig:
         if self.start_delay_s < 0:
             raise ConfigError(f"FrontEndConfig.start_delay_s must be >= 0, got {self.start_delay_s}")
         for name in ("cluster_dilate_size", "win_size_in_plane_fit", "ransac_max_iterations",
-                     "circle_fit_iterations", "ellipse_fit_iterations", "fit_chunk", "window_batch"):
+                     "circle_fit_iterations", "ellipse_fit_iterations", "fit_chunk", "window_batch",
+                     "keep_images_every"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ConfigError(f"FrontEndConfig.{name} must be an integer >= 1, got {v!r}")
@@ -159,6 +165,9 @@ class WindowImages:
         cluster_types: (K,) int8, 0 RUN, 1 CHASE, 2 OTHER, per cluster id.
         circles: (M, 3) float64 rows (cx, cy, r) at t_ns of the circles kept for grid search.
         grid_found: whether the full grid was recognised in this window.
+        window: index of the window in ``FrontEndDiagnostics.window_t_ns`` (images are kept for every
+            ``keep_images_every``-th window only, so the position in ``FrontEndDiagnostics.images`` differs);
+            -1 when unknown.
     """
 
     t_ns: int
@@ -169,6 +178,7 @@ class WindowImages:
     cluster_types: np.ndarray
     circles: np.ndarray
     grid_found: bool
+    window: int = -1
 
 
 @dataclass
@@ -188,7 +198,8 @@ class FrontEndDiagnostics:
             when no ellipse was refined.
         messages: human-readable warnings (empty stream, no board found, wrong board size suspected, ...).
         timings_s: seconds spent per stage.
-        images: per-window intermediate results when ``keep_images`` was set, else None.
+        images: intermediate results of every ``keep_images_every``-th window (``WindowImages.window`` is
+            the window index) when ``keep_images`` was set, else None.
     """
 
     num_events: int = 0

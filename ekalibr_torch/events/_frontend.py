@@ -129,6 +129,9 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
                           f"{board.type.value}")
     diag = FrontEndDiagnostics(num_events=len(events))
     diag.images = [] if config.keep_images else None
+    # images of every `keep_every`-th window only (0.5-1 MB each); window index -> position in diag.images
+    keep_every = int(config.keep_images_every)
+    img_pos: dict[int, int] = {}
     timings = {k: 0.0 for k in ("sae", "normal_flow", "clusters", "circle_fit", "grid", "tracking", "ellipse_fit")}
     diag.timings_s = timings
     P = board.num_points
@@ -200,8 +203,10 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
                                       tile_period=period, tile_height=H)
         timings["normal_flow"] += time.perf_counter() - tic
         tic = time.perf_counter()
+        keep_js = [j for j, k in enumerate(ks) if k % keep_every == 0] if diag.images is not None else []
+        # the label image is for visualisation only: built only for batches holding a kept window
         cl = cluster_flows(flows, pol_all, config.cluster_dilate_size, config.valid_cluster_area_thd,
-                           label_image=config.keep_images)
+                           label_image=bool(keep_js))
         cl_win = (cl.center[:, 1] // period).astype(np.int64) if len(cl) else np.zeros(0, np.int64)
         fl_win = flows.xy[:, 1] // period
         pair_list = []
@@ -231,8 +236,9 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
             evt.append(t)
             evs.append((2 * side.astype(np.int8) - 1).astype(np.int8))
             n_pairs_total += pairs.shape[0]
-        if diag.images is not None:
-            for j, k in enumerate(ks):
+        if keep_js:
+            for j in keep_js:
+                k = ks[j]
                 fm = fl_win == j
                 xy = flows.xy[fm].astype(np.float64)
                 xy[:, 1] -= j * period
@@ -241,9 +247,10 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
                 lab = cl.label_image[j * period:j * period + H]
                 lab = np.where(lab >= 0, np.searchsorted(idx, np.maximum(lab, 0)), -1).astype(np.int32)
                 T_rel = T_all[j * period:j * period + H]
+                img_pos[k] = len(diag.images)
                 diag.images.append(WindowImages(t_nows[j], decayed_surface(T_rel, 0, config.decay_s),
                                                 pol_all[j * period:j * period + H].copy(), fl, lab,
-                                                cl.kind[idx].copy(), np.zeros((0, 3)), False))
+                                                cl.kind[idx].copy(), np.zeros((0, 3)), False, window=k))
 
     cat = lambda lst, dt, shape=(0,): np.concatenate(lst) if lst else np.zeros(shape, dt)  # noqa: E731
     ps = _PairSet(cat(win_list, np.int64), cat(c0_list, np.float64, (0, 2)), cat(r0_list, np.float64),
@@ -301,9 +308,10 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
             if order is not None:
                 complete[k] = True
                 grid_ids[k] = ids[order]
-        if diag.images is not None:
-            diag.images[k].circles = np.concatenate([circles[ids, 0:2], r_mean[ids, None]], 1)
-            diag.images[k].grid_found = bool(complete[k])
+        if k in img_pos:
+            im = diag.images[img_pos[k]]
+            im.circles = np.concatenate([circles[ids, 0:2], r_mean[ids, None]], 1)
+            im.grid_found = bool(complete[k])
     timings["grid"] += time.perf_counter() - tic
     diag.num_grids_from_prior = int(n_prior)
 

@@ -1,4 +1,5 @@
-"""Data sources of the pipeline: the simulator (default) or a folder of detections + IMU CSV.
+"""Data sources of the pipeline: the simulator (default), a raw recording (bag, AEDAT4, npz, EuRoC/ECD folder)
+or a folder of detections + IMU CSV.
 
 Each source returns a :class:`LoadedData`: the recording as RigData (IMUs + per-camera GridDetections),
 the starting camera models, and, for the simulator, the ground truth as a CalibrationResult.
@@ -68,16 +69,13 @@ def load_sim(cfg, seed: int) -> LoadedData:
     scen.detection_noise_px = float(cfg.detection_noise_px)
     if not cfg.get("imus", True):  # a camera-only rig (multi-camera calibration without IMU)
         scen.imus, scen.reference_imu = [], None
+    if cfg.detections not in ("events", "truth"):
+        raise ConfigError(f"data.detections: expected 'events' or 'truth', got {cfg.detections!r}")
     use_events = cfg.detections == "events"
     res = simulate(scen, seed=seed, **({} if use_events else _no_render_kwargs()))
     rig = res.rig
-    if use_events:
-        from ekalibr_torch.events import extract_grids
-
-        dets = {}
-        for name, ev in rig.events.items():
-            dets[name], _ = extract_grids(ev, res.truth.board)
-        rig = RigData(imus=rig.imus, events=rig.events, frames=rig.frames, detections=dets,
+    if use_events:  # the frontend stage extracts the grids from the simulated events
+        rig = RigData(imus=rig.imus, events=rig.events, frames=rig.frames, detections={},
                       reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
     fixed = cfg.intrinsics == "truth"
     cams = {n: (c.model.copy() if fixed else None) for n, c in res.truth.cameras.items()}
@@ -127,9 +125,144 @@ def load_detections(cfg) -> LoadedData:
     return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, f"detections folder {root}")
 
 
+def board_from_config(b, where: str = "data.board"):
+    """CalibrationBoard from a mapping {type, cols, rows, spacing, radius_rate} (eKalibr's CirclePattern:
+    Type, Cols, Rows, SpacingMeters, RadiusRate); unknown keys are refused."""
+    from ekalibr_torch.data.board import CalibrationBoard
+
+    if b is None:
+        raise ConfigError(f"{where}: the calibration board is not given (type, cols, rows, spacing, radius_rate)")
+    d = dict(b)
+    known = {"type", "cols", "rows", "spacing", "radius_rate"}
+    if set(d) - known:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(set(d) - known)}; expected {sorted(known)}")
+    try:
+        return CalibrationBoard(**{k: (v if k == "type" else (int(v) if k in ("cols", "rows") else float(v)))
+                                   for k, v in d.items()})
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _match_names(truth_names, rig_names, where: str) -> dict:
+    """truth sensor name -> recording sensor name (a bag names sensors by topic: '/cam_left' for 'cam_left')."""
+    out = {}
+    for n in truth_names:
+        hit = [r for r in rig_names if r in (n, "/" + n.lstrip("/")) or r.strip("/").replace("/", "_") == n]
+        if len(hit) != 1:
+            raise ConfigError(f"{where}: ground-truth sensor {n!r} matches {len(hit)} sensors of the recording "
+                              f"{sorted(rig_names)}")
+        out[n] = hit[0]
+    return out
+
+
+def read_truth_yaml(path, rig_names) -> CalibrationResult:
+    """The ground truth of a simulated recording (``ground_truth.yaml`` of ``python -m ekalibr_torch.sim``) as a
+    CalibrationResult whose sensor names are those of the recording (``rig_names``)."""
+    p = Path(path)
+    try:
+        d = yaml.safe_load(p.read_text())
+        names = _match_names(list(d["imus"]) + list(d["cameras"]), rig_names, f"data.truth ({p})")
+        ex, cams, imus = {}, {}, {}
+        for n, s in d["imus"].items():
+            ex[names[n]] = Extrinsic(np.array(s["R_br_bi"]), np.array(s["p_br_bi"]), float(s["dt_bi_to_br"]))
+            imus[names[n]] = ImuCalibration(gyro_bias=np.array(s["gyro_bias_initial"]),
+                                            accel_bias=np.array(s["accel_bias_initial"]),
+                                            gyro_map=np.array(s["gyro_map"]), accel_map=np.array(s["accel_map"]),
+                                            R_g_a=np.array(s["R_g_a"]))
+        for n, c in d["cameras"].items():
+            ex[names[n]] = Extrinsic(np.array(c["R_br_cj"]), np.array(c["p_br_cj"]), float(c["dt_cj_to_br"]))
+            model = "pinhole-radtan" if c["model"] == "pinhole_radtan" else "pinhole-equi"
+            cams[names[n]] = CameraCalibration(int(c["width"]), int(c["height"]), np.array(c["intrinsics_fx_fy_cx_cy"]),
+                                               np.array(c["dist"]), model, is_event_camera=(c["kind"] == "event"))
+        ref = names[d["reference_imu"]] if d.get("reference_imu") else next(iter(ex))
+        return CalibrationResult(ref, ex, cams, imus, np.asarray(d["gravity_w"], dtype=np.float64))
+    except ConfigError:
+        raise
+    except (OSError, KeyError, TypeError, ValueError, AttributeError, yaml.YAMLError) as exc:
+        raise DataFormatError(f"{p}: expected a ground_truth.yaml written by ekalibr_torch.sim "
+                              f"({type(exc).__name__}: {exc})") from None
+
+
+def load_recording(cfg) -> LoadedData:
+    """A raw recording (ROS1/ROS2 bag, AEDAT4, npz, EuRoC or ECD folder) read by ``ekalibr_torch.io.read_any``;
+    the frontend stage then extracts the board from each camera's events or frames."""
+    from dataclasses import replace
+
+    from ekalibr_torch.io import detect_format, read_any
+
+    if not cfg.get("path"):
+        raise ConfigError("data.path: give the recording (a ROS bag, AEDAT4 file, npz, or EuRoC / ECD folder)")
+    path = Path(cfg.path)
+    fmt = detect_format(path)
+    topics = dict(cfg.get("topics") or {})
+    kwargs: dict = {}
+    if fmt in ("rosbag1", "rosbag2"):
+        if not topics:
+            from ekalibr_torch.io import list_topics
+
+            raise ConfigError(f"data.topics: a bag needs {{topic: eKalibr type}} (e.g. {{/dvs/events: DVS_EVENT, "
+                              f"/dvs/imu: SENSOR_IMU}}); {path} has {list_topics(path)}")
+        if cfg.get("reference_imu"):
+            kwargs["reference_imu"] = cfg.reference_imu
+    elif topics:
+        raise ConfigError(f"data.topics: only bags have topics; {path} is {fmt}")
+    elif float(cfg.get("begin_s") or 0) > 0 or float(cfg.get("duration_s") or 0) > 0:
+        raise ConfigError(f"data.begin_s / data.duration_s select a time window of a bag only; {path} is {fmt}")
+    rig = read_any(path, topics=topics or None, begin=float(cfg.get("begin_s") or 0),
+                   duration=float(cfg.get("duration_s") or 0), **kwargs)
+    imus = dict(rig.imus)
+    want_imus = cfg.get("imus")
+    if want_imus is not None:
+        unknown = [n for n in want_imus if n not in imus]
+        if unknown:
+            raise ConfigError(f"data.imus: {unknown} not in {path} (its IMUs: {sorted(imus)})")
+        imus = {n: imus[n] for n in want_imus}
+    noise = dict(cfg.get("imu_noise") or {})
+    for n in noise:
+        if n not in imus:
+            raise ConfigError(f"data.imu_noise: {n!r} is not an IMU of the recording (IMUs: {sorted(imus)})")
+    for n, s in imus.items():
+        g, a = noise.get(n, (cfg.get("gyro_noise_density"), cfg.get("accel_noise_density")))
+        if g is not None or a is not None:
+            imus[n] = replace(s, gyro_noise_density=float(g if g is not None else s.gyro_noise_density),
+                              accel_noise_density=float(a if a is not None else s.accel_noise_density))
+    cameras = sorted(set(rig.events) | set(rig.frames) | set(rig.detections))
+    want = cfg.get("cameras")
+    if want is not None:
+        unknown = [c for c in want if c not in cameras]
+        if unknown:
+            raise ConfigError(f"data.cameras: {unknown} not in {path} (its cameras: {cameras})")
+        cameras = list(want)
+    use_recorded = bool(cfg.get("use_recorded_detections", False))
+    dets = {c: rig.detections[c] for c in cameras if use_recorded and c in rig.detections}
+    ref = cfg.get("reference_imu") or rig.reference_imu
+    if imus and ref not in imus:
+        raise ConfigError(f"data.reference_imu: {ref!r} is not one of the IMUs {sorted(imus)}")
+    rig = RigData(imus=imus, events={c: rig.events[c] for c in cameras if c in rig.events and c not in dets},
+                  frames={c: rig.frames[c] for c in cameras if c in rig.frames and c not in dets}, detections=dets,
+                  reference_imu=ref if imus else None, time_origin_ns=rig.time_origin_ns).rebased()
+    mode = cfg.get("intrinsics", "estimate")
+    files = dict(cfg.get("intrinsics_files") or {})
+    if mode not in ("estimate", "file"):
+        raise ConfigError(f"data.intrinsics: expected 'estimate' or 'file', got {mode!r}")
+    cams = {}
+    for c in cameras:
+        if mode == "file":
+            if c not in files:
+                raise ConfigError(f"data.intrinsics=file but data.intrinsics_files has no entry for camera {c!r}")
+            cams[c] = _camera_from_sensor_yaml(Path(files[c]))
+        else:
+            cams[c] = None
+    truth = read_truth_yaml(cfg.truth, list(imus) + cameras) if cfg.get("truth") else None
+    return LoadedData(rig, cams, mode == "file", truth, None, f"recording {path} ({fmt})",
+                      board=board_from_config(cfg.get("board")))
+
+
 def load_data(cfg, seed: int) -> LoadedData:
     if cfg.source == "sim":
         return load_sim(cfg, seed)
     if cfg.source == "detections":
         return load_detections(cfg)
-    raise ConfigError(f"data.source: unknown source {cfg.source!r}; expected 'sim' or 'detections'")
+    if cfg.source == "recording":
+        return load_recording(cfg)
+    raise ConfigError(f"data.source: unknown source {cfg.source!r}; expected 'sim', 'detections' or 'recording'")

@@ -1,6 +1,7 @@
 """Stage orchestration of the `ekalibr-torch` app (plain Python below the Hydra layer).
 
-Stages, in order: ``intrinsics`` (per camera, from its detections), ``init`` (gyro spline, rotation
+Stages, in order: ``frontend`` (board observations from each camera's raw events or frames, the extraction
+cache of eKalibr §2.0), ``intrinsics`` (per camera, from its detections), ``init`` (gyro spline, rotation
 extrinsics, time offsets, inertial and visual-inertial alignment), ``batch`` (continuous-time batch
 optimisation). A stage that is not run but needed is loaded from ``resume_from`` (a previous run
 directory). Every stage's result is written to ``<run>/stages/<stage>/ekalibr_param.yaml`` as soon as it
@@ -27,7 +28,7 @@ from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_para
                                           write_kalibr_imu)
 from ekalibr_torch.pipeline.data_sources import load_data
 
-STAGES = ("intrinsics", "init", "batch")
+STAGES = ("frontend", "intrinsics", "init", "batch")
 
 
 def _say(msg: str) -> None:
@@ -60,9 +61,20 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     dtype = getattr(torch, cfg.dtype)
     t_start = time.perf_counter()
     data = load_data(cfg.data, int(cfg.seed))
-    _say(f"data: {data.description}; IMUs {sorted(data.rig.imus)}, cameras {sorted(data.rig.detections)} "
-         f"({time.perf_counter() - t_start:.1f} s)")
+    r = data.rig
+    cams = sorted(set(r.detections) | set(r.events) | set(r.frames))
+    _say(f"data: {data.description}; IMUs {sorted(r.imus)}, cameras {cams} ({time.perf_counter() - t_start:.1f} s)")
     timings = {"load_s": time.perf_counter() - t_start}
+    board = getattr(data, "board", None)
+    if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
+        raise ConfigError(
+            "data.board: a symmetric circle grid cannot be used for a camera-IMU calibration: its point order is "
+            "ambiguous under a 180 deg rotation of the board, so the board frame can flip between observations "
+            "(eKalibr refuses it too); record with an asymmetric circle grid (intrinsics alone: drop the IMUs)")
+    _frontend_stage(cfg, out_dir, data, run, timings)
+    if set(run) <= {"frontend"}:
+        _say(f"stages.run={run}: stopping after the front end; its detections are in {out_dir / 'stages' / 'frontend'}")
+        return {"out_dir": str(out_dir), "timings": timings}
 
     # ---------------------------------------------------------------------------------- intrinsics
     cameras = dict(data.cameras)
@@ -95,10 +107,18 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
         return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
+    if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
+        from ekalibr_torch.calib.camera_imu import camera_calibration
+
+        names = sorted(data.rig.detections)
+        final = CalibrationResult(names[0], cameras={n: camera_calibration(cameras[n]) for n in names})
+        for n, (si, sd) in intr_std.items():
+            final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
+        _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
+        return _finish(cfg, out_dir, final, data, {}, timings, None)
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
-    board = getattr(data, "board", None)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
     if correct and board is not None and board.type != BoardType.CHESSBOARD:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
@@ -140,6 +160,136 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         if n in final.cameras:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
     return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
+
+
+def file_stem(name: str) -> str:
+    """A sensor name as a file-name stem ('/dvs/left/events' -> 'dvs_left_events')."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.strip("/")) or "sensor"
+
+
+def _frontend_config(cfg, keep_images: bool):
+    """FrontEndConfig from ``stages.frontend`` (any FrontEndConfig field; unknown keys are refused)."""
+    import dataclasses
+
+    from ekalibr_torch.events import FrontEndConfig
+
+    given = dict(cfg.stages.get("frontend") or {})
+    fields = {f.name for f in dataclasses.fields(FrontEndConfig)}
+    unknown = sorted(set(given) - fields)
+    if unknown:
+        raise ConfigError(f"stages.frontend: unknown key(s) {unknown}; FrontEndConfig fields are {sorted(fields)}")
+    if keep_images and "keep_images" not in given:
+        given["keep_images"] = True
+        if "keep_images_every" in fields and "keep_images_every" not in given:
+            given["keep_images_every"] = int(cfg.output.get("frontend_image_every", 75))
+    return FrontEndConfig(**given)
+
+
+def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
+    """Board observations for every camera that has raw events or frames but no detections yet: run the event /
+    frame front end (``frontend`` in stages.run) or load a previous run's (``resume_from``). Writes
+    ``stages/frontend/<camera>_detections.npz`` (lossless, the cache) and ``.csv.gz`` (t_ns,point_id,u,v) plus
+    ``board_points.csv`` and ``summary.yaml``. Replaces ``data.rig``; the front end's intermediate images (for the
+    rerun recording) go to ``data.extra["frontend_images"]`` = {camera: [WindowImages]}."""
+    from ekalibr_torch.data import RigData
+
+    rig = data.rig
+    todo = [n for n in sorted(set(rig.events) | set(rig.frames)) if n not in rig.detections]
+    if not todo:
+        return
+    board = getattr(data, "board", None)
+    dets, images, summary = dict(rig.detections), {}, {}
+    stage_dir = out_dir / "stages" / "frontend"
+    if "frontend" not in run:
+        from ekalibr_torch.io import read_npz
+
+        if not cfg.resume_from:
+            raise ConfigError(f"cameras {todo} have raw events/frames but no detections: add 'frontend' to "
+                              "stages.run, or set resume_from to a run directory holding stages/frontend/")
+        for n in todo:
+            p = Path(cfg.resume_from) / "stages" / "frontend" / f"{file_stem(n)}_detections.npz"
+            if not p.exists():
+                raise ConfigError(f"resume_from: {p} does not exist (did that run finish stage 'frontend'?)")
+            got = read_npz(p).detections
+            if n not in got:
+                raise ConfigError(f"resume_from: {p} holds detections of {sorted(got)}, not of camera {n!r}")
+            dets[n] = got[n]
+            _say(f"frontend {n}: {len(dets[n])} observations loaded from {p}")
+    else:
+        if board is None:
+            raise ConfigError(f"cameras {todo} need the calibration board to extract it from their events/frames "
+                              "(data.board: type, cols, rows, spacing, radius_rate)")
+        fcfg = _frontend_config(cfg, bool(cfg.output.get("rerun")) or cfg.output.get("viz") == "rerun")
+        t0 = time.perf_counter()
+        for n in todo:
+            tic = time.perf_counter()
+            if n in rig.events:
+                from ekalibr_torch.events import extract_grids
+
+                det, diag = extract_grids(rig.events[n], board, fcfg)
+                if diag.images:
+                    images[n] = diag.images
+                rate = diag.num_complete / max(1, diag.num_windows)
+                summary[n] = {"kind": "events", "events": int(diag.num_events), "windows": int(diag.num_windows),
+                              "complete": int(diag.num_complete), "tracked_incomplete": int(diag.num_tracked),
+                              "dropped_incomplete": int(diag.num_dropped), "messages": list(diag.messages),
+                              "edge_offset_px": diag.edge_offset_px,
+                              "timings_s": {k: round(float(v), 3) for k, v in diag.timings_s.items()}}
+                _say(f"frontend {n}: {diag.num_events} events, {diag.num_windows} windows -> {diag.num_complete} "
+                     f"complete grids ({100 * rate:.0f} %) + {diag.num_tracked} tracked incomplete "
+                     f"({time.perf_counter() - tic:.1f} s)")
+                for m in diag.messages:
+                    _say(f"frontend {n}: {m}")
+            else:
+                from ekalibr_torch.frames import detect_grids
+
+                det = detect_grids(rig.frames[n], board)
+                summary[n] = {"kind": "frames", "frames": int(len(rig.frames[n].t_ns)), "complete": int(len(det))}
+                _say(f"frontend {n}: board found in {len(det)} of {len(rig.frames[n].t_ns)} frames "
+                     f"({time.perf_counter() - tic:.1f} s)")
+            dets[n] = det
+            _write_frontend_outputs(stage_dir, n, det)
+        timings["frontend_s"] = time.perf_counter() - t0
+        from ekalibr_torch.io.atomic import atomic_write_text
+        import yaml
+
+        atomic_write_text(stage_dir / "summary.yaml", yaml.safe_dump(summary, sort_keys=False))
+    empty = [n for n in todo if len(dets[n]) == 0]
+    if empty:
+        why = "; ".join(m for n in empty for m in summary.get(n, {}).get("messages", []))
+        from ekalibr_torch.errors import UnobservableError
+
+        raise UnobservableError(f"the front end found no board observation for camera(s) {empty}"
+                                + (f": {why}" if why else "") + f" (board: {board})")
+    data.rig = RigData(imus=rig.imus, events=rig.events, frames=rig.frames, detections=dets,
+                       reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
+    data.extra["frontend_images"] = images
+
+
+def _write_frontend_outputs(stage_dir: Path, name: str, det) -> None:
+    import gzip
+    import io as _io
+
+    from ekalibr_torch.data import RigData
+    from ekalibr_torch.io import write_npz
+    from ekalibr_torch.io.atomic import atomic_write_bytes, atomic_write_text
+
+    stage_dir.mkdir(parents=True, exist_ok=True)
+    stem = file_stem(name)
+    tmp = stage_dir / f".{stem}_detections.npz.part"
+    tmp.unlink(missing_ok=True)
+    write_npz(RigData(detections={name: det}), tmp)
+    tmp.replace(stage_dir / f"{stem}_detections.npz")
+    g, i = np.nonzero(det.valid)
+    buf = _io.StringIO()
+    buf.write("t_ns,point_id,u,v\n")
+    for t, pid, (u, v) in zip(det.t_ns[g], i, det.pixels[g, i]):
+        buf.write(f"{int(t)},{int(pid)},{u:.6f},{v:.6f}\n")
+    atomic_write_bytes(stage_dir / f"{stem}_detections.csv.gz", gzip.compress(buf.getvalue().encode(), mtime=0))
+    pts = det.board_points
+    if not (stage_dir / "board_points.csv").exists():  # one board for every camera
+        atomic_write_text(stage_dir / "board_points.csv", "point_id,x,y,z\n" + "".join(
+            f"{k},{x:.9g},{y:.9g},{z:.9g}\n" for k, (x, y, z) in enumerate(pts)))
 
 
 def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, timings: dict, truth) -> dict:
@@ -210,7 +360,7 @@ def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
                 f"camera_model: pinhole\nresolution: [{c.width}, {c.height}]\nintrinsics: {fmt(c.intrinsics)}\n"
                 f"distortion_model: {'radial-tangential' if c.model == 'pinhole-radtan' else 'equidistant'}\n"
                 f"distortion_coefficients: {fmt(c.distortion)}\n")
-        atomic_write_text(out_dir / "intrinsics" / f"{n}_sensor.yaml", text)
+        atomic_write_text(out_dir / "intrinsics" / f"{file_stem(n)}_sensor.yaml", text)
 
 
 def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict, truth=None) -> None:
@@ -239,5 +389,7 @@ def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: 
         from ekalibr_torch.viz import log_calibration
 
         board = next(iter(data.rig.detections.values())).board_points if data.rig.detections else None
+        fe = data.extra.get("frontend_images")
+        kw = {"frontend": fe} if fe else {}
         log_calibration(out_dir / "calibration.rrd", result, extras.get("so3_spline"), extras.get("pos_spline"),
-                        board, data.rig.detections, residuals, spawn=(o.viz == "rerun"))
+                        board, data.rig.detections, residuals, spawn=(o.viz == "rerun"), **kw)

@@ -29,7 +29,7 @@ def sae_image(events: EventStream, t_ns: int, window_ns: int = 20_000_000) -> np
 
 def write_detection_images(folder, events: EventStream, detections: GridDetections, every: int = 50,
                            window_ns: int = 20_000_000, scale: int = 2) -> list[Path]:
-    """Write ``<folder>/<name>_<t_ns>.png`` for every ``every``-th observation: the SAE image with the
+    """Write ``<folder>/<name>_<t_ns>.png`` (slashes of topic names become '_') for every ``every``-th observation: the SAE image with the
     detected centres (green: complete grid, orange: tracked incomplete grid; numbered by board point).
 
     Returns the written paths. Files are written atomically and never overwrite existing ones.
@@ -39,6 +39,7 @@ def write_detection_images(folder, events: EventStream, detections: GridDetectio
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = []
+    stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in detections.name.strip("/")) or "camera"
     complete = detections.complete if detections.complete is not None else np.ones(len(detections.t_ns), bool)
     for g in range(0, len(detections.t_ns), max(1, int(every))):
         t = int(detections.t_ns[g])
@@ -50,5 +51,5 @@ def write_detection_images(folder, events: EventStream, detections: GridDetectio
             cv2.putText(img, str(i), (int(round(u)) + 4, int(round(v)) - 4), cv2.FONT_HERSHEY_PLAIN, 0.7, colour, 1)
         ok, buf = cv2.imencode(".png", img)
         if ok:
-            out.append(atomic_write_bytes(folder / f"{detections.name}_{t}.png", buf.tobytes()))
+            out.append(atomic_write_bytes(folder / f"{stem}_{t}.png", buf.tobytes()))
     return out

@@ -7,7 +7,17 @@ Entity tree (frame names follow docs/conventions.md):
     world/br                         T_w_br(t) on the ``time`` timeline
     world/br/<sensor>                each sensor's extrinsic T_br_s (static); cameras carry a pinhole
     cams/<camera>/detections         observed board points per observation time (2-D)
+    cams/<camera>/frontend/...       with ``frontend``: the event front end's intermediate images per kept window,
+                                     in the same 2-D space as the detections (``viz.frontend_log``):
+        time_surface                 decayed time surface coloured by polarity (rr.Image)
+        clusters                     cluster type per pixel: RUN / CHASE / OTHER (rr.SegmentationImage)
+        normal_flow                  normal flows as arrows, nf * 0.01 s (rr.Arrows2D)
+        circles                      fitted circles, green when the grid was found (rr.Ellipses2D)
+        grid/points, grid/rows       the observation at the window time and its board rows
     residuals/<group>                residual norms over time (scalars)
+
+2-D positions (OpenCV pixels, centre of the top-left pixel at (0, 0)) are logged +0.5 px so that they land on
+the pixel centres of rerun's images. The ``time`` timeline is the stamps' int64 ns as a duration.
 """
 from __future__ import annotations
 
@@ -31,7 +41,7 @@ def _safe(name: str) -> str:
 
 def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline=None, board_points=None,
                     detections: dict | None = None, residuals: dict | None = None, rate_hz: float = 20.0,
-                    spawn: bool = False) -> Path | None:
+                    spawn: bool = False, frontend: dict | None = None) -> Path | None:
     """Write (or, with ``spawn``, show) a rerun recording of a calibration.
 
     Args:
@@ -42,6 +52,10 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
         detections: camera name -> GridDetections.
         residuals: group name -> (t_ns (M,), values (M, k)); the norm of each row is logged.
         rate_hz: pose logging rate along the trajectory.
+        spawn: show the recording in a spawned viewer instead of writing ``path``.
+        frontend: event camera name -> its kept ``WindowImages`` (``FrontEndDiagnostics.images`` of
+            ``extract_grids`` with ``FrontEndConfig(keep_images=True, keep_images_every=N)``); logged with
+            ``log_frontend`` under ``cams/<camera>/frontend`` together with ``detections[camera]``.
     """
     import rerun as rr
 
@@ -65,7 +79,7 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
         cam = result.cameras.get(name)
         if cam is not None:
             fx, fy, cx, cy = cam.intrinsics
-            rec.log(ent + "/image", rr.Pinhole(focal_length=[fx, fy], principal_point=[cx, cy],
+            rec.log(ent + "/image", rr.Pinhole(focal_length=[fx, fy], principal_point=[cx + 0.5, cy + 0.5],  # rerun: pixel centres at +0.5
                                                 width=cam.width, height=cam.height, image_plane_distance=0.05),
                     static=True)
     if so3_spline is not None and pos_spline is not None:
@@ -81,8 +95,14 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
     for name, det in (detections or {}).items():
         ent = f"cams/{_safe(name)}/detections"
         for g in range(len(det)):
-            rec.set_time("time", duration=float(det.t_ns[g]) * 1e-9)
-            rec.log(ent, rr.Points2D(det.pixels[g][det.valid[g]], radii=1.5))
+            rec.set_time("time", duration=np.timedelta64(int(det.t_ns[g]), "ns"))  # exact ns
+            rec.log(ent, rr.Points2D(det.pixels[g][det.valid[g]] + 0.5, radii=1.5))
+    if frontend:
+        from ekalibr_torch.viz.frontend_log import log_frontend
+
+        for name, images in frontend.items():
+            log_frontend(rec, name, images or [], (detections or {}).get(name))
+    rec.reset_time()
     for group, (t_ns, vals) in (residuals or {}).items():
         vals = np.asarray(vals).reshape(len(t_ns), -1)
         rec.send_columns(f"residuals/{_safe(group)}", indexes=[rr.TimeColumn("time", duration=np.asarray(t_ns) * 1e-9)],

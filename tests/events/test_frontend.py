@@ -65,6 +65,7 @@ def test_intermediate_images(asym_run):
     seq, det, diag = asym_run
     assert diag.images is not None and len(diag.images) == diag.num_windows
     im = diag.images[5]
+    assert im.window == 5 and im.t_ns == diag.window_t_ns[5]
     assert im.time_surface.shape == (260, 346) and im.time_surface.dtype == np.uint8
     assert im.flows.shape[1] == 4 and im.flows.shape[0] > 100
     assert im.cluster_labels.max() + 1 == im.cluster_types.shape[0]
@@ -73,6 +74,36 @@ def test_intermediate_images(asym_run):
     counts = np.bincount(im.cluster_types, minlength=3)
     assert counts[0] >= 0.9 * seq.board.num_points and counts[1] >= 0.9 * seq.board.num_points
     assert diag.num_accepted_events < diag.num_events  # the bursts were suppressed
+
+
+def test_keep_images_every_subsamples_windows(asym_run):
+    """``keep_images_every=N`` keeps exactly the windows 0, N, 2N, ..., each identical to the images of the same
+    window when every window is kept; the detections do not depend on keeping images at all."""
+    seq, _, _ = asym_run
+    ev = seq.events.slice_time(seq.t0_ns, seq.t0_ns + 300_000_000)
+    d0, g0 = extract_grids(ev, seq.board)
+    d1, g1 = extract_grids(ev, seq.board, FrontEndConfig(keep_images=True))
+    d4, g4 = extract_grids(ev, seq.board, FrontEndConfig(keep_images=True, keep_images_every=4))
+    assert g0.images is None
+    G = g0.num_windows
+    assert G >= 9
+    assert [im.window for im in g1.images] == list(range(G))
+    assert [im.window for im in g4.images] == list(range(0, G, 4))
+    for im in g4.images:
+        ref = g1.images[im.window]
+        assert im.t_ns == ref.t_ns == g0.window_t_ns[im.window]
+        for name in ("time_surface", "polarity", "flows", "cluster_labels", "cluster_types", "circles"):
+            np.testing.assert_array_equal(getattr(im, name), getattr(ref, name), err_msg=name)
+        assert im.grid_found == ref.grid_found == (g0.window_status[im.window] == 1)
+        assert im.circles.shape[0] == g0.num_circles[im.window]
+    for d, g in ((d1, g1), (d4, g4)):
+        assert len(d) == len(d0) > 0
+        for name in ("t_ns", "pixels", "valid", "complete", "center_velocity", "span_ns"):
+            np.testing.assert_array_equal(getattr(d, name), getattr(d0, name), err_msg=name)
+        for name in ("num_flows", "num_clusters", "num_pairs", "num_circles", "window_status"):
+            np.testing.assert_array_equal(getattr(g, name), getattr(g0, name), err_msg=name)
+    with pytest.raises(ConfigError, match="keep_images_every"):
+        FrontEndConfig(keep_images=True, keep_images_every=0)
 
 
 def test_edge_offset_is_estimated_and_removed():
@@ -173,7 +204,7 @@ def test_chessboard_refused_and_config_checked():
     for bad in (dict(decay_s=0.0), dict(ransac_inlier_ratio_thd=1.0), dict(cluster_dilate_size=0),
                 dict(circle_cluster_pair_dir_thd_deg=95.0), dict(min_radius_px=600.0), dict(ellipse_model="conic"),
                 dict(edge_offset_px=float("nan")), dict(ellipse_huber_px=0.0), dict(window_batch=0),
-                dict(edge_offset_circles=0)):
+                dict(edge_offset_circles=0), dict(keep_images_every=0), dict(keep_images_every=2.5)):
         with pytest.raises(ConfigError):
             FrontEndConfig(**bad)
 

@@ -1,0 +1,27 @@
+# A raw recording: ROS1 bag, ROS2 bag (folder, .db3 or .mcap), AEDAT4, npz (python -m ekalibr_torch.sim),
+# EuRoC or Event Camera Dataset folder. The frontend stage extracts the board from every camera's events or
+# frames. Example (a simulated recording written as a ROS1 bag):
+#   python -m ekalibr_torch.sim --out rec --format bag --duration 20
+#   ekalibr-torch data=recording data.path=rec/recording.bag data.truth=rec/ground_truth.yaml \
+#     'data.topics={/cam_left: DVS_EVENT, /cam_right: DVS_EVENT, /imu_left: SENSOR_IMU, /imu_right: SENSOR_IMU}'
+source: recording
+path: null
+topics: null               # bags only: {topic: eKalibr type} (DVS_EVENT, PROPHESEE_EVENT, SENSOR_IMU[_G|_DEG...], SENSOR_IMAGE...)
+begin_s: 0.0               # bags only: time window relative to the first message (eKalibr's BagBeginTime)
+duration_s: 0.0            # bags only: 0 = to the end (eKalibr's BagDuration)
+cameras: null              # null: every camera of the recording; or a list of sensor names (topics for bags)
+imus: null                 # null: every IMU; or a list
+reference_imu: null        # null: the first IMU in alphabetical order (eKalibr)
+gyro_noise_density: null   # rad/s/sqrt(Hz) for every IMU (null: the reader's value / datasheet default)
+accel_noise_density: null  # m/s^2/sqrt(Hz)
+imu_noise: null            # per IMU: {name: [gyro density, accel density]}
+use_recorded_detections: false  # true: use detections stored in the recording (npz) instead of the front end
+board:                     # the calibration board (eKalibr's CirclePattern)
+  type: asymmetric_grid    # asymmetric_grid | symmetric_grid (intrinsics only) | chessboard (frames only)
+  cols: 4
+  rows: 11
+  spacing: 0.05            # metres; asymmetric grids: HALF the centre distance along a row (eKalibr/OpenCV)
+  radius_rate: 2.5         # circle radius = spacing / radius_rate
+intrinsics: estimate       # estimate: the intrinsics stage; file: read intrinsics_files and keep them fixed
+intrinsics_files: null     # {camera: EuRoC-style sensor.yaml}, e.g. an earlier run's intrinsics/<camera>_sensor.yaml
+truth: null                # optional ground_truth.yaml (ekalibr_torch.sim) for the error tables
