@@ -233,6 +233,42 @@ def reduced_information(H_pp, H_pt, H_tt) -> Tensor:
     return 0.5 * (S + S.T)
 
 
+def view_scores(prob: BAProblem, st: BAState, huber: float | None) -> Tensor:
+    """(V, n) per-view scores of theta with the view's pose eliminated: g_v = b_t,v - H_tp,v H_pp,v^-1 b_p,v,
+    where b_.,v = J_.,v^T W r_v is view v's share of the gradient (W: the IRLS weights at ``st``).
+
+    The linearised estimate error is S^-1 sum_v g_v(noise) (S: :func:`reduced_information`), so the covariance
+    of the sum of the scores is the "meat" of a sandwich covariance S^-1 Omega S^-1. At the optimum
+    b_p,v = 0 and g_v is just view v's gradient of theta; the pose term keeps it exact elsewhere.
+    """
+    r, valid, j_pose, j_th = residuals(prob, st, with_jacobians=True)
+    s = (r * r).sum(-1)
+    w = _huber_weights(s, huber) * valid.to(r.dtype)
+    r = torch.where(valid[..., None], r, torch.zeros_like(r))
+    wj = w[..., None, None] * j_pose
+    H_pp = torch.einsum("vpki,vpkj->vij", wj, j_pose)
+    H_pt = torch.einsum("vpki,vpkj->vij", wj, j_th)
+    b_p = torch.einsum("vpki,vpk->vi", wj, r)
+    b_t = torch.einsum("vpki,vpk->vi", w[..., None, None] * j_th, r)
+    return b_t - (H_pt.transpose(-1, -2) @ _spd_solve(H_pp, b_p)[..., None])[..., 0]
+
+
+def bartlett_meat(scores: Tensor, t_s: Tensor, bandwidth_s: float) -> Tensor:
+    """Omega = sum_ij k(|t_i - t_j| / bandwidth) g_i g_j^T with the Bartlett (triangle) kernel k(x) = max(0, 1 - x).
+
+    The Newey-West heteroscedasticity-and-autocorrelation-consistent estimate of Cov(sum_v g_v) when the scores
+    of views closer than ``bandwidth_s`` in time are correlated. The triangle is a positive-definite function
+    (its Fourier transform is a squared sinc), so Omega is positive semi-definite for any, also irregular,
+    stamps; bandwidth 0 leaves sum_v g_v g_v^T (cluster-robust with one cluster per view).
+    """
+    g = scores
+    if bandwidth_s <= 0:
+        return g.T @ g
+    dt = (t_s[:, None] - t_s[None, :]).abs() / bandwidth_s
+    K = (1.0 - dt).clamp_min(0.0).to(g.dtype)
+    return g.T @ K @ g
+
+
 def _retract(st: BAState, d_pose: Tensor, d_theta: Tensor | None) -> BAState:
     R = so3_exp(d_pose[:, :3]) @ st.R_c_w
     p = st.p_c_w + d_pose[:, 3:]

@@ -41,6 +41,12 @@ class CameraImuConfig:
     (needs gyro/accel_random_walk > 0), which removes the bias drift's pull on lever arms and gravity.
     priors: :class:`ekalibr_torch.calib.priors.SpatTempPrior` s (eKalibr spat-temp-priori semantics: fixed
     when relative to the reference IMU, weight-1e4 soft factors otherwise).
+    noise_reestimation_rounds: after the last stage, rescale each sensor group's noise sigma (gyro, accel per
+    IMU; reprojection per camera) by its robust residual RMS in sigma units and solve the last stage again, at
+    most this many times, until every factor is within 20 % of 1 (variance-component estimation). Datasheet
+    IMU densities are routinely several times too small for a moving rig (EuRoC imu_april: gyro 7.7, accel 6.5
+    sigma, reprojection 0.5 sigma at 0.8 px); left uncorrected, the misweighting biases the lever arm by mm and
+    makes the reported std devs too small. 0: keep the configured noise (eKalibr).
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
@@ -60,6 +66,7 @@ class CameraImuConfig:
     bias_knot_dt_s: float = 0.0
     priors: tuple = ()
     circle_radius_m: float | None = None
+    noise_reestimation_rounds: int = 2
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -75,7 +82,8 @@ class CameraImuConfig:
                    imu_rate_hz=float(batch.get("imu_rate_hz", cls.imu_rate_hz)),
                    bias_knot_dt_s=float(batch.get("bias_knot_dt_s", cls.bias_knot_dt_s)),
                    estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
-                   circle_radius_m=batch.get("circle_radius_m"))
+                   circle_radius_m=batch.get("circle_radius_m"),
+                   noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)))
 
 
 @dataclass
@@ -107,7 +115,7 @@ class InitialState:
         return cls(result, SimpleNamespace(spline=spline, poses={}))
 
 
-def save_initial_state(state: InitialState, folder) -> None:
+def save_initial_state(state: InitialState, folder, overwrite: bool = False) -> None:
     """Write the init stage's world-frame rotation spline (so3_spline.npz) next to its parameter file."""
     import io
     from pathlib import Path
@@ -117,7 +125,27 @@ def save_initial_state(state: InitialState, folder) -> None:
     sp = state.estimate.spline
     buf = io.BytesIO()
     np.savez(buf, q_wxyz=sp.knot_quaternions().detach().cpu().numpy(), t0_ns=sp.t0_ns, dt_ns=sp.dt_ns, order=sp.order)
-    atomic_write_bytes(Path(folder) / "so3_spline.npz", buf.getvalue())
+    atomic_write_bytes(Path(folder) / "so3_spline.npz", buf.getvalue(), overwrite)
+
+
+IMU_RERUN_FACTOR = 2.0  # IMU noise off by more than this: the init (which weights with it) runs again
+
+
+def rescale_imu_noise(rig: RigData, noise_scale: dict) -> tuple[RigData, dict]:
+    """The rig with each IMU's gyro / accel noise densities multiplied by the batch's re-estimation factors
+    (``diagnostics["noise_scale"]``: keys "gyro <imu>", "accel <imu>"), and {imu: (f_gyro, f_accel)} of the
+    IMUs whose densities are off by more than IMU_RERUN_FACTOR (empty: nothing worth a second pass)."""
+    from dataclasses import replace
+
+    imus, off = {}, {}
+    for n, s in rig.imus.items():
+        fg, fa = float(noise_scale.get(f"gyro {n}", 1.0)), float(noise_scale.get(f"accel {n}", 1.0))
+        imus[n] = replace(s, gyro_noise_density=s.gyro_noise_density * fg, accel_noise_density=s.accel_noise_density * fa)
+        if max(fg, fa, 1 / fg, 1 / fa) > IMU_RERUN_FACTOR:
+            off[n] = (fg, fa)
+    out = RigData(imus=imus, events=rig.events, frames=rig.frames, detections=rig.detections,
+                  reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
+    return out, off
 
 
 def _np(x) -> np.ndarray:
@@ -224,27 +252,66 @@ def _camera_position_samples(est_poses, R_br_c, p_br_c):
     return t, p
 
 
-def _stats_dict(stats) -> dict:
-    return {n: {"count": s.count, "rms": s.rms, "normalised_rms": s.rms, "chi2_per_dof": s.chi2_per_dof,
-                "max_norm": s.max_norm} for n, s in stats.items()}
+def _stats_dict(stats, sigmas=None, noise_scale=None) -> dict:
+    """Per group: count, rms (physical units: rad/s, m/s^2, px, where the group's sigma is known), normalised_rms
+    (in units of the *configured* sigma), noise_factor (re-estimation factor, 1 when none), chi2 per dof and the
+    largest residual norm (both in units of the final sigma)."""
+    sigmas, noise_scale = sigmas or {}, noise_scale or {}
+    out = {}
+    for n, s in stats.items():
+        f = noise_scale.get(n, 1.0)
+        out[n] = {"count": s.count, "rms": s.rms * sigmas[n] if n in sigmas else s.rms, "normalised_rms": s.rms * f,
+                  "noise_factor": f, "chi2_per_dof": s.chi2_per_dof, "max_norm": s.max_norm}
+    return out
 
 
 _PRIOR_KEY = {"rotation": "R", "position": "p", "time_offset": "dt"}
 MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged, or its noise settings are wrong
 
 
-def _health_warnings(summaries, stats, sigmas) -> list[str]:
-    """Divergence / misfit checks of the batch solve (reported, never silently passed)."""
+NOISE_FACTOR_TOLERANCE = 1.2  # re-estimation stops when every group's factor is within [1/1.2, 1.2]
+
+
+def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE) -> dict:
+    """{group: factor} by which each noise sigma should be multiplied so that its residuals are 1 sigma RMS,
+    from the robust (loss-weighted) chi^2 per degree of freedom; {} when every factor is within
+    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart)."""
+    out = {}
+    for name in sigmas:
+        st = stats.get(name)
+        if st is None or st.count * st.dim < 10:
+            continue
+        f = (2.0 * st.cost / (st.count * st.dim)) ** 0.5
+        if np.isfinite(f) and f > 0:
+            out[name] = float(np.clip(f, 1e-2, 1e2))
+    if all(1.0 / tolerance <= f <= tolerance for f in out.values()):
+        return {}
+    return out
+
+
+def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) -> list[str]:
+    """Divergence / misfit checks of the batch solve (reported, never silently passed). ``noise_scale``: the
+    re-estimation factors; residuals are judged against the *configured* noise. ``stages``: the stage index of
+    each solve (a stage solved again after a noise re-estimation appears twice)."""
     out = []
+    noise_scale = noise_scale or {}
+    stages = list(stages) if stages is not None else list(range(len(summaries)))
     for k, s in enumerate(summaries):
+        label = f"stage {stages[k]}" + (" (after noise re-estimation)" if stages[k] in stages[:k] else "")
         if not s.success:
-            out.append(f"stage {k} did not converge ({s.termination}: {s.message})")
+            out.append(f"{label} did not converge ({s.termination}: {s.message})")
         elif s.final_cost > s.initial_cost * (1 + 1e-9):
-            out.append(f"stage {k} ended above its initial cost ({s.initial_cost:.6g} -> {s.final_cost:.6g})")
+            out.append(f"{label} ended above its initial cost ({s.initial_cost:.6g} -> {s.final_cost:.6g})")
     for name, st in stats.items():
-        if name in sigmas and st.rms > MAX_NORMALISED_RMS:
-            out.append(f"{name}: residual RMS {st.rms:.3g} sigma (> {MAX_NORMALISED_RMS:g}): the solve diverged or the "
+        if name not in sigmas:
+            continue
+        rms = st.rms * noise_scale.get(name, 1.0)
+        if rms > MAX_NORMALISED_RMS:
+            out.append(f"{name}: residual RMS {rms:.3g} sigma (> {MAX_NORMALISED_RMS:g}): the solve diverged or the "
                        f"noise setting of this sensor is far too small; do not trust the result")
+        elif noise_scale.get(name, 1.0) > 3.0 or noise_scale.get(name, 1.0) < 1.0 / 3.0:
+            out.append(f"{name}: the configured noise is off by a factor {noise_scale[name]:.3g} (re-estimated from "
+                       f"the residuals); check this sensor's noise settings")
     return out
 
 
@@ -389,9 +456,18 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
         obs[c] = (t_obs, uv, pts)
     pad = cfg.time_offset_padding_s
+    for c in cam_names:
+        sig[f"reprojection {c}"] = cfg.camera_sigma_px
+    noise_scale = {k: 1.0 for k in sig}  # cumulative re-estimation factors of each group's sigma
     summaries = []
     sol = None
-    for stage in range(max(1, min(3, cfg.batch_stages))):
+    n_stages = max(1, min(3, cfg.batch_stages))
+    schedule = list(range(n_stages))
+    rounds = 0
+    i_sched = 0
+    while i_sched < len(schedule):
+        stage = schedule[i_sched]
+        i_sched += 1
         imu_free = stage >= 1
         map_free = stage >= 2
         so3 = SO3Knots(cur["so3"], t0_ns, dt_ns, so3_spline.order, name="so3_knots")
@@ -432,9 +508,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         for c in cam_names:
             t_obs, uv, pts = obs[c]
             costs.append(VisualProjectionCost(t_obs, uv, pts, so3, pos, _projector(cameras[c]), V[("R", c)],
-                                              V[("p", c)], V[("dt", c)], weight=1.0 / cfg.camera_sigma_px,
+                                              V[("p", c)], V[("dt", c)], weight=1.0 / sig[f"reprojection {c}"],
                                               loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}"))
-            sig[f"reprojection {c}"] = cfg.camera_sigma_px
         costs += _prior_costs(cfg.priors, V, ref)
         costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
         costs.append(KnotRegularization(pos, cfg.knot_regularization, name="pos regularisation"))
@@ -451,6 +526,18 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         cur["so3"], cur["pos"], cur["g"] = sol[so3], sol[pos], sol[grav]
         for key, var in V.items():
             cur[key] = sol[var]
+        if i_sched == len(schedule) and rounds < cfg.noise_reestimation_rounds:
+            factors = noise_factors(residual_statistics(sol), sig)
+            if factors:
+                rounds += 1
+                for k, f in factors.items():
+                    sig[k] *= f
+                    noise_scale[k] *= f
+                # the last stage frees everything: re-solving it reaches the same point as restarting every stage
+                # from the init (checked on EuRoC imu_april: identical to 1e-3 mm), at a third of the cost
+                schedule.append(stage)
+                say(f"batch: noise re-estimated from the residuals (round {rounds}): "
+                    + ", ".join(f"{k} x{f:.3g}" for k, f in factors.items()) + f"; stage {stage} again")
     # uncertainty and statistics of the last stage
     cov = None
     try:
@@ -458,7 +545,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     except Exception as exc:  # reported, not fatal: the estimate itself is still valid
         say(f"batch: covariance not available ({exc})")
     stats = residual_statistics(sol)
-    warnings = _health_warnings(summaries, stats, sig)
+    warnings = _health_warnings(summaries, stats, sig, noise_scale, schedule)
     for w in warnings:
         say(f"batch: WARNING: {w}")
     ex, imus_out, cams_out = {}, {}, {}
@@ -484,12 +571,14 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                           None if s_t is None else float(s_t[0]))
         cams_out[c] = camera_calibration(cameras[c])
     diag = dict(res0.diagnostics)
-    diag["batch"] = [{"termination": s.termination, "iterations": s.iterations, "initial_cost": round(s.initial_cost, 3),
-                      "final_cost": round(s.final_cost, 3), "seconds": round(s.total_time, 3)} for s in summaries]
+    diag["batch"] = [{"stage": schedule[k], "termination": s.termination, "iterations": s.iterations, "initial_cost": round(s.initial_cost, 3),
+                      "final_cost": round(s.final_cost, 3), "seconds": round(s.total_time, 3)} for k, s in enumerate(summaries)]
     if warnings:
         diag["warnings"] = warnings
     if bias_info is not None:
         diag["circle_centre_correction"] = bias_info
+    if rounds:
+        diag["noise_scale"] = {k: round(v, 4) for k, v in noise_scale.items()}
     if cov is not None and grav in cov.offsets:
         # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
         diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
@@ -497,7 +586,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
                                   "gyro_bias": _np(cur[("bg", n)]).reshape(-1, 3).round(7).tolist(),
                                   "accel_bias": _np(cur[("ba", n)]).reshape(-1, 3).round(6).tolist()} for n in bias_w}
-    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats), diag)
+    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale), diag)
     # residuals for plots, in physical units
     residuals = {}
     with torch.no_grad():

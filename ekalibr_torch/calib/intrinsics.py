@@ -10,9 +10,14 @@ Steps (docs/intrinsics.md has the details):
 3. Bundle adjustment: Levenberg-Marquardt over all poses T_c_w and [fx, fy, cx, cy, dist] with Huber(3 px) in
    float64, Schur complement on the 6x6 pose blocks, Ceres' termination rules.
 
-Standard deviations are the square roots of the diagonal of ``s^2 S^-1``, where S is the Gauss-Newton
-information on the intrinsic block with the poses marginalised (the Schur complement), and ``s^2`` is the a
-posteriori variance factor (weighted squared residuals / (2 M - #parameters), as ``cv2.calibrateCameraExtended``).
+Standard deviations (docs/intrinsics.md, "Uncertainty"): by default (``covariance="hac"``) the square roots of
+the diagonal of the sandwich ``S^-1 Omega S^-1``, where S is the Gauss-Newton information on the intrinsic block
+with the poses marginalised (the Schur complement) and Omega the Newey-West (Bartlett-kernel, in time) estimate of
+the covariance of the summed per-view scores, which holds the correlation of the detection errors within a grid
+and between grids close in time (event windows 20 ms apart see nearly the same error); with
+``covariance="white"`` (or fewer than ``hac_min_views`` views) ``s^2 S^-1``, where ``s^2`` is the a posteriori
+variance factor (weighted squared residuals / (2 M - #parameters), as ``cv2.calibrateCameraExtended``), which
+assumes independent pixel noise. Neither includes systematic detection errors (see the docs).
 """
 from __future__ import annotations
 
@@ -23,8 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ekalibr_torch.calib._intrinsics_ba import (BAProblem, BAState, BASummary, normal_equations,
-                                                reduced_information, residuals, solve_ba)
+from ekalibr_torch.calib._intrinsics_ba import (BAProblem, BAState, BASummary, bartlett_meat, normal_equations,
+                                                reduced_information, residuals, solve_ba, view_scores)
 from ekalibr_torch.calib._intrinsics_init import best_of_n_initial_guess, max_normal_angle_deg, pnp_poses
 from ekalibr_torch.calib.result import CameraCalibration
 from ekalibr_torch.data import GridDetections
@@ -33,7 +38,7 @@ from ekalibr_torch.sensors.camera import CameraModel, KannalaBrandt4, PinholeRad
 
 Tensor = torch.Tensor
 
-__all__ = ["IntrinsicsConfig", "IntrinsicsResult", "calibrate_intrinsics", "MODELS"]
+__all__ = ["IntrinsicsConfig", "IntrinsicsResult", "calibrate_intrinsics", "andrews_bandwidth_lags", "MODELS"]
 
 #: model name -> camera class (the names of calib.result.CameraCalibration.model)
 MODELS: dict[str, type[CameraModel]] = {"pinhole-radtan": PinholeRadtan, "pinhole-equi": KannalaBrandt4}
@@ -57,6 +62,20 @@ class IntrinsicsConfig:
         max_relative_focal_std: after the BA, std(f) / f above this raises UnobservableError.
         huber_px: Huber threshold on the reprojection error norm [px]; None for plain least squares.
         max_iterations, function_tolerance, parameter_tolerance, gradient_tolerance: Ceres' defaults.
+        covariance: "hac" (default): sandwich covariance with a Newey-West (Bartlett) estimate of the score
+            covariance, robust to detection errors correlated within a grid and between grids close in time;
+            "white": ``s^2 S^-1``, the classical covariance for independent pixel noise (OpenCV's).
+            Only the reported std / covariance depend on it, not the estimate.
+        hac_bandwidth_s: Bartlett kernel width [s] over the grid stamps; None (default) picks it from the
+            data (Andrews' AR(1) plug-in rule on the per-view scores: 0.34-0.46 s for the simulated event
+            cameras, ~2 views for independent views); 0 = one cluster per grid.
+        hac_min_views: with fewer used views the score covariance is too poorly estimated (a sum of few
+            outer products of 8-9 vectors) and the white-noise covariance is reported instead.
+        circle_radius_m: radius of the board's circles; when given, the detections are corrected from the
+            imaged-ellipse centre to the projected circle centre (:mod:`ekalibr_torch.calib.circle_bias`,
+            offsets from the BA's camera and poses) and the BA is solved again. The offset (0.022 px RMS
+            on the default simulated rig, coherent over the image) biases fx, fy and k1 by 1.2-1.5 sigma
+            over 30 s of events. None (default): no correction (eKalibr's behaviour).
     """
 
     init_attempts: int = 50
@@ -75,8 +94,18 @@ class IntrinsicsConfig:
     function_tolerance: float = 1e-6
     parameter_tolerance: float = 1e-8
     gradient_tolerance: float = 1e-10
+    covariance: str = "hac"
+    hac_bandwidth_s: float | None = None
+    hac_min_views: int = 30
+    circle_radius_m: float | None = None
 
     def __post_init__(self) -> None:
+        if self.covariance not in ("hac", "white"):
+            raise ConfigError(f"IntrinsicsConfig.covariance must be 'hac' or 'white', got {self.covariance!r}")
+        if self.hac_bandwidth_s is not None and not float(self.hac_bandwidth_s) >= 0:
+            raise ConfigError(f"IntrinsicsConfig.hac_bandwidth_s must be >= 0 s or None, got {self.hac_bandwidth_s}")
+        if self.circle_radius_m is not None and not float(self.circle_radius_m) > 0:
+            raise ConfigError(f"IntrinsicsConfig.circle_radius_m must be > 0 m or None, got {self.circle_radius_m}")
         for name in ("init_attempts", "grids_per_attempt", "init_max_iter", "max_iterations", "min_complete_grids",
                      "init_threads"):
             if int(getattr(self, name)) < 1:
@@ -95,7 +124,8 @@ class IntrinsicsResult:
     Attributes:
         camera: the estimated (or the fixed, copied) camera model.
         model: "pinhole-radtan" or "pinhole-equi".
-        std_intrinsics: (4,) 1-sigma of [fx, fy, cx, cy] [px]; zeros when the intrinsics were fixed.
+        std_intrinsics: (4,) 1-sigma of [fx, fy, cx, cy] [px] (``IntrinsicsConfig.covariance``); zeros when
+            the intrinsics were fixed.
         std_distortion: (n_dist,) 1-sigma of the distortion (model order); zeros when fixed.
         covariance: (4 + n_dist, 4 + n_dist) marginal covariance of [fx, fy, cx, cy, dist], or None when fixed.
         R_c_w: (G, 3, 3), p_c_w: (G, 3) [m] board poses T_c_w (x_c = R_c_w x_w + p_c_w); NaN where not used.
@@ -106,7 +136,10 @@ class IntrinsicsResult:
         init_rms_px: RMS of the best OpenCV initial guess (on its subset); NaN when fixed.
         intrinsics_fixed: True when ``fixed`` was given.
         summary: BA iterations, termination reason, cost history.
-        diagnostics: counts, tilt range, timings, a posteriori variance factor.
+        diagnostics: counts, tilt range, timings, a posteriori variance factor; ``covariance`` ("hac" or
+            "white": which one the std devs are), ``std_white`` (the white-noise std of [fx, fy, cx, cy, dist]),
+            ``hac_bandwidth_s`` and ``std_inflation`` (reported / white std) when "hac"; ``circle_correction``
+            (offset RMS / max [px]) when ``circle_radius_m`` was given.
     """
 
     camera: CameraModel
@@ -147,6 +180,41 @@ def _check_model(model: str, fixed: CameraModel | None, det: GridDetections) -> 
             raise ConfigError(f"calibrate_intrinsics: fixed camera is {fixed.width}x{fixed.height} but the "
                               f"detections of {det.name!r} are {det.width}x{det.height}")
     return cls
+
+
+def andrews_bandwidth_lags(scores: Tensor) -> float:
+    """Bartlett-kernel bandwidth [lags] by Andrews' (1991) AR(1) plug-in rule, 1.1447 (alpha V)^(1/3), from the
+    (V, n) per-view scores in time order: each component's lag-1 autocorrelation rho_a (clamped to +-0.97),
+    alpha = sum 4 rho^2 / ((1 - rho)^6 (1 + rho)^2) / sum 1 / (1 - rho)^4 (components weighted scale-free)."""
+    V = int(scores.shape[0])
+    if V < 3:
+        return 0.0
+    x = scores - scores.mean(0)
+    rho = ((x[1:] * x[:-1]).sum(0) / (x[:-1] * x[:-1]).sum(0).clamp_min(1e-300)).clamp(-0.97, 0.97)
+    alpha = (4.0 * rho**2 / ((1.0 - rho) ** 6 * (1.0 + rho) ** 2)).sum() / (1.0 / (1.0 - rho) ** 4).sum()
+    return float(1.1447 * (float(alpha) * V) ** (1.0 / 3.0))
+
+
+def _hac_covariance(prob: BAProblem, st: BAState, cfg: IntrinsicsConfig, S_inv: Tensor,
+                    t_ns: Tensor) -> tuple[Tensor, float]:
+    """Sandwich covariance S^-1 Omega S^-1 of theta and the Bartlett bandwidth [s] it used.
+
+    Omega = V / (V - 1) * sum_ij k(|t_i - t_j| / b) g_i g_j^T over the per-view scores g_v (poses eliminated,
+    :func:`view_scores`). At the optimum g_v = g_v(noise) - S_v dtheta: a view's own pose takes nothing out of
+    its score (the reduced Jacobian is orthogonal to the pose directions), only the shared theta does, which
+    is the V / (V - 1). b: ``cfg.hac_bandwidth_s``, or Andrews' rule in lags times the median grid spacing.
+    """
+    g = view_scores(prob, st, cfg.huber_px)
+    t_s = (t_ns - t_ns[0]).to(torch.float64) * 1e-9
+    V = int(g.shape[0])
+    if cfg.hac_bandwidth_s is not None:
+        bw = float(cfg.hac_bandwidth_s)
+    else:
+        spacing = float(torch.diff(t_s).median()) if V > 1 else 0.0
+        bw = andrews_bandwidth_lags(g) * spacing
+    omega = bartlett_meat(g, t_s, bw) * (V / max(V - 1, 1))
+    cov = S_inv @ omega @ S_inv
+    return 0.5 * (cov + cov.T), bw
 
 
 def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radtan",
@@ -224,6 +292,23 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
     st, summ = solve_ba(prob, st, huber=cfg.huber_px, free_theta=fixed is None, max_iterations=cfg.max_iterations,
                         function_tolerance=cfg.function_tolerance, parameter_tolerance=cfg.parameter_tolerance,
                         gradient_tolerance=cfg.gradient_tolerance)
+    if cfg.circle_radius_m is not None:
+        # imaged-ellipse centres -> projected circle centres with this solution's camera and poses, then again
+        from ekalibr_torch.calib.circle_bias import ellipse_centre_offsets
+
+        th = st.theta.detach().cpu().numpy()
+        off = ellipse_centre_offsets(cls(det.width, det.height, *th[:4], th[4:], dtype=dt), st.R_c_w, st.p_c_w,
+                                     prob.points_w, float(cfg.circle_radius_m))
+        use = prob.mask & torch.isfinite(off).all(-1)
+        prob = BAProblem(model, prob.points_w, torch.where(use[..., None], prob.pixels - off, prob.pixels),
+                         prob.mask)
+        mag = off.norm(dim=-1)[use]
+        diag["circle_correction"] = {"rms_px": float(mag.square().mean().sqrt()) if mag.numel() else 0.0,
+                                     "max_px": float(mag.max()) if mag.numel() else 0.0,
+                                     "first_pass_iterations": summ.iterations}
+        st, summ = solve_ba(prob, st, huber=cfg.huber_px, free_theta=fixed is None,
+                            max_iterations=cfg.max_iterations, function_tolerance=cfg.function_tolerance,
+                            parameter_tolerance=cfg.parameter_tolerance, gradient_tolerance=cfg.gradient_tolerance)
     diag["time_ba_s"] = time.perf_counter() - t1
 
     # ---------------------------------------------------------------- statistics
@@ -249,9 +334,10 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
         Sn = S * d[:, None] * d[None, :]
         evals = torch.linalg.eigvalsh(Sn)
         diag["reduced_information_cond"] = float(evals[-1] / evals[0].clamp_min(1e-300))
-        cov = s2 * torch.linalg.pinv(Sn, hermitian=True) * d[:, None] * d[None, :]
+        S_inv = torch.linalg.pinv(Sn, hermitian=True) * d[:, None] * d[None, :]
+        cov = s2 * S_inv
         std = torch.diagonal(cov).clamp_min(0).sqrt()
-        rel_f = float((std[:2] / st.theta[:2]).max())
+        rel_f = float((std[:2] / st.theta[:2]).max())  # the observability test uses the white-noise std
         diag["relative_focal_std"] = rel_f
         rank_deficient = float(evals[0]) <= 1e-12 * float(evals[-1])
         if not math.isfinite(rel_f) or rel_f > cfg.max_relative_focal_std or rank_deficient:
@@ -260,6 +346,14 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
                 f"{rel_f:.3g} > {cfg.max_relative_focal_std:g} or rank-deficient information, condition "
                 f"{diag['reduced_information_cond']:.3g}); need more complete board views at different tilts",
                 dict(diag))
+        diag["std_white"] = std.tolist()
+        diag["covariance"] = "white"
+        if cfg.covariance == "hac" and V >= cfg.hac_min_views:
+            cov, bw = _hac_covariance(prob, st, cfg, S_inv, torch.as_tensor(sub.t_ns))
+            std = torch.diagonal(cov).clamp_min(0).sqrt()
+            diag["covariance"] = "hac"
+            diag["hac_bandwidth_s"] = bw
+            diag["std_inflation"] = (std / torch.as_tensor(diag["std_white"], dtype=dt)).tolist()
         th = st.theta.detach().cpu().numpy()
         camera = cls(det.width, det.height, *th[:4], th[4:], dtype=dt)
         std_i, std_d = std[:4].clone(), std[4:].clone()

@@ -91,11 +91,12 @@ def format_report(result: CalibrationResult, truth: CalibrationResult | None = N
         parts += [f"WARNING: {w}" for w in warnings] + [""]
     parts += [format_parameter_table(result, truth), ""]
     if result.residual_stats:
-        parts.append("residuals (normalised = in units of the configured noise sigma; ~1 means the noise model fits)")
-        parts.append(f"{'group':<28} {'count':>8} {'rms':>12} {'normalised rms':>15}")
+        parts.append("residuals (rms in rad/s, m/s^2, px; normalised = in units of the configured noise sigma, ~1 means "
+                     "the noise model fits; noise factor = the batch's re-estimation of that sigma, used for the std devs)")
+        parts.append(f"{'group':<28} {'count':>8} {'rms':>12} {'normalised rms':>15} {'noise factor':>13}")
         for g, st in result.residual_stats.items():
             parts.append(f"{g:<28} {int(st.get('count', 0)):>8d} {st.get('rms', float('nan')):>12.5g} "
-                         f"{st.get('normalised_rms', float('nan')):>15.3f}")
+                         f"{st.get('normalised_rms', float('nan')):>15.3f} {st.get('noise_factor', 1.0):>13.3g}")
         parts.append("")
     if result.diagnostics:
         parts.append("diagnostics")

@@ -367,3 +367,129 @@ def test_initial_guess_is_deterministic_and_thread_independent():
     torch.testing.assert_close(a.camera.intrinsics, b.camera.intrinsics, rtol=0, atol=0)
     c = calibrate_intrinsics(det, config=IntrinsicsConfig(init_attempts=3, grids_per_attempt=8, seed=1))
     assert c.init_rms_px != a.init_rms_px  # another seed draws other subsets
+
+
+# ------------------------------------------------------------------------------ std devs vs Monte Carlo truth
+def smooth_track(camera, n_key: int, steps: int, seed: int):
+    """Board views along a smooth path (``steps`` views between consecutive random key poses, whole board in the
+    image): consecutive views see nearly the same geometry, as the 20 ms windows of an event camera do.
+    Returns the exact pixels (G, P, 2) and the board points (P, 3)."""
+    det, R, p = synthetic_views(camera, n_key, 0.0, seed, (0.45, 0.9))
+    Rs, ps = [], []
+    for k in range(n_key - 1):
+        dR = so3_log(torch.as_tensor(R[k + 1] @ R[k].T))
+        for s in np.arange(steps) / steps:
+            Rs.append((so3_exp(dR * s) @ torch.as_tensor(R[k])).numpy())
+            ps.append((1 - s) * p[k] + s * p[k + 1])
+    Rs, ps = np.stack(Rs), np.stack(ps)
+    with torch.no_grad():
+        uv, valid = camera.project(torch.as_tensor(np.einsum("nij,pj->npi", Rs, det.board_points) + ps[:, None]))
+        ok = (valid & camera.in_image(uv, margin=3.0)).all(1).numpy()
+    return uv.numpy()[ok], det.board_points
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread (12 small BAs per test: intra-op threads cost 4-5x CPU on a shared 2-core machine)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _z_over_noise_draws(rho: float, draws: int, seed: int):
+    """z = (estimate - truth) / std for the reported (HAC) and the white-noise std, over noise draws on one
+    smooth track; the pixel noise of every point is AR(1) over the views (correlation rho per 20 ms)."""
+    cam = radtan_camera()
+    uv, P = smooth_track(cam, 23, 10, seed)
+    G = len(uv)
+    true = np.concatenate([cam.intrinsics.detach().numpy(), cam.distortion.detach().numpy()])
+    cfg = IntrinsicsConfig(init_attempts=1, grids_per_attempt=12)
+    rng = np.random.default_rng(seed)
+    z, z_white, bw = [], [], []
+    for _ in range(draws):
+        e = np.empty_like(uv)
+        e[0] = rng.normal(0.0, NOISE_PX, uv[0].shape)
+        for v in range(1, G):
+            e[v] = rho * e[v - 1] + np.sqrt(1 - rho**2) * rng.normal(0.0, NOISE_PX, uv[0].shape)
+        det = GridDetections(np.arange(G, dtype=np.int64) * 20_000_000, uv + e, np.ones((G, len(P)), bool), P,
+                             cam.width, cam.height)
+        res = calibrate_intrinsics(det, config=cfg)
+        est = np.concatenate([res.camera.intrinsics.detach().numpy(), res.camera.distortion.detach().numpy()])
+        std = np.concatenate([res.std_intrinsics.numpy(), res.std_distortion.numpy()])
+        assert res.diagnostics["covariance"] == "hac"
+        z.append((est - true) / std)
+        z_white.append((est - true) / np.asarray(res.diagnostics["std_white"]))
+        bw.append(res.diagnostics["hac_bandwidth_s"])
+    rms = lambda a: float(np.sqrt(np.mean(np.square(a))))  # noqa: E731
+    return rms(z), rms(z_white), float(np.median(bw)), G
+
+
+def test_std_matches_monte_carlo_iid_noise(one_thread):
+    """I.i.d. Gaussian pixel noise: over 12 noise draws on 215 views, RMS of (error / reported std) over the 9
+    parameters is ~1 for both the reported (HAC) std and the white-noise std (observed 1.00 / 0.97), and
+    Andrews' rule picks a bandwidth of about 2 views (0.04 s; there is no correlation to cover)."""
+    z, z_white, bw, G = _z_over_noise_draws(0.0, 12, seed=0)
+    assert G > 200
+    assert 0.7 < z < 1.3 and 0.7 < z_white < 1.3, (z, z_white)
+    assert bw < 0.08, bw
+
+
+def test_std_matches_monte_carlo_correlated_noise(one_thread):
+    """Noise correlated over consecutive views (AR(1), rho = 0.6 per 20 ms: the variance of a sum of many views
+    x4, as the event windows' centre errors): the white-noise std is too small (observed RMS z 1.71), the
+    reported HAC std is consistent (1.13, bandwidth 0.22 s; the Bartlett kernel with Andrews' bandwidth keeps
+    a known ~10 % downward bias at this length of track)."""
+    z, z_white, bw, _ = _z_over_noise_draws(0.6, 12, seed=0)
+    assert z_white > 1.5, z_white
+    assert 0.75 < z < 1.4, z
+    assert 0.1 < bw < 0.5, bw
+
+
+def test_bartlett_meat_and_covariance_options(one_thread):
+    from ekalibr_torch.calib._intrinsics_ba import bartlett_meat
+
+    gen = torch.Generator().manual_seed(0)
+    g = torch.randn(50, 4, generator=gen, dtype=torch.float64)
+    t = torch.cumsum(torch.rand(50, generator=gen, dtype=torch.float64) * 0.05, 0)  # irregular stamps
+    torch.testing.assert_close(bartlett_meat(g, t, 0.0), g.T @ g)
+    for bw in (0.01, 0.1, 1.0):
+        assert float(torch.linalg.eigvalsh(bartlett_meat(g, t, bw))[0]) > -1e-9  # PSD
+    with pytest.raises(ConfigError, match="covariance"):
+        IntrinsicsConfig(covariance="robust")
+    with pytest.raises(ConfigError, match="hac_bandwidth_s"):
+        IntrinsicsConfig(hac_bandwidth_s=-1.0)
+    # the option changes the std only, never the estimate; bandwidth 0 = one cluster per view
+    det, _, _ = synthetic_views(radtan_camera(), 40, NOISE_PX, seed=4, depth=(0.45, 0.9))
+    a = calibrate_intrinsics(det, config=FAST)
+    b = calibrate_intrinsics(det, config=IntrinsicsConfig(init_attempts=2, grids_per_attempt=10, covariance="white"))
+    c = calibrate_intrinsics(det, config=IntrinsicsConfig(init_attempts=2, grids_per_attempt=10, hac_bandwidth_s=0))
+    torch.testing.assert_close(a.camera.intrinsics, b.camera.intrinsics, rtol=0, atol=0)
+    torch.testing.assert_close(a.camera.distortion, c.camera.distortion, rtol=0, atol=0)
+    assert b.diagnostics["covariance"] == "white" and a.diagnostics["covariance"] == "hac"
+    torch.testing.assert_close(b.std_intrinsics, torch.as_tensor(a.diagnostics["std_white"][:4], dtype=torch.float64))
+    # independent views, white noise: the robust std agrees with the white one to the estimation noise
+    ratio = torch.as_tensor(c.diagnostics["std_inflation"], dtype=torch.float64)
+    assert float((ratio - 1).abs().max()) < 0.35, ratio
+
+
+def test_circle_centre_correction_removes_ellipse_bias(one_thread):
+    """Detections at the imaged-ellipse centres (the perspective offset of 20 mm circles, no noise) bias the
+    intrinsics; ``circle_radius_m`` corrects them to the projected circle centres and recovers the truth."""
+    from ekalibr_torch.calib.circle_bias import ellipse_centre_offsets
+
+    cam = radtan_camera()
+    det, R, p = synthetic_views(cam, 40, 0.0, seed=6, depth=(0.3, 0.6))
+    radius = 0.02
+    off = ellipse_centre_offsets(cam, torch.as_tensor(R), torch.as_tensor(p), torch.as_tensor(det.board_points),
+                                 radius).numpy()
+    det_e = GridDetections(det.t_ns, det.pixels + off, det.valid, det.board_points, det.width, det.height)
+    plain = calibrate_intrinsics(det_e, config=FAST)
+    fixed = calibrate_intrinsics(det_e, config=IntrinsicsConfig(init_attempts=2, grids_per_attempt=10,
+                                                                circle_radius_m=radius))
+    true = cam.intrinsics.detach()
+    err_plain = float((plain.camera.intrinsics.detach() - true).abs().max())
+    err_fixed = float((fixed.camera.intrinsics.detach() - true).abs().max())
+    assert fixed.diagnostics["circle_correction"]["rms_px"] > 0.02
+    # one correction pass (offsets from the biased first solution) leaves ~3 % of the bias (observed 0.18 -> 0.005 px)
+    assert err_fixed < 0.06 * err_plain, (err_plain, err_fixed)
