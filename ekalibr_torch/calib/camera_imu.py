@@ -115,7 +115,7 @@ class InitialState:
         return cls(result, SimpleNamespace(spline=spline, poses={}))
 
 
-def save_initial_state(state: InitialState, folder, overwrite: bool = False) -> None:
+def save_initial_state(state: InitialState, folder) -> None:
     """Write the init stage's world-frame rotation spline (so3_spline.npz) next to its parameter file."""
     import io
     from pathlib import Path
@@ -125,27 +125,7 @@ def save_initial_state(state: InitialState, folder, overwrite: bool = False) -> 
     sp = state.estimate.spline
     buf = io.BytesIO()
     np.savez(buf, q_wxyz=sp.knot_quaternions().detach().cpu().numpy(), t0_ns=sp.t0_ns, dt_ns=sp.dt_ns, order=sp.order)
-    atomic_write_bytes(Path(folder) / "so3_spline.npz", buf.getvalue(), overwrite)
-
-
-IMU_RERUN_FACTOR = 2.0  # IMU noise off by more than this: the init (which weights with it) runs again
-
-
-def rescale_imu_noise(rig: RigData, noise_scale: dict) -> tuple[RigData, dict]:
-    """The rig with each IMU's gyro / accel noise densities multiplied by the batch's re-estimation factors
-    (``diagnostics["noise_scale"]``: keys "gyro <imu>", "accel <imu>"), and {imu: (f_gyro, f_accel)} of the
-    IMUs whose densities are off by more than IMU_RERUN_FACTOR (empty: nothing worth a second pass)."""
-    from dataclasses import replace
-
-    imus, off = {}, {}
-    for n, s in rig.imus.items():
-        fg, fa = float(noise_scale.get(f"gyro {n}", 1.0)), float(noise_scale.get(f"accel {n}", 1.0))
-        imus[n] = replace(s, gyro_noise_density=s.gyro_noise_density * fg, accel_noise_density=s.accel_noise_density * fa)
-        if max(fg, fa, 1 / fg, 1 / fa) > IMU_RERUN_FACTOR:
-            off[n] = (fg, fa)
-    out = RigData(imus=imus, events=rig.events, frames=rig.frames, detections=rig.detections,
-                  reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
-    return out, off
+    atomic_write_bytes(Path(folder) / "so3_spline.npz", buf.getvalue())
 
 
 def _np(x) -> np.ndarray:

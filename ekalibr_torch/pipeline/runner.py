@@ -162,41 +162,6 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         timings["batch_s"] = time.perf_counter() - t0
         final = out.result
         extras = out.extras
-        scale = final.diagnostics.get("noise_scale")
-        if scale and "init" in run and ccfg.noise_reestimation_rounds > 0:
-            # the init weights its alignments with the IMU noise too: when the batch found the IMU densities far
-            # off, run init and batch again with the re-estimated densities (a second pass, as if configured)
-            rig2, off = camera_imu.rescale_imu_noise(data.rig, scale)
-            if off:
-                _say("noise: IMU densities re-estimated by the batch are off by " + ", ".join(
-                    f"{n} gyro x{fg:.3g} accel x{fa:.3g}" for n, (fg, fa) in off.items())
-                    + "; init and batch run again with them")
-                data.rig = rig2
-                cam_f = [scale.get(f"reprojection {c}", 1.0) for c in data.rig.detections]
-                ccfg.camera_sigma_px = float(ccfg.camera_sigma_px * np.exp(np.mean(np.log(cam_f)))) if cam_f else \
-                    ccfg.camera_sigma_px
-                t1 = time.perf_counter()
-                init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype)
-                write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml", overwrite=True)
-                camera_imu.save_initial_state(init, out_dir / "stages" / "init", overwrite=True)
-                out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                                progress=_say)
-                timings["second_pass_s"] = time.perf_counter() - t1
-                prev_scale, first = scale, final
-                final, extras = out.result, out.extras
-                noise_w = [w for w in first.diagnostics.get("warnings", []) if "configured noise is off" in w]
-                if noise_w:
-                    final.diagnostics["warnings"] = noise_w + list(final.diagnostics.get("warnings", []))
-                total = {k: prev_scale.get(k, 1.0) * final.diagnostics.get("noise_scale", {}).get(k, 1.0)
-                         for k in prev_scale}
-                final.diagnostics["noise_scale"] = {k: round(v, 4) for k, v in total.items()}
-                final.diagnostics["second_pass"] = {n: {"gyro_noise_density": data.rig.imus[n].gyro_noise_density,
-                                                        "accel_noise_density": data.rig.imus[n].accel_noise_density}
-                                                    for n in off}
-                for st_name, st in (final.residual_stats or {}).items():  # judged against the configured noise
-                    if st_name in total:
-                        st["noise_factor"] = total[st_name]
-                        st["normalised_rms"] = st["normalised_rms"] * prev_scale.get(st_name, 1.0)
         write_ekalibr_param(final, out_dir / "stages" / "batch" / "ekalibr_param.yaml")
 
     for n, (si, sd) in intr_std.items():  # the intrinsics stage's std devs travel to the final outputs
