@@ -49,3 +49,8 @@ def new_run_directory(base: str | os.PathLike, name: str = "run") -> Path:
         except FileExistsError:
             continue
     raise ConfigError(f"could not create a new run directory under {base}")
+
+
+def file_stem(name: str) -> str:
+    """A sensor name as a file-name / entity stem ('/dvs/left/events' -> 'dvs_left_events')."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.strip("/")) or "sensor"

@@ -24,6 +24,7 @@ from ekalibr_torch.calib.report import format_parameter_table, parameter_errors,
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.data.board import BoardType
 from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.io.atomic import file_stem
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
 from ekalibr_torch.pipeline.data_sources import load_data
@@ -168,11 +169,6 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         if n in final.cameras:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
     return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
-
-
-def file_stem(name: str) -> str:
-    """A sensor name as a file-name stem ('/dvs/left/events' -> 'dvs_left_events')."""
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.strip("/")) or "sensor"
 
 
 def _frontend_config(cfg, keep_images: bool):

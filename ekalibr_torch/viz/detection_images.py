@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ekalibr_torch.data import EventStream, GridDetections
-from ekalibr_torch.io.atomic import atomic_write_bytes
+from ekalibr_torch.io.atomic import atomic_write_bytes, file_stem
 
 
 def sae_image(events: EventStream, t_ns: int, window_ns: int = 20_000_000) -> np.ndarray:
@@ -39,7 +39,7 @@ def write_detection_images(folder, events: EventStream, detections: GridDetectio
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     out = []
-    stem = "".join(c if c.isalnum() or c in "-_." else "_" for c in detections.name.strip("/")) or "camera"
+    stem = file_stem(detections.name)
     complete = detections.complete if detections.complete is not None else np.ones(len(detections.t_ns), bool)
     for g in range(0, len(detections.t_ns), max(1, int(every))):
         t = int(detections.t_ns[g])

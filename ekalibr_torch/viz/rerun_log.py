@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.io.atomic import file_stem
 from ekalibr_torch.lie import matrix_to_quat
 
 
@@ -36,7 +37,7 @@ def _xyzw(r: np.ndarray) -> np.ndarray:
 
 
 def _safe(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name.strip("/")) or "sensor"
+    return file_stem(name)
 
 
 def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline=None, board_points=None,
