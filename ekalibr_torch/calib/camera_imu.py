@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError
@@ -562,6 +563,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     if cov is not None and grav in cov.offsets:
         # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
         diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
+    if cov is not None:
+        diag["limits"] = [lim.as_dict() for lim in parameter_limits(cov.matrix, covariance_blocks(cov))]
+    diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel) for n in imu_names}
     if bias_w:
         diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
                                   "gyro_bias": _np(cur[("bg", n)]).reshape(-1, 3).round(7).tolist(),

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ekalibr_torch.calib.observability import format_limits
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.lie import so3_log
 
@@ -98,9 +99,13 @@ def format_report(result: CalibrationResult, truth: CalibrationResult | None = N
             parts.append(f"{g:<28} {int(st.get('count', 0)):>8d} {st.get('rms', float('nan')):>12.5g} "
                          f"{st.get('normalised_rms', float('nan')):>15.3f} {st.get('noise_factor', 1.0):>13.3g}")
         parts.append("")
-    if result.diagnostics:
+    diag = dict(result.diagnostics or {})
+    limits, excitation = diag.pop("limits", None), diag.pop("excitation", None)
+    if limits or excitation:
+        parts += format_limits(limits or [], excitation) + [""]
+    if diag:
         parts.append("diagnostics")
-        for k, v in result.diagnostics.items():
+        for k, v in diag.items():
             parts.append(f"  {k}: {v}")
     return "\n".join(parts) + "\n"
 
