@@ -3,10 +3,11 @@ run: [frontend, intrinsics, init, batch]
 frontend: {}               # FrontEndConfig overrides for the event front end, e.g.
                            #   +stages.frontend.ransac_inlier_ratio_thd=0.8 +stages.frontend.decay_s=0.015
 init:
-  knot_dt_s: 0.05
+  knot_dt_s: auto          # the batch's setting is used (kept for the init-only runs)
   quadrature: cubic
 batch:
-  knot_dt_s: 0.05
+  knot_dt_s: auto          # spline knot spacing [s], or auto: the largest spacing whose gyro-only spline fits
+                           # the reference gyro within 25 % of the finest grid's misfit (eKalibr: fixed 0.05)
   stages: 3                # eKalibr's three cumulative stages (0: spline+camera, 1: +IMU extrinsics/biases, 2: +IMU maps)
   max_iterations: 50
   huber_px: 3.0

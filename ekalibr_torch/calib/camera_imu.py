@@ -25,7 +25,10 @@ from ekalibr_torch.sensors import PinholeRadtan
 class CameraImuConfig:
     """Settings of the camera-IMU procedure (defaults = eKalibr's).
 
-    knot_dt_s: spline knot spacing (2.5 x decay = 0.05 s). quadrature: alignment integration rule.
+    knot_dt_s: spline knot spacing, s (eKalibr: 2.5 x decay = 0.05 s), or "auto": the largest spacing whose
+    gyro-only spline fits the reference gyro to within 25 % of the finest grid's misfit (``calib.knot_spacing``;
+    the choice and the misfit curve are in the diagnostics).
+    quadrature: alignment integration rule.
     batch_stages: 1..3 cumulative batch stages (0: splines, gravity, camera extrinsics/offsets; 1: + IMU
     extrinsics/offsets/biases; 2: + IMU scale/misalignment maps). max_iterations per stage.
     huber_px: robust loss on reprojection. time_offset_padding_s: box bound on offsets around their value
@@ -53,7 +56,7 @@ class CameraImuConfig:
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
     """
 
-    knot_dt_s: float = 0.05
+    knot_dt_s: float | str = 0.05
     quadrature: str = "cubic"
     batch_stages: int = 3
     max_iterations: int = 50
@@ -74,7 +77,7 @@ class CameraImuConfig:
         """From the Hydra ``stages`` group (init / batch sub-sections)."""
         init = stages.get("init", {}) or {}
         batch = stages.get("batch", {}) or {}
-        return cls(knot_dt_s=float(batch.get("knot_dt_s", init.get("knot_dt_s", 0.05))),
+        return cls(knot_dt_s=_knot_dt(batch.get("knot_dt_s", init.get("knot_dt_s", 0.05))),
                    quadrature=str(init.get("quadrature", "cubic")),
                    batch_stages=int(batch.get("stages", 3)), max_iterations=int(batch.get("max_iterations", 50)),
                    huber_px=float(batch.get("huber_px", 3.0)),
@@ -85,6 +88,31 @@ class CameraImuConfig:
                    estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
                    circle_radius_m=batch.get("circle_radius_m"),
                    noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)))
+
+
+def _knot_dt(value) -> float | str:
+    """A knot spacing setting: seconds > 0, or "auto"."""
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return "auto"
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (v > 0 and np.isfinite(v)):
+        raise ConfigError(f"stages.batch.knot_dt_s: expected seconds > 0 or 'auto', got {value!r}")
+    return v
+
+
+def resolve_knot_spacing(rig: RigData, cfg: CameraImuConfig) -> tuple[float, dict | None]:
+    """(knot spacing in s, the automatic choice's evidence or None) for ``cfg.knot_dt_s``."""
+    from ekalibr_torch.calib.knot_spacing import select_knot_spacing
+
+    dt = _knot_dt(cfg.knot_dt_s)
+    if dt != "auto":
+        return float(dt), None
+    imu = rig.imus[rig.reference_imu]
+    ch = select_knot_spacing(imu.t_ns, imu.gyro, white_sigma_rad_s=imu.gyro_noise_density * imu.rate_hz ** 0.5)
+    return ch.dt_s, ch.as_dict()
 
 
 @dataclass
@@ -200,10 +228,14 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
-    icfg = InitConfig(knot_dt_s=cfg.knot_dt_s, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
+    knot_dt, choice = resolve_knot_spacing(rig, cfg)
+    icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
                       time_padding_s=cfg.time_offset_padding_s)
     est = align_initialize(rig, None, icfg, cameras)
-    return InitialState(estimate_to_result(est, rig, cameras), est)
+    result = estimate_to_result(est, rig, cameras)
+    if choice is not None:
+        result.diagnostics = {"knot_spacing": choice, **(result.diagnostics or {})}
+    return InitialState(result, est)
 
 
 # --------------------------------------------------------------------------------------------- batch
@@ -291,8 +323,13 @@ def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) ->
             out.append(f"{name}: residual RMS {rms:.3g} sigma (> {MAX_NORMALISED_RMS:g}): the solve diverged or the "
                        f"noise setting of this sensor is far too small; do not trust the result")
         elif noise_scale.get(name, 1.0) > 3.0 or noise_scale.get(name, 1.0) < 1.0 / 3.0:
+            hint = ""
+            if name.startswith("gyro") and noise_scale[name] > 3.0:
+                # a smooth spline through fast motion leaves a misfit that looks like gyro noise
+                hint = ("; or the spline knots are too far apart for this motion (stages.batch.knot_dt_s=auto "
+                        "chooses them from the gyro misfit)")
             out.append(f"{name}: the configured noise is off by a factor {noise_scale[name]:.3g} (re-estimated from "
-                       f"the residuals); check this sensor's noise settings")
+                       f"the residuals); check this sensor's noise settings{hint}")
     return out
 
 
@@ -394,7 +431,13 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     ab_ref = torch.as_tensor(res0.imus[ref].accel_bias, dtype=dtype)
     pos_costs.append(AccelCost(t_r, a_r - ab_ref, so3_fixed, pos0, g0, weight=1.0 / sig[f"accel {ref}"], name="accel init"))
     pos_costs.append(KnotRegularization(pos0, 1e-3))
-    sol = solve(Problem(pos_costs), config=SolverConfig(max_iterations=20))
+    # a linear least-squares problem (rotation fixed): Levenberg-Marquardt with (almost) no damping takes the
+    # exact Gauss-Newton step. The dogleg's relative regulariser (1e-8 diag H) is not negligible here: the
+    # accelerometer rows make diag H ~1e10 while the modes the accelerometer leaves open (offsets, detection
+    # gaps, the span between frames on fine knot grids) have eigenvalues ~1e2, so 20 dogleg iterations did not
+    # converge on EuRoC with 0.0125 s knots and left the board behind the camera.
+    sol = solve(Problem(pos_costs), config=SolverConfig(strategy="levenberg_marquardt", max_iterations=20,
+                                                        initial_trust_region_radius=1e12))
     pos_knots = sol[pos0]
     say(f"batch: position spline initialised ({sol.summary.brief()})")
 
