@@ -9,3 +9,5 @@ reference_imu: imu0
 intrinsics: file           # file: read <camera>_sensor.yaml and keep fixed; estimate: run the intrinsics stage
 gyro_noise_density: 1.6968e-04
 accel_noise_density: 2.0e-03
+begin_s: 0.0               # time window relative to the first stamp of any stream (e.g. half a recording)
+duration_s: 0.0            # 0 = to the end

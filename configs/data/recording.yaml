@@ -7,8 +7,8 @@
 source: recording
 path: null
 topics: null               # bags only: {topic: eKalibr type} (DVS_EVENT, PROPHESEE_EVENT, SENSOR_IMU[_G|_DEG...], SENSOR_IMAGE...)
-begin_s: 0.0               # bags only: time window relative to the first message (eKalibr's BagBeginTime)
-duration_s: 0.0            # bags only: 0 = to the end (eKalibr's BagDuration)
+begin_s: 0.0               # time window relative to the first stamp of any stream (eKalibr's BagBeginTime)
+duration_s: 0.0            # 0 = to the end (eKalibr's BagDuration)
 cameras: null              # null: every camera of the recording; or a list of sensor names (topics for bags)
 imus: null                 # null: every IMU; or a list
 reference_imu: null        # null: the first IMU in alphabetical order (eKalibr)

@@ -72,17 +72,46 @@ class RigData:
     def rebased(self) -> "RigData":
         """Trim every stream to the common interval and subtract its start from every stamp."""
         start, end = self.common_interval()
-        end1 = end + 1
+        return self._cut(start, end + 1, shift=True)
+
+    def window(self, begin_s: float = 0.0, duration_s: float = 0.0) -> "RigData":
+        """The streams inside [t_first + begin_s, t_first + begin_s + duration_s), with t_first the earliest
+        stamp of any stream (eKalibr's BagBeginTime / BagDuration for any source); duration_s <= 0 keeps
+        everything after the begin. Stamps are kept as they are.
+
+        Raises:
+            ConfigError: a negative begin, or a window that leaves a sensor without data (both spans named).
+        """
+        spans = self._spans()
+        if not spans:
+            raise InvalidValueError("RigData: every stream is empty")
+        if not (np.isfinite(begin_s) and begin_s >= 0 and np.isfinite(duration_s)):
+            raise ConfigError(f"time window: begin_s must be >= 0 and both finite, got begin_s={begin_s}, "
+                              f"duration_s={duration_s}")
+        t_first = min(a for a, _ in spans.values())
+        t_last = max(b for _, b in spans.values())
+        start = t_first + int(round(begin_s * 1e9))
+        end1 = t_last + 1 if duration_s <= 0 else start + int(round(duration_s * 1e9))
+        out = self._cut(start, end1, shift=False)
+        empty = sorted(set(spans) - set(out._spans()))
+        if empty:
+            raise ConfigError(f"time window [{begin_s:g}, {begin_s + duration_s if duration_s > 0 else float('inf'):g}) s "
+                              f"of the recording (which spans {(t_last - t_first) * 1e-9:.3f} s) leaves no data for "
+                              f"{empty}")
+        return out
+
+    def _cut(self, start: int, end1: int, shift: bool) -> "RigData":
+        off = -start if shift else 0
 
         def cut(s):
             if isinstance(s, GridDetections):
                 keep = (s.t_ns >= start) & (s.t_ns < end1)
-                return s.select(np.nonzero(keep)[0]).shifted(-start)
+                return s.select(np.nonzero(keep)[0]).shifted(off)
             if isinstance(s, Frames):
                 keep = (s.t_ns >= start) & (s.t_ns < end1)
                 exp = None if s.exposure_ns is None else s.exposure_ns[keep]
-                return Frames(s.t_ns[keep] - start, s.images[keep], s.name, exp)
-            return s.slice_time(start, end1).shifted(-start)
+                return Frames(s.t_ns[keep] + off, s.images[keep], s.name, exp)
+            return s.slice_time(start, end1).shifted(off)
 
         return RigData(
             imus={k: cut(v) for k, v in self.imus.items()},
@@ -90,7 +119,7 @@ class RigData:
             frames={k: cut(v) for k, v in self.frames.items()},
             detections={k: cut(v) for k, v in self.detections.items()},
             reference_imu=self.reference_imu,
-            time_origin_ns=self.time_origin_ns + start,
+            time_origin_ns=self.time_origin_ns + (start if shift else 0),
         )
 
     def validate(self, **kwargs):

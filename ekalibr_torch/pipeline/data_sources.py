@@ -121,8 +121,13 @@ def load_detections(cfg) -> LoadedData:
         if not p.exists():
             raise ConfigError(f"data.imus: no {imu}.csv in {root}")
         imus[imu] = read_imu_csv(p, imu, noise=(float(cfg.gyro_noise_density), float(cfg.accel_noise_density)))
-    rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu).rebased()
-    return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, f"detections folder {root}")
+    rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu)
+    begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
+    if begin > 0 or dur > 0:  # e.g. calibrating parts of one recording to check repeatability
+        rig = rig.window(begin, dur)
+    rig = rig.rebased()
+    where = f"detections folder {root}" + (f", window {begin:g} s + {dur:g} s" if begin > 0 or dur > 0 else "")
+    return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, where)
 
 
 def board_from_config(b, where: str = "data.board"):
@@ -206,10 +211,12 @@ def load_recording(cfg) -> LoadedData:
             kwargs["reference_imu"] = cfg.reference_imu
     elif topics:
         raise ConfigError(f"data.topics: only bags have topics; {path} is {fmt}")
-    elif float(cfg.get("begin_s") or 0) > 0 or float(cfg.get("duration_s") or 0) > 0:
-        raise ConfigError(f"data.begin_s / data.duration_s select a time window of a bag only; {path} is {fmt}")
-    rig = read_any(path, topics=topics or None, begin=float(cfg.get("begin_s") or 0),
-                   duration=float(cfg.get("duration_s") or 0), **kwargs)
+    begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
+    is_bag = fmt in ("rosbag1", "rosbag2")
+    rig = read_any(path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0,
+                   **kwargs)
+    if not is_bag and (begin > 0 or dur > 0):  # bags are cut while reading; everything else here
+        rig = rig.window(begin, dur).rebased()
     imus = dict(rig.imus)
     want_imus = cfg.get("imus")
     if want_imus is not None:
