@@ -23,12 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _published(data: Path):
     """R_imu_cam0, p_imu_cam0 [m] from cam0_sensor.yaml's T_BS (EuRoC's Kalibr answer)."""
-    import re
+    from ekalibr_torch.io.text import _sensor_yaml
 
-    text = (data / "cam0_sensor.yaml").read_text()
-    block = text[text.index("T_BS"):]
-    nums = [float(x) for x in re.findall(r"[-+]?\d+\.\d+(?:[eE][-+]?\d+)?|[-+]?\d+(?:[eE][-+]?\d+)", block[block.index("data"):])][:16]
-    T = np.asarray(nums).reshape(4, 4)
+    T = np.asarray(_sensor_yaml(data / "cam0_sensor.yaml")["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
     return T[:3, :3], T[:3, 3]
 
 
