@@ -1,26 +1,25 @@
-"""Batched use: many independent small alignment problems at once (leading batch dimension / torch.func.vmap).
+"""Batched use: many independent small alignment problems at once with torch.func.vmap over the layers.
 
-What batches and what does not (measured here, torch 2.13; details in docs/differentiable.md):
+``align_imu_rotation``, ``InertialAlignment`` and ``VisualInertialAlignment`` run under ``torch.func.vmap``
+(measured here, torch 2.13; details in docs/differentiable.md): under vmap they run a fixed number of
+Gauss-Newton steps (no early stop on a Python number), turn a per-problem sample window into 0/1 weights,
+and skip what needs Python numbers (observability checks, RMS diagnostics; ``diagnostics["batched"]``).
+Check those on one problem (or afterwards on the outputs); the estimates are the same ops, so the batched
+and the looped results agree to rounding.
 
-* batch-native (leading dims): the ``lie`` functions, ``spline.so3_local_evaluate`` /
-  ``rn_local_weights``, the camera functional cores;
-* ``torch.func.vmap``: ``align.kabsch`` (not a leading dim: its einsum is written for (N, 3) inputs);
-* per problem only (a Python loop): ``align_imu_rotation``, ``align_camera_rotation``, ``InertialAlignment``,
-  ``VisualInertialAlignment`` and ``optim.solve`` convert tensors to Python numbers (observability checks,
-  diagnostics, convergence tests: ``.item()`` is refused under vmap) and index with data-dependent masks
-  (the valid-sample window, the quadrature's sample selection) written for one problem;
-  ``smallest_eigenvector`` (and so ``solve_handeye_rotation``) has no vmap rule, and with a leading batch
-  dim it silently returns a wrong vector (``vec[:, 0]`` instead of ``vec[..., 0]``).
+This script, on B simulated rigs (``train_imu_correction.simulate_rig``; every rig has its own reference
+spline, all on one knot grid):
 
-This script shows the supported patterns on B simulated rigs (``train_imu_correction.simulate_rig``):
+1. R_br_bi and dt_bi_to_br of every rig: ``vmap`` of ``align_imu_rotation`` over (spline knots, gyro,
+   dt_init) against a loop over the same layer, forward and forward + backward (gradients w.r.t. the gyro
+   samples: checked by central differences in tests/examples/test_examples.py);
+2. the lever arms: ``vmap`` of one ``InertialAlignment`` (its quadrature fixed at the batch's mean time
+   offset, since a layer's sample weights are constructor buffers) over (spline knots, accelerometers,
+   R_br_bi) against a loop, forward and forward + backward.
 
-1. the rotation extrinsic R_br_bi and time offset dt_bi_to_br of B rigs by the estimator of
-   ``align_imu_rotation`` (Kabsch, then Gauss-Newton on omega_bi = R_br_bi^T omega_br(t + dt)) written once
-   for *one* rig from batch-safe primitives (``kabsch``, ``so3_local_evaluate``, ``hat``, ``so3_exp``, a fixed
-   number of iterations, no ``.item()``), then ``torch.func.vmap``-ed over the rigs. It is checked against a
-   loop over the library layer (same answer) and is differentiable (gradients checked by central differences
-   in tests/test_examples.py, and equal to the layer's);
-2. the lever arms by a loop over ``InertialAlignment`` (the per-problem layer), timed.
+``torch.func.vmap`` over ``VisualInertialAlignment`` (camera positions and accelerometers batched) is
+tested in tests/align/test_vmap_layers.py. ``smallest_eigenvector`` (and so ``solve_handeye_rotation``)
+still has no vmap rule (a custom autograd.Function).
 
 Run:  python examples/batched_alignment.py [--rigs 32] [--duration 6]   (one CPU thread)
 
@@ -41,9 +40,9 @@ from torch.func import vmap
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import train_imu_correction as tic  # noqa: E402  (the rig simulator of the training example)
 
-from ekalibr_torch.align import align_imu_rotation, kabsch  # noqa: E402
-from ekalibr_torch.lie import hat, so3_exp, so3_log  # noqa: E402
-from ekalibr_torch.spline import so3_local_evaluate  # noqa: E402
+from ekalibr_torch.align import InertialAlignment, align_imu_rotation  # noqa: E402
+from ekalibr_torch.lie import so3_log  # noqa: E402
+from ekalibr_torch.spline import SO3Spline  # noqa: E402
 
 Tensor = torch.Tensor
 F64 = torch.float64
@@ -86,81 +85,49 @@ def stack_rigs(rigs: list, pad_s: float = 0.1) -> RigBatch:
     return RigBatch(knots, s0.t0_ns, s0.dt_ns, s0.order, t_ns, torch.stack([r.gyro_bi for r in rigs]), dt0, window)
 
 
-def spline_rates(knots: Tensor, t0_ns: int, knot_ns: int, t_ns: Tensor, dt: Tensor):
-    """omega_b, alpha_b (N, 3) of ONE spline (knots (n, 4)) at t + dt (dt 0-d, differentiable).
-
-    The segment index is integer arithmetic (no gradient); u carries the gradient of dt. Written without
-    Python control flow on values, so it runs under vmap (batched knots and dt)."""
-    n, k = knots.shape[0], 4
-    x = ((t_ns - t0_ns).double() * 1e-9 + dt) / (knot_ns * 1e-9)
-    s = torch.floor(x.detach()).long().clamp(0, n - k)
-    u = x - s.double()
-    idx = s[:, None] + torch.arange(k)[None, :]  # (N, k)
-    _, omega, alpha = so3_local_evaluate(knots[idx], u, knot_ns * 1e-9, derivatives=2)
-    return omega, alpha
-
-
-def rotation_and_offset(knots: Tensor, gyro: Tensor, window: Tensor, dt0: Tensor, t_ns: Tensor, t0_ns: int,
-                        knot_ns: int, iterations: int = 8) -> tuple[Tensor, Tensor]:
-    """R_br_bi (3, 3) and dt_bi_to_br 0-d [s] of ONE rig: ``align_imu_rotation``'s estimator.
-
-    Kabsch on (gyro, omega_br(t + dt0)) over the window, then ``iterations`` Gauss-Newton steps on
-    r = R^T omega_br(t + dt) - gyro in (R <- R Exp(phi), dt), window-weighted. Args: knots (n, 4) of the
-    reference spline, gyro (N, 3) rad/s, window (N,) 0/1, dt0 0-d s, t_ns (N,) int64. Differentiable w.r.t.
-    gyro (and knots, dt0) through the unrolled steps; vmap over (knots, gyro, window, dt0).
-    """
-    with torch.no_grad():
-        w0, _ = spline_rates(knots, t0_ns, knot_ns, t_ns, dt0)
-    R = kabsch(gyro, w0, window)
-    dt = dt0
-    for _ in range(iterations):  # a fixed count: converged well before 8 (the layer stops at |dx| < 1e-12)
-        w, a = spline_rates(knots, t0_ns, knot_ns, t_ns, dt)
-        pred = w @ R  # R^T omega per row
-        r = (pred - gyro) * window[:, None]
-        jac = torch.cat([hat(pred), (a @ R)[..., None]], dim=-1) * window[:, None, None]  # (N, 3, 4)
-        jac = jac.reshape(-1, 4)
-        dx = -torch.linalg.solve(jac.T @ jac, jac.T @ r.reshape(-1))
-        R = R @ so3_exp(dx[:3])
-        dt = dt + dx[3]
-    return R, dt
+def _spline(q: Tensor, batch: RigBatch) -> SO3Spline:
+    """The reference spline of one rig from its knots (n, 4) (under vmap: that rig's slice)."""
+    return SO3Spline(q, batch.t0_ns, batch.knot_ns, batch.order)
 
 
 def batched_rotation_and_offset(batch: RigBatch, gyro: Tensor | None = None, iterations: int = 8):
-    """vmap of :func:`rotation_and_offset` over the rigs: (R_br_bi (B, 3, 3), dt_bi_to_br (B,))."""
+    """vmap of ``align_imu_rotation`` over the rigs: (R_br_bi (B, 3, 3), dt_bi_to_br (B,))."""
     g = batch.gyro if gyro is None else gyro
 
-    def one(q, gy, win, d0):
-        return rotation_and_offset(q, gy, win, d0, batch.t_ns, batch.t0_ns, batch.knot_ns, iterations)
+    def one(q, gy, d0):
+        R, dt, _ = align_imu_rotation(_spline(q, batch), batch.t_ns, gy, dt_init=d0, iterations=iterations)
+        return R, dt
 
-    return vmap(one)(batch.knots, g, batch.window, batch.dt0)
+    return vmap(one)(batch.knots, g, batch.dt0)
 
 
-def looped_rotation_and_offset(rigs: list, gyros: list | None = None):
+def looped_rotation_and_offset(rigs: list, gyros: list | None = None, iterations: int = 8):
     """The library layer, one rig at a time: (R (B, 3, 3), dt (B,))."""
-    out = [align_imu_rotation(r.spline, r.t_bi_ns, r.gyro_bi if gyros is None else gyros[i], dt_init=r.dt_init)
-           for i, r in enumerate(rigs)]
+    out = [align_imu_rotation(r.spline, r.t_bi_ns, r.gyro_bi if gyros is None else gyros[i], dt_init=r.dt_init,
+                              iterations=iterations) for i, r in enumerate(rigs)]
     return torch.stack([o[0] for o in out]), torch.stack([o[1] for o in out])
 
 
-def vmap_refusals(rig) -> dict:
-    """The layers under vmap: {layer: the exception's first line} (what a user would hit)."""
-    out = {}
-    g2 = torch.stack([rig.gyro_bi, rig.gyro_bi])
-    a2 = torch.stack([rig.accel_bi, rig.accel_bi])
+def common_inertial_layer(rigs: list, batch: RigBatch) -> InertialAlignment:
+    """One InertialAlignment for every rig (shared stamps; quadrature at the batch's mean time offset)."""
+    return tic.inertial_layer(rigs[0], float(batch.dt0.mean()), rigs[0].spline)
+
+
+def batched_lever_arms(layer: InertialAlignment, batch: RigBatch, accel_br: Tensor, accel_bi: Tensor,
+                       R_br_bi: Tensor) -> Tensor:
+    """vmap of ``layer`` over the rigs: p_br_bi (B, 3) of bi. accel_*: (B, N, 3), R_br_bi (B, 3, 3)."""
     eye = torch.eye(3, dtype=F64)
-    trials = {
-        "align_imu_rotation": lambda: vmap(lambda g: align_imu_rotation(rig.spline, rig.t_bi_ns, g,
-                                                                        dt_init=rig.dt_init)[0])(g2),
-        "InertialAlignment": lambda: vmap(lambda a: rig.inertial(rig.spline, [rig.accel_br, a],
-                                                                 [eye, rig.R_br_bi]).p_br_bi)(a2),
-    }
-    for name, fn in trials.items():
-        try:
-            fn()
-            out[name] = "ok"
-        except Exception as exc:  # noqa: BLE001 - reported, not handled
-            out[name] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:110]}"
-    return out
+
+    def one(q, a_r, a_i, R):
+        return layer(_spline(q, batch), [a_r, a_i], [eye, R]).p_br_bi[1]
+
+    return vmap(one)(batch.knots, accel_br, accel_bi, R_br_bi)
+
+
+def looped_lever_arms(layer: InertialAlignment, rigs: list, accel_bi: list, R_br_bi: Tensor) -> Tensor:
+    eye = torch.eye(3, dtype=F64)
+    return torch.stack([layer(r.spline, [r.accel_br, accel_bi[i]], [eye, R_br_bi[i]]).p_br_bi[1]
+                        for i, r in enumerate(rigs)])
 
 
 def run(n_rigs: int = 32, duration_s: float = 6.0, rate_hz: float = 100.0, verbose: bool = True) -> dict:
@@ -206,19 +173,38 @@ def run(n_rigs: int = 32, duration_s: float = 6.0, rate_hz: float = 100.0, verbo
     out["grad_rel_diff"] = float((g.grad - g_loop).norm() / g_loop.norm())
     say(f"  forward + backward: vmap {out['seconds_vmap_grad'] * 1e3:.0f} ms, loop {out['seconds_loop_grad'] * 1e3:.0f}"
         f" ms; gradients w.r.t. the gyro samples agree to {out['grad_rel_diff']:.1e} (relative)")
-    # --- 2. lever arms: the per-problem InertialAlignment in a loop
-    eye = torch.eye(3, dtype=F64)
-    t = time.perf_counter()
+    # --- 2. lever arms: vmap of one InertialAlignment over the rigs vs a loop over it
+    layer = common_inertial_layer(rigs, batch)
+    acc_br = torch.stack([r.accel_br for r in rigs])
+    acc_bi = torch.stack([r.accel_bi for r in rigs])
+    R_fix = R_l.detach()
     with torch.no_grad():
-        p = torch.stack([r.inertial(r.spline, [r.accel_br, r.accel_bi], [eye, R_l[i].detach()]).p_br_bi[1]
-                         for i, r in enumerate(rigs)])
-    out["seconds_inertial_loop"] = time.perf_counter() - t
-    say(f"lever arms, loop over InertialAlignment: {out['seconds_inertial_loop'] * 1e3:.0f} ms for {n_rigs} rigs "
-        f"({out['seconds_inertial_loop'] / n_rigs * 1e3:.1f} ms each); RMS error vs truth "
-        f"{1e3 * float((p - torch.stack([r.p_br_bi for r in rigs])).norm(dim=-1).pow(2).mean().sqrt()):.2f} mm")
-    out["vmap_refusals"] = vmap_refusals(rigs[0])
-    for k, v in out["vmap_refusals"].items():
-        say(f"vmap over {k}: {v}")
+        batched_lever_arms(layer, batch, acc_br, acc_bi, R_fix)  # warm-up (first calls load kernels)
+        t = time.perf_counter()
+        p_b = batched_lever_arms(layer, batch, acc_br, acc_bi, R_fix)
+        out["seconds_inertial_vmap"] = time.perf_counter() - t
+        t = time.perf_counter()
+        p_l = looped_lever_arms(layer, rigs, list(acc_bi), R_fix)
+        out["seconds_inertial_loop"] = time.perf_counter() - t
+    out["max_lever_arm_diff_m"] = float((p_b - p_l).abs().max())
+    out["rms_lever_arm_error_mm"] = 1e3 * float((p_b - torch.stack([r.p_br_bi for r in rigs])).norm(dim=-1)
+                                                .pow(2).mean().sqrt())
+    say(f"lever arms, {n_rigs} rigs: vmap of InertialAlignment {out['seconds_inertial_vmap'] * 1e3:.0f} ms, loop "
+        f"{out['seconds_inertial_loop'] * 1e3:.0f} ms; max difference {out['max_lever_arm_diff_m']:.2e} m; RMS "
+        f"error vs truth {out['rms_lever_arm_error_mm']:.2f} mm")
+    a_b = acc_bi.clone().requires_grad_(True)
+    t = time.perf_counter()
+    batched_lever_arms(layer, batch, acc_br, a_b, R_fix).pow(2).sum().backward()
+    out["seconds_inertial_vmap_grad"] = time.perf_counter() - t
+    a_l = [a.clone().requires_grad_(True) for a in acc_bi]
+    t = time.perf_counter()
+    looped_lever_arms(layer, rigs, a_l, R_fix).pow(2).sum().backward()
+    out["seconds_inertial_loop_grad"] = time.perf_counter() - t
+    g_loop = torch.stack([x.grad for x in a_l])
+    out["inertial_grad_rel_diff"] = float((a_b.grad - g_loop).norm() / g_loop.norm())
+    say(f"  forward + backward: vmap {out['seconds_inertial_vmap_grad'] * 1e3:.0f} ms, loop "
+        f"{out['seconds_inertial_loop_grad'] * 1e3:.0f} ms; gradients w.r.t. the accelerometer samples agree to "
+        f"{out['inertial_grad_rel_diff']:.1e} (relative)")
     return out
 
 

@@ -16,6 +16,7 @@ import math
 
 import torch
 
+from ekalibr_torch._functorch import is_batched
 from ekalibr_torch.align._xcorr import xcorr_time_offset
 from ekalibr_torch.errors import InvalidValueError, UnobservableError
 from ekalibr_torch.lie import hat, quat_exp, quat_multiply, so3_exp
@@ -177,7 +178,7 @@ def kabsch(x: Tensor, y: Tensor, weights: Tensor | None = None) -> Tensor:
     return u @ torch.diag(diag) @ vh
 
 
-def _valid_window(spline: SO3Spline, t_ns: Tensor, dt: float, pad_s: float) -> Tensor:
+def _valid_window(spline: SO3Spline, t_ns: Tensor, dt, pad_s: float) -> Tensor:
     tq = t_ns.double() * 1e-9 + dt
     return (tq >= spline.t_min_ns * 1e-9 + pad_s) & (tq < spline.t_max_ns * 1e-9 - pad_s)
 
@@ -209,11 +210,22 @@ def align_imu_rotation(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, dt_init: f
     Returns:
         (R_br_bi (3, 3), dt_bi_to_br 0-d tensor, diagnostics). Differentiable w.r.t. ``gyro`` through the
         Kabsch and the unrolled Gauss-Newton steps.
+
+    Under ``torch.func.vmap`` (batched ``gyro``, spline knots or ``dt_init``) give ``dt_init`` (a float or a
+    batched 0-d tensor: the cross-correlation is a discrete argmax); all ``iterations`` steps run (no early
+    stop), a per-problem sample window becomes 0/1 weights, and the excitation check and the number-valued
+    diagnostics are skipped (``diagnostics["batched"] = True``); the estimate equals the unbatched one.
     """
     t_ns = torch.as_tensor(t_ns)
     gyro = torch.as_tensor(gyro, dtype=torch.float64)
     diag: dict = {}
+    batched = is_batched(gyro, spline.delta, spline.q_ref, dt_init)
+    if batched:
+        diag["batched"] = True
     if dt_init is None:
+        if batched and estimate_time_offset:
+            raise InvalidValueError("align_imu_rotation: under torch.func.vmap pass dt_init (the cross-correlation "
+                                    "start of the time offset is a discrete argmax and cannot be batched)")
         if estimate_time_offset:
             t_b = t_ns.double() * 1e-9
             if ref_t_ns is not None:
@@ -224,33 +236,39 @@ def align_imu_rotation(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, dt_init: f
             diag["xcorr"] = xc
         else:
             dt0 = 0.0
+    elif is_batched(dt_init):
+        dt0 = torch.as_tensor(dt_init).detach().to(gyro.dtype)  # one start per vmapped problem
     else:
         dt0 = float(dt_init)
-    diag["dt_xcorr"] = dt0
-    keep = _valid_window(spline, t_ns, dt0, pad_s)
-    t_k, g_k = t_ns[keep], gyro[keep]
-    if t_k.shape[0] < 10:
-        raise UnobservableError("align_imu_rotation: fewer than 10 gyro samples overlap the spline", {"n": int(t_k.shape[0])})
-    dt = torch.tensor(dt0, dtype=gyro.dtype)
+    diag["dt_xcorr"] = None if is_batched(dt0) else dt0
+    keep = _valid_window(spline, t_ns.to(gyro.device), dt0, pad_s)
+    if is_batched(keep):
+        # the window differs per problem: keep every sample and weight it 0/1 instead of selecting (the
+        # zero-weight rows add nothing to Kabsch or the normal equations, so the estimate is the selected one)
+        t_k, g_k, wk = t_ns, gyro, keep.to(gyro.dtype)
+    else:
+        t_k, g_k, wk = t_ns[keep.to(t_ns.device)], gyro[keep], None
+        if t_k.shape[0] < 10:
+            raise UnobservableError("align_imu_rotation: fewer than 10 gyro samples overlap the spline",
+                                    {"n": int(t_k.shape[0])})
+    dt = torch.as_tensor(dt0, dtype=gyro.dtype, device=gyro.device).clone()
     with torch.no_grad():
         w_br = spline.evaluate(t_k, offset_s=dt0, derivatives=1).omega_b
-    R = kabsch(g_k, w_br)
+    R = kabsch(g_k, w_br, wk)
     # Kabsch excitation: the rotation needs angular velocity about >= 2 independent axes
-    sv = torch.linalg.svdvals(w_br.T @ w_br / w_br.shape[0]).sqrt()
-    diag["omega_singular_values"] = sv.tolist()
-    if float(sv[1]) < 1e-3 * max(float(sv[0]), 1e-12) or float(sv[0]) < 1e-6:
-        raise UnobservableError(
-            "align_imu_rotation: the angular velocity spans fewer than 2 axes (singular values "
-            f"{[round(v, 6) for v in sv.tolist()]} rad/s): R_br_bi is unobservable; rotate about more axes",
-            {"omega_singular_values": sv.tolist()})
-    bias = torch.zeros(3, dtype=gyro.dtype)
+    w_w = w_br if wk is None else w_br * wk[:, None]
+    sv = torch.linalg.svdvals(w_w.T @ w_w / (w_br.shape[0] if wk is None else wk.sum())).sqrt()
+    if not is_batched(sv):
+        _check_excitation(sv, diag)
+    bias = torch.zeros(3, dtype=gyro.dtype, device=gyro.device)
     ib = 3 + int(estimate_time_offset)
-    eye = torch.eye(3, dtype=gyro.dtype).expand(t_k.shape[0], 3, 3)
+    eye = torch.eye(3, dtype=gyro.dtype, device=gyro.device).expand(t_k.shape[0], 3, 3)
     for it in range(iterations):
         ev = spline.evaluate(t_k, offset_s=dt, derivatives=2)
         w, a = ev.omega_b, ev.alpha_b
         pred = w @ R  # R^T w per row
-        r = (pred + bias - g_k).reshape(-1)
+        r = pred + bias - g_k
+        r = (r if wk is None else r * wk[:, None]).reshape(-1)
         j_phi = hat(pred)  # d(Exp(-phi) R^T w)/dphi = hat(R^T w)
         cols = [j_phi]
         if estimate_time_offset:
@@ -258,6 +276,8 @@ def align_imu_rotation(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, dt_init: f
         if estimate_gyro_bias:
             cols.append(eye)
         jac = torch.cat(cols, dim=-1)
+        if wk is not None:
+            jac = jac * wk[:, None, None]
         jac = jac.reshape(-1, jac.shape[-1])
         h = jac.T @ jac
         dx = -torch.linalg.solve(h, jac.T @ r)
@@ -269,12 +289,23 @@ def align_imu_rotation(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, dt_init: f
         # while a graph is recorded keep iterating: every step contracts the error of the unrolled derivative,
         # so it reaches the implicit-function derivative; stopping at the first tiny step (e.g. Kabsch at a
         # converged dt_init is already the optimum) left an O(residual) gradient error (0.1-3 % per entry)
-        if float(dx.detach().abs().max()) < 1e-12 and not dx.requires_grad:
+        if not batched and not dx.requires_grad and float(dx.detach().abs().max()) < 1e-12:
             break
-    with torch.no_grad():
-        w = spline.evaluate(t_k, offset_s=dt.detach(), derivatives=1).omega_b
-        rms = float((w @ R + bias - g_k).pow(2).mean().sqrt())
     if estimate_gyro_bias:
         diag["gyro_bias"] = bias
-    diag.update({"rms_rad_s": rms, "iterations": it + 1, "num_samples": int(t_k.shape[0])})
+    diag.update({"iterations": it + 1, "num_samples": None if wk is not None else int(t_k.shape[0])})
+    if not is_batched(R, dt, bias):
+        with torch.no_grad():
+            w = spline.evaluate(t_k, offset_s=dt.detach(), derivatives=1).omega_b
+            diag["rms_rad_s"] = float((w @ R + bias - g_k).pow(2).mean().sqrt())
     return R, dt, diag
+
+
+def _check_excitation(sv: Tensor, diag: dict) -> None:
+    """Raise UnobservableError unless the angular velocity spans >= 2 axes (singular values sv (3,) rad/s)."""
+    diag["omega_singular_values"] = sv.tolist()
+    if float(sv[1]) < 1e-3 * max(float(sv[0]), 1e-12) or float(sv[0]) < 1e-6:
+        raise UnobservableError(
+            "align_imu_rotation: the angular velocity spans fewer than 2 axes (singular values "
+            f"{[round(v, 6) for v in sv.tolist()]} rad/s): R_br_bi is unobservable; rotate about more axes",
+            {"omega_singular_values": sv.tolist()})

@@ -28,6 +28,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from ekalibr_torch._functorch import is_batched
 from ekalibr_torch.align._integrands import ImuIntervalIntegrals
 from ekalibr_torch.align._linear import conditioning
 from ekalibr_torch.errors import InvalidValueError, UnobservableError
@@ -143,21 +144,27 @@ class InertialAlignment(nn.Module):
         s = torch.einsum("nkai,nkaj->ij", jac * sw, jac)
         g = torch.einsum("nkai,nka->i", jac * sw, c)
         s = 0.5 * (s + s.T)
-        cond = conditioning(s)
         diag = dict(self.counting)
         diag["block_edges_s"] = [float(self.block_edges[0]), float(self.block_edges[-1])]
-        diag["singular_values"] = cond["singular_values"]
-        diag["condition_number"] = cond["condition_number"]
-        diag["p_std_m"] = cond["std"]
-        self._observability(s, cond, As, diag, others)
+        if is_batched(s):  # vmapped over the spline: no Python numbers (checks and figures skipped)
+            diag["batched"] = True
+        else:
+            cond = conditioning(s)
+            diag["singular_values"] = cond["singular_values"]
+            diag["condition_number"] = cond["condition_number"]
+            diag["p_std_m"] = cond["std"]
+            self._observability(s, cond, As, diag, others)
         p = -torch.linalg.solve(s, g)
-        p_all = torch.zeros(n, 3, dtype=bmat.dtype, device=bmat.device)
-        p_all = p_all.index_put((torch.tensor(others, dtype=torch.int64),), p.reshape(np_, 3))
+        p_all = torch.cat([p.reshape(np_, 3)[others.index(i)][None] if i != ref else
+                           torch.zeros(1, 3, dtype=p.dtype, device=p.device) for i in range(n)])
         # eliminated per-block increments u_k = weighted mean of b_i - A_i p_i
         pred = torch.stack([bmat[i] - (As[i] @ p_all[i]) if i != ref else bmat[i] for i in range(n)])
         u = (omega[..., None] * pred).sum(0)  # (M, 3)
         res = pred - u[None]
-        diag["residual_rms_m_s"] = {int(i): float(res[i].detach().pow(2).sum(-1).mean().sqrt()) for i in range(n)}
+        if is_batched(res):
+            diag["batched"] = True
+        else:
+            diag["residual_rms_m_s"] = {int(i): float(res[i].detach().pow(2).sum(-1).mean().sqrt()) for i in range(n)}
         grav, vel = self._gravity(u, gravity_prior)
         diag["gravity_observable"] = False
         diag["gravity_source"] = "prior" if gravity_prior is not None else "minimum velocity energy"
@@ -190,7 +197,7 @@ class InertialAlignment(nn.Module):
         s = torch.cat([torch.zeros(1, dtype=dt.dtype, device=dt.device), torch.cumsum(dt, 0)])
         cum_u = torch.cat([torch.zeros(1, 3, dtype=u.dtype, device=u.device), torch.cumsum(u, 0)])
         if gravity_prior is not None:
-            g = torch.as_tensor(gravity_prior, dtype=u.dtype)
+            g = torch.as_tensor(gravity_prior, dtype=u.dtype, device=u.device)
         else:
             sc = s - s.mean()
             g = -(sc[:, None] * (cum_u - cum_u.mean(0))).sum(0) / (sc * sc).sum()

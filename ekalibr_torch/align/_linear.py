@@ -59,8 +59,8 @@ def schur_reduce(d: Tensor, u: Tensor, h_vx: Tensor, g_v: Tensor, h_xx: Tensor, 
 
 def tangent_basis(n: Tensor) -> Tensor:
     """(3, 2) orthonormal basis of the plane orthogonal to the unit vector n (differentiable)."""
-    ref = torch.zeros_like(n)
-    ref[int(torch.argmin(n.detach().abs()))] = 1.0
+    # the axis of n's smallest component, as a one-hot written without .item() (vmap-safe)
+    ref = (torch.arange(3, device=n.device) == torch.argmin(n.detach().abs())).to(n.dtype)
     b1 = torch.linalg.cross(n, ref)
     b1 = b1 / b1.norm()
     b2 = torch.linalg.cross(n, b1)

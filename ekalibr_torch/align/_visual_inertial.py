@@ -24,6 +24,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from ekalibr_torch._functorch import is_batched
 from ekalibr_torch.align._camera import make_pairs
 from ekalibr_torch.align._integrands import ImuIntervalIntegrals
 from ekalibr_torch.align._linear import conditioning, schur_reduce, solve_with_gravity_norm
@@ -47,17 +48,17 @@ class VisualInertialAlignmentResult:
     diagnostics: dict = field(default_factory=dict)
 
 
-def _place(blocks: dict, q: int, nx: int, dtype) -> Tensor:
+def _place(blocks: dict, q: int, nx: int, dtype, device=None) -> Tensor:
     """(q, 3, nx) rows with the (q, 3, 3) blocks at their column slices (zeros elsewhere; autograd-safe)."""
     cols = []
     at = 0
     for start, stop in sorted(blocks):
         if start > at:
-            cols.append(torch.zeros(q, 3, start - at, dtype=dtype))
+            cols.append(torch.zeros(q, 3, start - at, dtype=dtype, device=device))
         cols.append(blocks[(start, stop)].expand(q, 3, 3))
         at = stop
     if at < nx:
-        cols.append(torch.zeros(q, 3, nx - at, dtype=dtype))
+        cols.append(torch.zeros(q, 3, nx - at, dtype=dtype, device=device))
     return torch.cat(cols, dim=-1)
 
 
@@ -149,14 +150,14 @@ class VisualInertialAlignment(nn.Module):
     def _rows(self, spline, accels, R_br_bi, p_w_cj):
         """Whitened per-pair rows: lists of (chain, pos, J_vs (Q,R,3), J_ve, J_x (Q,R,nx), k (Q,R), tags)."""
         n, nc, nx = self.n_imus, self.n_cams, self.nx
-        dtype = accels[0].dtype
+        dtype, dev = accels[0].dtype, accels[0].device
         out = []
         col_pc = lambda j: (3 * j, 3 * j + 3)  # noqa: E731  (column ranges as (start, stop))
         col_pi = {i: (3 * nc + 3 * k, 3 * nc + 3 * k + 3) for k, i in enumerate(self.others)}
         bias0 = 3 * nc + 3 * len(self.others)
-        eye = torch.eye(3, dtype=dtype)
+        eye = torch.eye(3, dtype=dtype, device=dev)
         for j in range(nc):
-            cam = self.cams[j]
+            cam = self._cam_on(j, dev)
             pr = cam["pairs"]
             if pr.shape[0] == 0:
                 continue
@@ -183,8 +184,8 @@ class VisualInertialAlignment(nn.Module):
                     blocks_p[sl] = -R1
                 blocks_v[(nx - 3, nx)] = dt[:, None, None] * eye
                 blocks_p[(nx - 3, nx)] = 0.5 * (dt ** 2)[:, None, None] * eye
-                jx = torch.cat([_place(blocks_v, q, nx, dtype), _place(blocks_p, q, nx, dtype)], dim=1)
-                zeros = torch.zeros(q, 3, 3, dtype=dtype)
+                jx = torch.cat([_place(blocks_v, q, nx, dtype, dev), _place(blocks_p, q, nx, dtype, dev)], dim=1)
+                zeros = torch.zeros(q, 3, 3, dtype=dtype, device=dev)
                 j_vs = torch.cat([eye.expand(q, 3, 3), dt[:, None, None] * eye], dim=1)
                 j_ve = torch.cat([-eye.expand(q, 3, 3), zeros], dim=1)
                 k = torch.cat([b, c - D], dim=1)
@@ -195,18 +196,25 @@ class VisualInertialAlignment(nn.Module):
                             jx * wrow[..., None], k * wrow, (j, i)))
         return out
 
+    def _cam_on(self, j: int, device) -> dict:
+        """Camera j's pair layout with its tensors on ``device`` (the inputs' device; a no-op on CPU)."""
+        return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in self.cams[j].items()}
+
     def forward(self, spline, accels: Sequence[Tensor], R_br_bi: Sequence[Tensor], p_w_cj: Sequence[Tensor]):
+        """See the class docstring. Runs on the device of ``accels`` (the spline and the other inputs must be
+        there too). Under ``torch.func.vmap`` (batched inputs) the observability checks and the number-valued
+        diagnostics are skipped (``diagnostics["batched"] = True``); the estimate is the same."""
         nx, n_ch, n_l = self.nx, self.num_chains, self.chain_len
-        dtype = accels[0].dtype
+        dtype, dev = accels[0].dtype, accels[0].device
         rows = self._rows(spline, accels, R_br_bi, p_w_cj)
         flat = n_ch * n_l
-        d = torch.zeros(flat, 3, 3, dtype=dtype)
-        u = torch.zeros(flat, 3, 3, dtype=dtype)
-        hvx = torch.zeros(flat, 3, nx, dtype=dtype)
-        gv = torch.zeros(flat, 3, dtype=dtype)
-        hxx = torch.zeros(nx, nx, dtype=dtype)
-        gx = torch.zeros(nx, dtype=dtype)
-        used = torch.zeros(flat, dtype=dtype)
+        d = torch.zeros(flat, 3, 3, dtype=dtype, device=dev)
+        u = torch.zeros(flat, 3, 3, dtype=dtype, device=dev)
+        hvx = torch.zeros(flat, 3, nx, dtype=dtype, device=dev)
+        gv = torch.zeros(flat, 3, dtype=dtype, device=dev)
+        hxx = torch.zeros(nx, nx, dtype=dtype, device=dev)
+        gx = torch.zeros(nx, dtype=dtype, device=dev)
+        used = torch.zeros(flat, dtype=dtype, device=dev)
         for chain, pos, js, je, jx, k, _ in rows:
             i_s = chain * n_l + pos
             i_e = i_s + 1
@@ -219,44 +227,50 @@ class VisualInertialAlignment(nn.Module):
             gx = gx + torch.einsum("qri,qr->i", jx, k)
             used = used.index_add(0, i_s, torch.ones_like(i_s, dtype=dtype)).index_add(0, i_e, torch.ones_like(i_e, dtype=dtype))
         free = (used == 0).to(dtype)
-        d = d + free[:, None, None] * torch.eye(3, dtype=dtype)
+        d = d + free[:, None, None] * torch.eye(3, dtype=dtype, device=dev)
         shape = (n_ch, n_l)
         s, rhs, z = schur_reduce(d.reshape(*shape, 3, 3), u.reshape(*shape, 3, 3)[:, :-1],
                                  hvx.reshape(*shape, 3, nx), gv.reshape(*shape, 3), hxx, gx)
         diag = {"pairs": self.pair_info, "num_unknowns": nx, "num_velocity_unknowns": int((used > 0).sum()) * 3}
-        self._observability(conditioning(s), diag)  # before solving: a rank-deficient S would not factor
+        batched = is_batched(s, rhs)
+        if batched:
+            diag["batched"] = True
+        else:
+            self._observability(conditioning(s), diag)  # before solving: a rank-deficient S would not factor
         if self.gravity_norm is not None:
             x, s_t = solve_with_gravity_norm(s, rhs, self.gravity_norm)
         else:
             x, s_t = torch.linalg.solve(s, rhs), s
-        cond = conditioning(s_t)
-        diag.update({"singular_values": cond["singular_values"], "condition_number": cond["condition_number"],
-                     "std": cond["std"]})
-        self._observability(cond, diag)
+        if not batched:
+            cond = conditioning(s_t)
+            diag.update({"singular_values": cond["singular_values"], "condition_number": cond["condition_number"],
+                         "std": cond["std"]})
+            self._observability(cond, diag)
         zf = z.reshape(flat, 3, nx + 1)
         v = -(zf[..., nx] + (zf[..., :nx] @ x))  # (flat, 3)
         # residual RMS per (camera, IMU) in whitened units and per row type
-        rms = {}
-        for chain, pos, js, je, jx, k, (j, i) in rows:
-            i_s = chain * n_l + pos
-            r = (js @ v[i_s][..., None])[..., 0] + (je @ v[i_s + 1][..., None])[..., 0] + jx @ x + k
-            rms[f"cam{j}/imu{i}"] = float(r.detach().pow(2).mean().sqrt())
-        diag["residual_rms_whitened"] = rms
+        if not batched:
+            rms = {}
+            for chain, pos, js, je, jx, k, (j, i) in rows:
+                i_s = chain * n_l + pos
+                r = (js @ v[i_s][..., None])[..., 0] + (je @ v[i_s + 1][..., None])[..., 0] + jx @ x + k
+                rms[f"cam{j}/imu{i}"] = float(r.detach().pow(2).mean().sqrt())
+            diag["residual_rms_whitened"] = rms
         nc = self.n_cams
         p_c = x[: 3 * nc].reshape(nc, 3)
-        p_i = torch.zeros(self.n_imus, 3, dtype=dtype)
-        if self.others:
-            p_i = p_i.index_put((torch.tensor(self.others),), x[3 * nc: 3 * nc + 3 * len(self.others)].reshape(-1, 3))
+        p_o = x[3 * nc: 3 * nc + 3 * len(self.others)].reshape(-1, 3)
+        zero = torch.zeros(1, 3, dtype=x.dtype, device=dev)
+        p_i = torch.cat([p_o[self.others.index(i)][None] if i in self.others else zero for i in range(self.n_imus)])
         if self.estimate_accel_bias:
             b0 = 3 * nc + 3 * len(self.others)
             bias = x[b0: b0 + 3 * self.n_imus].reshape(self.n_imus, 3)
         else:
-            bias = torch.zeros(self.n_imus, 3, dtype=dtype)
+            bias = torch.zeros(self.n_imus, 3, dtype=dtype, device=dev)
         vels = []
         vv = v.reshape(n_ch, n_l, 3)
         off = 0
         for cam in self.cams:
-            idx = torch.arange(cam["num_poses"])
+            idx = torch.arange(cam["num_poses"], device=dev)
             vj = vv[off + idx % cam["step"], idx // cam["step"]]
             used_j = used.reshape(n_ch, n_l)[off + idx % cam["step"], idx // cam["step"]] > 0
             vels.append(torch.where(used_j[:, None], vj, torch.full_like(vj, float("nan"))))

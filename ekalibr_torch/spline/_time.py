@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import torch
 
+from ekalibr_torch._functorch import is_batched
 from ekalibr_torch.errors import InvalidValueError, OutOfRangeError, ShapeError
 
 
@@ -23,7 +24,7 @@ def prepare_query(t, offset_s, dtype: torch.dtype, device, what: str):
     elif t.is_floating_point():
         t = t.to(dtype)
         # NaN would wrap around in the int64 index arithmetic and look like a valid time
-        if not bool(torch.isfinite(t.detach()).all()):
+        if not is_batched(t) and not bool(torch.isfinite(t.detach()).all()):
             raise InvalidValueError(f"{what}: query times contain NaN/Inf")
     elif t.dtype != torch.int64:
         raise ShapeError(f"{what}: query times must be int64 ns or floating seconds, got {t.dtype}")
@@ -34,15 +35,19 @@ def prepare_query(t, offset_s, dtype: torch.dtype, device, what: str):
         off = torch.as_tensor(offset_s, dtype=dtype, device=t.device)
         if off.ndim > 1 or (off.ndim == 1 and off.shape[0] not in (1, t.shape[0])):
             raise ShapeError(f"{what}: offset_s must be a scalar or have shape ({t.shape[0]},), got {tuple(off.shape)}")
-        if not bool(torch.isfinite(off.detach()).all()):
+        if not is_batched(off) and not bool(torch.isfinite(off.detach()).all()):
             raise InvalidValueError(f"{what}: offset_s is NaN/Inf")
     return t, off
 
 
 def check_segments(s: torch.Tensor, t: torch.Tensor, offset, t0_ns: int, dt_ns: int, n_segments: int,
                    what: str, n_knots: int) -> None:
-    """Raise OutOfRangeError (or InvalidValueError for NaN times) if any s is outside [0, n_segments)."""
-    if s.numel() == 0:
+    """Raise OutOfRangeError (or InvalidValueError for NaN times) if any s is outside [0, n_segments).
+
+    Under torch.func.vmap (batched times/offsets) nothing is checked: the kernels clamp the segment index,
+    so a query outside the range evaluates the first/last segment's polynomial (the caller keeps its
+    queries inside, e.g. with a time padding)."""
+    if s.numel() == 0 or is_batched(s):
         return
     if int(s.min()) >= 0 and int(s.max()) < n_segments:
         return

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from ekalibr_torch._functorch import is_batched
 from ekalibr_torch.errors import InvalidValueError, ShapeError
 from ekalibr_torch.lie import matrix_to_quat, quat_exp, quat_log, quat_multiply, quat_conjugate, quat_to_matrix
 from ekalibr_torch.spline._kernels import run_so3
@@ -59,7 +60,7 @@ class SO3Spline(UniformGrid, nn.Module):
                              f"got {tuple(knots.shape)}")
         if q.shape[0] < order:
             raise ShapeError(f"SO3Spline.knots: need at least order={order} knots, got {q.shape[0]}")
-        if not bool(torch.isfinite(q).all()):
+        if not is_batched(q) and not bool(torch.isfinite(q).all()):  # under vmap: knots built per problem
             raise InvalidValueError("SO3Spline.knots: contains NaN/Inf (or a zero quaternion)")
         self.t0_ns, self.dt_ns, self.order = t0_ns, dt_ns, order
         self.register_buffer("q_ref", q.detach().clone())

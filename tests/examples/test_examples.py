@@ -159,7 +159,9 @@ def test_batched_alignment_equals_the_layer(small_batch):
     assert float(so3_log(truth.transpose(-1, -2) @ R_b).norm(dim=-1).max()) < math.radians(1.5)
     out = ba.run(n_rigs=3, duration_s=4.0, rate_hz=50.0, verbose=False)
     assert out["max_rotation_diff_rad"] < 1e-10 and out["grad_rel_diff"] < 1e-9
-    assert set(out["vmap_refusals"]) == {"align_imu_rotation", "InertialAlignment"}
+    # the lever arms: vmap of InertialAlignment equals the loop, values and gradients, and is near the truth
+    assert out["max_lever_arm_diff_m"] < 1e-12 and out["inertial_grad_rel_diff"] < 1e-9
+    assert out["rms_lever_arm_error_mm"] < 20.0
 
 
 def test_batched_alignment_gradient_matches_central_differences(small_batch):
