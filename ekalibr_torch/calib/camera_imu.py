@@ -221,9 +221,17 @@ def debias_rig(rig: RigData, cameras: dict, radius_m: float, poses: dict | None 
 
 def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, device=None,
                dtype=torch.float64) -> InitialState:
-    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections."""
-    from ekalibr_torch.align import InitConfig, initialize as align_initialize
+    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections.
 
+    ``device`` is checked (a ConfigError for CUDA without a GPU) but the initialiser itself runs on the CPU:
+    it is a chain of small sequential solves (3x3 to ~100x100 systems, OpenCV PnP per frame) whose kernel
+    launches and host syncs would cost more than they compute on a GPU; its result is numbers (and a spline
+    that :func:`batch_optimize` moves to its device).
+    """
+    from ekalibr_torch.align import InitConfig, initialize as align_initialize
+    from ekalibr_torch._device import resolve_device
+
+    resolve_device(device, "initialize: device")
     cfg = cfg or CameraImuConfig()
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
@@ -255,7 +263,7 @@ def _projector(model):
 
     intr, dist = model.intrinsics.detach(), model.distortion.detach()
     fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
-    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+    return lambda x: fn(x, intr.to(device=x.device, dtype=x.dtype), dist.to(device=x.device, dtype=x.dtype))
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):
@@ -333,7 +341,7 @@ def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) ->
     return out
 
 
-def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) -> set:
+def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype, device=None) -> set:
     """Priors relative to the reference IMU set the first sensor's parameter and fix it; returns the keys."""
     from ekalibr_torch.calib.priors import check_priors
 
@@ -342,7 +350,7 @@ def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) ->
     for p in priors:
         if p.second == ref:
             key = (_PRIOR_KEY[p.kind], p.first)
-            cur[key] = torch.as_tensor(p.value, dtype=dtype)
+            cur[key] = torch.as_tensor(p.value, dtype=dtype, device=device)
             fixed.add(key)
     return fixed
 
@@ -356,19 +364,20 @@ def _prior_costs(priors, V: dict, ref: str) -> list:
 
     out = []
     w = pri.PRIOR_WEIGHT
+    dev = next(iter(V.values())).init.device if V else None
     for p in priors:
         if p.second == ref:
             continue
         a, b = p.first, p.second
         name = f"prior {p.kind} {a}->{b}"
         if p.kind == "rotation":
-            fn = partial(pri.rotation_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64), w=w)
+            fn = partial(pri.rotation_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
             out.append(AutoDiffCost(fn, [V[("R", a)], V[("R", b)]], name=name))
         elif p.kind == "position":
-            fn = partial(pri.position_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64), w=w)
+            fn = partial(pri.position_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
             out.append(AutoDiffCost(fn, [V[("R", b)], V[("p", a)], V[("p", b)]], name=name))
         else:
-            fn = partial(pri.time_prior_residual, prior=torch.tensor(float(p.value), dtype=torch.float64), w=w)
+            fn = partial(pri.time_prior_residual, prior=torch.tensor(float(p.value), dtype=torch.float64, device=dev), w=w)
             out.append(AutoDiffCost(fn, [V[("dt", a)], V[("dt", b)]], name=name))
     return out
 
@@ -380,6 +389,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
 
     Uses one spline pair over the reference IMU's span (eKalibr's segmentation only matters for recordings
     with long gaps in the board observations; here knot regularisation keeps unobserved knots determined).
+
+    ``device`` (default: CPU) is where the problem lives: every measurement, variable, residual, Jacobian
+    block and the normal equations are built there and solved there (the banded Cholesky included); the
+    returned CalibrationResult holds numpy arrays, the extras' splines live on ``device``.
     """
     from ekalibr_torch.align import board_poses
     from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
@@ -402,12 +415,20 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     ref = rig.reference_imu
     imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
     cam_names = sorted(rig.detections)
-    so3_spline = est.spline
+    from ekalibr_torch._device import resolve_device
+
+    dev = resolve_device(device, "batch_optimize: device")
+
+    def on(x):  # numpy / CPU values onto the problem's device and dtype
+        return torch.as_tensor(x, dtype=dtype, device=dev)
+
+    so3_spline = est.spline.to(dev)
     t0_ns, dt_ns = so3_spline.t0_ns, so3_spline.dt_ns
     # position spline initialisation (§5.9): camera-derived positions + reference accelerometer
     so3_fixed = SO3Knots.from_spline(so3_spline, fixed=True)
-    pos0 = RnKnots(torch.zeros(so3_spline.num_knots, 3, dtype=dtype), t0_ns, dt_ns, so3_spline.order, name="pos_knots")
-    g0 = torch.as_tensor(res0.gravity_w, dtype=dtype)
+    pos0 = RnKnots(torch.zeros(so3_spline.num_knots, 3, dtype=dtype, device=dev), t0_ns, dt_ns, so3_spline.order,
+                   name="pos_knots")
+    g0 = on(res0.gravity_w)
     pos_costs = []
     sig = {}
     for c in cam_names:
@@ -415,8 +436,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         poses = est.poses.get(c) if est.poses else None
         if poses is None:
             poses = board_poses(rig.detections[c], cameras[c])
-        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s), torch.as_tensor(ex.p_br_s))
-        pos_costs.append(PositionCost(t_c + int(round(ex.dt_s_to_br * 1e9)), p_c, pos0, weight=10.0,
+        pdev = poses.p_w_c.device  # the board poses come from OpenCV (CPU): combine there, then move
+        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s, device=pdev),
+                                            torch.as_tensor(ex.p_br_s, device=pdev))
+        pos_costs.append(PositionCost(torch.as_tensor(t_c).to(dev) + int(round(ex.dt_s_to_br * 1e9)), on(p_c), pos0, weight=10.0,
                                       name=f"position {c}"))
     imu = {n: rig.imus[n] for n in imu_names}
     step = {n: max(1, int(imu[n].rate_hz // cfg.imu_rate_hz)) for n in imu_names}
@@ -424,11 +447,11 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     for n in imu_names:
         t, g, a = imu[n].to_torch(dtype)
         sl = slice(None, None, step[n])
-        data[n] = (t[sl], g[sl], a[sl])
+        data[n] = (t[sl].to(dev), g[sl].to(dev), a[sl].to(dev))
         sig[f"gyro {n}"] = imu[n].gyro_noise_density * imu[n].rate_hz ** 0.5
         sig[f"accel {n}"] = imu[n].accel_noise_density * imu[n].rate_hz ** 0.5
     t_r, _, a_r = data[ref]
-    ab_ref = torch.as_tensor(res0.imus[ref].accel_bias, dtype=dtype)
+    ab_ref = on(res0.imus[ref].accel_bias)
     pos_costs.append(AccelCost(t_r, a_r - ab_ref, so3_fixed, pos0, g0, weight=1.0 / sig[f"accel {ref}"], name="accel init"))
     pos_costs.append(KnotRegularization(pos0, 1e-3))
     # a linear least-squares problem (rotation fixed): Levenberg-Marquardt with (almost) no damping takes the
@@ -458,27 +481,27 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     cur = {"so3": so3_spline.knot_quaternions().detach().to(dtype), "pos": pos_knots.detach(), "g": g0}
     for n in imu_names:
         e, ic = res0.extrinsics[n], res0.imus[n]
-        cur[("R", n)] = torch.as_tensor(e.R_br_s, dtype=dtype)
-        cur[("p", n)] = torch.as_tensor(e.p_br_s, dtype=dtype)
-        cur[("dt", n)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
+        cur[("R", n)] = on(e.R_br_s)
+        cur[("p", n)] = on(e.p_br_s)
+        cur[("dt", n)] = on(float(e.dt_s_to_br))
         nk = bias_w[n].shape[1] if n in bias_w else 1
-        cur[("bg", n)] = torch.as_tensor(ic.gyro_bias, dtype=dtype).repeat(nk)
-        cur[("ba", n)] = torch.as_tensor(ic.accel_bias, dtype=dtype).repeat(nk)
-        cur[("mg", n)] = torch.as_tensor(ic.gyro_map, dtype=dtype)
-        cur[("ma", n)] = torch.as_tensor(ic.accel_map, dtype=dtype)
-        cur[("Rga", n)] = torch.as_tensor(ic.R_g_a, dtype=dtype)
+        cur[("bg", n)] = on(ic.gyro_bias).repeat(nk)
+        cur[("ba", n)] = on(ic.accel_bias).repeat(nk)
+        cur[("mg", n)] = on(ic.gyro_map)
+        cur[("ma", n)] = on(ic.accel_map)
+        cur[("Rga", n)] = on(ic.R_g_a)
     for c in cam_names:
         e = res0.extrinsics[c]
-        cur[("R", c)] = torch.as_tensor(e.R_br_s, dtype=dtype)
-        cur[("p", c)] = torch.as_tensor(e.p_br_s, dtype=dtype)
-        cur[("dt", c)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
-    fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype)
+        cur[("R", c)] = on(e.R_br_s)
+        cur[("p", c)] = on(e.p_br_s)
+        cur[("dt", c)] = on(float(e.dt_s_to_br))
+    fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype, dev)
     if fixed_by_prior:
         say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")
     obs = {}
     for c in cam_names:
         _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
-        obs[c] = (t_obs, uv, pts)
+        obs[c] = (t_obs.to(dev), uv.to(dev), pts.to(dev))
     pad = cfg.time_offset_padding_s
     for c in cam_names:
         sig[f"reprojection {c}"] = cfg.camera_sigma_px

@@ -49,8 +49,8 @@ def bias_interpolation(t_ns: Tensor, t_first_ns: int, t_last_ns: int, num_knots:
     x = x.clamp(0.0, num_knots - 1.0)
     i0 = x.floor().long().clamp(max=num_knots - 2)
     u = x - i0.double()
-    w = torch.zeros(t.shape[0], num_knots, dtype=torch.float64)
-    rows = torch.arange(t.shape[0])
+    w = torch.zeros(t.shape[0], num_knots, dtype=torch.float64, device=t.device)
+    rows = torch.arange(t.shape[0], device=t.device)
     w[rows, i0] = 1.0 - u
     w[rows, i0 + 1] += u
     return w

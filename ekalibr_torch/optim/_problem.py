@@ -186,7 +186,7 @@ class Problem:
                 for wi in range(win):
                     for pi in range(var.dof_per_knot):
                         col = (lin.first_knot + wi) * self.P + o + pi
-                        j[torch.arange(n), :, col] += jb[:, :, wi, pi]
+                        j[torch.arange(n, device=j.device), :, col] += jb[:, :, wi, pi]
             for var, jb in lin.border_jac.items():
                 if var.fixed:
                     continue
@@ -198,7 +198,7 @@ class Problem:
                 d = var.block_dof
                 for ci in range(d):
                     col = self.nuisance_offset[var] + lin.block_index[var] * d + ci
-                    j[torch.arange(n), :, col] += jb[:, :, ci]
+                    j[torch.arange(n, device=j.device), :, col] += jb[:, :, ci]
             rows_r.append(lin.residual.reshape(-1))
             rows_j.append(j.reshape(n * m, -1))
         return torch.cat(rows_r), torch.cat(rows_j)
@@ -270,8 +270,8 @@ class Problem:
         key = (id(c), "base")
         base = self._pattern_cache.get(key)
         if base is None:
-            offs = torch.cat([torch.arange(v.dof_per_knot) + self.knot_offset[v] for v in kv])
-            base = (torch.arange(w)[:, None] * self.P + offs[None, :]).reshape(-1).to(self.device)
+            offs = torch.cat([torch.arange(v.dof_per_knot, device=self.device) + self.knot_offset[v] for v in kv])
+            base = (torch.arange(w, device=self.device)[:, None] * self.P + offs[None, :]).reshape(-1)
             self._pattern_cache[key] = base
         return j, base
 

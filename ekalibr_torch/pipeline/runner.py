@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.data.board import BoardType
@@ -58,7 +59,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.seed))
-    device = torch.device(cfg.device)
+    device = resolve_device(cfg.device, "device")
     dtype = getattr(torch, cfg.dtype)
     t_start = time.perf_counter()
     data = load_data(cfg.data, int(cfg.seed))
@@ -182,6 +183,8 @@ def _frontend_config(cfg, keep_images: bool):
     unknown = sorted(set(given) - fields)
     if unknown:
         raise ConfigError(f"stages.frontend: unknown key(s) {unknown}; FrontEndConfig fields are {sorted(fields)}")
+    if given.get("device") is None and cfg.get("device") not in (None, "cpu"):
+        given["device"] = str(resolve_device(cfg.device, "device"))  # the run's device, unless the stage sets its own
     if keep_images and "keep_images" not in given:
         given["keep_images"] = True
         if "keep_images_every" in fields and "keep_images_every" not in given:

@@ -1,0 +1,71 @@
+"""Device handling of the camera-IMU batch: every tensor it creates follows the problem's device (checked on
+the CPU by recording factory calls made without a device), CUDA == CPU where a GPU exists, and a clear
+ConfigError for a device that is not there."""
+import linecache
+
+import numpy as np
+import pytest
+import torch
+
+from ekalibr_torch._device import resolve_device
+from ekalibr_torch.calib.camera_imu import CameraImuConfig, batch_optimize, initialize
+from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.sim import default_scenario, simulate
+from ekalibr_torch.testing.device import UndevicedFactories
+
+_SOLVER_MODULES = ("ekalibr_torch/optim/", "ekalibr_torch/spline/", "ekalibr_torch/lie/",
+                   "ekalibr_torch/calib/camera_imu.py")
+
+
+@pytest.fixture(scope="module")
+def small():
+    sc = default_scenario(4.0)
+    sc.detection_noise_px = 0.2
+    res = simulate(sc, seed=3, render=False)
+    cams = {n: c.model for n, c in res.truth.cameras.items()}
+    cfg = CameraImuConfig(batch_stages=1, camera_sigma_px=0.2, circle_radius_m=sc.board.spacing / sc.board.radius_rate,
+                          max_iterations=2)
+    return res.rig, cams, cfg, initialize(res.rig, cams, cfg)
+
+
+def _moved_explicitly(path: str, line: int) -> bool:
+    """A host-side construction that the same line moves to a device (e.g. numpy -> torch -> .to(dev))."""
+    import ekalibr_torch
+
+    root = ekalibr_torch.__file__.rsplit("ekalibr_torch/", 1)[0]
+    return ".to(" in linecache.getline(root + "ekalibr_torch/" + path, line)
+
+
+def test_batch_creates_no_tensor_off_the_problem_device(small):
+    rig, cams, cfg, init = small
+    torch.set_num_threads(1)
+    with UndevicedFactories(_SOLVER_MODULES) as rec:
+        out = batch_optimize(rig, cams, init, cfg, device="cpu")
+    stray = sorted({c for c in rec.calls if not _moved_explicitly(c[0], c[1])})
+    assert not stray, f"tensors created without device= (they would stay on the CPU next to CUDA inputs): {stray}"
+    assert out.extras["so3_spline"].q_ref.device.type == "cpu"
+    # the recorder does see such calls (so the check above can fail)
+    with UndevicedFactories(("tests/calib/",)) as rec2:
+        torch.zeros(3)
+    assert rec2.calls and rec2.calls[0][2] == "zeros"
+
+
+def test_unavailable_or_unknown_device_is_a_config_error(small):
+    rig, cams, cfg, init = small
+    with pytest.raises(ConfigError, match="not a torch device"):
+        resolve_device("gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no usable CUDA"):
+            batch_optimize(rig, cams, init, cfg, device="cuda")
+        with pytest.raises(ConfigError, match="no usable CUDA"):
+            initialize(rig, cams, cfg, device="cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (no GPU on this machine)")
+def test_batch_on_cuda_equals_cpu(small):
+    rig, cams, cfg, init = small
+    a = batch_optimize(rig, cams, init, cfg, device="cpu").result
+    b = batch_optimize(rig, cams, init, cfg, device="cuda").result
+    for s in a.extrinsics:
+        np.testing.assert_allclose(b.extrinsics[s].p_br_s, a.extrinsics[s].p_br_s, atol=1e-9)
+        np.testing.assert_allclose(b.extrinsics[s].R_br_s, a.extrinsics[s].R_br_s, atol=1e-10)
