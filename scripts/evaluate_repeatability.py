@@ -2,8 +2,9 @@
 """Repeatability of several calibrations: mean and std of extrinsics, time offsets and intrinsics.
 
 Usage: python scripts/evaluate_repeatability.py RUN_DIR_OR_YAML [RUN_DIR_OR_YAML ...] [--json]
-Each argument is an ekalibr_param YAML or a run directory containing ekalibr_param.yaml (eKalibr's own
-ekalibr_param.all.yaml files work too). Ends with one JSON line of the statistics.
+Each argument is an ekalibr_param YAML, a run directory containing ekalibr_param.yaml (eKalibr's own
+ekalibr_param.all.yaml files work too) or a sweep directory of many runs (``ekalibr-torch --multirun``, any
+launcher: its numbered run directories are read). Ends with one JSON line of the statistics.
 """
 from __future__ import annotations
 
@@ -13,17 +14,9 @@ import sys
 from pathlib import Path
 
 from ekalibr_torch.calib.repeatability import format_repeatability, repeatability
+from ekalibr_torch.calib.runs import find_runs
 from ekalibr_torch.errors import EkalibrError
 from ekalibr_torch.io.calib_files import read_ekalibr_param
-
-
-def _find(p: Path) -> Path:
-    if p.is_dir():
-        for name in ("ekalibr_param.yaml", "ekalibr_param.all.yaml"):
-            if (p / name).exists():
-                return p / name
-        raise FileNotFoundError(f"{p}: no ekalibr_param.yaml inside")
-    return p
 
 
 def main(argv=None) -> int:
@@ -31,7 +24,7 @@ def main(argv=None) -> int:
     ap.add_argument("inputs", nargs="+", type=Path)
     args = ap.parse_args(argv)
     try:
-        results = [read_ekalibr_param(_find(p)) for p in args.inputs]
+        results = [read_ekalibr_param(p) for p in find_runs(args.inputs)]
         stats = repeatability(results)
     except (EkalibrError, FileNotFoundError) as exc:
         print(f"evaluate_repeatability: error: {exc}", file=sys.stderr)

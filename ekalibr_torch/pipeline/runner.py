@@ -308,7 +308,29 @@ def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, ti
     summary = {"out_dir": str(out_dir), "timings": timings}
     if truth is not None:
         summary["errors"] = parameter_errors(final, truth)
+    _write_run_summary(out_dir, summary)
     return summary
+
+
+def _write_run_summary(out_dir: Path, summary: dict) -> None:
+    """run_summary.json: stage timings [s] and (simulations) errors against the truth, for fleet summaries
+    (scripts/summarise_runs.py) that compare many run directories."""
+    import json
+
+    from ekalibr_torch.io.atomic import atomic_write_text
+
+    def plain(x):
+        if isinstance(x, dict):
+            return {str(k): plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        if isinstance(x, (np.floating, np.integer)):
+            return x.item()
+        return x
+
+    atomic_write_text(out_dir / "run_summary.json",
+                      json.dumps(plain({k: v for k, v in summary.items() if k != "out_dir"}), indent=1),
+                      overwrite=True)
 
 
 def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict) -> dict:

@@ -46,3 +46,36 @@ def plot_residuals(path, residuals: dict, sigmas: dict | None = None, title: str
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def plot_runs(path, labels: list, series: dict, title: str = "runs") -> Path:
+    """One panel per quantity, its value in every run (a fleet / multirun summary).
+
+    Args:
+        path: PNG to write. labels: (R,) run labels (x axis). series: quantity name -> (R, k) values (NaN where
+            a run lacks it), e.g. "imu_right p_br [mm]" -> (R, 3).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(series)
+    n = max(1, len(names))
+    fig, axes = plt.subplots(n, 1, figsize=(max(6.0, 0.35 * len(labels) + 3), 2.2 * n), squeeze=False, sharex=True)
+    x = np.arange(len(labels))
+    for ax, name in zip(axes[:, 0], names):
+        v = np.asarray(series[name], dtype=float).reshape(len(labels), -1)
+        for k in range(v.shape[1]):
+            ax.plot(x, v[:, k], "o-", ms=3, lw=0.8, label="xyz"[k] if v.shape[1] == 3 else None)
+        ax.set_title(name, fontsize=9)
+        if v.shape[1] == 3:
+            ax.legend(loc="upper right", fontsize=7)
+    axes[-1, 0].set_xticks(x)
+    axes[-1, 0].set_xticklabels(labels, rotation=60, ha="right", fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
