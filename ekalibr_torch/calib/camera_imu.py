@@ -257,13 +257,33 @@ class BatchOutput:
     summaries: list = field(default_factory=list)
 
 
-def _projector(model):
-    """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
-    from ekalibr_torch.sensors import project_kb4, project_radtan
+class _Projector:
+    """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed), with
+    ``with_jacobian`` (analytic d uv / d p_c) for the pinhole-radtan model."""
 
-    intr, dist = model.intrinsics.detach(), model.distortion.detach()
-    fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
-    return lambda x: fn(x, intr.to(device=x.device, dtype=x.dtype), dist.to(device=x.device, dtype=x.dtype))
+    def __init__(self, model):
+        from ekalibr_torch.sensors import project_kb4, project_radtan
+
+        self.intr, self.dist = model.intrinsics.detach(), model.distortion.detach()
+        self.radtan = isinstance(model, PinholeRadtan)
+        self.fn = project_radtan if self.radtan else project_kb4
+        if not self.radtan:
+            self.with_jacobian = None  # forward-mode AD in the cost
+
+    def _params(self, x):
+        return self.intr.to(device=x.device, dtype=x.dtype), self.dist.to(device=x.device, dtype=x.dtype)
+
+    def __call__(self, x):
+        return self.fn(x, *self._params(x))
+
+    def with_jacobian(self, x):
+        from ekalibr_torch.sensors.camera import project_radtan_with_jacobian
+
+        return project_radtan_with_jacobian(x, *self._params(x))
+
+
+def _projector(model) -> _Projector:
+    return _Projector(model)
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):

@@ -23,8 +23,13 @@ Tensor = torch.Tensor
 
 
 def _projection_jacobian(project, x: Tensor):
-    """uv (N, 2), valid (N,), d uv / d x (N, 2, 3) by forward mode (the 3 tangents stacked in the batch)."""
+    """uv (N, 2), valid (N,), d uv / d x (N, 2, 3): the projector's own ``with_jacobian(x)`` when it has one
+    (an analytic form), else by forward mode (the 3 tangents stacked in the batch)."""
     from torch.func import jvp
+
+    with_jacobian = getattr(project, "with_jacobian", None)
+    if with_jacobian is not None:
+        return with_jacobian(x)
 
     n = x.shape[0]
     xs = x.repeat(3, 1)

@@ -220,6 +220,27 @@ def project_radtan(p_c: Tensor, intrinsics: Tensor, dist: Tensor) -> tuple[Tenso
     return uv, valid.expand(uv.shape[:-1])
 
 
+def project_radtan_with_jacobian(p_c: Tensor, intrinsics: Tensor, dist: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`project_radtan` and its analytic Jacobian d uv / d p_c (..., 2, 3) (zero for invalid points).
+
+    uv and valid are those of :func:`project_radtan` (the same ops); the Jacobian is
+    diag(fx, fy) d distort / d xy d xy / d p_c, hand-written: the batch solver needs it for every observation
+    in every iteration, and forward-mode AD through the kornia distortion cost ~40 % of the camera-IMU batch.
+    """
+    uv, valid = project_radtan(p_c, intrinsics, dist)
+    in_front, xy = _front_and_normalise(p_c)
+    xy = torch.where(valid[..., None], xy, torch.zeros_like(xy))
+    _, jd = _radtan_with_jacobian(xy, dist)  # (..., 2, 2)
+    axis = torch.cat([torch.zeros_like(p_c[..., :2]), torch.ones_like(p_c[..., 2:])], dim=-1)
+    p_safe = torch.where(in_front[..., None], p_c, axis)
+    iz = 1.0 / p_safe[..., 2]
+    zero = torch.zeros_like(iz)
+    jxy = torch.stack([iz, zero, -xy[..., 0] * iz, zero, iz, -xy[..., 1] * iz], dim=-1).reshape(iz.shape + (2, 3))
+    f = intrinsics[..., :2]
+    jac = f[..., :, None] * (jd @ jxy)
+    return uv, valid, jac * valid[..., None, None].to(jac.dtype)
+
+
 def project_kb4(p_c: Tensor, intrinsics: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
     """Project camera-frame points with the Kannala-Brandt 4 / OpenCV fisheye model.
 
