@@ -108,6 +108,8 @@ def main(argv=None) -> int:
         labels = [Path(row["run"]).name for row in rows]
         series = {}
         for s in stats["sensors"]:
+            if all(row[f"{s}.p{c}_mm"] == 0 for row in rows for c in "xyz") and all(row[f"{s}.dt_ms"] == 0 for row in rows):
+                continue  # the reference sensor (identity, zero offset)
             series[f"{s} p_br [mm]"] = [[row[f"{s}.p{c}_mm"] for c in "xyz"] for row in rows]
             series[f"{s} dt [ms]"] = [[row[f"{s}.dt_ms"]] for row in rows]
         plot_runs(a.plot, labels, series, title=f"{len(rows)} runs")
