@@ -26,7 +26,8 @@ from ekalibr_torch.lie import hat, so3_log
 from ekalibr_torch.optim._variables import (KnotVariable, RnKnots, SO3Knots, SO3Var, TimeOffsetVar, Values, Variable,
                                             VectorVar, s2_basis)
 from ekalibr_torch.optim import _soa as soa
-from ekalibr_torch.optim.spline_jacobians import gather_pairs, rn_local_basis, so3_local_soa, so3_pair_table
+from ekalibr_torch.optim.spline_jacobians import (gather_pairs, rn_local_basis, so3_alpha_rate_soa, so3_local_soa,
+                                                  so3_pair_table)
 from ekalibr_torch.sensors.imu import upper_triangular
 from ekalibr_torch.optim._basis import map_time
 
@@ -472,13 +473,8 @@ class AccelCost(_SplineCost):
         return lin
 
     def _alpha_rate(self, ql, u):
-        """d alpha_b / d t (3, N): one forward-mode jvp in u over the whole batch."""
-        from torch.func import jvp
-
-        dt_s = self.so3.dt_s
-        _, da = jvp(lambda uu: so3_local_soa(ql, uu, dt_s, 2, jacobians=False)[2], (u,),
-                    (torch.full_like(u, 1.0 / dt_s),))
-        return da
+        """d alpha_b / d t (3, N), analytic (spline_jacobians.so3_alpha_rate_soa)."""
+        return so3_alpha_rate_soa(ql, u, self.so3.dt_s)
 
 
 # ---------------------------------------------------------------------------------------------- poses

@@ -65,6 +65,34 @@ def gather_pairs(table, s: Tensor, k: int):
     return tuple(x[..., idx] for x in table)
 
 
+def so3_alpha_rate_soa(q: Tensor, u: Tensor, dt_s: float) -> Tensor:
+    """d alpha_b / d t (3, N) [rad/s^3] of the local SO(3) spline (q (4, k, N) knots, u (N,)), analytic.
+
+    With A_j = Exp(lam_j d_j) (d A_j / dt = A_j hat(v_j), v_j = lam_j^(1) d_j), the recursions of
+    :func:`so3_local_soa`, w_j = A_j^T w_{j-1} + v_j and a_j = A_j^T a_{j-1} + lam_j^(2) d_j + w_j x v_j,
+    differentiate to g_j = A_j^T g_{j-1} - v_j x (A_j^T a_{j-1}) + lam_j^(3) d_j + a_j x v_j + w_j x lam_j^(2) d_j
+    (replaces a forward-mode jvp through the whole evaluation; checked against it in the tests).
+    """
+    k = q.shape[1]
+    dq = soa.qmul(soa.qconj(q[:, :-1]), q[:, 1:])
+    d = soa.qlog(dq)  # (3, k-1, N)
+    lam = [torch.stack([horner(poly_coeffs(k, o, float(dt_s), True)[j], u) for j in range(1, k)]) for o in range(4)]
+    a_mat, _ = soa.exp_and_jacobians(lam[0] * d, want_jr=False)
+    w = al = g = None
+    for j in range(k - 1):
+        v, dd, ddd = lam[1][j] * d[:, j], lam[2][j] * d[:, j], lam[3][j] * d[:, j]
+        if w is None:
+            w, al, g = v, dd, ddd
+            continue
+        at = soa.tr(a_mat[:, :, j])
+        at_al = soa.mv(at, al)
+        w = soa.mv(at, w) + v
+        al_new = at_al + dd + soa.cross(w, v)
+        g = soa.mv(at, g) - soa.cross(v, at_al) + ddd + soa.cross(al_new, v) + soa.cross(w, dd)
+        al = al_new
+    return g
+
+
 def so3_local_soa(q: Tensor, u: Tensor, dt_s: float, derivatives: int = 1, jacobians: bool = True,
                   pairs=None, need_rotation: bool = True):
     """Structure-of-arrays core of :func:`so3_local_jacobians`.

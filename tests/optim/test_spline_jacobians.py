@@ -62,3 +62,22 @@ def test_rn_basis_matches_spline(gen):
     for d in range(4):
         torch.testing.assert_close(rn_local_basis(u, 4, 0.05, d), rn_local_weights(u, 4, 0.05, d))
     assert rn_local_basis(u, 4, 0.05, 4).abs().max() == 0
+
+
+@pytest.mark.parametrize("order", [4, 6])
+def test_alpha_rate_matches_forward_mode_and_central_differences(order, gen):
+    """d alpha_b / dt of the analytic recursion vs jvp in u and vs central differences of alpha_b(t)."""
+    from torch.func import jvp
+
+    from ekalibr_torch.optim.spline_jacobians import so3_alpha_rate_soa, so3_local_soa
+
+    n, dt = 40, 0.05
+    q = quat_exp(torch.randn(n, order, 3, generator=gen, dtype=torch.float64) * 0.6).permute(2, 1, 0).contiguous()
+    u = 0.05 + 0.9 * torch.rand(n, generator=gen, dtype=torch.float64)
+    alpha = lambda uu: so3_local_soa(q, uu, dt, 2, jacobians=False)[2]  # noqa: E731
+    got = so3_alpha_rate_soa(q, u, dt)
+    _, ref = jvp(alpha, (u,), (torch.full_like(u, 1.0 / dt),))
+    torch.testing.assert_close(got, ref, atol=1e-9, rtol=1e-10)
+    h = 1e-5
+    fd = (alpha(u + h) - alpha(u - h)) / (2 * h * dt)
+    torch.testing.assert_close(got, fd, atol=1e-4 * float(got.abs().max()), rtol=1e-5)
