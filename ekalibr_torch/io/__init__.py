@@ -1,4 +1,4 @@
-"""Readers and writers of recordings: ROS1/ROS2 bags, AEDAT4, Event Camera Dataset and EuRoC folders, npz,
+"""Readers and writers of recordings: ROS1/ROS2 bags, jAER AEDAT 2.0, AEDAT4, Event Camera Dataset and EuRoC folders, npz,
 detection CSV files. Every reader returns the in-memory schema of ``ekalibr_torch.data`` (RigData of
 EventStream / ImuSamples / Frames, or GridDetections) with int64 ns stamps, rad/s and m/s^2, and raises
 ``ekalibr_torch.errors.DataFormatError`` naming the file (and topic) on malformed input. See docs/formats.md.
@@ -8,6 +8,7 @@ from ekalibr_torch.io._auto import read_any as read_any
 from ekalibr_torch.io._common import IMU_CONVENTIONS as IMU_CONVENTIONS
 from ekalibr_torch.io._common import DropCounts as DropCounts
 from ekalibr_torch.io._common import imu_factors as imu_factors
+from ekalibr_torch.io.aedat2 import read_aedat2 as read_aedat2
 from ekalibr_torch.io.aedat4 import read_aedat4 as read_aedat4
 from ekalibr_torch.io.npz import read_npz as read_npz
 from ekalibr_torch.io.npz import write_npz as write_npz
@@ -27,6 +28,7 @@ __all__ = [
     "detect_format",
     "imu_factors",
     "list_topics",
+    "read_aedat2",
     "read_aedat4",
     "read_any",
     "read_board_csv",

@@ -9,7 +9,7 @@ from ekalibr_torch.io._common import existing_file
 
 
 def detect_format(path) -> str:
-    """'rosbag1', 'rosbag2', 'aedat4', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
+    """'rosbag1', 'rosbag2', 'aedat2', 'aedat4', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
     p = existing_file(path, "input")
     if p.is_dir():
         if (p / "metadata.yaml").exists():
@@ -31,8 +31,11 @@ def detect_format(path) -> str:
         return "rosbag2"
     if head.startswith(b"PK\x03\x04") or head.startswith(b"PK\x05\x06"):
         return "npz"
+    if head.startswith(b"#!AER-DAT2"):
+        return "aedat2"
     if head.startswith(b"#!AER-DAT"):
-        raise DataFormatError(f"{p}: {head[:12].decode(errors='replace')} files are not supported; only AEDAT4")
+        raise DataFormatError(f"{p}: {head[:12].decode(errors='replace')} files are not supported; AEDAT 2.0 and "
+                              f"AEDAT4 are")
     raise DataFormatError(f"{p}: unknown input format (not a ROS bag, AEDAT4 or npz; magic {head[:8]!r})")
 
 
@@ -50,6 +53,10 @@ def read_any(path, topics: dict[str, str] | None = None, begin: float = 0.0, dur
         from ekalibr_torch.io.aedat4 import read_aedat4
 
         return read_aedat4(path, **kwargs)
+    if fmt == "aedat2":
+        from ekalibr_torch.io.aedat2 import read_aedat2
+
+        return read_aedat2(path, **kwargs)
     if fmt == "ecd":
         from ekalibr_torch.io.text import read_ecd_folder
 

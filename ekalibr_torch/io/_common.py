@@ -116,3 +116,30 @@ def seconds_to_ns(t_s: np.ndarray) -> np.ndarray:
     """Float seconds -> int64 ns, rounded to the nearest ns (float64 seconds carry ~0.2 us at 1e9 s epochs)."""
     return np.rint(np.asarray(t_s, dtype=np.float64) * 1e9).astype(np.int64)
 
+
+
+def read_header_lines(data, prefix: bytes, where: str, end_marker: bytes | None = None,
+                      max_line: int = 4096, max_lines: int = 100_000) -> tuple[list[str], int]:
+    """Text header lines at the start of a binary file (jAER ``#`` lines, Prophesee ``%`` lines).
+
+    Lines start with ``prefix`` and end with ``\\n``; the header stops at the first line that does not start with
+    ``prefix``, or right after a line that starts with ``end_marker``. A header line without a newline within
+    ``max_line`` bytes is reported as corruption (binary data beginning with the prefix byte).
+
+    Returns:
+        (decoded lines without the line ending, byte offset of the first binary byte).
+    """
+    lines: list[str] = []
+    pos = 0
+    n = len(data)
+    while pos < n and data[pos:pos + len(prefix)] == prefix and len(lines) < max_lines:
+        end = data.find(b"\n", pos, pos + max_line)
+        if end < 0:
+            raise DataFormatError(f"{where}: header line at byte {pos} has no line end within {max_line} bytes; "
+                                  f"the header is truncated or corrupted")
+        line = bytes(data[pos:end]).rstrip(b"\r")
+        lines.append(line.decode("latin-1"))
+        pos = end + 1
+        if end_marker is not None and line.startswith(end_marker):
+            break
+    return lines, pos

@@ -144,3 +144,36 @@ def build_aedat4(t_us, x, y, on, imu_rows, width=64, height=48, compression=0, p
             c = comp(data)
             out += struct.pack("<iI", sid, len(c)) + c
     return bytes(out)
+
+
+# --------------------------------------------------------------------------------- a minimal jAER AEDAT 2.0 writer
+def build_aedat2(x, y, t_us, on, sensor: str = "dvs128", extra_words=(), header_chip: str | None = None) -> bytes:
+    """AEDAT 2.0 bytes from image-convention events, with jAER's address layouts (x mirrored, y up).
+
+    ``extra_words``: (address, t_us) records appended unchanged (APS / IMU / trigger words), then all records are
+    ordered by time (stable).
+    """
+    sizes = {"dvs128": (128, 128), "davis240": (240, 180), "davis346": (346, 260)}
+    w, h = sizes[sensor]
+    x = np.asarray(x, np.uint32)
+    y = np.asarray(y, np.uint32)
+    xj, yj = (w - 1) - x, (h - 1) - y  # jAER x_raw is mirrored; jAER y points up
+    on = np.asarray(on, np.uint32) & 1
+    if sensor == "dvs128":
+        addr = on | (xj << 1) | (yj << 8)
+    else:
+        addr = (on << 11) | (xj << 12) | (yj << 22)
+    t = np.asarray(t_us, np.int64)
+    if len(extra_words):
+        ea, et = zip(*extra_words)
+        addr = np.concatenate([addr, np.asarray(ea, np.uint32)])
+        t = np.concatenate([t, np.asarray(et, np.int64)])
+        order = np.argsort(t, kind="stable")
+        addr, t = addr[order], t[order]
+    rec = np.empty(len(addr), dtype=[("a", ">u4"), ("t", ">i4")])
+    rec["a"] = addr
+    rec["t"] = (t & 0xFFFFFFFF).astype(np.uint32).view(np.int32)  # int32 stamps wrap like jAER's
+    head = "#!AER-DAT2.0\r\n# This is a raw AE data file\r\n"
+    if header_chip:
+        head += f"# AEChip: {header_chip}\r\n"
+    return head.encode() + rec.tobytes()
