@@ -11,6 +11,7 @@ from ekalibr_torch.io._common import imu_factors as imu_factors
 from ekalibr_torch.io.aedat2 import read_aedat2 as read_aedat2
 from ekalibr_torch.io.aedat4 import read_aedat4 as read_aedat4
 from ekalibr_torch.io.npz import read_npz as read_npz
+from ekalibr_torch.io.prophesee import read_prophesee_raw as read_prophesee_raw
 from ekalibr_torch.io.npz import write_npz as write_npz
 from ekalibr_torch.io.rosbag import list_topics as list_topics
 from ekalibr_torch.io.rosbag import read_rosbag as read_rosbag
@@ -37,6 +38,7 @@ __all__ = [
     "read_euroc_folder",
     "read_imu_csv",
     "read_npz",
+    "read_prophesee_raw",
     "read_rosbag",
     "write_npz",
     "write_rosbag1",

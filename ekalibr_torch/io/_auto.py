@@ -9,7 +9,7 @@ from ekalibr_torch.io._common import existing_file
 
 
 def detect_format(path) -> str:
-    """'rosbag1', 'rosbag2', 'aedat2', 'aedat4', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
+    """'rosbag1', 'rosbag2', 'aedat2', 'aedat4', 'prophesee_raw', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
     p = existing_file(path, "input")
     if p.is_dir():
         if (p / "metadata.yaml").exists():
@@ -33,6 +33,8 @@ def detect_format(path) -> str:
         return "npz"
     if head.startswith(b"#!AER-DAT2"):
         return "aedat2"
+    if head.startswith(b"%"):
+        return "prophesee_raw"
     if head.startswith(b"#!AER-DAT"):
         raise DataFormatError(f"{p}: {head[:12].decode(errors='replace')} files are not supported; AEDAT 2.0 and "
                               f"AEDAT4 are")
@@ -53,6 +55,10 @@ def read_any(path, topics: dict[str, str] | None = None, begin: float = 0.0, dur
         from ekalibr_torch.io.aedat4 import read_aedat4
 
         return read_aedat4(path, **kwargs)
+    if fmt == "prophesee_raw":
+        from ekalibr_torch.io.prophesee import read_prophesee_raw
+
+        return read_prophesee_raw(path, **kwargs)
     if fmt == "aedat2":
         from ekalibr_torch.io.aedat2 import read_aedat2
 

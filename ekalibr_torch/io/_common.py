@@ -31,8 +31,8 @@ ALL_TYPES = EVENT_TYPES + IMAGE_TYPES + tuple(IMU_CONVENTIONS)
 
 #: ROS message type (normalised ROS2 spelling, as rosbags reports it) expected for each eKalibr Type.
 ROS_MSGTYPES: dict[str, tuple[str, ...]] = {
-    "DVS_EVENT": ("dvs_msgs/msg/EventArray",),
-    "PROPHESEE_EVENT": ("prophesee_event_msgs/msg/EventArray",),
+    "DVS_EVENT": ("dvs_msgs/msg/EventArray", "event_camera_msgs/msg/EventPacket"),
+    "PROPHESEE_EVENT": ("prophesee_event_msgs/msg/EventArray", "event_camera_msgs/msg/EventPacket"),
     "SENSOR_IMAGE": ("sensor_msgs/msg/Image",),
     "SENSOR_IMAGE_COMP": ("sensor_msgs/msg/CompressedImage",),
     "SBG_IMU": ("sbg_driver/msg/SbgImuData",),

@@ -25,12 +25,16 @@ _SBG_IMU = ("std_msgs/Header header\nuint32 time_stamp\nsbg_driver/SbgImuStatus 
 
 
 def custom_types(ros2: bool) -> dict:
-    """rosbags Typesdict of dvs_msgs / prophesee_event_msgs Event + EventArray and sbg_driver/SbgImuData."""
+    """rosbags Typesdict of dvs_msgs / prophesee_event_msgs Event + EventArray, event_camera_msgs/EventPacket
+    and sbg_driver/SbgImuData."""
     time = "builtin_interfaces/Time" if ros2 else "time"
     typs: dict = {}
     for pkg in EVENT_PACKAGES:
         typs.update(get_types_from_msg(_EVENT.format(time=time), f"{pkg}/msg/Event"))
         typs.update(get_types_from_msg(_ARRAY.format(pkg=pkg), f"{pkg}/msg/EventArray"))
+    from ekalibr_torch.io.event_packet import MSGDEF, MSGTYPE
+
+    typs.update(get_types_from_msg(MSGDEF, MSGTYPE))
     typs.update(get_types_from_msg(_SBG_STATUS, "sbg_driver/msg/SbgImuStatus"))
     typs.update(get_types_from_msg(_SBG_IMU, "sbg_driver/msg/SbgImuData"))
     return typs

@@ -161,7 +161,7 @@ def read_aedat2(path, *, sensor: str = "auto", name: str = "events", max_drop_fr
     Returns:
         RigData with ``events[name]`` (EventStream, image coordinates, t_ns int64 ns = us * 1000 on the
         camera clock). APS frames and IMU samples of DAVIS files are not decoded (counted in
-        ``rig.load_log[name]``). ``rig.triggers[name]`` holds the external-input stamps (int64 ns) if any.
+        ``rig.load_log[name]``). ``rig.triggers[name]`` = {"t_ns", "edge", "id"} of the external-input events if any.
 
     Raises:
         DataFormatError: naming the file and byte offset: not AEDAT 2.0, truncated, corrupted, no events.
@@ -188,6 +188,9 @@ def read_aedat2(path, *, sensor: str = "auto", name: str = "events", max_drop_fr
     rig = RigData(events={name: ev})
     rig.load_log = {name: dc}
     rig.source = where
+    rig.triggers = {}
     if len(dec["trigger_t_us"]):
-        rig.triggers = {name: dec["trigger_t_us"] * 1000}
+        nt = len(dec["trigger_t_us"])  # jAER's external-input events carry no edge or channel
+        rig.triggers[name] = {"t_ns": dec["trigger_t_us"] * 1000, "edge": np.ones(nt, bool),
+                              "id": np.zeros(nt, np.int16)}
     return rig

@@ -38,6 +38,7 @@ from ekalibr_torch.io._common import (
 from ekalibr_torch.io._msgdefs import bag_typestore, base_typestore
 
 _NS = 1_000_000_000
+EVENT_PACKET = "event_camera_msgs/msg/EventPacket"
 
 
 def bag_kind(path) -> str:
@@ -64,8 +65,17 @@ def _open_reader(p: Path, kind: str):
             from rosbags.rosbag1 import Reader
         else:
             from rosbags.rosbag2 import Reader
-        reader = Reader(p)
-        reader.open()
+        try:
+            reader = Reader(p)
+            reader.open()
+        except Exception:
+            # a ROS2 folder whose metadata.yaml names no storage plugin (some recorders write ""): read its
+            # single storage file directly
+            inner = [f for f in p.iterdir() if f.suffix in (".mcap", ".db3")] if p.is_dir() else []
+            if len(inner) != 1:
+                raise
+            reader = Reader(inner[0])
+            reader.open()
     except DataFormatError:
         raise
     except Exception as err:  # noqa: BLE001 - rosbags raises ReaderError, struct.error, KeyError, ...
@@ -321,14 +331,19 @@ def _read(reader, p, kind, types, begin, duration, resolution, gravity_norm, imu
         for conn, _t, raw in reader.messages(connections=conns, start=start, stop=stop):
             raws[topic_of[conn.id]].append(raw)
     window = "" if start is None and stop is None else f" in the window begin={begin} s, duration={duration} s"
-    rig_imus, rig_events, rig_frames, log = {}, {}, {}, {}
+    rig_imus, rig_events, rig_frames, log, triggers = {}, {}, {}, {}, {}
     for topic, typ in types.items():
         where = f"{p}, topic {topic}"
         msgs = raws[topic]
         if not msgs:
             raise DataFormatError(f"{where}: no messages{window} (the topic is empty)")
         dc = DropCounts()
-        if typ in EVENT_TYPES:
+        if typ in EVENT_TYPES and {c.msgtype for c in by_topic[topic]} == {EVENT_PACKET}:
+            rig_events[topic], trig = _event_packets(msgs, where, store, cdr, resolution.get(topic), dc,
+                                                     max_drop_fraction, topic)
+            if trig is not None:
+                triggers[topic] = trig
+        elif typ in EVENT_TYPES:
             rig_events[topic] = _events(msgs, where, cdr, resolution.get(topic), dc, max_drop_fraction, topic)
         elif typ in IMU_CONVENTIONS:
             if typ == "SBG_IMU":
@@ -349,7 +364,29 @@ def _read(reader, p, kind, types, begin, duration, resolution, gravity_norm, imu
                   reference_imu=reference_imu if reference_imu in rig_imus else None)
     rig.load_log = log
     rig.source = str(p)
+    rig.triggers = triggers
     return rig
+
+
+def _event_packets(msgs, where, store, cdr, res, dc: DropCounts, max_drop, name):
+    """event_camera_msgs/EventPacket messages -> (EventStream, triggers dict or None)."""
+    from ekalibr_torch.io.event_packet import decode_event_packets
+
+    des = store.deserialize_cdr if cdr else store.deserialize_ros1
+    objs = []
+    for i, raw in enumerate(msgs):
+        try:
+            objs.append(des(bytes(raw), EVENT_PACKET))
+        except Exception as err:  # noqa: BLE001 - rosbags raises struct / index / value errors on bad bytes
+            raise DataFormatError(f"{where}, message {i}: cannot deserialise the EventPacket "
+                                  f"({type(err).__name__}: {err}); the bag may be corrupted") from None
+    dec = decode_event_packets(objs, where)
+    width, height = (int(res[0]), int(res[1])) if res is not None else (dec.width, dec.height)
+    ev = make_event_stream(dec.x, dec.y, dec.t_ns, dec.polarity, width, height, name, where, dc, max_drop)
+    trig = None
+    if len(dec.trigger_t_ns):
+        trig = {"t_ns": dec.trigger_t_ns, "edge": dec.trigger_edge, "id": dec.trigger_id}
+    return ev, trig
 
 
 def _events(msgs, where, cdr, res, dc: DropCounts, max_drop, name) -> EventStream:

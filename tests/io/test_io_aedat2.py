@@ -74,7 +74,7 @@ def test_synthetic_layouts_roundtrip_with_special_words_and_wrap(tmp_path, senso
         assert (ev.width, ev.height) == (w, h)
         assert np.array_equal(ev.t_ns, t * 1000)
         assert np.array_equal(ev.x, x) and np.array_equal(ev.y, y) and np.array_equal(ev.polarity, on == 1)
-        assert np.array_equal(rig.triggers["events"], np.array([t[100], t[4000]]) * 1000)
+        assert np.array_equal(rig.triggers["events"]["t_ns"], np.array([t[100], t[4000]]) * 1000)
 
 
 def test_wrong_sensor_and_wrong_format_are_typed_errors(tmp_path):
