@@ -9,6 +9,7 @@ from ekalibr_torch.io._common import IMU_CONVENTIONS as IMU_CONVENTIONS
 from ekalibr_torch.io._common import DropCounts as DropCounts
 from ekalibr_torch.io._common import imu_factors as imu_factors
 from ekalibr_torch.io.aedat2 import read_aedat2 as read_aedat2
+from ekalibr_torch.io.aedat3 import read_aedat3 as read_aedat3
 from ekalibr_torch.io.aedat4 import read_aedat4 as read_aedat4
 from ekalibr_torch.io.npz import read_npz as read_npz
 from ekalibr_torch.io.prophesee import read_prophesee_raw as read_prophesee_raw
@@ -30,6 +31,7 @@ __all__ = [
     "imu_factors",
     "list_topics",
     "read_aedat2",
+    "read_aedat3",
     "read_aedat4",
     "read_any",
     "read_board_csv",

@@ -9,7 +9,7 @@ from ekalibr_torch.io._common import existing_file
 
 
 def detect_format(path) -> str:
-    """'rosbag1', 'rosbag2', 'aedat2', 'aedat4', 'prophesee_raw', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
+    """'rosbag1', 'rosbag2', 'aedat2', 'aedat3', 'aedat4', 'prophesee_raw', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
     p = existing_file(path, "input")
     if p.is_dir():
         if (p / "metadata.yaml").exists():
@@ -33,11 +33,13 @@ def detect_format(path) -> str:
         return "npz"
     if head.startswith(b"#!AER-DAT2"):
         return "aedat2"
+    if head.startswith(b"#!AER-DAT3"):
+        return "aedat3"
     if head.startswith(b"%"):
         return "prophesee_raw"
     if head.startswith(b"#!AER-DAT"):
-        raise DataFormatError(f"{p}: {head[:12].decode(errors='replace')} files are not supported; AEDAT 2.0 and "
-                              f"AEDAT4 are")
+        raise DataFormatError(f"{p}: {head[:12].decode(errors='replace')} files are not supported; AEDAT 2.0, 3.1 "
+                              f"and 4 are")
     raise DataFormatError(f"{p}: unknown input format (not a ROS bag, AEDAT4 or npz; magic {head[:8]!r})")
 
 
@@ -55,6 +57,10 @@ def read_any(path, topics: dict[str, str] | None = None, begin: float = 0.0, dur
         from ekalibr_torch.io.aedat4 import read_aedat4
 
         return read_aedat4(path, **kwargs)
+    if fmt == "aedat3":
+        from ekalibr_torch.io.aedat3 import read_aedat3
+
+        return read_aedat3(path, **kwargs)
     if fmt == "prophesee_raw":
         from ekalibr_torch.io.prophesee import read_prophesee_raw
 

@@ -177,3 +177,46 @@ def build_aedat2(x, y, t_us, on, sensor: str = "dvs128", extra_words=(), header_
     if header_chip:
         head += f"# AEChip: {header_chip}\r\n"
     return head.encode() + rec.tobytes()
+
+
+# ------------------------------------------------------------------------------------ a minimal AEDAT 3.1 writer
+def aedat3_packet(typ: int, events: bytes, size: int, number: int, overflow: int = 0, source: int = 1,
+                  ts_offset: int = 4) -> bytes:
+    """One AEDAT 3.1 packet: the 28-byte header, then the events (capacity = number)."""
+    import struct
+
+    return struct.pack("<hhiiiiii", typ, source, size, ts_offset, overflow, number, number, number) + events
+
+
+def aedat3_polarity(x, y, t_us, on, valid=None) -> bytes:
+    x = np.asarray(x, np.uint32)
+    rec = np.empty(len(x), dtype=[("d", "<u4"), ("t", "<i4")])
+    v = np.ones(len(x), np.uint32) if valid is None else np.asarray(valid, np.uint32)
+    rec["d"] = v | (np.asarray(on, np.uint32) << 1) | (np.asarray(y, np.uint32) << 2) | (x << 17)
+    rec["t"] = np.asarray(t_us, np.int64) & 0x7FFFFFFF
+    return rec.tobytes()
+
+
+def aedat3_imu6(t_us, accel_g, gyro_dps) -> bytes:
+    n = len(t_us)
+    rec = np.zeros(n, dtype=[("d", "<u4"), ("t", "<i4"), ("a", "<f4", 3), ("g", "<f4", 3), ("temp", "<f4")])
+    rec["d"] = 1
+    rec["t"] = np.asarray(t_us, np.int64) & 0x7FFFFFFF
+    rec["a"], rec["g"], rec["temp"] = accel_g, gyro_dps, 30.0
+    return rec.tobytes()
+
+
+def aedat3_frame(t_exp_begin_us, t_exp_end_us, img_u16) -> bytes:
+    import struct
+
+    h, w = img_u16.shape[:2]
+    ch = 1 if img_u16.ndim == 2 else img_u16.shape[2]
+    head = struct.pack("<Iiiiiiiii", 1 | (ch << 1), t_exp_begin_us - 10, t_exp_end_us + 10, t_exp_begin_us,
+                       t_exp_end_us, w, h, 0, 0)
+    return head + np.ascontiguousarray(img_u16, "<u2").tobytes()
+
+
+def build_aedat3(packets: list[bytes], device: str = "DAVIS346B") -> bytes:
+    head = (f"#!AER-DAT3.1\r\n#Format: RAW\r\n#Source 1: {device}\r\n#Start-Time: 2024-01-01 00:00:00\r\n"
+            f"#!END-HEADER\r\n")
+    return head.encode() + b"".join(packets)
