@@ -9,7 +9,7 @@ from ekalibr_torch.io._common import existing_file
 
 
 def detect_format(path) -> str:
-    """'rosbag1', 'rosbag2', 'aedat2', 'aedat3', 'aedat4', 'prophesee_raw', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
+    """'rosbag1', 'rosbag2', 'aedat2', 'aedat3', 'aedat4', 'prophesee_raw', 'hdf5', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
     p = existing_file(path, "input")
     if p.is_dir():
         if (p / "metadata.yaml").exists():
@@ -33,6 +33,8 @@ def detect_format(path) -> str:
         return "npz"
     if head.startswith(b"#!AER-DAT2"):
         return "aedat2"
+    if head.startswith(b"\x89HDF\r\n\x1a\n"):
+        return "hdf5"
     if head.startswith(b"#!AER-DAT3"):
         return "aedat3"
     if head.startswith(b"%"):
@@ -57,6 +59,10 @@ def read_any(path, topics: dict[str, str] | None = None, begin: float = 0.0, dur
         from ekalibr_torch.io.aedat4 import read_aedat4
 
         return read_aedat4(path, **kwargs)
+    if fmt == "hdf5":
+        from ekalibr_torch.io.hdf5_events import read_hdf5_events
+
+        return read_hdf5_events(path, **kwargs)
     if fmt == "aedat3":
         from ekalibr_torch.io.aedat3 import read_aedat3
 
