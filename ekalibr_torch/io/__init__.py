@@ -12,6 +12,7 @@ from ekalibr_torch.io.aedat2 import read_aedat2 as read_aedat2
 from ekalibr_torch.io.aedat3 import read_aedat3 as read_aedat3
 from ekalibr_torch.io.aedat4 import read_aedat4 as read_aedat4
 from ekalibr_torch.io.hdf5_events import read_hdf5_events as read_hdf5_events
+from ekalibr_torch.io.image_folder import read_image_folder as read_image_folder
 from ekalibr_torch.io.npz import read_npz as read_npz
 from ekalibr_torch.io.prophesee import read_prophesee_raw as read_prophesee_raw
 from ekalibr_torch.io.npz import write_npz as write_npz
@@ -40,6 +41,7 @@ __all__ = [
     "read_ecd_folder",
     "read_euroc_folder",
     "read_hdf5_events",
+    "read_image_folder",
     "read_imu_csv",
     "read_npz",
     "read_prophesee_raw",

@@ -9,7 +9,8 @@ from ekalibr_torch.io._common import existing_file
 
 
 def detect_format(path) -> str:
-    """'rosbag1', 'rosbag2', 'aedat2', 'aedat3', 'aedat4', 'prophesee_raw', 'hdf5', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
+    """The input's format from its magic bytes / folder layout: 'rosbag1', 'rosbag2', 'aedat2', 'aedat3',
+    'aedat4', 'prophesee_raw', 'hdf5', 'image_folder', 'ecd', 'euroc' or 'npz'."""
     p = existing_file(path, "input")
     if p.is_dir():
         if (p / "metadata.yaml").exists():
@@ -19,8 +20,13 @@ def detect_format(path) -> str:
         root = p / "mav0" if (p / "mav0").is_dir() else p
         if any((d / "data.csv").exists() for d in root.iterdir() if d.is_dir()):
             return "euroc"
+        from ekalibr_torch.io.image_folder import looks_like_image_folder
+
+        if looks_like_image_folder(p):
+            return "image_folder"
         raise DataFormatError(f"{p}: folder of unknown layout (expected a ROS2 bag, an Event Camera Dataset "
-                              f"folder with events.txt, or a EuRoC folder with imu0/data.csv)")
+                              f"folder with events.txt, a EuRoC folder with imu0/data.csv, or "
+                              f"<camera>/<time stamp>.png image folders)")
     with open(p, "rb") as f:
         head = f.read(16)
     if head.startswith(b"#ROSBAG"):
@@ -59,6 +65,10 @@ def read_any(path, topics: dict[str, str] | None = None, begin: float = 0.0, dur
         from ekalibr_torch.io.aedat4 import read_aedat4
 
         return read_aedat4(path, **kwargs)
+    if fmt == "image_folder":
+        from ekalibr_torch.io.image_folder import read_image_folder
+
+        return read_image_folder(path, **kwargs)
     if fmt == "hdf5":
         from ekalibr_torch.io.hdf5_events import read_hdf5_events
 
