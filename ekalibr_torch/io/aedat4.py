@@ -1,4 +1,6 @@
-"""AEDAT4 (iniVation DV) reader: our own decoder of the container, vectorised with numpy.
+"""AEDAT4 (iniVation DV) reader: the ``aedat`` package (Rust) decodes the packets when installed (measured faster,
+scripts/bench_io.py); our own numpy decoder of the container reports the byte offset of a truncated or corrupted
+packet (the package names none) and is the fallback without the package.
 
 File layout:
     ``#!AER-DAT4.0\\r\\n``, u32 n, n bytes IOHeader flatbuffer ("IOHE": compression i32 (0 none, 1/2 LZ4, 3/4 ZSTD),
@@ -235,8 +237,8 @@ def _parse_description(xml: str, where: str) -> dict[int, Aedat4Stream]:
     return streams
 
 
-def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
-    """Parse the header and split the packets (decompressed) per stream. ``data`` is the whole file."""
+def parse_aedat4_header(data: bytes, where: str) -> tuple[int, int, dict[int, Aedat4Stream], int]:
+    """(compression, file data table position, streams of the XML description, byte offset of the first packet)."""
     if not data.startswith(MAGIC):
         raise DataFormatError(f"{where}: not an AEDAT4 file (magic {bytes(data[:14])!r}, expected {MAGIC!r})")
     p = len(MAGIC)
@@ -251,7 +253,12 @@ def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
     compression = fb.scalar(root, 0, "<i", 0)
     data_table = fb.scalar(root, 1, "<q", -1)
     streams = _parse_description(fb.string(root, 2), where)
-    p += hlen
+    return compression, data_table, streams, p + hlen
+
+
+def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
+    """Parse the header and split the packets (decompressed) per stream. ``data`` is the whole file."""
+    compression, data_table, streams, p = parse_aedat4_header(data, where)
     k = 0
     end = len(data)
     while p < end:
@@ -282,7 +289,7 @@ def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
 
 
 def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SENSOR_IMU_DEG_G",
-                max_drop_fraction: float = 0.05) -> RigData:
+                max_drop_fraction: float = 0.05, decoder: str = "auto") -> RigData:
     """Read every event, frame and IMU stream of an AEDAT4 file into a RigData.
 
     Args:
@@ -290,6 +297,10 @@ def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SE
         gravity_norm: m/s^2 per g for the accelerometer.
         imu_type: eKalibr unit convention of the stored IMU values; DV writes g and deg/s (SENSOR_IMU_DEG_G).
         max_drop_fraction: see ``read_rosbag``.
+        decoder: 'package' decodes the packets with the ``aedat`` package (Rust, measured 2.5-5x faster than our
+            numpy decoder on the shared DAVIS346 / DVXplorer files, scripts/bench_io.py), 'ours' with the
+            decoder of this module, 'auto' the package when installed. When the package fails on a file, our
+            decoder runs on it to report the error with its byte offset (the package names none).
 
     Returns:
         RigData; sensor names are DV's output names ("events", "frames", "imu"; ``stream<id>`` if missing,
@@ -302,6 +313,104 @@ def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SE
     p = existing_file(path, "AEDAT4 file")
     data = p.read_bytes()
     where = str(p)
+    if decoder not in ("auto", "package", "ours"):
+        raise DataFormatError(f"{where}: decoder must be 'auto', 'package' or 'ours', got {decoder!r}")
+    if decoder != "ours":
+        try:
+            import aedat
+        except ImportError:
+            if decoder == "package":
+                raise DataFormatError(f"{where}: decoder='package' needs the aedat package (pip install aedat)")
+            aedat = None
+        if aedat is not None:
+            return _read_with_package(aedat, p, data, gravity_norm, imu_type, max_drop_fraction)
+    return _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)
+
+
+def _read_with_package(aedat, p, data: bytes, gravity_norm, imu_type, max_drop_fraction) -> RigData:
+    """The packets decoded by the aedat package; names, units and checks as ``_read_ours``."""
+    where = str(p)
+    _, _, streams, _ = parse_aedat4_header(data, where)  # our header parse: stream names, sizes, typed errors
+    ev, imu, fr = {}, {}, {}
+    try:
+        for pk in aedat.Decoder(str(p)):
+            sid = pk["stream_id"]
+            if "events" in pk:
+                ev.setdefault(sid, []).append(pk["events"])
+            elif "imus" in pk:
+                imu.setdefault(sid, []).append(pk["imus"])
+            elif "frame" in pk:
+                fr.setdefault(sid, []).append(pk["frame"])
+    except Exception as err:  # noqa: BLE001 - the package raises RuntimeError / OSError without an offset
+        _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)  # raises with the byte offset
+        raise DataFormatError(f"{where}: the aedat package cannot decode the file ({type(err).__name__}: {err}); "
+                              f"it is truncated or corrupted") from None
+    if 0 <= _data_table(data, where) and len(data) < _data_table(data, where):
+        _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)
+    gf, af = imu_factors(imu_type, gravity_norm)
+    events, imus, frames, log = {}, {}, {}, {}
+    names = [s.name for s in streams.values()]
+    for s in streams.values():
+        name = s.name if names.count(s.name) == 1 else f"{s.name}_{s.id}"
+        sw = f"{where}, stream {s.id} ({name}, {s.type})"
+        dc = DropCounts()
+        if s.type == "EVTS":
+            e = np.concatenate(ev[s.id]) if s.id in ev else np.zeros(0, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"),
+                                                                          ("on", "?")])
+            if s.width <= 0 or s.height <= 0:
+                raise DataFormatError(f"{sw}: the description gives no sizeX/sizeY for the event stream")
+            events[name] = make_event_stream(e["x"].astype(np.int16), e["y"].astype(np.int16),
+                                             e["t"].astype(np.int64) * 1000, e["on"], s.width, s.height, name, sw,
+                                             dc, max_drop_fraction)
+        elif s.type == "IMUS":
+            if s.id not in imu:
+                continue
+            v = np.concatenate(imu[s.id])
+            gyro = np.stack([v["gyroscope_x"], v["gyroscope_y"], v["gyroscope_z"]], 1).astype(np.float64)
+            acc = np.stack([v["accelerometer_x"], v["accelerometer_y"], v["accelerometer_z"]], 1).astype(np.float64)
+            imus[name] = make_imu_samples(v["t"].astype(np.int64) * 1000, gyro * gf, acc * af, name, sw, dc,
+                                          max_drop_fraction)
+        elif s.type == "FRME":
+            if s.id not in fr:
+                continue
+            lst = fr[s.id]
+            imgs = [_bgr(f["pixels"], str(f.get("format", ""))) for f in lst]
+            if len({im.shape for im in imgs}) > 1:
+                raise DataFormatError(f"{sw}: frames of different sizes {sorted({im.shape for im in imgs})}")
+            t = np.array([f["t"] for f in lst], np.int64) * 1000
+            expo = np.array([f["exposure_end_t"] - f["exposure_begin_t"] for f in lst], np.int64) * 1000
+            dc.total = len(t)
+            keep = keep_strictly_increasing(t)
+            dc.non_increasing = int((~keep).sum())
+            idx = np.nonzero(keep)[0]
+            frames[name] = Frames(t[idx], np.stack([imgs[i] for i in idx]), name, expo[idx])
+        else:
+            continue
+        log[name] = dc
+    if not (events or imus or frames):
+        raise DataFormatError(f"{where}: no event, frame or IMU data in the file")
+    rig = RigData(imus=imus, events=events, frames=frames)
+    rig.load_log = log
+    rig.source = where
+    return rig
+
+
+def _bgr(px: np.ndarray, fmt: str) -> np.ndarray:
+    """The package's frame pixels as our Frames hold them: 8-bit mono or BGR (DV stores BGR; RGB is flipped)."""
+    if px.dtype != np.uint8:
+        px = (px >> 8).astype(np.uint8)
+    if px.ndim == 3:
+        px = px[:, :, 2::-1] if fmt.upper().startswith("RGB") else px[:, :, :3]
+        if px.shape[2] == 1:
+            px = px[:, :, 0]
+    return np.ascontiguousarray(px)
+
+
+def _data_table(data: bytes, where: str) -> int:
+    return parse_aedat4_header(data, where)[1]
+
+
+def _read_ours(data: bytes, where: str, gravity_norm, imu_type, max_drop_fraction) -> RigData:
     streams = scan_aedat4(data, where)
     gf, af = imu_factors(imu_type, gravity_norm)
     events, imus, frames, log = {}, {}, {}, {}
