@@ -1,11 +1,14 @@
-# A raw recording: ROS1 bag, ROS2 bag (folder, .db3 or .mcap), AEDAT4, npz (python -m ekalibr_torch.sim),
-# EuRoC or Event Camera Dataset folder. The frontend stage extracts the board from every camera's events or
+# A raw recording: ROS1 bag, ROS2 bag (folder, .db3 or .mcap; dvs_msgs, prophesee_event_msgs or
+# event_camera_msgs/EventPacket events), jAER AEDAT 2.0 / AEDAT 3.1 / AEDAT4, Prophesee RAW (EVT 2.0 / 3.0),
+# HDF5 events (DSEC, M3ED, e2calib, Prophesee), npz (python -m ekalibr_torch.sim), EuRoC or Event Camera Dataset
+# folder, or <camera>/<stamp>.png image folders with imu.csv. The frontend stage extracts the board from every camera's events or
 # frames. Example (a simulated recording written as a ROS1 bag):
 #   python -m ekalibr_torch.sim --out rec --format bag --duration 20
 #   ekalibr-torch data=recording data.path=rec/recording.bag data.truth=rec/ground_truth.yaml \
 #     'data.topics={/cam_left: DVS_EVENT, /cam_right: DVS_EVENT, /imu_left: SENSOR_IMU, /imu_right: SENSOR_IMU}'
 source: recording
 path: null
+resolution: null           # [width, height] for HDF5 events / Prophesee RAW / AEDAT 3.1 files that carry no sensor size
 topics: null               # bags only: {topic: eKalibr type} (DVS_EVENT, PROPHESEE_EVENT, SENSOR_IMU[_G|_DEG...], SENSOR_IMAGE...)
 begin_s: 0.0               # time window relative to the first stamp of any stream (eKalibr's BagBeginTime)
 duration_s: 0.0            # 0 = to the end (eKalibr's BagDuration)

@@ -2,6 +2,9 @@
 
 Examples:
     ekalibr-torch-convert recording.aedat4 recording.bag
+    ekalibr-torch-convert checkerboard.aedat checkerboard.npz          # jAER AEDAT 2.0 (DVS128 / DAVIS)
+    ekalibr-torch-convert evk4.raw evk4.bag                             # Prophesee EVT 3.0 / 2.0
+    ekalibr-torch-convert events.h5 dsec.npz --resolution 640 480       # DSEC / M3ED / e2calib HDF5
     ekalibr-torch-convert in.bag out.npz --topics /dvs/events:DVS_EVENT /dvs/imu:SENSOR_IMU
     ekalibr-torch-convert mav0/ euroc.bag --format bag --rebase
 
@@ -36,7 +39,9 @@ def _parse_topics(items: list[str] | None) -> dict[str, str] | None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ekalibr-torch-convert", description=__doc__.split("\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("input", help="ROS1 bag, ROS2 bag (folder/.db3/.mcap), .aedat4, ECD folder, EuRoC folder, .npz")
+    p.add_argument("input", help="ROS1 bag, ROS2 bag (folder/.db3/.mcap), jAER .aedat (2.0 / 3.1), .aedat4, "
+                                 "Prophesee .raw (EVT 2.0 / 3.0), HDF5 events (.h5/.hdf5), ECD / EuRoC / image "
+                                 "folder, .npz")
     p.add_argument("output", help="output file (.bag or .npz); must not exist")
     p.add_argument("--format", choices=("bag", "npz"), default=None,
                    help="output format (default: from the output suffix, .npz -> npz, else bag)")
@@ -47,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=0.0, help="bag inputs: window length in s (<= 0: all)")
     p.add_argument("--rebase", action="store_true",
                    help="trim to the sensors' common interval (bag: absolute stamps; npz: re-based + time_origin_ns)")
+    p.add_argument("--resolution", nargs=2, type=int, metavar=("W", "H"),
+                   help="sensor size for HDF5 events / Prophesee RAW / AEDAT 3.1 files that carry none")
     p.add_argument("--events-per-message", type=int, default=30000, help="bag output: events per EventArray")
     p.add_argument("--strict", action="store_true", help="do not write when validation reports an error")
     p.add_argument("--quiet", action="store_true", help="do not print the validation table")
@@ -67,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         topics = _parse_topics(args.topics)
         kw = {"topics": topics, "begin": args.begin, "duration": args.duration} if topics else {}
+        if args.resolution:
+            kw.update(width=args.resolution[0], height=args.resolution[1])
         rig = read_any(args.input, **kw)
         report = validate_rig(rig)
         if not args.quiet:

@@ -1,4 +1,4 @@
-"""Data sources of the pipeline: the simulator (default), a raw recording (bag, AEDAT4, npz, EuRoC/ECD folder)
+"""Data sources of the pipeline: the simulator (default), a raw recording (any input of ``ekalibr_torch.io.read_any``)
 or a folder of detections + IMU CSV.
 
 Each source returns a :class:`LoadedData`: the recording as RigData (IMUs + per-camera GridDetections),
@@ -189,14 +189,16 @@ def read_truth_yaml(path, rig_names) -> CalibrationResult:
 
 
 def load_recording(cfg) -> LoadedData:
-    """A raw recording (ROS1/ROS2 bag, AEDAT4, npz, EuRoC or ECD folder) read by ``ekalibr_torch.io.read_any``;
+    """A raw recording (ROS1/ROS2 bag, AEDAT 2/3.1/4, Prophesee RAW, HDF5 events, npz, EuRoC / ECD / image folder)
+    read by ``ekalibr_torch.io.read_any``;
     the frontend stage then extracts the board from each camera's events or frames."""
     from dataclasses import replace
 
     from ekalibr_torch.io import detect_format, read_any
 
     if not cfg.get("path"):
-        raise ConfigError("data.path: give the recording (a ROS bag, AEDAT4 file, npz, or EuRoC / ECD folder)")
+        raise ConfigError("data.path: give the recording (a ROS bag, AEDAT / Prophesee RAW / HDF5 file, npz, or a "
+                          "EuRoC / ECD / image folder)")
     path = Path(cfg.path)
     fmt = detect_format(path)
     topics = dict(cfg.get("topics") or {})
@@ -211,6 +213,14 @@ def load_recording(cfg) -> LoadedData:
             kwargs["reference_imu"] = cfg.reference_imu
     elif topics:
         raise ConfigError(f"data.topics: only bags have topics; {path} is {fmt}")
+    res = cfg.get("resolution")
+    if res:
+        if fmt not in ("hdf5", "prophesee_raw", "aedat3"):
+            raise ConfigError(f"data.resolution: only HDF5 events, Prophesee RAW and AEDAT 3.1 inputs take a "
+                              f"resolution; {path} is {fmt}")
+        if len(res) != 2 or int(res[0]) <= 0 or int(res[1]) <= 0:
+            raise ConfigError(f"data.resolution: expected [width, height] in pixels, got {list(res)}")
+        kwargs.update(width=int(res[0]), height=int(res[1]))
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     is_bag = fmt in ("rosbag1", "rosbag2")
     rig = read_any(path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0,
