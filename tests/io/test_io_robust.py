@@ -106,12 +106,16 @@ def test_empty_topic_and_empty_window(tmp_path, small_bag):
                   "/dvs/imu", "window")
 
 
-@pytest.mark.parametrize("reader", ["rosbag", "aedat4", "any", "npz", "detections"])
+@pytest.mark.parametrize("reader", ["rosbag", "aedat4", "any", "npz", "detections", "aedat2", "aedat3", "raw",
+                                    "hdf5"])
 def test_zero_byte_and_missing_files(tmp_path, reader):
+    from ekalibr_torch.io import read_aedat2, read_aedat3, read_hdf5_events, read_prophesee_raw
+
     empty = tmp_path / "empty.bin"
     empty.write_bytes(b"")
     fn = {"rosbag": lambda p: read_rosbag(p, TOPICS), "aedat4": read_aedat4, "any": read_any, "npz": read_npz,
-          "detections": lambda p: read_detections_csv(p, p, "cam0", 10, 10)}[reader]
+          "detections": lambda p: read_detections_csv(p, p, "cam0", 10, 10), "aedat2": read_aedat2,
+          "aedat3": read_aedat3, "raw": read_prophesee_raw, "hdf5": read_hdf5_events}[reader]
     _expect_error(lambda: fn(empty), empty, "empty")
     _expect_error(lambda: fn(tmp_path / "missing.bag"), "missing.bag", "does not exist")
 
@@ -305,7 +309,11 @@ def test_fuzz_aedat4_decoders(aedat_packets, small_aedat4, which, edits, cut, no
 @settings(max_examples=40, deadline=None, derandomize=True, database=None,
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(noise=st.binary(min_size=1, max_size=300), prefix=st.sampled_from([b"", b"#ROSBAG V2.0\n", b"PK\x03\x04",
-                                                                          b"#!AER-DAT4.0\r\n"]))
+                                                                          b"#!AER-DAT4.0\r\n", b"#!AER-DAT2.0\r\n",
+                                                                          b"#!AER-DAT3.1\r\n#!END-HEADER\r\n",
+                                                                          b"% evt 3.0\n% geometry 64x48\n",
+                                                                          b"% evt 2.0\n% geometry 64x48\n",
+                                                                          b"\x89HDF\r\n\x1a\n"]))
 def test_fuzz_file_readers(tmp_path, noise, prefix):
     p = tmp_path / "fuzz.bin"
     p.write_bytes(prefix + noise)
