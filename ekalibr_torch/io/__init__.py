@@ -1,7 +1,9 @@
-"""Readers and writers of recordings: ROS1/ROS2 bags, jAER AEDAT 2.0, AEDAT4, Event Camera Dataset and EuRoC folders, npz,
-detection CSV files. Every reader returns the in-memory schema of ``ekalibr_torch.data`` (RigData of
-EventStream / ImuSamples / Frames, or GridDetections) with int64 ns stamps, rad/s and m/s^2, and raises
-``ekalibr_torch.errors.DataFormatError`` naming the file (and topic) on malformed input. See docs/formats.md.
+"""Readers and writers of recordings: ROS1/ROS2 bags (dvs_msgs, prophesee_event_msgs, event_camera_msgs
+EventPacket), jAER AEDAT 2.0 / 3.1, AEDAT4, Prophesee RAW (EVT 2.0 / 3.0), HDF5 event files, Event Camera Dataset,
+EuRoC and stamp-named image folders, npz, detection CSV files. Every reader returns the in-memory schema of
+``ekalibr_torch.data`` (RigData of EventStream / ImuSamples / Frames, or GridDetections) with int64 ns stamps,
+rad/s and m/s^2, and raises ``ekalibr_torch.errors.DataFormatError`` naming the file (and topic, byte offset)
+on malformed input. See docs/formats.md.
 """
 from ekalibr_torch.io._auto import detect_format as detect_format
 from ekalibr_torch.io._auto import read_any as read_any

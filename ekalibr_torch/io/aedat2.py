@@ -20,7 +20,7 @@ import numpy as np
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
 from ekalibr_torch.io._common import DropCounts, existing_file, read_header_lines
-from ekalibr_torch.io.rosbag import make_event_stream
+from ekalibr_torch.io.rosbag import finish_rig, make_event_stream
 
 MAGIC = b"#!AER-DAT2"
 RECORD = np.dtype([("addr", ">u4"), ("t", ">i4")])
@@ -185,12 +185,8 @@ def read_aedat2(path, *, sensor: str = "auto", name: str = "events", max_drop_fr
     # the decoder builds coordinates inside the sensor by construction; only the order needs a check
     ev = make_event_stream(dec["x"], dec["y"], t_ns, dec["polarity"], dec["width"], dec["height"], name, where,
                            dc, max_drop_fraction, bounds=(0, dec["width"] - 1, 0, dec["height"] - 1))
-    rig = RigData(events={name: ev})
-    rig.load_log = {name: dc}
-    rig.source = where
-    rig.triggers = {}
+    triggers = {}
     if len(dec["trigger_t_us"]):
         nt = len(dec["trigger_t_us"])  # jAER's external-input events carry no edge or channel
-        rig.triggers[name] = {"t_ns": dec["trigger_t_us"] * 1000, "edge": np.ones(nt, bool),
-                              "id": np.zeros(nt, np.int16)}
-    return rig
+        triggers[name] = {"t_ns": dec["trigger_t_us"] * 1000, "edge": np.ones(nt, bool), "id": np.zeros(nt, np.int16)}
+    return finish_rig(where, {name: dc}, events={name: ev}, triggers=triggers)

@@ -21,17 +21,10 @@ import struct
 
 import numpy as np
 
-from ekalibr_torch.data import Frames, RigData
+from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
-from ekalibr_torch.io._common import (
-    GRAVITY_NORM,
-    DropCounts,
-    existing_file,
-    imu_factors,
-    keep_strictly_increasing,
-    read_header_lines,
-)
-from ekalibr_torch.io.rosbag import make_event_stream, make_imu_samples
+from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors, read_header_lines
+from ekalibr_torch.io.rosbag import finish_rig, make_event_stream, make_frames, make_imu_samples
 
 MAGIC = b"#!AER-DAT3"
 PACKET_HEADER = struct.Struct("<hhiiiiii")
@@ -193,23 +186,11 @@ def read_aedat3(path, *, width: int | None = None, height: int | None = None, gr
                                           imu["a"][ok].astype(np.float64) * af, name, sw, dc, max_drop_fraction)
             log[name] = dc
         stamps, expo, images = _frames(data, packets, src, sw)
-        if images:
-            shapes = {im.shape for im in images}
-            if len(shapes) > 1:
-                raise DataFormatError(f"{sw}: frames of different sizes {sorted(shapes)} (region-of-interest "
-                                      f"frames are not supported)")
-            t = np.array(stamps, np.int64)
-            keep = keep_strictly_increasing(t)
-            dc = DropCounts(total=len(t), non_increasing=int((~keep).sum()))
-            idx = np.nonzero(keep)[0]
+        if images:  # region-of-interest frames of other sizes are refused by make_frames
+            dc = DropCounts()
             name = "frames" + sfx
-            frames[name] = Frames(t[idx], np.stack([images[i] for i in idx]), name,
-                                  np.array(expo, np.int64)[idx])
+            frames[name] = make_frames(stamps, images, name, sw, dc, max_drop_fraction, expo)
             log[name] = dc
     if not (events or imus or frames):
         raise DataFormatError(f"{where}: no polarity, frame or IMU6 events in the file ({len(packets)} packets)")
-    rig = RigData(imus=imus, events=events, frames=frames)
-    rig.load_log = log
-    rig.source = where
-    rig.triggers = triggers
-    return rig
+    return finish_rig(where, log, imus=imus, events=events, frames=frames, triggers=triggers)

@@ -25,11 +25,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ekalibr_torch.data import Frames, RigData
+from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
-from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors, keep_strictly_increasing
+from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors
 from ekalibr_torch.io._ros_decode import _gather
-from ekalibr_torch.io.rosbag import make_event_stream, make_imu_samples
+from ekalibr_torch.io.rosbag import finish_rig, make_event_stream, make_frames, make_imu_samples
 
 MAGIC = b"#!AER-DAT4.0\r\n"
 EVENT_DTYPE = np.dtype({"names": ["t", "x", "y", "on"], "formats": ["<i8", "<i2", "<i2", "u1"],
@@ -330,7 +330,7 @@ def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SE
 def _read_with_package(aedat, p, data: bytes, gravity_norm, imu_type, max_drop_fraction) -> RigData:
     """The packets decoded by the aedat package; names, units and checks as ``_read_ours``."""
     where = str(p)
-    _, _, streams, _ = parse_aedat4_header(data, where)  # our header parse: stream names, sizes, typed errors
+    _, table, streams, _ = parse_aedat4_header(data, where)  # our header parse: stream names, sizes, typed errors
     ev, imu, fr = {}, {}, {}
     try:
         for pk in aedat.Decoder(str(p)):
@@ -345,8 +345,26 @@ def _read_with_package(aedat, p, data: bytes, gravity_norm, imu_type, max_drop_f
         _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)  # raises with the byte offset
         raise DataFormatError(f"{where}: the aedat package cannot decode the file ({type(err).__name__}: {err}); "
                               f"it is truncated or corrupted") from None
-    if 0 <= _data_table(data, where) and len(data) < _data_table(data, where):
-        _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)
+    if 0 <= table and len(data) < table:
+        _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)  # raises: truncated before the table
+    decoded = {}
+    for s in streams.values():
+        if s.type == "EVTS" and s.id in ev:
+            e = np.concatenate(ev[s.id])
+            decoded[s.id] = (e["x"].astype(np.int16), e["y"].astype(np.int16), e["t"].astype(np.int64), e["on"])
+        elif s.type == "IMUS" and s.id in imu:
+            v = np.concatenate(imu[s.id])
+            cols = lambda k: np.stack([v[f"{k}_{a}"] for a in "xyz"], 1).astype(np.float64)  # noqa: E731
+            decoded[s.id] = (v["t"].astype(np.int64), cols("gyroscope"), cols("accelerometer"))
+        elif s.type == "FRME" and s.id in fr:
+            decoded[s.id] = [(f["t"], f["exposure_end_t"] - f["exposure_begin_t"],
+                              _bgr(f["pixels"], str(f.get("format", "")))) for f in fr[s.id]]
+    return _assemble(streams, decoded, where, gravity_norm, imu_type, max_drop_fraction)
+
+
+def _assemble(streams, decoded, where, gravity_norm, imu_type, max_drop_fraction) -> RigData:
+    """RigData from per-stream decoded arrays: events (x, y, t_us, on), IMU (t_us, gyro deg/s, accel g),
+    frames [(t_us, exposure_us, image)]; streams without data are left out."""
     gf, af = imu_factors(imu_type, gravity_norm)
     events, imus, frames, log = {}, {}, {}, {}
     names = [s.name for s in streams.values()]
@@ -354,45 +372,25 @@ def _read_with_package(aedat, p, data: bytes, gravity_norm, imu_type, max_drop_f
         name = s.name if names.count(s.name) == 1 else f"{s.name}_{s.id}"
         sw = f"{where}, stream {s.id} ({name}, {s.type})"
         dc = DropCounts()
+        dec = decoded.get(s.id)
         if s.type == "EVTS":
-            e = np.concatenate(ev[s.id]) if s.id in ev else np.zeros(0, [("t", "<u8"), ("x", "<u2"), ("y", "<u2"),
-                                                                          ("on", "?")])
             if s.width <= 0 or s.height <= 0:
                 raise DataFormatError(f"{sw}: the description gives no sizeX/sizeY for the event stream")
-            events[name] = make_event_stream(e["x"].astype(np.int16), e["y"].astype(np.int16),
-                                             e["t"].astype(np.int64) * 1000, e["on"], s.width, s.height, name, sw,
-                                             dc, max_drop_fraction)
-        elif s.type == "IMUS":
-            if s.id not in imu:
-                continue
-            v = np.concatenate(imu[s.id])
-            gyro = np.stack([v["gyroscope_x"], v["gyroscope_y"], v["gyroscope_z"]], 1).astype(np.float64)
-            acc = np.stack([v["accelerometer_x"], v["accelerometer_y"], v["accelerometer_z"]], 1).astype(np.float64)
-            imus[name] = make_imu_samples(v["t"].astype(np.int64) * 1000, gyro * gf, acc * af, name, sw, dc,
-                                          max_drop_fraction)
-        elif s.type == "FRME":
-            if s.id not in fr:
-                continue
-            lst = fr[s.id]
-            imgs = [_bgr(f["pixels"], str(f.get("format", ""))) for f in lst]
-            if len({im.shape for im in imgs}) > 1:
-                raise DataFormatError(f"{sw}: frames of different sizes {sorted({im.shape for im in imgs})}")
-            t = np.array([f["t"] for f in lst], np.int64) * 1000
-            expo = np.array([f["exposure_end_t"] - f["exposure_begin_t"] for f in lst], np.int64) * 1000
-            dc.total = len(t)
-            keep = keep_strictly_increasing(t)
-            dc.non_increasing = int((~keep).sum())
-            idx = np.nonzero(keep)[0]
-            frames[name] = Frames(t[idx], np.stack([imgs[i] for i in idx]), name, expo[idx])
+            x, y, t, on = dec if dec is not None else (np.zeros(0, np.int16),) * 2 + (np.zeros(0, np.int64),
+                                                                                        np.zeros(0, bool))
+            events[name] = make_event_stream(x, y, t * 1000, on, s.width, s.height, name, sw, dc, max_drop_fraction)
+        elif s.type == "IMUS" and dec is not None and len(dec[0]):
+            imus[name] = make_imu_samples(dec[0] * 1000, dec[1] * gf, dec[2] * af, name, sw, dc, max_drop_fraction)
+        elif s.type == "FRME" and dec:
+            t = np.array([d[0] for d in dec], np.int64) * 1000
+            expo = np.array([d[1] for d in dec], np.int64) * 1000
+            frames[name] = make_frames(t, [d[2] for d in dec], name, sw, dc, 1.0, expo)
         else:
-            continue
+            continue  # triggers and unknown streams are not calibration inputs
         log[name] = dc
     if not (events or imus or frames):
         raise DataFormatError(f"{where}: no event, frame or IMU data in the file")
-    rig = RigData(imus=imus, events=events, frames=frames)
-    rig.load_log = log
-    rig.source = where
-    return rig
+    return finish_rig(where, log, imus=imus, events=events, frames=frames)
 
 
 def _bgr(px: np.ndarray, fmt: str) -> np.ndarray:
@@ -406,54 +404,21 @@ def _bgr(px: np.ndarray, fmt: str) -> np.ndarray:
     return np.ascontiguousarray(px)
 
 
-def _data_table(data: bytes, where: str) -> int:
-    return parse_aedat4_header(data, where)[1]
-
-
 def _read_ours(data: bytes, where: str, gravity_norm, imu_type, max_drop_fraction) -> RigData:
     streams = scan_aedat4(data, where)
-    gf, af = imu_factors(imu_type, gravity_norm)
-    events, imus, frames, log = {}, {}, {}, {}
-    names = [s.name for s in streams.values()]
+    decoded = {}
     for s in streams.values():
-        name = s.name if names.count(s.name) == 1 else f"{s.name}_{s.id}"
-        sw = f"{where}, stream {s.id} ({name}, {s.type})"
-        dc = DropCounts()
+        sw = f"{where}, stream {s.id} ({s.name}, {s.type})"
         if s.type == "EVTS":
             spans = [decode_event_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
             payload = b"".join(memoryview(b)[o:o + 16 * n] for b, (o, n) in zip(s.packets, spans))
             ev = np.frombuffer(payload, dtype=EVENT_DTYPE)
-            if s.width <= 0 or s.height <= 0:
-                raise DataFormatError(f"{sw}: the description gives no sizeX/sizeY for the event stream")
-            events[name] = make_event_stream(ev["x"], ev["y"], ev["t"].astype(np.int64) * 1000, ev["on"] != 0,
-                                             s.width, s.height, name, sw, dc, max_drop_fraction)
+            decoded[s.id] = (ev["x"], ev["y"], ev["t"].astype(np.int64), ev["on"] != 0)
         elif s.type == "IMUS":
             parts = [decode_imu_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
             v = np.concatenate(parts) if parts else np.zeros((0, 11))
-            if len(v) == 0:
-                continue
-            imus[name] = make_imu_samples(v[:, 0].astype(np.int64) * 1000, v[:, 5:8] * gf, v[:, 2:5] * af, name,
-                                          sw, dc, max_drop_fraction)
+            decoded[s.id] = (v[:, 0].astype(np.int64), v[:, 5:8], v[:, 2:5])
         elif s.type == "FRME":
             dec = [decode_frame_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
-            if not dec:
-                continue
-            shapes = {d[3].shape for d in dec}
-            if len(shapes) > 1:
-                raise DataFormatError(f"{sw}: frames of different sizes {sorted(shapes)}")
-            t = np.array([d[0] for d in dec], np.int64) * 1000
-            expo = np.array([d[2] - d[1] for d in dec], np.int64) * 1000
-            dc.total = len(t)
-            keep = keep_strictly_increasing(t)
-            dc.non_increasing = int((~keep).sum())
-            idx = np.nonzero(keep)[0]
-            frames[name] = Frames(t[idx], np.stack([dec[i][3] for i in idx]), name, expo[idx])
-        else:
-            continue  # triggers and unknown streams are not calibration inputs
-        log[name] = dc
-    if not (events or imus or frames):
-        raise DataFormatError(f"{where}: no event, frame or IMU data in the file")
-    rig = RigData(imus=imus, events=events, frames=frames)
-    rig.load_log = log
-    rig.source = where
-    return rig
+            decoded[s.id] = [(d[0], d[2] - d[1], d[3]) for d in dec]
+    return _assemble(streams, decoded, where, gravity_norm, imu_type, max_drop_fraction)

@@ -18,7 +18,7 @@ import numpy as np
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
 from ekalibr_torch.io._common import DropCounts, existing_file
-from ekalibr_torch.io.rosbag import make_event_stream
+from ekalibr_torch.io.rosbag import finish_rig, make_event_stream
 
 MAGIC = b"\x89HDF\r\n\x1a\n"
 #: HDF5 filter ids we can name in errors
@@ -125,10 +125,7 @@ def read_hdf5_events(path, *, width: int | None = None, height: int | None = Non
                               f"or corrupted") from None
     finally:
         f.close()
-    rig = RigData(events=events)
-    rig.load_log = log
-    rig.source = where
-    return rig
+    return finish_rig(where, log, events=events)
 
 
 def _read_groups(h5py, f, where, width, height, group, time_unit, max_drop_fraction):

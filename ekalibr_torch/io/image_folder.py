@@ -22,7 +22,7 @@ import numpy as np
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
 from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors
-from ekalibr_torch.io.rosbag import make_imu_samples
+from ekalibr_torch.io.rosbag import finish_rig, make_imu_samples
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 IMU_FILES = ("imu.csv", "imu.txt", "imu0.csv", "imu0.txt", "imu_data.csv")
@@ -172,10 +172,7 @@ def read_image_folder(folder, *, time_unit: str = "auto", imu_time_unit: str | N
         imus["imu"], _ = _read_imu_files(root / "imu", iu, imu_order, imu_type, gravity_norm, max_drop_fraction)
     if not cams and not imus:
         raise DataFormatError(f"{root}: no <camera>/<time stamp>.png folders and no imu.csv / imu/ samples")
-    rig = RigData(imus=imus, frames=frames)
-    rig.load_log = log
-    rig.source = str(root)
-    return rig
+    return finish_rig(root, log, imus=imus, frames=frames)
 
 
 def looks_like_image_folder(root: Path) -> bool:

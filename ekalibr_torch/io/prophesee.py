@@ -24,7 +24,7 @@ import numpy as np
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
 from ekalibr_torch.io._common import DropCounts, existing_file, read_header_lines
-from ekalibr_torch.io.rosbag import make_event_stream
+from ekalibr_torch.io.rosbag import finish_rig, make_event_stream
 
 #: plugin-name fragment -> sensor geometry, for files whose header carries no geometry
 _PLUGIN_GEOMETRY = (("gen41", (1280, 720)), ("imx636", (1280, 720)), ("gen4", (1280, 720)),
@@ -87,7 +87,8 @@ def evt3_time_state(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     last_h = np.maximum.accumulate(np.where(is_h, ar, -1))
     h_rank = np.cumsum(is_h) - 1
     last_l = np.maximum.accumulate(np.where(is_l, ar, -1))
-    t = np.where(last_h >= 0, high_full[np.maximum(h_rank, 0)], 0) | np.where(last_l >= 0, val[np.maximum(last_l, 0)], 0)
+    t = (np.where(last_h >= 0, high_full[np.maximum(h_rank, 0)], 0)
+         | np.where(last_l >= 0, val[np.maximum(last_l, 0)], 0))
     first_h = int(np.argmax(is_h))
     after = is_l & (ar > first_h)
     valid = np.zeros(n, bool)
@@ -238,11 +239,9 @@ def read_prophesee_raw(path, *, width: int | None = None, height: int | None = N
         raise DataFormatError(f"{where}: time jumps back by {(t_us[i - 1] - t_us[i]) / 1e6:.3f} s at event {i}; "
                               f"the data is corrupted")
     ev = make_event_stream(x, y, t_us * 1000, pol, width, height, name, where, dc, max_drop_fraction)
-    rig = RigData(events={name: ev})
-    rig.load_log = {name: dc}
-    rig.source = where
-    rig.triggers = {}
+    triggers = {}
     if len(trig["t_us"]):
-        rig.triggers[name] = {"t_ns": trig["t_us"] * 1000, "edge": trig["edge"], "id": trig["id"]}
+        triggers[name] = {"t_ns": trig["t_us"] * 1000, "edge": trig["edge"], "id": trig["id"]}
+    rig = finish_rig(where, {name: dc}, events={name: ev}, triggers=triggers)
     rig.encoding = enc
     return rig

@@ -468,17 +468,32 @@ def _imu(t, gyro, acc, name, where, dc: DropCounts, max_drop, noise) -> ImuSampl
     return ImuSamples(t[keep], gyro[keep], acc[keep], name, **kw)
 
 
-def _frames(stamps, images, name, where, dc: DropCounts, max_drop) -> Frames:
+def make_frames(stamps, images, name, where, dc: DropCounts, max_drop, exposure_ns=None) -> Frames:
+    """Frames from per-image stamps and images: non-increasing stamps skipped (counted), one size checked."""
     t = np.asarray(stamps, dtype=np.int64)
     dc.total = len(t)
     shapes = {im.shape for im in images}
     if len(shapes) > 1:
-        raise DataFormatError(f"{where}: images of different sizes / channel counts in one topic: {sorted(shapes)}")
+        raise DataFormatError(f"{where}: images of different sizes / channel counts in one stream: {sorted(shapes)}")
     keep = keep_strictly_increasing(t)
     dc.non_increasing = int((~keep).sum())
     check_drop_fraction(dc.non_increasing, len(t), max_drop, "images (non-increasing stamps)", where)
     idx = np.nonzero(keep)[0]
-    return Frames(t[keep], np.stack([images[i] for i in idx]), name)
+    expo = None if exposure_ns is None else np.asarray(exposure_ns, np.int64)[idx]
+    return Frames(t[keep], np.stack([images[i] for i in idx]), name, expo)
+
+
+_frames = make_frames
+
+
+def finish_rig(where: str, log: dict, *, imus=None, events=None, frames=None, triggers=None,
+               reference_imu=None) -> RigData:
+    """RigData of a reader with ``source``, ``load_log`` and ``triggers`` set."""
+    rig = RigData(imus=imus or {}, events=events or {}, frames=frames or {}, reference_imu=reference_imu)
+    rig.load_log = log
+    rig.source = str(where)
+    rig.triggers = triggers or {}
+    return rig
 
 
 def _sbg(msgs, where, store, ros2):
