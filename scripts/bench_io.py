@@ -43,14 +43,27 @@ def build_rig(n_events: int, seconds: float, seed: int = 0) -> RigData:
     return RigData(imus={imu.name: imu}, events={ev.name: ev})
 
 
-def _best(fn, repeats: int) -> tuple[float, object]:
+CPU_S: dict = {}  # label -> best CPU seconds of the last _best call (wall-clock suffers from shared CPUs)
+
+
+def _best(fn, repeats: int, label: str = "") -> tuple[float, object]:
     fn()  # warm-up: page cache, imports
-    best, out = float("inf"), None
+    best, best_cpu, out = float("inf"), float("inf"), None
     for _ in range(max(1, repeats)):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         best = min(best, time.perf_counter() - t)
+        best_cpu = min(best_cpu, time.process_time() - c)
+    CPU_S[label] = best_cpu
     return best, out
+
+
+def _record(out: dict, key: str, n: int, wall: float, what: str) -> None:
+    cpu = CPU_S.get(key, wall)
+    out[key] = round(n / wall, 1)
+    out[key + "_cpu"] = round(n / cpu, 1)
+    print(f"{what}: {wall:.3f} s wall = {n / wall / 1e6:.1f} M events/s; CPU {cpu:.3f} s = {n / cpu / 1e6:.1f} M "
+          f"events/s per core")
 
 
 def tiled_evt3(src: Path, n_events: int, n_in_src: int) -> bytes:
@@ -116,41 +129,35 @@ def bench_readers(n_events: int, repeats: int, tmp: Path) -> dict:
     if (samples / "evt3_sample.raw").exists():
         p = tmp / "evt3.raw"
         p.write_bytes(tiled_evt3(samples / "evt3_sample.raw", n_events, 219_596))
-        dt, rig = _best(lambda: read_prophesee_raw(p), repeats)
+        dt, rig = _best(lambda: read_prophesee_raw(p), repeats, "evt3_events_per_second")
         n = len(rig.events["events"])
-        out["evt3_events_per_second"] = round(n / dt, 1)
-        print(f"EVT 3.0 ({p.stat().st_size / 1e6:.0f} MB, {n} events): {dt:.3f} s, {n / dt / 1e6:.1f} M events/s "
-              f"(evt3 package + our trigger/time pass + EventStream checks)")
+        _record(out, "evt3_events_per_second", n, dt, f"EVT 3.0 ({p.stat().st_size / 1e6:.0f} MB, {n} events; evt3 "
+                f"package + our trigger pass + EventStream checks)")
         p.unlink()
     if (samples / "evt2_sample.raw").exists():
         p = tmp / "evt2.raw"
         p.write_bytes(tiled_evt2(samples / "evt2_sample.raw", n_events, 539_481))
-        dt, rig = _best(lambda: read_prophesee_raw(p), repeats)
+        dt, rig = _best(lambda: read_prophesee_raw(p), repeats, "evt2_events_per_second")
         n = len(rig.events["events"])
         del rig
-        out["evt2_events_per_second"] = round(n / dt, 1)
-        print(f"EVT 2.0 ({p.stat().st_size / 1e6:.0f} MB, {n} events): {dt:.3f} s, {n / dt / 1e6:.1f} M events/s "
-              f"(numpy)")
+        _record(out, "evt2_events_per_second", n, dt, f"EVT 2.0 ({p.stat().st_size / 1e6:.0f} MB, {n} events; numpy)")
         try:
             import expelliarmus
 
             wz = expelliarmus.Wizard(encoding="evt2")
             wz.set_file(str(p))
-            dt2, arr = _best(wz.read, repeats)
-            out["evt2_expelliarmus_events_per_second"] = round(len(arr) / dt2, 1)
-            print(f"  expelliarmus EVT 2.0 on the same file: {dt2:.3f} s, {len(arr) / dt2 / 1e6:.1f} M events/s "
-                  f"(structured array only, no validation)")
+            dt2, arr = _best(wz.read, repeats, "evt2_expelliarmus_events_per_second")
+            _record(out, "evt2_expelliarmus_events_per_second", len(arr), dt2,
+                    "  expelliarmus EVT 2.0 on the same file (structured array only, no validation)")
         except ImportError:
             print("  expelliarmus not installed: no comparison")
         p.unlink()
     p = tmp / "dvs128.aedat"
     p.write_bytes(synthetic_aedat2(n_events))
-    dt, rig = _best(lambda: read_aedat2(p), repeats)
+    dt, rig = _best(lambda: read_aedat2(p), repeats, "aedat2_events_per_second")
     n = len(rig.events["events"])
     del rig
-    out["aedat2_events_per_second"] = round(n / dt, 1)
-    print(f"AEDAT 2.0 ({p.stat().st_size / 1e6:.0f} MB, {n} DVS128 events): {dt:.3f} s, {n / dt / 1e6:.1f} M "
-          f"events/s")
+    _record(out, "aedat2_events_per_second", n, dt, f"AEDAT 2.0 ({p.stat().st_size / 1e6:.0f} MB, {n} DVS128 events)")
     p.unlink()
     files = sorted(f for d in ("davis346-aestream", "davis346-faery", "dvxplorer-tonic")
                    for f in (SHARED / d).glob("*.aedat4"))

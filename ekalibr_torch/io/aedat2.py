@@ -50,10 +50,11 @@ def _sensor_from_header(lines: list[str]) -> str | None:
     return None
 
 
-def _guess_sensor(addr: np.ndarray) -> str:
+def _guess_sensor_bytes(raw: np.ndarray, rec: np.ndarray) -> str:
     """Sensor from the addresses alone: DVS128 addresses fit in 16 bits; DAVIS sizes from the largest x, y."""
-    if len(addr) == 0 or int(addr.max()) <= 0xFFFF:
+    if len(raw) == 0 or not bool(((raw[:, 0] | raw[:, 1]) != 0).any()):
         return "dvs128"
+    addr = rec["addr"].astype(np.uint32)
     dvs = addr[(addr & 0x80000000) == 0]
     if len(dvs) == 0:
         return "davis240"
@@ -66,14 +67,15 @@ def _guess_sensor(addr: np.ndarray) -> str:
     return "davis640"
 
 
-def unwrap_us(t_us: np.ndarray, where: str, offset0: int, stride: int) -> np.ndarray:
-    """int32 microsecond stamps -> int64, adding 2^32 at every wrap; DataFormatError at a large backward jump.
+def unwrap_us(t_us: np.ndarray, where: str, offset0: int, stride: int) -> tuple[np.ndarray, bool]:
+    """int32 microsecond stamps -> (int64 stamps with 2^32 added at every wrap, whether they are non-decreasing).
 
-    ``offset0``/``stride`` give the byte offset of record i (offset0 + i * stride) for the error message.
+    DataFormatError at a backward jump of more than 1 s; ``offset0``/``stride`` give the byte offset of record i
+    (offset0 + i * stride) for the message.
     """
+    if len(t_us) < 2 or not np.any(t_us[1:] < t_us[:-1]):
+        return t_us.astype(np.int64), True  # the common case: non-decreasing, no wrap (one comparison pass)
     t = t_us.astype(np.int64)
-    if len(t) < 2:
-        return t
     d = np.diff(t)
     wraps = d < -(1 << 31)
     if wraps.any():
@@ -88,16 +90,17 @@ def unwrap_us(t_us: np.ndarray, where: str, offset0: int, stride: int) -> np.nda
     out[0] = t[0]
     np.cumsum(d, out=out[1:])
     out[1:] += t[0]
-    return out
+    return out, not bool(np.any(d < 0))
 
 
 def decode_aedat2(data, where: str, sensor: str = "auto"):
     """Decode the bytes of an AEDAT 2.0 file.
 
     Returns:
-        dict with ``x``, ``y`` (int32 image coordinates), ``t_us`` (int64), ``polarity`` (bool) of the DVS
+        dict with ``x``, ``y`` (int16 image coordinates), ``t_us`` (int64), ``polarity`` (bool) of the DVS
         events, ``trigger_t_us`` (int64) of external-input events, ``sensor`` (a key of SENSORS),
-        ``skipped`` (APS/IMU/invalid records), ``header`` (list of str) and ``data_offset`` (byte).
+        ``skipped`` (APS/IMU records), ``invalid`` (records that are no events of the sensor), ``sorted``,
+        ``header`` (list of str) and ``data_offset`` (byte).
 
     Raises:
         DataFormatError: not AEDAT 2.0, truncated record, unknown sensor, timestamp jumping back.
@@ -113,23 +116,33 @@ def decode_aedat2(data, where: str, sensor: str = "auto"):
                               f"whole number of 8-byte records; the last record starts at byte {good} and is cut "
                               f"at byte {len(data)}")
     rec = np.frombuffer(data, dtype=RECORD, offset=p)
-    addr = rec["addr"].astype(np.uint32)
+    raw = np.frombuffer(data, dtype=np.uint8, offset=p).reshape(-1, RECORD.itemsize)  # big-endian bytes
     if sensor == "auto":
-        sensor = _sensor_from_header(lines) or _guess_sensor(addr)
+        sensor = _sensor_from_header(lines) or _guess_sensor_bytes(raw, rec)
     if sensor not in SENSORS:
         raise DataFormatError(f"{where}: unknown sensor {sensor!r}; expected 'auto' or one of {list(SENSORS)}")
     w, h, layout = SENSORS[sensor]
-    t_all = unwrap_us(rec["t"], where, p, RECORD.itemsize)
+    t_all, is_sorted = unwrap_us(rec["t"], where, p, RECORD.itemsize)
+    n_rec = len(rec)
     if layout == "dvs128":
-        special = (addr & 0x8000) != 0
-        bad = (addr >> 16) != 0
-        dvs = ~special & ~bad
-        a = addr[dvs]
-        x = ((w - 1) - ((a >> 1) & 0x7F)).astype(np.int16)
-        y = ((h - 1) - ((a >> 8) & 0x7F)).astype(np.int16)
-        pol = (a & 1) != 0
-        trig = special & ~bad
+        # 15 address bits: byte 3 = x_raw << 1 | polarity, byte 2 = special << 7 | y_raw; bytes 0-1 must be 0
+        # (working on bytes moves a quarter of the data of u32 arithmetic)
+        b2, b3 = raw[:, 2], raw[:, 3]
+        bad = (raw[:, 0] | raw[:, 1]) != 0
+        special = (b2 & 0x80) != 0
+        if bad.any() or special.any():
+            dvs = ~special & ~bad
+            trig = special & ~bad
+            b2, b3 = b2[dvs], b3[dvs]
+        else:
+            dvs, trig = slice(None), np.zeros(n_rec, bool)
+        x = ((w - 1) - (b3 >> 1)).astype(np.int16)
+        y = ((h - 1) - (b2 & 0x7F)).astype(np.int16)
+        pol = (b3 & 1).view(np.bool_)  # a new contiguous 0/1 array
+        n_dvs = len(x)
+        t_dvs = t_all if n_dvs == n_rec else t_all[dvs]
     else:
+        addr = rec["addr"].astype(np.uint32)
         dvs_word = (addr & 0x80000000) == 0
         trig = dvs_word & ((addr & 0xC00) == 0x400)
         xr = (addr >> 12) & 0x3FF
@@ -137,14 +150,17 @@ def decode_aedat2(data, where: str, sensor: str = "auto"):
         # APS / IMU words are skipped; DVS addresses beyond the sensor (wrong sensor= or corruption) are invalid
         bad = dvs_word & ~trig & ((xr >= w) | (yr >= h))
         dvs = dvs_word & ~trig & ~bad
-        a = addr[dvs]
         x = ((w - 1) - xr[dvs]).astype(np.int16)
         y = ((h - 1) - yr[dvs]).astype(np.int16)
-        pol = ((a >> 11) & 1) != 0
-    return {"x": x, "y": y, "t_us": t_all[dvs], "polarity": pol, "trigger_t_us": t_all[trig], "sensor": sensor,
-            "width": w, "height": h, "skipped": int(len(addr) - dvs.sum() - trig.sum() - bad.sum()),
-            "invalid": int(np.count_nonzero(bad)), "header": lines, "data_offset": p,
-            "first_invalid_byte": (p + 8 * int(np.argmax(bad))) if np.any(bad) else None}
+        pol = ((addr[dvs] >> 11) & 1) != 0
+        n_dvs = len(x)
+        t_dvs = t_all[dvs]
+    n_bad = int(np.count_nonzero(bad))
+    n_trig = int(np.count_nonzero(trig))
+    return {"x": x, "y": y, "t_us": t_dvs, "polarity": pol, "sorted": is_sorted, "trigger_t_us": t_all[trig],
+            "sensor": sensor, "width": w, "height": h, "skipped": n_rec - n_dvs - n_trig - n_bad, "invalid": n_bad,
+            "header": lines, "data_offset": p,
+            "first_invalid_byte": (p + RECORD.itemsize * int(np.argmax(bad))) if n_bad else None}
 
 
 def read_aedat2(path, *, sensor: str = "auto", name: str = "events", max_drop_fraction: float = 0.05) -> RigData:
@@ -184,7 +200,8 @@ def read_aedat2(path, *, sensor: str = "auto", name: str = "events", max_drop_fr
     t_ns = dec["t_us"] * 1000
     # the decoder builds coordinates inside the sensor by construction; only the order needs a check
     ev = make_event_stream(dec["x"], dec["y"], t_ns, dec["polarity"], dec["width"], dec["height"], name, where,
-                           dc, max_drop_fraction, bounds=(0, dec["width"] - 1, 0, dec["height"] - 1))
+                           dc, max_drop_fraction, bounds=(0, dec["width"] - 1, 0, dec["height"] - 1),
+                           is_sorted=dec["sorted"])
     triggers = {}
     if len(dec["trigger_t_us"]):
         nt = len(dec["trigger_t_us"])  # jAER's external-input events carry no edge or channel

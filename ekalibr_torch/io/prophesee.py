@@ -122,8 +122,9 @@ def decode_evt3(body, width: int, height: int, where: str, offset: int = 0):
         raise DataFormatError(f"{where}: the evt3 decoder refused the data after byte {offset} "
                               f"({type(err).__name__}: {err})") from None
     trig = _evt3_triggers(words, typ)
-    return (np.asarray(ev.x), np.asarray(ev.y), np.asarray(ev.timestamp).astype(np.int64),
-            np.asarray(ev.polarity) != 0, trig)
+    ts = np.asarray(ev.timestamp)
+    t_us = ts.view(np.int64) if ts.dtype == np.uint64 else ts.astype(np.int64)  # stamps < 2^63: a view, no copy
+    return np.asarray(ev.x), np.asarray(ev.y), t_us, np.asarray(ev.polarity).view(np.bool_), trig
 
 
 _EVT3_UNDEFINED = np.zeros(16, bool)
@@ -234,11 +235,13 @@ def read_prophesee_raw(path, *, width: int | None = None, height: int | None = N
         raise DataFormatError(f"{where}: encoding {enc!r} is not supported (EVT 2.0 and EVT 3.0 are)")
     if len(x) == 0:
         raise DataFormatError(f"{where}: no CD events after the header (byte {off})")
-    if len(t_us) > 1 and np.any(np.diff(t_us) < -1_000_000):
+    is_sorted = len(t_us) < 2 or not bool(np.any(t_us[1:] < t_us[:-1]))
+    if not is_sorted and np.any(np.diff(t_us) < -1_000_000):
         i = int(np.argmax(np.diff(t_us) < -1_000_000)) + 1
         raise DataFormatError(f"{where}: time jumps back by {(t_us[i - 1] - t_us[i]) / 1e6:.3f} s at event {i}; "
                               f"the data is corrupted")
-    ev = make_event_stream(x, y, t_us * 1000, pol, width, height, name, where, dc, max_drop_fraction)
+    ev = make_event_stream(x, y, t_us * 1000, pol, width, height, name, where, dc, max_drop_fraction,
+                           is_sorted=is_sorted)
     triggers = {}
     if len(trig["t_us"]):
         triggers[name] = {"t_ns": trig["t_us"] * 1000, "edge": trig["edge"], "id": trig["id"]}
