@@ -159,6 +159,33 @@ def bench_readers(n_events: int, repeats: int, tmp: Path) -> dict:
     del rig
     _record(out, "aedat2_events_per_second", n, dt, f"AEDAT 2.0 ({p.stat().st_size / 1e6:.0f} MB, {n} DVS128 events)")
     p.unlink()
+    bags = SHARED / "event-camera-msgs-bags"
+    for rel, key in (("test_events_1.bag", "eventpacket_evt3_events_per_second"),
+                     ("test_events_2", "eventpacket_libcaer_cmp_events_per_second")):
+        if (bags / rel).exists():
+            dt, rig = _best(lambda rel=rel: read_rosbag(bags / rel, {"/event_camera/events": "DVS_EVENT"}), repeats,
+                            key)
+            _record(out, key, len(rig.events["/event_camera/events"]), dt, f"EventPacket bag {rel}")
+    try:
+        import h5py
+
+        from ekalibr_torch.io import read_hdf5_events
+
+        m = n_events // 4
+        rng = np.random.default_rng(1)
+        p = tmp / "events.h5"
+        with h5py.File(p, "w") as f:  # DSEC layout, uncompressed (DSEC itself is Blosc: decompression not timed)
+            f["events/x"] = rng.integers(0, 640, m).astype(np.uint16)
+            f["events/y"] = rng.integers(0, 480, m).astype(np.uint16)
+            f["events/t"] = np.sort(rng.integers(0, m // 2, m)).astype(np.uint32)
+            f["events/p"] = rng.integers(0, 2, m).astype(np.uint8)
+            f["t_offset"] = np.int64(0)
+        dt, rig = _best(lambda: read_hdf5_events(p, width=640, height=480), repeats, "hdf5_events_per_second")
+        _record(out, "hdf5_events_per_second", len(rig.events["events"]), dt, f"HDF5 DSEC layout ({m} events)")
+        del rig
+        p.unlink()
+    except ImportError:
+        print("h5py not installed: no HDF5 figure")
     files = sorted(f for d in ("davis346-aestream", "davis346-faery", "dvxplorer-tonic")
                    for f in (SHARED / d).glob("*.aedat4"))
     if files:
