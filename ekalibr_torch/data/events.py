@@ -44,7 +44,7 @@ class EventStream:
                     f"{owner}: event coordinates outside the declared resolution {self.width}x{self.height} "
                     f"(x in [{self.x.min()}, {self.x.max()}], y in [{self.y.min()}, {self.y.max()}])"
                 )
-            if np.any(np.diff(self.t_ns) < 0):
+            if np.any(self.t_ns[1:] < self.t_ns[:-1]):  # no int64 diff temporary (events are many)
                 raise InvalidValueError(f"{owner}: timestamps must be non-decreasing (sort the events first)")
 
     def __len__(self) -> int:

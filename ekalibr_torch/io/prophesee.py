@@ -108,12 +108,14 @@ def decode_evt3(body, width: int, height: int, where: str, offset: int = 0):
         raise DataFormatError(f"{where}: truncated: EVT 3.0 data ends in half a 16-bit word at byte "
                               f"{offset + nb}")
     words = np.frombuffer(body, dtype="<u2", count=nb // 2)
-    typ = (words >> 12).astype(np.uint8)
-    bad = _EVT3_UNDEFINED[typ]
-    if bad.any():
+    # one gather over a 64 Ki table flags undefined word types (1) and triggers (2); one OR-reduce tells both
+    flags = _EVT3_FLAGS[words]
+    seen = int(np.bitwise_or.reduce(flags)) if len(flags) else 0
+    if seen & 1:
+        bad = (flags & 1) != 0
         i = int(np.argmax(bad))
         raise DataFormatError(f"{where}: corrupted EVT 3.0 data: {int(bad.sum())} words of undefined type "
-                              f"(first {int(typ[i]):#x} at byte {offset + 2 * i})")
+                              f"(first {int(words[i] >> 12):#x} at byte {offset + 2 * i})")
     try:
         ev = evt3.decode_bytes(bytes(body[:nb]), sensor_width=int(width), sensor_height=int(height))
     except BaseException as err:  # noqa: BLE001 - a Rust panic arrives as pyo3's PanicException
@@ -121,20 +123,23 @@ def decode_evt3(body, width: int, height: int, where: str, offset: int = 0):
             raise
         raise DataFormatError(f"{where}: the evt3 decoder refused the data after byte {offset} "
                               f"({type(err).__name__}: {err})") from None
-    trig = _evt3_triggers(words, typ)
+    trig = _evt3_triggers(words, (flags & 2) != 0) if seen & 2 else _no_triggers()
     ts = np.asarray(ev.timestamp)
     t_us = ts.view(np.int64) if ts.dtype == np.uint64 else ts.astype(np.int64)  # stamps < 2^63: a view, no copy
     return np.asarray(ev.x), np.asarray(ev.y), t_us, np.asarray(ev.polarity).view(np.bool_), trig
 
 
-_EVT3_UNDEFINED = np.zeros(16, bool)
-_EVT3_UNDEFINED[[1, 9, 0xB, 0xC, 0xD]] = True
+_EVT3_FLAGS = np.zeros(1 << 16, np.uint8)  # by word: 1 = undefined type (1, 9, 0xB-0xD), 2 = EXT_TRIGGER (0xA)
+for _typ in (1, 9, 0xB, 0xC, 0xD):
+    _EVT3_FLAGS[_typ << 12:(_typ + 1) << 12] = 1
+_EVT3_FLAGS[0xA << 12:0xB << 12] = 2
 
 
-def _evt3_triggers(words: np.ndarray, typ: np.ndarray) -> dict:
-    is_t = typ == 0xA
-    if not is_t.any():
-        return {"t_us": np.zeros(0, np.int64), "edge": np.zeros(0, bool), "id": np.zeros(0, np.int16)}
+def _no_triggers() -> dict:
+    return {"t_us": np.zeros(0, np.int64), "edge": np.zeros(0, bool), "id": np.zeros(0, np.int16)}
+
+
+def _evt3_triggers(words: np.ndarray, is_t: np.ndarray) -> dict:
     t, valid = evt3_time_state(words)
     sel = is_t & valid
     w = words[sel]
