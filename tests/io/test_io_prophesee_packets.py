@@ -61,9 +61,15 @@ def test_evt3_sample_against_decoded_copy_and_raw_time_words(shared_data):
     assert np.all(diff % 4096 == 0)  # the two disagree only in whole TIME_HIGH steps
     k = int(np.argmax(diff != 0))
     assert k > 20000 and np.array_equal(ref["t"][:k], t_us[:k])  # and agree exactly before the copy's first slip
-    # our stamps equal the time state of the raw words: the set of TIME_HIGH|TIME_LOW values in force
+    # every stamp equals an independent decode of the raw words: the TIME_HIGH|TIME_LOW in force at each event
+    # word, repeated by the word's event count (ADDR_X: 1, VECT_12 / VECT_8: the set bits of the mask)
     t_state, valid = pr.evt3_time_state(words)
-    assert set(np.unique(t_us)) <= set(np.unique(t_state[valid]))
+    typ = words >> 12
+    bits = np.unpackbits((words & 0xFFF).astype("<u2").view(np.uint8).reshape(-1, 2), axis=1).sum(axis=1)
+    count = np.where(typ == 2, 1, 0) + np.where(typ == 4, bits, 0)
+    count = count + np.where(typ == 5, np.unpackbits((words & 0xFF).astype(np.uint8)[:, None], axis=1).sum(1), 0)
+    count[~valid] = 0
+    assert np.array_equal(np.repeat(t_state, count), t_us)
 
 
 def _evt2_reference(words):
