@@ -65,9 +65,9 @@ def test_evt3_sample_against_decoded_copy_and_raw_time_words(shared_data):
     # word, repeated by the word's event count (ADDR_X: 1, VECT_12 / VECT_8: the set bits of the mask)
     t_state, valid = pr.evt3_time_state(words)
     typ = words >> 12
-    bits = np.unpackbits((words & 0xFFF).astype("<u2").view(np.uint8).reshape(-1, 2), axis=1).sum(axis=1)
-    count = np.where(typ == 2, 1, 0) + np.where(typ == 4, bits, 0)
-    count = count + np.where(typ == 5, np.unpackbits((words & 0xFF).astype(np.uint8)[:, None], axis=1).sum(1), 0)
+    bits12 = np.unpackbits((words & 0xFFF).astype("<u2").view(np.uint8).reshape(-1, 2), axis=1).sum(1)
+    bits8 = np.unpackbits((words & 0xFF).astype(np.uint8)[:, None], axis=1).sum(1)
+    count = (np.where(typ == 2, 1, 0) + np.where(typ == 4, bits12, 0) + np.where(typ == 5, bits8, 0)).astype(np.int64)
     count[~valid] = 0
     assert np.array_equal(np.repeat(t_state, count), t_us)
 
