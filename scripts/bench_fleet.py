@@ -64,6 +64,11 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--out", type=Path, default=None, help="where the sweeps go (default: a temporary folder)")
     a = ap.parse_args()
+    try:
+        import hydra_plugins.hydra_ray_launcher  # noqa: F401
+    except ImportError:
+        raise SystemExit('bench_fleet: needs the Ray launcher: pip install "ekalibr-torch[ray]" '
+                         "(hydra-ray-launcher and ray)") from None
     out = a.out or Path(tempfile.mkdtemp(prefix="bench_fleet_"))
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     seeds = ",".join(str(i) for i in range(a.runs))
