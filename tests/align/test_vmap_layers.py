@@ -49,9 +49,11 @@ def test_align_imu_rotation_under_vmap_over_offsets(rig_short_noisy):
     t_ns, gyro = torch.as_tensor(imu.t_ns), torch.as_tensor(imu.gyro)
     dt_true = sim.dt_bi_to_br["imu1"]
     starts = torch.tensor([dt_true - 0.004, dt_true, dt_true + 0.003], dtype=F64)
-    R_b, dt_b = vmap(lambda d: align_imu_rotation(sim.so3, t_ns, gyro, dt_init=d)[:2])(starts)
+    with torch.no_grad():
+        R_b, dt_b = vmap(lambda d: align_imu_rotation(sim.so3, t_ns, gyro, dt_init=d)[:2])(starts)
     for k in range(3):
-        R_l, dt_l, _ = align_imu_rotation(sim.so3, t_ns, gyro, dt_init=float(starts[k]))
+        with torch.no_grad():
+            R_l, dt_l, _ = align_imu_rotation(sim.so3, t_ns, gyro, dt_init=float(starts[k]))
         assert float((R_b[k] - R_l).abs().max()) < 1e-10 and abs(float(dt_b[k] - dt_l)) < 1e-12
     assert float((dt_b - dt_true).abs().max()) < 1e-3
     with pytest.raises(InvalidValueError, match="dt_init"):

@@ -1,6 +1,6 @@
 """The analytic radtan projection Jacobian equals forward-mode AD and central differences (valid and invalid)."""
 import torch
-from torch.func import jacfwd
+from torch.func import jacfwd, vmap
 
 from ekalibr_torch.sensors.camera import project_radtan, project_radtan_with_jacobian
 
@@ -17,7 +17,7 @@ def test_radtan_jacobian_matches_autodiff_and_central_differences():
     uv, valid, jac = project_radtan_with_jacobian(p, intr, dist)
     uv0, valid0 = project_radtan(p, intr, dist)
     assert torch.equal(uv, uv0) and torch.equal(valid, valid0) and int((~valid).sum()) >= 8
-    j_ad = torch.stack([jacfwd(lambda q: project_radtan(q, intr, dist)[0])(q) for q in p])
+    j_ad = vmap(jacfwd(lambda q: project_radtan(q, intr, dist)[0]))(p)
     torch.testing.assert_close(jac[valid], j_ad[valid], atol=1e-9, rtol=1e-10)
     assert float(jac[~valid].abs().max()) == 0.0
     h = 1e-6
