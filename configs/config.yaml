@@ -1,7 +1,10 @@
 # ekalibr-torch: Hydra root config. Override anything on the command line, e.g.
-#   ekalibr-torch data=detections data.path=/path/to/folder stages=[init,batch]
+#   ekalibr-torch data=euroc_april stages.run=[init,batch]
+#   ekalibr-torch sim=degenerate_pure_rotation data.duration_s=10
+# `ekalibr-torch --help` lists every key with its default and meaning.
 defaults:
   - data: sim
+  - sim: null              # a simulated scenario of configs/sim (sim=NAME), read by data=sim
   - stages: full
   - output: default
   - _self_
@@ -10,7 +13,8 @@ seed: 0
 device: cpu            # cpu | cuda
 dtype: float64
 resume_from: null      # a previous run directory: skipped stages load their result from it
-print_table: true
+print_table: true      # print the parameter table (with errors vs truth when known) at the end
+quiet: false           # true: nothing on the console but errors (app.log in the run dir keeps everything)
 
 hydra:
   run:

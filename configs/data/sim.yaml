@@ -1,7 +1,7 @@
 # The built-in default: the simulated DAVIS346-like stereo event rig with two IMUs (ekalibr_torch.sim).
 source: sim
-scenario: default          # "default" or a path to a scenario YAML (see configs/sim/)
-duration_s: 30.0
+scenario: ${oc.select:sim,default}  # default | a name in configs/sim (or sim=NAME) | a scenario YAML path
+duration_s: ${oc.select:sim.duration_s,30.0}  # seconds simulated (sim=NAME: that scenario's length)
 detections: events         # events: run the event front end on the simulated events (default, ~3 min for 30 s);
                            # truth: the simulator's true imaged-ellipse centres + detection_noise_px (fast)
 detection_noise_px: 0.2

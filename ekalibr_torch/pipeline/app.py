@@ -5,10 +5,11 @@
     ekalibr-torch stages.run=[init] seed=3          # a subset of stages
     ekalibr-torch stages.run=[batch] resume_from=outputs/2026-12-14/10-00-00
     ekalibr-torch --multirun seed=0,1,2,3           # many runs (see docs/pipeline.md for parallel launchers)
+    ekalibr-torch --version
 
 Each run writes to its own directory (Hydra's run dir; never an existing one): ekalibr_param.yaml,
-camchain-imucam.yaml, imu.yaml, report.txt, residuals.png, calibration.rrd and stages/<stage>/ files.
-Hydra is imported here only; the library below takes plain arguments.
+camchain-imucam.yaml, imu.yaml, report.txt, residuals.png, calibration.rrd, app.log (everything the console
+showed) and stages/<stage>/ files. Hydra is imported here only; the library below takes plain arguments.
 """
 from __future__ import annotations
 
@@ -17,7 +18,18 @@ from pathlib import Path
 
 from ekalibr_torch.errors import EkalibrError
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+def config_dir() -> Path | None:
+    """The Hydra config tree: ``ekalibr_torch/configs`` in an installed wheel, ``<checkout>/configs`` in a source
+    tree (editable install or PYTHONPATH). None when neither exists."""
+    pkg = Path(__file__).resolve().parents[1]
+    for cand in (pkg / "configs", pkg.parent / "configs"):
+        if (cand / "config.yaml").is_file():
+            return cand
+    return None
+
+
+CONFIG_DIR = config_dir()
 
 
 def run(cfg, out_dir: Path) -> dict:
@@ -30,22 +42,47 @@ def run(cfg, out_dir: Path) -> dict:
 def _hydra_main(cfg) -> None:
     from hydra.core.hydra_config import HydraConfig
 
-    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    from ekalibr_torch.pipeline.console import tee_console
+
+    hc = HydraConfig.get()
+    out_dir = Path(hc.runtime.output_dir)
+    quiet = bool(cfg.get("quiet", False))
+    if quiet:  # Hydra's console handler: warnings and errors only
+        import logging
+
+        for h in logging.getLogger().handlers:
+            if isinstance(h, logging.StreamHandler) and not isinstance(h, logging.FileHandler):
+                h.setLevel(logging.WARNING)
     try:
-        run(cfg, out_dir)
+        with tee_console(out_dir / f"{hc.job.name}.log", quiet=quiet):
+            run(cfg, out_dir)
     except EkalibrError as exc:
         # a user-facing failure: one readable line, what was computed so far stays in out_dir
-        print(f"ekalibr-torch: error: {exc}\n(partial results, if any, are in {out_dir})", file=sys.stderr)
+        msg = f"ekalibr-torch: error: {exc}\n(partial results, if any, are in {out_dir})"
+        with open(out_dir / f"{hc.job.name}.log", "a", encoding="utf-8") as log:
+            log.write(msg + "\n")
+        print(msg, file=sys.stderr)
         sys.exit(2)
 
 
 def main() -> None:
     import hydra
 
-    if not CONFIG_DIR.is_dir():
-        print(f"ekalibr-torch: error: config directory {CONFIG_DIR} not found (install with `pip install -e .` "
-              "from a checkout)", file=sys.stderr)
+    from ekalibr_torch import __version__
+
+    if "--version" in sys.argv[1:]:
+        print(f"ekalibr-torch {__version__}")
+        return
+    if CONFIG_DIR is None:
+        print("ekalibr-torch: error: the config tree (configs/config.yaml) is neither inside the installed package "
+              f"({Path(__file__).resolve().parents[1] / 'configs'}) nor in a checkout; reinstall the package",
+              file=sys.stderr)
         sys.exit(2)
+    if any(a in ("--help", "-h") for a in sys.argv[1:]) and "--hydra-help" not in sys.argv[1:]:
+        from ekalibr_torch.pipeline.cli_help import print_help
+
+        print_help(CONFIG_DIR, __version__)
+        return
     app = hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="config")(_hydra_main)
     app()
 

@@ -60,12 +60,35 @@ def _no_render_kwargs() -> dict:
     return {"render": False} if "render" in inspect.signature(simulate).parameters else {}
 
 
-def load_sim(cfg, seed: int) -> LoadedData:
-    from ekalibr_torch.sim import default_scenario, load_scenario, simulate
+def resolve_scenario(scenario, duration_s: float):
+    """The simulated Scenario of ``data.scenario``: "default" / None, a mapping (the ``sim=NAME`` config group),
+    a scenario name of the package's configs/sim/ (e.g. "degenerate_pure_rotation") or a YAML path."""
+    from ekalibr_torch.sim import default_scenario, load_scenario, scenario_from_dict
 
-    scen = default_scenario(float(cfg.duration_s)) if cfg.scenario in (None, "default") else load_scenario(cfg.scenario)
-    if cfg.scenario not in (None, "default"):
-        scen.duration_s = float(cfg.duration_s)
+    if scenario in (None, "default"):
+        return default_scenario(duration_s)
+    if hasattr(scenario, "keys"):
+        scen = scenario_from_dict(scenario)
+    else:
+        path = Path(str(scenario))
+        if not path.exists():
+            from ekalibr_torch.pipeline.app import config_dir
+
+            root = config_dir()
+            named = root / "sim" / f"{scenario}.yaml" if root is not None else None
+            if named is None or not named.exists():
+                known = sorted(p.stem for p in (root / "sim").glob("*.yaml")) if root is not None else []
+                raise ConfigError(f"data.scenario: {scenario!r} is neither a file nor a scenario name {known}")
+            path = named
+        scen = load_scenario(path)
+    scen.duration_s = float(duration_s)
+    return scen
+
+
+def load_sim(cfg, seed: int) -> LoadedData:
+    from ekalibr_torch.sim import simulate
+
+    scen = resolve_scenario(cfg.get("scenario"), float(cfg.duration_s))
     scen.detection_noise_px = float(cfg.detection_noise_px)
     if not cfg.get("imus", True):  # a camera-only rig (multi-camera calibration without IMU)
         scen.imus, scen.reference_imu = [], None
