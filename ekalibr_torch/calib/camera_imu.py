@@ -19,6 +19,7 @@ from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Ext
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.sensors import PinholeRadtan
+from ekalibr_torch.sensors.models import model_name
 
 
 @dataclass
@@ -162,7 +163,7 @@ def _np(x) -> np.ndarray:
 
 
 def camera_calibration(model) -> CameraCalibration:
-    kind = "pinhole-radtan" if isinstance(model, PinholeRadtan) else "pinhole-equi"
+    kind = model_name(model)
     return CameraCalibration(int(model.width), int(model.height), _np(model.intrinsics), _np(model.distortion), kind)
 
 

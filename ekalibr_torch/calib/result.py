@@ -62,10 +62,11 @@ class CameraCalibration:
     is_event_camera: bool = True
 
     def __post_init__(self) -> None:
-        if self.model not in ("pinhole-radtan", "pinhole-equi"):
-            raise ConfigError(f"CameraCalibration.model: expected 'pinhole-radtan' or 'pinhole-equi', got {self.model!r}")
+        from ekalibr_torch.sensors.models import MODELS, canonical_name
+
+        self.model = canonical_name(self.model, "CameraCalibration.model")
         self.intrinsics = _vec("CameraCalibration.intrinsics", self.intrinsics, 4)
-        self.distortion = _vec("CameraCalibration.distortion", self.distortion, 5 if self.model == "pinhole-radtan" else 4)
+        self.distortion = _vec("CameraCalibration.distortion", self.distortion, MODELS[self.model].num_dist)
 
 
 @dataclass

@@ -22,7 +22,7 @@ import torch
 import yaml
 
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
-from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.errors import ConfigError, DataFormatError
 from ekalibr_torch.io.atomic import atomic_write_text
 from ekalibr_torch.lie import matrix_to_quat, quat_to_matrix
 
@@ -74,16 +74,18 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
     intri_cam = []
     for j, n in enumerate(cams):
         c = result.cameras[n]
-        if c.model != "pinhole-radtan":
-            raise DataFormatError(f"eKalibr's parameter file only holds pinhole_brown_t2 cameras; {n} is {c.model}")
+        # veta's pinhole_brown_t2 (k1, k2, k3, t1, t2) for radtan; pinhole_fisheye (k1..k4, which eKalibr can load
+        # but not estimate) for Kannala-Brandt 4
+        brown = c.model == "pinhole-radtan"
         fx, fy, cx, cy = (float(x) for x in c.intrinsics)
         intri_cam.append({"key": result.topic(n), "value": {
-            "polymorphic_id": _PTR_ID, "polymorphic_name": "pinhole_brown_t2",
+            "polymorphic_id": _PTR_ID, "polymorphic_name": "pinhole_brown_t2" if brown else "pinhole_fisheye",
             "ptr_wrapper": {"id": _PTR_ID + len(imus) + j, "data": {
                 "img_width": int(c.width), "img_height": int(c.height),
                 "focal_length_note": "[fx, fy]", "focal_length": [fx, fy],
                 "principal_point_note": "[cx, cy]", "principal_point": [cx, cy],
-                "disto_param_note": "k1, k2, k3, t1, t2", "disto_param": _radtan_to_veta(c.distortion)}}}})
+                "disto_param_note": "k1, k2, k3, t1, t2" if brown else "k1, k2, k3, k4",
+                "disto_param": _radtan_to_veta(c.distortion) if brown else [float(x) for x in c.distortion]}}}})
     tree = {
         "Header": {"Software": "eKalibr", "Version": "1.0.0", "Address": "written by ekalibr_torch"},
         "EXTRI": {
@@ -130,11 +132,13 @@ def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
                                      accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6), R_g_a=_r_from_q(d["SO3_AtoG"]))
         for k, v in items(root["INTRI"]["Camera"]).items():
             d = v["ptr_wrapper"]["data"]
+            brown = v.get("polymorphic_name", "pinhole_brown_t2") == "pinhole_brown_t2"
             cams[k] = CameraCalibration(int(d["img_width"]), int(d["img_height"]),
                                         np.array(d["focal_length"] + d["principal_point"], dtype=np.float64),
-                                        _veta_to_radtan(d["disto_param"]))
+                                        _veta_to_radtan(d["disto_param"]) if brown else d["disto_param"],
+                                        "pinhole-radtan" if brown else v["polymorphic_name"])
         gravity = _from_col(root["GRAVITY"], 3)
-    except (KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
+    except (KeyError, TypeError, ValueError, ConfigError, yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: not an eKalibr parameter file ({type(exc).__name__}: {exc})") from None
     if reference is None:
         zero = [k for k, e in ex.items() if np.allclose(e.R_br_s, np.eye(3)) and not e.p_br_s.any() and k in imus]
@@ -227,3 +231,38 @@ def read_kalibr_camchain(path, reference: str = "imu0") -> CalibrationResult:
         raise DataFormatError(f"{path}: not a Kalibr camchain file ({type(exc).__name__}: {exc})") from None
     ex.setdefault(reference, Extrinsic())
     return CalibrationResult(reference, ex, cams, {}, None)
+
+
+_IMU_NOISE_KEYS = {"gyroscope_noise_density": "gyro_noise_density", "accelerometer_noise_density": "accel_noise_density",
+                   "gyroscope_random_walk": "gyro_random_walk", "accelerometer_random_walk": "accel_random_walk",
+                   "update_rate": "rate_hz"}
+
+
+def read_kalibr_imu(path) -> dict[str, dict[str, float]]:
+    """Noise model of a Kalibr IMU file: the input ``imu.yaml`` (one IMU, flat keys) or an output ``imu-*.yaml``
+    (``imu0``, ``imu1``... keys). Returns {name: {gyro_noise_density, accel_noise_density, gyro_random_walk,
+    accel_random_walk, rate_hz}} (continuous-time densities, Kalibr units), named by ``rostopic`` when present,
+    else by the key (``imu0``; the flat file: ``imu``)."""
+    path = Path(path)
+    try:
+        root = yaml.safe_load(path.read_text())
+        entries = {"imu": root} if "gyroscope_noise_density" in root else {k: v for k, v in root.items()
+                                                                              if isinstance(v, dict)}
+        out = {}
+        for key, e in entries.items():
+            missing = [k for k in _IMU_NOISE_KEYS if k not in e]
+            if missing:
+                raise DataFormatError(f"{path}: {key}: missing Kalibr IMU key(s) {missing}")
+            vals = {ours: float(e[theirs]) for theirs, ours in _IMU_NOISE_KEYS.items()}
+            bad = [k for k, v in vals.items() if not np.isfinite(v) or v <= 0]
+            if bad:
+                raise DataFormatError(f"{path}: {key}: {bad} must be positive and finite, got "
+                                      f"{[vals[k] for k in bad]}")
+            out[str(e.get("rostopic", key))] = vals
+    except DataFormatError:
+        raise
+    except (OSError, AttributeError, KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
+        raise DataFormatError(f"{path}: not a Kalibr IMU file ({type(exc).__name__}: {exc})") from None
+    if not out:
+        raise DataFormatError(f"{path}: no IMU entry (expected Kalibr's imu.yaml keys {sorted(_IMU_NOISE_KEYS)})")
+    return out

@@ -16,6 +16,7 @@ from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Ext
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError
 from ekalibr_torch.sensors import PinholeRadtan
+from ekalibr_torch.sensors.models import canonical_name, model_name
 
 
 @dataclass
@@ -42,7 +43,7 @@ def truth_to_result(truth) -> CalibrationResult:
     for name, c in truth.cameras.items():
         ex[name] = Extrinsic(c.R_br_cj, c.p_br_cj, c.dt_cj_to_br)
         m = c.model
-        model = "pinhole-radtan" if isinstance(m, PinholeRadtan) else "pinhole-equi"
+        model = model_name(m)
         cams[name] = CameraCalibration(int(m.width), int(m.height), m.intrinsics.detach().numpy(),
                                        m.distortion.detach().numpy(), model, is_event_camera=(c.kind == "event"))
     # without an IMU the truth's frame br is the simulator's virtual body frame; name the first camera as the
@@ -199,7 +200,7 @@ def read_truth_yaml(path, rig_names) -> CalibrationResult:
                                             R_g_a=np.array(s["R_g_a"]))
         for n, c in d["cameras"].items():
             ex[names[n]] = Extrinsic(np.array(c["R_br_cj"]), np.array(c["p_br_cj"]), float(c["dt_cj_to_br"]))
-            model = "pinhole-radtan" if c["model"] == "pinhole_radtan" else "pinhole-equi"
+            model = canonical_name(c["model"], f"data.truth ({p})")
             cams[names[n]] = CameraCalibration(int(c["width"]), int(c["height"]), np.array(c["intrinsics_fx_fy_cx_cy"]),
                                                np.array(c["dist"]), model, is_event_camera=(c["kind"] == "event"))
         ref = names[d["reference_imu"]] if d.get("reference_imu") else next(iter(ex))

@@ -105,11 +105,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     missing = [n for n, c in cameras.items() if c is None]
     if missing:
         prev = _load_stage(cfg.resume_from, "intrinsics")
-        from ekalibr_torch.sensors import PinholeRadtan
+        from ekalibr_torch.sensors.models import from_calibration
 
-        for n in missing:
-            c = prev.cameras[n]
-            cameras[n] = PinholeRadtan(c.width, c.height, *c.intrinsics, dist=tuple(c.distortion))
+        for n in missing:  # each camera keeps the model it was calibrated with
+            cameras[n] = from_calibration(prev.cameras[n])
 
     sigma = cfg.stages.batch.get("camera_sigma_px") if cfg.stages.get("batch") else None
     if sigma is None and cfg.data.get("detection_noise_px"):

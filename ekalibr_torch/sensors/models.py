@@ -1,0 +1,72 @@
+"""One registry of camera-model names: the canonical name of each model (Kalibr's CLI spelling), its aliases
+(the simulator's ``pinhole_radtan`` / ``kb4``, ``kannala-brandt4``, OpenCV's ``fisheye``...), the library class
+and the number of distortion coefficients.
+
+Everything that turns a name into a model (CLI ``data.camera_models``, resume, result files, exports) goes
+through :func:`canonical_name`, :func:`model_class` and :func:`model_name`, so a new model is added here once.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.sensors.camera import CameraModel, KannalaBrandt4, PinholeRadtan
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """name: canonical (Kalibr CLI) spelling; cls: library class; num_dist: distortion coefficients and their
+    order; aliases: other accepted spellings (case-insensitive)."""
+
+    name: str
+    cls: type
+    num_dist: int
+    dist_order: str
+    aliases: tuple[str, ...]
+
+
+MODELS: dict[str, ModelInfo] = {
+    "pinhole-radtan": ModelInfo("pinhole-radtan", PinholeRadtan, 5, "k1, k2, p1, p2, k3 (OpenCV)",
+                                ("pinhole_radtan", "radtan", "pinhole", "plumb_bob", "brown", "pinhole_brown_t2")),
+    "pinhole-equi": ModelInfo("pinhole-equi", KannalaBrandt4, 4, "k1, k2, k3, k4 (OpenCV fisheye)",
+                              ("kb4", "kannala-brandt4", "kannala_brandt4", "kannala-brandt", "kannala_brandt",
+                               "equidistant", "pinhole-equidistant", "fisheye", "pinhole_fisheye")),
+}
+_ALIASES = {a.lower(): m.name for m in MODELS.values() for a in (m.name,) + m.aliases}
+
+
+def canonical_name(name: str, where: str = "camera model") -> str:
+    """'kb4' -> 'pinhole-equi'; an unknown name raises ConfigError listing the known ones."""
+    key = str(name).strip().lower()
+    if key not in _ALIASES:
+        raise ConfigError(f"{where}: unknown camera model {name!r}; known: {sorted(MODELS)} "
+                          f"(aliases {sorted(a for a in _ALIASES if a not in MODELS)})")
+    return _ALIASES[key]
+
+
+def model_class(name: str, where: str = "camera model") -> type:
+    return MODELS[canonical_name(name, where)].cls
+
+
+def model_name(camera: CameraModel) -> str:
+    """The canonical name of a camera model instance."""
+    for m in MODELS.values():
+        if type(camera) is m.cls:
+            return m.name
+    raise ConfigError(f"camera model {type(camera).__name__} is not in the registry {sorted(MODELS)}")
+
+
+def make_camera(name: str, width: int, height: int, intrinsics, distortion, where: str = "camera model"):
+    """A library camera model from its registry name, [fx, fy, cx, cy] and its distortion coefficients."""
+    info = MODELS[canonical_name(name, where)]
+    d = [float(x) for x in distortion]
+    if len(d) != info.num_dist:
+        raise ConfigError(f"{where}: {info.name} needs {info.num_dist} distortion coefficients ({info.dist_order}), "
+                          f"got {len(d)}")
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    return info.cls(int(width), int(height), fx, fy, cx, cy, dist=tuple(d))
+
+
+def from_calibration(c) -> CameraModel:
+    """A library camera model from a ``calib.result.CameraCalibration``."""
+    return make_camera(c.model, c.width, c.height, c.intrinsics, c.distortion)
