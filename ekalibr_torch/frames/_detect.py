@@ -1,4 +1,6 @@
-"""Board detection on images (pipeline.md §2.10): circle grids by OpenCV blob detection, chessboards by corners.
+"""Board detection on images (pipeline.md §2.10): circle grids by OpenCV blob detection, chessboards by corners,
+AprilGrids by the ``aprilgrid`` package (frames._aprilgrid), ChArUco boards by OpenCV's CharucoDetector
+(frames._charuco).
 
 * Circle grids: ``cv2.findCirclesGrid(gray, (cols, rows), flags)`` with OpenCV's default SimpleBlobDetector
   (dark blobs on a light board), ``CALIB_CB_ASYMMETRIC_GRID`` or ``CALIB_CB_SYMMETRIC_GRID``: eKalibr's frame
@@ -7,6 +9,7 @@
   ``cv2.cornerSubPix`` (11 x 11 window, 30 iterations / 1e-3 px); when that fails, the sector-based
   ``cv2.findChessboardCornersSB`` is tried (``use_sb_fallback``).
 
+AprilGrid and ChArUco views may be partial (their points carry ids); circle grids and chessboards are whole.
 Point order is OpenCV's (row by row), which is also ``CalibrationBoard.points()``'s order. As OpenCV warns, a
 symmetric pattern (and a chessboard with both sizes even or odd) can come back rotated by 180 degrees
 relative to the physical board; that is harmless for intrinsics.
@@ -23,13 +26,42 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
 
 
+def detect_points(image: np.ndarray, board: CalibrationBoard, use_sb_fallback: bool = True,
+                  min_tags: int = 4) -> tuple[np.ndarray, np.ndarray] | None:
+    """Board points in one uint8 image (mono or BGR), whole or (AprilGrid, ChArUco) partial.
+
+    Args:
+        min_tags: AprilGrid: fewer tags give None (ChArUco: fewer than 6 corners).
+
+    Returns:
+        (pixels (P, 2) float64 in board-point order, invalid -1; valid (P,) bool) or None when not found.
+    """
+    gray = _gray(np.ascontiguousarray(image))
+    if board.type == BoardType.APRILGRID:
+        from ekalibr_torch.frames._aprilgrid import detect_aprilgrid
+
+        return detect_aprilgrid(gray, board, min_tags)
+    if board.type == BoardType.CHARUCO:
+        from ekalibr_torch.frames._charuco import detect_charuco
+
+        return detect_charuco(gray, board)
+    pts = _detect_whole(gray, board, use_sb_fallback)
+    return None if pts is None else (pts, np.ones(pts.shape[0], bool))
+
+
 def detect_in_image(image: np.ndarray, board: CalibrationBoard, use_sb_fallback: bool = True) -> np.ndarray | None:
     """Board points in one uint8 image (mono or BGR).
 
     Returns:
         (P, 2) float64 pixels in board-point order, or None when the full board was not found.
     """
-    gray = _gray(np.ascontiguousarray(image))
+    got = detect_points(image, board, use_sb_fallback)
+    if got is None or not got[1].all():
+        return None
+    return got[0]
+
+
+def _detect_whole(gray: np.ndarray, board: CalibrationBoard, use_sb_fallback: bool) -> np.ndarray | None:
     size = (int(board.cols), int(board.rows))
     P = board.num_points
     try:
@@ -60,21 +92,24 @@ def detect_grids(frames: Frames, board: CalibrationBoard, use_sb_fallback: bool 
 
     Args:
         frames: images of one camera.
-        board: circle grid (asymmetric / symmetric) or chessboard.
+        board: circle grid (asymmetric / symmetric), chessboard, AprilGrid or ChArUco.
         use_sb_fallback: for chessboards, try ``findChessboardCornersSB`` where the classic detector fails.
 
     Returns:
-        GridDetections with one complete observation per frame in which the whole board was found (stamp =
-        frame stamp, every point valid); ``center_velocity`` and ``span_ns`` are None.
+        GridDetections with one observation per frame in which the board was found (stamp = frame stamp):
+        whole boards for circle grids and chessboards, possibly partial (``valid``, ``complete``) for AprilGrids
+        and ChArUco boards; ``center_velocity`` and ``span_ns`` are None.
     """
     P = board.num_points
-    ts, pix = [], []
+    ts, pix, val = [], [], []
     for t, img in zip(frames.t_ns, frames.images):
-        pts = detect_in_image(img, board, use_sb_fallback)
-        if pts is not None:
+        got = detect_points(img, board, use_sb_fallback)
+        if got is not None:
             ts.append(int(t))
-            pix.append(pts)
+            pix.append(got[0])
+            val.append(got[1])
     G = len(ts)
     pixels = np.stack(pix) if G else np.zeros((0, P, 2))
-    return GridDetections(np.asarray(ts, np.int64), pixels, np.ones((G, P), bool), board.points(), frames.width,
-                          frames.height, frames.name, np.ones(G, bool))
+    valid = np.stack(val) if G else np.zeros((0, P), bool)
+    return GridDetections(np.asarray(ts, np.int64), pixels, valid, board.points(), frames.width,
+                          frames.height, frames.name, valid.all(axis=1))

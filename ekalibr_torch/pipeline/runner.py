@@ -89,7 +89,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         estimated = []
         board = getattr(data, "board", None)
         icfg = None
-        if (board is not None and board.type != BoardType.CHESSBOARD
+        if (board is not None and board.is_circle_grid
                 and (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)):
             # imaged-ellipse centres -> circle centres after the BA: removes the fx/fy/k1 bias (docs/intrinsics.md)
             icfg = IntrinsicsConfig(circle_radius_m=float(board.spacing) / float(board.radius_rate))
@@ -129,7 +129,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
-    if correct and board is not None and board.type != BoardType.CHESSBOARD:
+    if correct and board is not None and board.is_circle_grid:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
         _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
     priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None

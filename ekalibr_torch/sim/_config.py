@@ -358,6 +358,8 @@ def validate_scenario(sc: Scenario) -> None:
     """
     if not isinstance(sc.board, CalibrationBoard):
         raise ConfigError(f"board: expected a CalibrationBoard, got {type(sc.board).__name__}")
+    if sc.board.partial_views:
+        raise ConfigError(f"board: the simulator renders circle grids and chessboards, not {sc.board.type.value!r}")
     _finite("duration_s", sc.duration_s, lo=0, lo_strict=True)
     _finite("start_s", sc.start_s, lo=0, lo_strict=True)
     _finite("board_margin_m", sc.board_margin_m, lo=0, lo_strict=True)
