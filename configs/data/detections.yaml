@@ -4,10 +4,17 @@
 source: detections
 path: ../shared/data/euroc-imu-april
 cameras: [cam0]
-imus: [imu0]
+imus: [imu0]                # IMU CSV stems in the folder; false: no IMU (camera-only calibration)
 reference_imu: imu0
 intrinsics: file           # file: read <camera>_sensor.yaml and keep fixed; estimate: run the intrinsics stage
 gyro_noise_density: 1.6968e-04
 accel_noise_density: 2.0e-03
 begin_s: 0.0               # time window relative to the first stamp of any stream (e.g. half a recording)
 duration_s: 0.0            # 0 = to the end
+camera_models: null        # camera model: null (pinhole-radtan), one name for all, or {camera: model}; pinhole-radtan | pinhole-equi (kb4)
+gravity_norm: 9.81         # |g| at the recording site [m/s^2] (eKalibr GravityNorm)
+kalibr:                    # Kalibr files as inputs (any data source)
+  camchain: null           # camchain(-imucam).yaml: fixed intrinsics per camera (skips the intrinsics stage)
+  camchain_priors: false   # true: its T_cam_imu / timeshift_cam_imu fix each camera relative to the reference IMU
+  imu: null                # imu.yaml: noise densities and random walks (one flat entry: every IMU)
+  target: null             # target.yaml (aprilgrid / checkerboard / circlegrid) as the board

@@ -10,7 +10,7 @@ topics: null               # bags only: {topic: eKalibr type} (DVS_EVENT, PROPHE
 begin_s: 0.0               # time window relative to the first stamp of any stream (eKalibr's BagBeginTime)
 duration_s: 0.0            # 0 = to the end (eKalibr's BagDuration)
 cameras: null              # null: every camera of the recording; or a list of sensor names (topics for bags)
-imus: null                 # null: every IMU; or a list
+imus: null                 # null: every IMU; or a list; false: no IMU (camera-only calibration)
 reference_imu: null        # null: the first IMU in alphabetical order (eKalibr)
 gyro_noise_density: null   # rad/s/sqrt(Hz) for every IMU (null: the reader's value / datasheet default)
 accel_noise_density: null  # m/s^2/sqrt(Hz)
@@ -25,3 +25,10 @@ board:                     # the calibration board (eKalibr's CirclePattern)
 intrinsics: estimate       # estimate: the intrinsics stage; file: read intrinsics_files and keep them fixed
 intrinsics_files: null     # {camera: EuRoC-style sensor.yaml}, e.g. an earlier run's intrinsics/<camera>_sensor.yaml
 truth: null                # optional ground_truth.yaml (ekalibr_torch.sim) for the error tables
+camera_models: null        # camera model: null (pinhole-radtan), one name for all, or {camera: model}; pinhole-radtan | pinhole-equi (kb4)
+gravity_norm: 9.81         # |g| at the recording site [m/s^2] (eKalibr GravityNorm)
+kalibr:                    # Kalibr files as inputs (any data source)
+  camchain: null           # camchain(-imucam).yaml: fixed intrinsics per camera (skips the intrinsics stage)
+  camchain_priors: false   # true: its T_cam_imu / timeshift_cam_imu fix each camera relative to the reference IMU
+  imu: null                # imu.yaml: noise densities and random walks (one flat entry: every IMU)
+  target: null             # target.yaml (aprilgrid / checkerboard / circlegrid) as the board

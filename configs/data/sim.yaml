@@ -7,3 +7,10 @@ detections: events         # events: run the event front end on the simulated ev
 detection_noise_px: 0.2
 intrinsics: estimate       # estimate: run the intrinsics stage (default); truth: start from and keep the true intrinsics
 imus: true                 # false: simulate the cameras only (no IMU: the multi-camera calibration runs)
+camera_models: null        # camera model: null (pinhole-radtan), one name for all, or {camera: model}; pinhole-radtan | pinhole-equi (kb4)
+gravity_norm: null         # |g| at the recording site [m/s^2] (eKalibr GravityNorm); null: the scenario's
+kalibr:                    # Kalibr files as inputs (any data source)
+  camchain: null           # camchain(-imucam).yaml: fixed intrinsics per camera (skips the intrinsics stage)
+  camchain_priors: false   # true: its T_cam_imu / timeshift_cam_imu fix each camera relative to the reference IMU
+  imu: null                # imu.yaml: noise densities and random walks (one flat entry: every IMU)
+  target: null             # target.yaml (aprilgrid / checkerboard / circlegrid) as the board

@@ -52,6 +52,7 @@ class CameraImuConfig:
     IMU densities are routinely several times too small for a moving rig (EuRoC imu_april: gyro 7.7, accel 6.5
     sigma, reprojection 0.5 sigma at 0.8 px); left uncorrected, the misweighting biases the lever arm by mm and
     makes the reported std devs too small. 0: keep the configured noise (eKalibr).
+    gravity_norm: |g| in m/s^2 at the recording site (eKalibr's GravityNorm); the batch keeps it (S2 gravity).
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
@@ -72,6 +73,7 @@ class CameraImuConfig:
     priors: tuple = ()
     circle_radius_m: float | None = None
     noise_reestimation_rounds: int = 2
+    gravity_norm: float = 9.81
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -231,7 +233,7 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
-                      time_padding_s=cfg.time_offset_padding_s)
+                      time_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
     est = align_initialize(rig, None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:

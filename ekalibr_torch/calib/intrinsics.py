@@ -35,13 +35,14 @@ from ekalibr_torch.calib.result import CameraCalibration
 from ekalibr_torch.data import GridDetections
 from ekalibr_torch.errors import ConfigError, ConvergenceError, UnobservableError
 from ekalibr_torch.sensors.camera import CameraModel, KannalaBrandt4, PinholeRadtan
+from ekalibr_torch.sensors.models import MODELS as _REGISTRY
 
 Tensor = torch.Tensor
 
 __all__ = ["IntrinsicsConfig", "IntrinsicsResult", "calibrate_intrinsics", "andrews_bandwidth_lags", "MODELS"]
 
 #: model name -> camera class (the names of calib.result.CameraCalibration.model)
-MODELS: dict[str, type[CameraModel]] = {"pinhole-radtan": PinholeRadtan, "pinhole-equi": KannalaBrandt4}
+MODELS: dict[str, type[CameraModel]] = {n: m.cls for n, m in _REGISTRY.items()}
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Ext
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError
 from ekalibr_torch.sensors import PinholeRadtan
-from ekalibr_torch.sensors.models import canonical_name, model_name
+from ekalibr_torch.sensors.models import canonical_name, make_camera, model_name
 
 
 @dataclass
@@ -104,7 +104,8 @@ def load_sim(cfg, seed: int) -> LoadedData:
     fixed = cfg.intrinsics == "truth"
     cams = {n: (c.model.copy() if fixed else None) for n, c in res.truth.cameras.items()}
     return LoadedData(rig, cams, fixed, truth_to_result(res.truth), res,
-                      f"simulated scenario {scen.name!r}, {scen.duration_s:.0f} s, seed {seed}", board=res.truth.board)
+                      f"simulated scenario {scen.name!r}, {scen.duration_s:.0f} s, seed {seed}", board=res.truth.board,
+                      extra={"gravity_norm": float(np.linalg.norm(scen.gravity_w))})
 
 
 def _camera_from_sensor_yaml(path: Path) -> PinholeRadtan:
@@ -112,12 +113,24 @@ def _camera_from_sensor_yaml(path: Path) -> PinholeRadtan:
         text = path.read_text()
         d = yaml.safe_load(text.replace("%YAML:1.0", ""))
         fx, fy, cx, cy = (float(v) for v in d["intrinsics"])
-        dist = [float(v) for v in d["distortion_coefficients"]] + [0.0]
+        dist = [float(v) for v in d["distortion_coefficients"]]
         w, h = (int(v) for v in d["resolution"])
+        equi = str(d.get("distortion_model", "radial-tangential")).lower() in ("equidistant", "equi", "fisheye")
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: expected a EuRoC sensor.yaml with resolution, intrinsics and "
                               f"distortion_coefficients ({type(exc).__name__}: {exc})") from None
-    return PinholeRadtan(w, h, fx, fy, cx, cy, dist[:5])
+    if equi:
+        return make_camera("pinhole-equi", w, h, (fx, fy, cx, cy), dist, f"{path}")
+    return PinholeRadtan(w, h, fx, fy, cx, cy, (dist + [0.0])[:5])
+
+
+def _imu_list(v, where: str) -> list:
+    """``data.imus``: a list of IMU names, or false for a camera-only (IMU-less) calibration."""
+    if v is False or v is None:
+        return []
+    if isinstance(v, str) or not hasattr(v, "__iter__"):
+        raise ConfigError(f"{where}: expected a list of IMU names or false (no IMU), got {v!r}")
+    return [str(x) for x in v]
 
 
 def load_detections(cfg) -> LoadedData:
@@ -140,12 +153,12 @@ def load_detections(cfg) -> LoadedData:
         dets[cam] = read_detections_csv(det_path, board, cam, w, h)
         cams[cam] = model if cfg.intrinsics == "file" else None
     imus = {}
-    for imu in cfg.imus:
+    for imu in _imu_list(cfg.get("imus"), "data.imus"):
         p = root / f"{imu}.csv"
         if not p.exists():
             raise ConfigError(f"data.imus: no {imu}.csv in {root}")
         imus[imu] = read_imu_csv(p, imu, noise=(float(cfg.gyro_noise_density), float(cfg.accel_noise_density)))
-    rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu)
+    rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu if imus else None)
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     if begin > 0 or dur > 0:  # e.g. calibrating parts of one recording to check repeatability
         rig = rig.window(begin, dur)
@@ -253,6 +266,10 @@ def load_recording(cfg) -> LoadedData:
         rig = rig.window(begin, dur).rebased()
     imus = dict(rig.imus)
     want_imus = cfg.get("imus")
+    if want_imus is False:  # camera-only calibration of a recording that has IMUs
+        want_imus = []
+    elif want_imus is not None:
+        want_imus = _imu_list(want_imus, "data.imus")
     if want_imus is not None:
         unknown = [n for n in want_imus if n not in imus]
         if unknown:
@@ -300,10 +317,17 @@ def load_recording(cfg) -> LoadedData:
 
 
 def load_data(cfg, seed: int) -> LoadedData:
+    """The configured source, then the Kalibr input files of ``data.kalibr`` (pipeline.kalibr_inputs); the lines
+    saying what those files set are in ``extra["messages"]``."""
+    from ekalibr_torch.pipeline.kalibr_inputs import apply_kalibr_inputs
+
     if cfg.source == "sim":
-        return load_sim(cfg, seed)
-    if cfg.source == "detections":
-        return load_detections(cfg)
-    if cfg.source == "recording":
-        return load_recording(cfg)
-    raise ConfigError(f"data.source: unknown source {cfg.source!r}; expected 'sim', 'detections' or 'recording'")
+        data = load_sim(cfg, seed)
+    elif cfg.source == "detections":
+        data = load_detections(cfg)
+    elif cfg.source == "recording":
+        data = load_recording(cfg)
+    else:
+        raise ConfigError(f"data.source: unknown source {cfg.source!r}; expected 'sim', 'detections' or 'recording'")
+    data.extra.setdefault("messages", []).extend(apply_kalibr_inputs(cfg.get("kalibr"), data))
+    return data

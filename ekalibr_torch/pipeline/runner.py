@@ -65,6 +65,8 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     r = data.rig
     cams = sorted(set(r.detections) | set(r.events) | set(r.frames))
     _say(f"data: {data.description}; IMUs {sorted(r.imus)}, cameras {cams} ({time.perf_counter() - t_start:.1f} s)")
+    for m in data.extra.get("messages", []):
+        _say(m)
     timings = {"load_s": time.perf_counter() - t_start}
     board = getattr(data, "board", None)
     if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
@@ -93,12 +95,15 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
                 and (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)):
             # imaged-ellipse centres -> circle centres after the BA: removes the fx/fy/k1 bias (docs/intrinsics.md)
             icfg = IntrinsicsConfig(circle_radius_m=float(board.spacing) / float(board.radius_rate))
+        from ekalibr_torch.sensors.models import models_per_camera
+
+        models = models_per_camera(cfg.data.get("camera_models"), list(data.rig.detections))
         for name, det in data.rig.detections.items():
-            res = calibrate_intrinsics(det, config=icfg)
+            res = calibrate_intrinsics(det, model=models[name], config=icfg)
             cameras[name] = res.camera
             estimated.append(name)
             intr_std[name] = (np.asarray(res.std_intrinsics, dtype=float), np.asarray(res.std_distortion, dtype=float))
-            _say(f"intrinsics {name}: fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
+            _say(f"intrinsics {name} ({models[name]}): fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
                  f"(1 sigma {np.round(intr_std[name][0], 3).tolist()}), RMS {res.rms_px:.3f} px")
         timings["intrinsics_s"] = time.perf_counter() - t0
         _write_intrinsics(out_dir, {n: cameras[n] for n in estimated})
@@ -125,6 +130,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
         return _finish(cfg, out_dir, final, data, {}, timings, None)
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
+    ccfg.gravity_norm = _gravity_norm(cfg.data, data)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
@@ -138,6 +144,11 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         ccfg.priors = tuple(read_spat_temp_priori(priors_path))
         check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
         _say(f"priors: {len(ccfg.priors)} spatiotemporal priors from {priors_path}")
+    if data.extra.get("priors"):  # data.kalibr.camchain_priors
+        from ekalibr_torch.calib.priors import check_priors
+
+        ccfg.priors = tuple(ccfg.priors or ()) + tuple(data.extra["priors"])
+        check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
     # -------------------------------------------------------------------------------------- init
     if "init" in run:
         t0 = time.perf_counter()
@@ -168,6 +179,17 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         if n in final.cameras:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
     return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
+
+
+def _gravity_norm(dcfg, data) -> float:
+    """``data.gravity_norm`` (m/s^2; null: the simulated scenario's |g|, else 9.81)."""
+    g = dcfg.get("gravity_norm")
+    if g is None:
+        g = data.extra.get("gravity_norm", 9.81)
+    g = float(g)
+    if not (9.7 < g < 9.9):
+        raise ConfigError(f"data.gravity_norm: {g} m/s^2 is not a gravity magnitude on Earth (9.78..9.83)")
+    return g
 
 
 def _frontend_config(cfg, keep_images: bool):

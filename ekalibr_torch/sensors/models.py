@@ -70,3 +70,21 @@ def make_camera(name: str, width: int, height: int, intrinsics, distortion, wher
 def from_calibration(c) -> CameraModel:
     """A library camera model from a ``calib.result.CameraCalibration``."""
     return make_camera(c.model, c.width, c.height, c.intrinsics, c.distortion)
+
+
+def models_per_camera(setting, cameras, where: str = "data.camera_models") -> dict[str, str]:
+    """Canonical model per camera from a setting: None (every camera pinhole-radtan), one name for every camera,
+    or a mapping {camera: name} (cameras left out are pinhole-radtan; an unknown camera name is refused)."""
+    cameras = list(cameras)
+    if setting is None:
+        return {c: "pinhole-radtan" for c in cameras}
+    if isinstance(setting, str):
+        m = canonical_name(setting, where)
+        return {c: m for c in cameras}
+    if not hasattr(setting, "items"):
+        raise ConfigError(f"{where}: expected a model name or {{camera: model}}, got {setting!r}")
+    d = {str(k): v for k, v in setting.items()}
+    unknown = sorted(set(d) - set(cameras))
+    if unknown:
+        raise ConfigError(f"{where}: camera(s) {unknown} are not in the recording (cameras: {cameras})")
+    return {c: canonical_name(d[c], f"{where}.{c}") if c in d else "pinhole-radtan" for c in cameras}
