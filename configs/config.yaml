@@ -9,9 +9,9 @@ defaults:
   - output: default
   - _self_
 
-seed: 0
+seed: 0                    # seed of the simulator and of every random draw
 device: cpu            # cpu | cuda
-dtype: float64
+dtype: float64             # float64 | float32: precision of the calibration maths
 resume_from: null      # a previous run directory: skipped stages load their result from it
 print_table: true      # print the parameter table (with errors vs truth when known) at the end
 quiet: false           # true: nothing on the console but errors (app.log in the run dir keeps everything)

@@ -1,14 +1,14 @@
 # Board detections from any detector + IMU CSV, in the layout of ../shared/data/euroc-imu-april:
 #   <path>/<camera>_detections.csv[.gz] (t_ns,point_id,u,v), <path>/board_points.csv (point_id,x,y,z),
 #   <path>/<camera>_sensor.yaml (resolution, intrinsics, distortion), <path>/<imu>.csv (EuRoC IMU CSV).
-source: detections
-path: ../shared/data/euroc-imu-april
-cameras: [cam0]
+source: detections         # data source: detections folder (see the header)
+path: ../shared/data/euroc-imu-april  # the folder holding the detections, board_points.csv and IMU CSVs
+cameras: [cam0]            # camera name stems (<camera>_detections.csv[.gz])
 imus: [imu0]                # IMU CSV stems in the folder; false: no IMU (camera-only calibration)
-reference_imu: imu0
+reference_imu: imu0        # the IMU whose frame is the reference frame br
 intrinsics: file           # file: read <camera>_sensor.yaml and keep fixed; estimate: run the intrinsics stage
-gyro_noise_density: 1.6968e-04
-accel_noise_density: 2.0e-03
+gyro_noise_density: 1.6968e-04  # rad/s/sqrt(Hz) (continuous time, Kalibr convention) for every IMU
+accel_noise_density: 2.0e-03  # m/s^2/sqrt(Hz) for every IMU
 begin_s: 0.0               # time window relative to the first stamp of any stream (e.g. half a recording)
 duration_s: 0.0            # 0 = to the end
 camera_models: null        # camera model: null (pinhole-radtan), one name for all, or {camera: model}; pinhole-radtan | pinhole-equi (kb4)

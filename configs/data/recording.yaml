@@ -4,8 +4,8 @@
 #   python -m ekalibr_torch.sim --out rec --format bag --duration 20
 #   ekalibr-torch data=recording data.path=rec/recording.bag data.truth=rec/ground_truth.yaml \
 #     'data.topics={/cam_left: DVS_EVENT, /cam_right: DVS_EVENT, /imu_left: SENSOR_IMU, /imu_right: SENSOR_IMU}'
-source: recording
-path: null
+source: recording          # data source: a raw recording (see the header)
+path: null                 # the recording: bag (file or ROS2 folder), .aedat4, .npz, EuRoC or ECD folder
 topics: null               # bags only: {topic: eKalibr type} (DVS_EVENT, PROPHESEE_EVENT, SENSOR_IMU[_G|_DEG...], SENSOR_IMAGE...)
 begin_s: 0.0               # time window relative to the first stamp of any stream (eKalibr's BagBeginTime)
 duration_s: 0.0            # 0 = to the end (eKalibr's BagDuration)
@@ -18,8 +18,8 @@ imu_noise: null            # per IMU: {name: [gyro density, accel density]}
 use_recorded_detections: false  # true: use detections stored in the recording (npz) instead of the front end
 board:                     # the calibration board (eKalibr's CirclePattern)
   type: asymmetric_grid    # asymmetric_grid | symmetric_grid (intrinsics only) | chessboard (frames only)
-  cols: 4
-  rows: 11
+  cols: 4                  # circles (or inner corners) per row
+  rows: 11                 # rows of circles (or inner corners)
   spacing: 0.05            # metres; asymmetric grids: HALF the centre distance along a row (eKalibr/OpenCV)
   radius_rate: 2.5         # circle radius = spacing / radius_rate
 intrinsics: estimate       # estimate: the intrinsics stage; file: read intrinsics_files and keep them fixed

@@ -1,7 +1,7 @@
-ekalibr_param: true
-kalibr: true
-report: true
-plots: true
+ekalibr_param: true        # write ekalibr_param.yaml (eKalibr's parameter file)
+kalibr: true               # write Kalibr camchain(-imucam).yaml and imu.yaml
+report: true               # write report.txt
+plots: true                # write residuals.png
 rerun: true               # writes calibration.rrd in the run directory
 viz: none                 # none | rerun (spawns the viewer when a display exists)
 detection_images: true     # event front end: detections/<camera>_<t_ns>.png (SAE map + detected centres)

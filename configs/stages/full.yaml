@@ -1,18 +1,18 @@
 # Which stages run, in order. A stage left out is loaded from `resume_from` when it is needed.
-run: [frontend, intrinsics, init, batch]
-frontend: {}               # FrontEndConfig overrides for the event front end, e.g.
-                           #   +stages.frontend.ransac_inlier_ratio_thd=0.8 +stages.frontend.decay_s=0.015
+run: [frontend, intrinsics, init, batch]  # stages to run, in order (frontend, intrinsics, init, batch)
+frontend: {}               # event front end overrides (any FrontEndConfig field, listed by --help), e.g.
+                           #   stages.frontend.ransac_inlier_ratio_thd=0.8 stages.frontend.decay_s=0.015
 init:
   knot_dt_s: auto          # the batch's setting is used (kept for the init-only runs)
-  quadrature: cubic
+  quadrature: cubic        # alignment integration rule (cubic | trapezoid)
 batch:
   knot_dt_s: auto          # spline knot spacing [s], or auto: the largest spacing whose gyro-only spline fits
                            # the reference gyro within 25 % of the finest grid's misfit (eKalibr: fixed 0.05)
   stages: 3                # eKalibr's three cumulative stages (0: spline+camera, 1: +IMU extrinsics/biases, 2: +IMU maps)
-  max_iterations: 50
-  huber_px: 3.0
-  time_offset_padding_s: 0.1
-  optimize_time_offsets: true
+  max_iterations: 50       # Levenberg-Marquardt iterations per batch stage
+  huber_px: 3.0            # Huber threshold of the reprojection loss [px]
+  time_offset_padding_s: 0.1  # time offsets are bounded to +- this around their value at the start of a stage [s]
+  optimize_time_offsets: true  # estimate the time offsets (eKalibr's OptTemporalParams)
   camera_sigma_px: null      # reprojection noise [px]; null: the data source's (simulator) or eKalibr's 0.8
   imu_rate_hz: 400.0         # IMU factors use every sample up to this rate (higher-rate IMUs are decimated)
   bias_knot_dt_s: 0.0        # 0: constant IMU biases (eKalibr); > 0: piecewise-linear biases tied by the random walk
@@ -22,8 +22,8 @@ batch:
   priors_path: null          # eKalibr spat-temp-priori.yaml (fixed relative to the reference IMU, 1e4 soft otherwise)
 multi_camera:              # rigs without an IMU and >= 2 cameras (eKalibr-Stereo); unset keys fall back to batch.*
   reference_camera: null   # null: the camera whose continuous segments cover the longest time
-  segment_max_gap_s: 0.1
-  segment_min_length_s: 1.0
-  rough_knot_dt_s: 0.2
-  knot_dt_s: 0.05
-  covariance_from_residuals: true
+  segment_max_gap_s: 0.1   # detections further apart than this split a continuous segment [s]
+  segment_min_length_s: 1.0  # shorter segments are dropped [s]
+  rough_knot_dt_s: 0.2     # knot spacing of the rough per-segment splines [s]
+  knot_dt_s: 0.05          # knot spacing of the final spline [s]
+  covariance_from_residuals: true  # scale the covariance by the residual variance

@@ -1,4 +1,4 @@
 defaults:
   - full
   - _self_
-run: [frontend, intrinsics, init]
+run: [frontend, intrinsics, init]  # stages to run: initialisation only (no batch)

@@ -83,6 +83,9 @@ def main() -> None:
 
         print_help(CONFIG_DIR, __version__)
         return
+    from ekalibr_torch.pipeline.cli_help import normalise_overrides
+
+    sys.argv[1:] = normalise_overrides(sys.argv[1:])
     app = hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="config")(_hydra_main)
     app()
 

@@ -49,6 +49,56 @@ def config_keys(path: Path) -> list[tuple[str, str, str]]:
     return [tuple(r) for r in out]
 
 
+def dataclass_keys(cls) -> list[tuple[str, str, str]]:
+    """(field, default, doc) of a config dataclass, the doc taken from its docstring's ``Attributes:`` section
+    (first sentence), so the keys are documented once, where they are declared."""
+    import dataclasses
+    import inspect
+
+    doc = inspect.getdoc(cls) or ""
+    docs: dict[str, str] = {}
+    current = None
+    for line in doc.split("Attributes:", 1)[-1].splitlines():
+        m = re.match(r"^\s{4}([a-z_][\w, ]*):\s*(.*)$", line)
+        if m:
+            current = [n.strip() for n in m.group(1).split(",")]
+            for n in current:
+                docs[n] = m.group(2).strip()
+        elif current and line.strip():
+            for n in current:
+                docs[n] += " " + line.strip()
+    out = []
+    for f in dataclasses.fields(cls):
+        default = f.default if f.default is not dataclasses.MISSING else "(required)"
+        text = re.sub(r"``", "", docs.get(f.name, ""))
+        first = re.split(r"(?<=\.)\s", text, maxsplit=1)[0]
+        out.append((f.name, "null" if default is None else str(default).lower() if isinstance(default, bool)
+                    else str(default), first))
+    return out
+
+
+def frontend_fields() -> set[str]:
+    import dataclasses
+
+    from ekalibr_torch.events import FrontEndConfig
+
+    return {f.name for f in dataclasses.fields(FrontEndConfig)}
+
+
+def normalise_overrides(argv: list[str]) -> list[str]:
+    """Front-end options are first-class keys: ``stages.frontend.decay_s=0.015`` becomes Hydra's add-or-override
+    ``++stages.frontend.decay_s=0.015`` (the YAML keeps ``frontend: {}``, the defaults live in FrontEndConfig)."""
+    fields = None
+    out = []
+    for a in argv:
+        if a.startswith("stages.frontend.") and "=" in a:
+            fields = fields if fields is not None else frontend_fields()
+            if a.split("=", 1)[0].split(".")[2] in fields:
+                a = "++" + a
+        out.append(a)
+    return out
+
+
 def _defaults(root: Path) -> dict[str, str]:
     import yaml
 
@@ -97,6 +147,12 @@ def help_text(root: Path, version: str) -> str:
             full = f"{prefix}.{key}" if prefix else key
             left = f"    {full}={value}" if value else f"    {full}:"
             lines.append(f"{left:<52} {doc}" if doc else left)
+    from ekalibr_torch.events import FrontEndConfig
+
+    lines.append("  [stages.frontend]  (event front end: ekalibr_torch.events.FrontEndConfig; no '+' needed)")
+    for key, value, doc in dataclass_keys(FrontEndConfig):
+        left = f"    stages.frontend.{key}={value}"
+        lines.append(f"{left:<52} {doc}")
     lines += ["", "Examples:",
               "  ekalibr-torch                                   # simulated stereo event rig, 2 IMUs (~3 min)",
               "  ekalibr-torch data.detections=truth data.intrinsics=truth   # skip the front end (fast)",
