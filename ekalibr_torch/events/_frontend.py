@@ -104,14 +104,15 @@ def _estimate_edge_offset(uq: np.ndarray, ps: _PairSet, circles: np.ndarray, con
     return float(np.median(e)) if e.shape[0] else 0.0
 
 
-def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEndConfig | None = None
-                  ) -> tuple[GridDetections, FrontEndDiagnostics]:
+def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEndConfig | None = None,
+                  progress=None) -> tuple[GridDetections, FrontEndDiagnostics]:
     """Extract circle-grid observations from raw events (eKalibr's event front end).
 
     Args:
         events: the event stream of one camera (time-sorted, in-bounds: guaranteed by ``EventStream``).
         board: the circle grid in view (asymmetric or symmetric).
         config: front-end parameters (default ``FrontEndConfig()``, eKalibr's defaults).
+        progress: optional ``f(windows_done, windows_total)`` called after every batch of extraction windows.
 
     Returns:
         (detections, diagnostics). ``detections`` holds one observation per extraction window in which the
@@ -179,6 +180,8 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
     nb = max(1, int(config.window_batch))
     a0 = 0
     for k0 in range(0, G, nb):
+        if progress is not None and k0 > 0:
+            progress(k0, G)
         ks = range(k0, min(G, k0 + nb))
         nk = len(ks)
         tic = time.perf_counter()
@@ -337,6 +340,8 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
     diag.num_tracked = int((tracked & ~complete).sum())
     diag.num_dropped = int((incomplete_with_circles & ~tracked).sum())
 
+    if progress is not None:
+        progress(G, G)
     # time-varying ellipse refinement of every circle used by an observation
     tic = time.perf_counter()
     sel = np.nonzero(tracked)[0]

@@ -61,6 +61,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     device = torch.device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
     t_start = time.perf_counter()
+    from ekalibr_torch.pipeline.progress import set_quiet
+
+    set_quiet(bool(cfg.get("quiet", False)))
     data = load_data(cfg.data, int(cfg.seed))
     r = data.rig
     cams = sorted(set(r.detections) | set(r.events) | set(r.frames))
@@ -98,13 +101,19 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         from ekalibr_torch.sensors.models import models_per_camera
 
         models = models_per_camera(cfg.data.get("camera_models"), list(data.rig.detections))
+        from ekalibr_torch.pipeline.progress import bar
+
+        ibar = bar("intrinsics", len(data.rig.detections), "camera")
         for name, det in data.rig.detections.items():
+            ibar.set_postfix_str(name)
             res = calibrate_intrinsics(det, model=models[name], config=icfg)
+            ibar.update(1)
             cameras[name] = res.camera
             estimated.append(name)
             intr_std[name] = (np.asarray(res.std_intrinsics, dtype=float), np.asarray(res.std_distortion, dtype=float))
             _say(f"intrinsics {name} ({models[name]}): fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
                  f"(1 sigma {np.round(intr_std[name][0], 3).tolist()}), RMS {res.rms_px:.3f} px")
+        ibar.close()
         timings["intrinsics_s"] = time.perf_counter() - t0
         _write_intrinsics(out_dir, {n: cameras[n] for n in estimated})
     missing = [n for n, c in cameras.items() if c is None]
@@ -251,7 +260,13 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
             if n in rig.events:
                 from ekalibr_torch.events import extract_grids
 
-                det, diag = extract_grids(rig.events[n], board, fcfg)
+                from ekalibr_torch.pipeline.progress import WindowProgress
+
+                bar = WindowProgress(n)
+                try:
+                    det, diag = extract_grids(rig.events[n], board, fcfg, progress=bar)
+                finally:
+                    bar.close()
                 if diag.images:
                     images[n] = diag.images
                 rate = diag.num_complete / max(1, diag.num_windows)
