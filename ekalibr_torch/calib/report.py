@@ -87,9 +87,11 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
 
 def format_report(result: CalibrationResult, truth: CalibrationResult | None = None) -> str:
     parts = ["ekalibr_torch calibration report", "=" * 32, ""]
-    warnings = (result.diagnostics or {}).get("warnings", [])
-    if warnings:
-        parts += [f"WARNING: {w}" for w in warnings] + [""]
+    from ekalibr_torch.calib.verdicts import verdicts
+
+    vs = verdicts(result)
+    if vs:  # OK / WARNING with the reason and what to do (batch health warnings included)
+        parts += ["verdicts"] + [f"  {v}" for v in vs] + [""]
     parts += [format_parameter_table(result, truth), ""]
     if result.residual_stats:
         parts.append("residuals (rms in rad/s, m/s^2, px; normalised = in units of the configured noise sigma, ~1 means "
@@ -103,11 +105,56 @@ def format_report(result: CalibrationResult, truth: CalibrationResult | None = N
     limits, excitation = diag.pop("limits", None), diag.pop("excitation", None)
     if limits or excitation:
         parts += format_limits(limits or [], excitation) + [""]
+    diag.pop("warnings", None)  # shown as verdicts
     if diag:
         parts.append("diagnostics")
-        for k, v in diag.items():
-            parts.append(f"  {k}: {v}")
+        parts += format_diagnostics(diag, indent="  ")
     return "\n".join(parts) + "\n"
+
+
+def _value(v) -> str:
+    """A diagnostic value as text: numbers to 4-5 significant digits, numpy scalars as plain numbers."""
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v)).lower()
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.5g}"
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        if len(v) > 8 and all(isinstance(x, (int, float, np.number)) for x in v):
+            return "[" + ", ".join(_value(x) for x in v[:8]) + f", ... ({len(v)} values)]"
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return str(v)
+
+
+def format_diagnostics(diag: dict, indent: str = "") -> list[str]:
+    """Diagnostics as readable lines: nested mappings as indented key: value blocks, lists of records (same
+    keys) as small tables, numbers rounded (no numpy reprs)."""
+    lines = []
+    for k, v in diag.items():
+        if isinstance(v, dict) and v:
+            if all(isinstance(x, dict) for x in v.values()) and len({tuple(x) for x in v.values()}) == 1:
+                cols = list(next(iter(v.values())))
+                lines += _records_table(k, [{"": name, **x} for name, x in v.items()], [""] + cols, indent)
+            else:
+                lines.append(f"{indent}{k}:")
+                lines += format_diagnostics(v, indent + "  ")
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v) and len({tuple(x) for x in v}) == 1:
+            lines += _records_table(k, v, list(v[0]), indent)
+        else:
+            lines.append(f"{indent}{k}: {_value(v)}")
+    return lines
+
+
+def _records_table(title: str, records: list[dict], cols: list[str], indent: str) -> list[str]:
+    cells = [[_value(r.get(c, "")) for c in cols] for r in records]
+    widths = [max(len(str(c)), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    fmt = lambda row: indent + "  " + "  ".join(str(x).ljust(w) for x, w in zip(row, widths)).rstrip()  # noqa: E731
+    return [f"{indent}{title}:", fmt(cols), fmt(["-" * w for w in widths])] + [fmt(r) for r in cells]
 
 
 def write_report(result: CalibrationResult, path, truth: CalibrationResult | None = None,

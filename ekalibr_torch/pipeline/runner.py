@@ -413,6 +413,17 @@ def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: 
         write_kalibr_imu(result, out_dir / "imu.yaml")
     if o.report:
         write_report(result, out_dir / "report.txt", truth)
+    if o.get("report_html", True) or o.get("report_pdf", True):
+        from ekalibr_torch.viz.report_doc import write_report_html, write_report_pdf
+
+        if o.get("report_html", True):
+            write_report_html(out_dir / "report.html", result, truth, extras, data.rig.detections)
+        if o.get("report_pdf", True):
+            write_report_pdf(out_dir / "report.pdf", result, truth, extras, data.rig.detections)
+    for to in o.get("exports") or []:  # VIO configs (io.export) into export/<consumer>/
+        from ekalibr_torch.io.export import export
+
+        export(result, out_dir / "export" / str(to), str(to))
     residuals = extras.get("residuals") or {}
     if o.plots and residuals:
         from ekalibr_torch.viz import plot_residuals
