@@ -1,4 +1,5 @@
 ekalibr_param: true        # write ekalibr_param.yaml (eKalibr's parameter file)
+format: yaml               # yaml | json: format of the eKalibr parameter file (ekalibr_param.yaml / .json)
 kalibr: true               # write Kalibr camchain(-imucam).yaml and imu.yaml
 report: true               # write report.txt
 plots: true               # write residuals.png

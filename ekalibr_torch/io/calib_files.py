@@ -104,8 +104,16 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
     return {"CalibParam": tree}
 
 
-def write_ekalibr_param(result: CalibrationResult, path, overwrite: bool = False) -> Path:
-    """Write eKalibr's ekalibr_param YAML (same field names and conventions as eKalibr)."""
+def write_ekalibr_param(result: CalibrationResult, path, overwrite: bool = False, fmt: str | None = None) -> Path:
+    """Write eKalibr's ekalibr_param file (same field names and conventions as eKalibr): YAML, or JSON when
+    ``fmt="json"`` or the path ends in .json (eKalibr's cereal writes both; ``read_ekalibr_param`` reads both)."""
+    fmt = (fmt or ("json" if str(path).endswith(".json") else "yaml")).lower()
+    if fmt == "json":
+        import json
+
+        return atomic_write_text(path, json.dumps(ekalibr_param_dict(result), indent=4) + "\n", overwrite)
+    if fmt != "yaml":
+        raise ConfigError(f"output.format: expected 'yaml' or 'json', got {fmt!r}")
     return atomic_write_text(path, yaml.safe_dump(ekalibr_param_dict(result), sort_keys=False), overwrite)
 
 

@@ -406,7 +406,8 @@ def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
 def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict, truth=None) -> None:
     o = cfg.output
     if o.ekalibr_param:
-        write_ekalibr_param(result, out_dir / "ekalibr_param.yaml")
+        fmt = str(o.get("format", "yaml")).lower()
+        write_ekalibr_param(result, out_dir / f"ekalibr_param.{'json' if fmt == 'json' else 'yaml'}", fmt=fmt)
     if o.kalibr and result.cameras:
         write_kalibr_camchain(result, out_dir / ("camchain-imucam.yaml" if result.imus else "camchain.yaml"))
     if o.kalibr and result.imus:

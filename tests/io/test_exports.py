@@ -242,3 +242,19 @@ def test_exports_never_overwrite_and_cli_reads_a_run(tmp_path):
     for to in EXPORTERS:
         assert any((run / "export" / to).iterdir()), to
     assert main([str(tmp_path / "nope"), "--to", "vins"]) == 2
+
+
+def test_ekalibr_param_json_round_trip(tmp_path):
+    import json
+
+    from ekalibr_torch.io.calib_files import read_ekalibr_param, write_ekalibr_param
+
+    res = rig()
+    write_ekalibr_param(res, tmp_path / "p.json", fmt="json")
+    tree = json.loads((tmp_path / "p.json").read_text())
+    assert set(tree["CalibParam"]) >= {"EXTRI", "TEMPORAL", "INTRI", "GRAVITY"}
+    back = read_ekalibr_param(tmp_path / "p.json")
+    for n in ("cam0", "cam1", "imu1"):
+        key = res.topic(n)
+        np.testing.assert_allclose(back.extrinsics[key].T_br_s(), res.extrinsics[n].T_br_s(), atol=1e-12)
+    assert back.cameras["cam1"].model == "pinhole-equi"

@@ -126,9 +126,9 @@ def read_run(run_dir) -> CalibrationResult:
     from ekalibr_torch.io.calib_files import read_ekalibr_param, read_kalibr_imu
 
     run_dir = Path(run_dir)
-    p = run_dir / "ekalibr_param.yaml"
-    if not p.exists():
-        raise DataFormatError(f"{run_dir}: not a finished run directory (no ekalibr_param.yaml)")
+    p = next((q for q in (run_dir / "ekalibr_param.yaml", run_dir / "ekalibr_param.json") if q.exists()), None)
+    if p is None:
+        raise DataFormatError(f"{run_dir}: not a finished run directory (no ekalibr_param.yaml / .json)")
     result = read_ekalibr_param(p)
     imu_yaml = run_dir / "imu.yaml"
     if imu_yaml.exists():
