@@ -253,11 +253,13 @@ def read_kalibr_imu(path) -> dict[str, dict[str, float]]:
     else by the key (``imu0``; the flat file: ``imu``)."""
     path = Path(path)
     try:
-        root = yaml.safe_load(path.read_text())
+        root = yaml.safe_load(path.read_text().replace("%YAML:1.0", ""))  # OpenCV-dialect files too
         entries = {"imu": root} if "gyroscope_noise_density" in root else {k: v for k, v in root.items()
                                                                               if isinstance(v, dict)}
         out = {}
         for key, e in entries.items():
+            if "update_rate" not in e and "rate_hz" in e:  # EuRoC's sensor.yaml: Kalibr's keys, rate_hz
+                e = {**e, "update_rate": e["rate_hz"]}
             missing = [k for k in _IMU_NOISE_KEYS if k not in e]
             if missing:
                 raise DataFormatError(f"{path}: {key}: missing Kalibr IMU key(s) {missing}")
