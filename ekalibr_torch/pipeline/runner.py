@@ -64,6 +64,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     from ekalibr_torch.pipeline.progress import set_quiet
 
     set_quiet(bool(cfg.get("quiet", False)))
+    _say(f"data: loading ({cfg.data.source}: {'simulating' if cfg.data.source == 'sim' else cfg.data.get('path')}) ...")
     data = load_data(cfg.data, int(cfg.seed))
     r = data.rig
     cams = sorted(set(r.detections) | set(r.events) | set(r.frames))
