@@ -1,6 +1,6 @@
-"""Progress bars of the app (tqdm, on stderr): one per camera in the front end (windows, windows/s, ETA) and one
-over the cameras of the intrinsics stage. Disabled by ``quiet``; the run's app.log keeps each bar's final state
-(pipeline.console drops the intermediate redraws)."""
+"""Progress bars of the app (tqdm, on stderr): one per camera in the front end (windows, windows/s, ETA), one
+over the cameras of the intrinsics stage and one per batch stage (iterations, cost). Disabled by ``quiet``; the
+run's app.log keeps each bar's final state (pipeline.console drops the intermediate redraws)."""
 from __future__ import annotations
 
 import sys
@@ -36,3 +36,35 @@ class WindowProgress:
     def close(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+class BatchProgress:
+    """``progress(message)`` of ``calib.camera_imu.batch_optimize``: its per-iteration lines ("  stage S iteration
+    i/N: cost C (...)") drive one bar per stage (iterations, cost as postfix, ETA); other lines are printed by
+    ``say`` (the bar of the stage is closed first, so the console keeps the order)."""
+
+    def __init__(self, say):
+        import re
+
+        self._say = say
+        self._bar = None
+        self._stage = None
+        self._re = re.compile(r"^\s*stage (\d+) iteration (\d+)/(\d+): cost (\S+)")
+
+    def __call__(self, msg: str) -> None:
+        m = self._re.match(msg)
+        if m is None:
+            self.close()
+            self._say(msg)
+            return
+        stage, it, total, cost = m.group(1), int(m.group(2)), int(m.group(3)), m.group(4)
+        if self._bar is None or stage != self._stage:
+            self.close()
+            self._bar, self._stage = bar(f"batch stage {stage}", total, "iter"), stage
+        self._bar.set_postfix_str(f"cost {cost}", refresh=False)
+        self._bar.update(it - self._bar.n)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None

@@ -178,8 +178,14 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # ------------------------------------------------------------------------------------- batch
     if "batch" in run:
         t0 = time.perf_counter()
-        out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                        progress=_say)
+        from ekalibr_torch.pipeline.progress import BatchProgress
+
+        bprog = BatchProgress(_say)
+        try:
+            out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
+                                            progress=bprog)
+        finally:
+            bprog.close()
         timings["batch_s"] = time.perf_counter() - t0
         final = out.result
         extras = out.extras

@@ -122,3 +122,29 @@ def test_sim_group_selects_a_scenario():
 
     with pytest.raises(ConfigError, match="data.scenario"):
         resolve_scenario("no_such_scenario", 3.0)
+
+
+def test_progress_bars_and_console_log(tmp_path, capsys):
+    """The batch's iteration lines become a bar (its final state reaches the log), other lines pass through; the
+    console tee keeps a bar's last redraw only."""
+    from ekalibr_torch.pipeline.console import tee_console
+    from ekalibr_torch.pipeline.progress import BatchProgress, set_quiet
+
+    set_quiet(False)
+    said = []
+    with tee_console(tmp_path / "app.log"):
+        p = BatchProgress(said.append)
+        for i in range(1, 4):
+            p(f"  stage 0 iteration {i}/50: cost {100 - i} (accepted, 0.1 s; 1 s in stage)")
+        p("batch stage 0: converged")
+        p.close()
+        print("plain line")
+    assert said == ["batch stage 0: converged"]
+    log = (tmp_path / "app.log").read_text()
+    assert "plain line" in log and "batch stage 0:" in log and "3/50" in log and "\r" not in log
+    set_quiet(True)
+    with tee_console(tmp_path / "quiet.log", quiet=True):
+        print("only in the log")
+    assert "only in the log" not in capsys.readouterr().out
+    assert "only in the log" in (tmp_path / "quiet.log").read_text()
+    set_quiet(False)
