@@ -127,7 +127,9 @@ def _pose_covariances(R_c_w: Tensor, t_c_w: Tensor, hmat: Tensor, rms: Tensor, n
 
 
 def _initial_poses(cv2, detections, K, dist, camera, min_points):
-    fisheye = type(camera).__name__ == "KannalaBrandt4"
+    from ekalibr_torch.sensors.models import model_name
+
+    fisheye = model_name(camera) == "pinhole-equi"
     planar = bool(np.ptp(detections.board_points[:, 2]) < 1e-9)
     flag = cv2.SOLVEPNP_IPPE if planar else cv2.SOLVEPNP_ITERATIVE
     g_idx, Rs, ts = [], [], []

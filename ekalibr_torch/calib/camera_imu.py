@@ -18,7 +18,6 @@ from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation,
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.sensors import PinholeRadtan
 from ekalibr_torch.sensors.models import model_name
 
 
@@ -254,11 +253,9 @@ class BatchOutput:
 
 def _projector(model):
     """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
-    from ekalibr_torch.sensors import project_kb4, project_radtan
+    from ekalibr_torch.sensors.models import projector
 
-    intr, dist = model.intrinsics.detach(), model.distortion.detach()
-    fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
-    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+    return projector(model)
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):

@@ -42,7 +42,6 @@ from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError
 from ekalibr_torch.lie import matrix_to_quat, so3_exp, so3_log
 from ekalibr_torch.optim import Cost
-from ekalibr_torch.sensors import PinholeRadtan
 
 Tensor = torch.Tensor
 _NS = 1_000_000_000
@@ -596,11 +595,9 @@ def _np(x) -> np.ndarray:
 
 def _projector(model):
     """Detached projection p_c (M, 3) -> (uv (M, 2), valid (M,)) with the camera's fixed intrinsics."""
-    from ekalibr_torch.sensors import project_kb4, project_radtan
+    from ekalibr_torch.sensors.models import projector
 
-    intr, dist = model.intrinsics.detach(), model.distortion.detach()
-    fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
-    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+    return projector(model)
 
 
 def _poses_in_reference(poses, R_r_c: Tensor, p_r_c: Tensor, dt_s: float):

@@ -10,27 +10,33 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.sensors.camera import CameraModel, KannalaBrandt4, PinholeRadtan
+from ekalibr_torch.sensors.camera import (CameraModel, KannalaBrandt4, PinholeRadtan, project_kb4, project_radtan,
+                                          undistort_kb4, undistort_radtan)
 
 
 @dataclass(frozen=True)
 class ModelInfo:
     """name: canonical (Kalibr CLI) spelling; cls: library class; num_dist: distortion coefficients and their
-    order; aliases: other accepted spellings (case-insensitive)."""
+    order; aliases: other accepted spellings (case-insensitive); project / undistort: the functional cores
+    ``f(x, intrinsics, dist)`` of ``sensors.camera``."""
 
     name: str
     cls: type
     num_dist: int
     dist_order: str
     aliases: tuple[str, ...]
+    project: object = None
+    undistort: object = None
 
 
 MODELS: dict[str, ModelInfo] = {
     "pinhole-radtan": ModelInfo("pinhole-radtan", PinholeRadtan, 5, "k1, k2, p1, p2, k3 (OpenCV)",
-                                ("pinhole_radtan", "radtan", "pinhole", "plumb_bob", "brown", "pinhole_brown_t2")),
+                                ("pinhole_radtan", "radtan", "pinhole", "plumb_bob", "brown", "pinhole_brown_t2"),
+                                project_radtan, undistort_radtan),
     "pinhole-equi": ModelInfo("pinhole-equi", KannalaBrandt4, 4, "k1, k2, k3, k4 (OpenCV fisheye)",
                               ("kb4", "kannala-brandt4", "kannala_brandt4", "kannala-brandt", "kannala_brandt",
-                               "equidistant", "pinhole-equidistant", "fisheye", "pinhole_fisheye")),
+                               "equidistant", "pinhole-equidistant", "fisheye", "pinhole_fisheye"),
+                              project_kb4, undistort_kb4),
 }
 _ALIASES = {a.lower(): m.name for m in MODELS.values() for a in (m.name,) + m.aliases}
 
@@ -54,6 +60,14 @@ def model_name(camera: CameraModel) -> str:
         if type(camera) is m.cls:
             return m.name
     raise ConfigError(f"camera model {type(camera).__name__} is not in the registry {sorted(MODELS)}")
+
+
+def projector(camera: CameraModel):
+    """A detached functional projection p_c (M, 3) -> (uv (M, 2), valid (M,)) with the camera's fixed intrinsics
+    (for costs that hold the intrinsics constant)."""
+    fn = MODELS[model_name(camera)].project
+    intr, dist = camera.intrinsics.detach(), camera.distortion.detach()
+    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
 
 
 def make_camera(name: str, width: int, height: int, intrinsics, distortion, where: str = "camera model"):

@@ -181,3 +181,16 @@ def test_imu_less_path_of_detections_and_recording(tmp_path):
     assert d.rig.imus == {} and d.rig.reference_imu is None and sorted(d.rig.detections) == ["cam_left", "cam_right"]
     with pytest.raises(ConfigError, match="data.imus"):
         load_data(_compose("data=recording", f"data.path={tmp_path / 'rec.npz'}", "data.imus=imu0").data, 0)
+
+
+def test_registry_projector_matches_each_model():
+    """sensors.models.projector gives the model's own projection (radtan and KB4) with detached intrinsics."""
+    from ekalibr_torch.sensors.models import projector
+
+    p = torch.tensor([[0.1, -0.05, 1.2], [-0.3, 0.2, 2.0]], dtype=torch.float64)
+    for cam in (PinholeRadtan(640, 480, 455.0, 454.0, 321.5, 242.2, dist=(-0.28, 0.09, 3e-4, -2e-4, 0.01)),
+                KannalaBrandt4(752, 480, 380.0, 381.0, 370.1, 238.7, dist=(0.01, -0.005, 0.002, -7e-4))):
+        uv, ok = projector(cam)(p)
+        want, ok2 = cam.project(p)
+        assert not uv.requires_grad and bool(ok.all() and ok2.all())
+        np.testing.assert_allclose(uv.numpy(), want.detach().numpy(), atol=1e-12)
