@@ -16,6 +16,7 @@ from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Ext
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError
 from ekalibr_torch.sensors import PinholeRadtan
+from ekalibr_torch.sensors.models import canonical_name, make_camera, model_name
 
 
 @dataclass
@@ -42,7 +43,7 @@ def truth_to_result(truth) -> CalibrationResult:
     for name, c in truth.cameras.items():
         ex[name] = Extrinsic(c.R_br_cj, c.p_br_cj, c.dt_cj_to_br)
         m = c.model
-        model = "pinhole-radtan" if isinstance(m, PinholeRadtan) else "pinhole-equi"
+        model = model_name(m)
         cams[name] = CameraCalibration(int(m.width), int(m.height), m.intrinsics.detach().numpy(),
                                        m.distortion.detach().numpy(), model, is_event_camera=(c.kind == "event"))
     # without an IMU the truth's frame br is the simulator's virtual body frame; name the first camera as the
@@ -60,12 +61,35 @@ def _no_render_kwargs() -> dict:
     return {"render": False} if "render" in inspect.signature(simulate).parameters else {}
 
 
-def load_sim(cfg, seed: int) -> LoadedData:
-    from ekalibr_torch.sim import default_scenario, load_scenario, simulate
+def resolve_scenario(scenario, duration_s: float):
+    """The simulated Scenario of ``data.scenario``: "default" / None, a mapping (the ``sim=NAME`` config group),
+    a scenario name of the package's configs/sim/ (e.g. "degenerate_pure_rotation") or a YAML path."""
+    from ekalibr_torch.sim import default_scenario, load_scenario, scenario_from_dict
 
-    scen = default_scenario(float(cfg.duration_s)) if cfg.scenario in (None, "default") else load_scenario(cfg.scenario)
-    if cfg.scenario not in (None, "default"):
-        scen.duration_s = float(cfg.duration_s)
+    if scenario in (None, "default"):
+        return default_scenario(duration_s)
+    if hasattr(scenario, "keys"):
+        scen = scenario_from_dict(scenario)
+    else:
+        path = Path(str(scenario))
+        if not path.exists():
+            from ekalibr_torch.pipeline.app import config_dir
+
+            root = config_dir()
+            named = root / "sim" / f"{scenario}.yaml" if root is not None else None
+            if named is None or not named.exists():
+                known = sorted(p.stem for p in (root / "sim").glob("*.yaml")) if root is not None else []
+                raise ConfigError(f"data.scenario: {scenario!r} is neither a file nor a scenario name {known}")
+            path = named
+        scen = load_scenario(path)
+    scen.duration_s = float(duration_s)
+    return scen
+
+
+def load_sim(cfg, seed: int) -> LoadedData:
+    from ekalibr_torch.sim import simulate
+
+    scen = resolve_scenario(cfg.get("scenario"), float(cfg.duration_s))
     scen.detection_noise_px = float(cfg.detection_noise_px)
     if not cfg.get("imus", True):  # a camera-only rig (multi-camera calibration without IMU)
         scen.imus, scen.reference_imu = [], None
@@ -80,7 +104,8 @@ def load_sim(cfg, seed: int) -> LoadedData:
     fixed = cfg.intrinsics == "truth"
     cams = {n: (c.model.copy() if fixed else None) for n, c in res.truth.cameras.items()}
     return LoadedData(rig, cams, fixed, truth_to_result(res.truth), res,
-                      f"simulated scenario {scen.name!r}, {scen.duration_s:.0f} s, seed {seed}", board=res.truth.board)
+                      f"simulated scenario {scen.name!r}, {scen.duration_s:.0f} s, seed {seed}", board=res.truth.board,
+                      extra={"gravity_norm": float(np.linalg.norm(scen.gravity_w))})
 
 
 def _camera_from_sensor_yaml(path: Path) -> PinholeRadtan:
@@ -88,12 +113,24 @@ def _camera_from_sensor_yaml(path: Path) -> PinholeRadtan:
         text = path.read_text()
         d = yaml.safe_load(text.replace("%YAML:1.0", ""))
         fx, fy, cx, cy = (float(v) for v in d["intrinsics"])
-        dist = [float(v) for v in d["distortion_coefficients"]] + [0.0]
+        dist = [float(v) for v in d["distortion_coefficients"]]
         w, h = (int(v) for v in d["resolution"])
+        equi = str(d.get("distortion_model", "radial-tangential")).lower() in ("equidistant", "equi", "fisheye")
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: expected a EuRoC sensor.yaml with resolution, intrinsics and "
                               f"distortion_coefficients ({type(exc).__name__}: {exc})") from None
-    return PinholeRadtan(w, h, fx, fy, cx, cy, dist[:5])
+    if equi:
+        return make_camera("pinhole-equi", w, h, (fx, fy, cx, cy), dist, f"{path}")
+    return PinholeRadtan(w, h, fx, fy, cx, cy, (dist + [0.0])[:5])
+
+
+def _imu_list(v, where: str) -> list:
+    """``data.imus``: a list of IMU names, or false for a camera-only (IMU-less) calibration."""
+    if v is False or v is None:
+        return []
+    if isinstance(v, str) or not hasattr(v, "__iter__"):
+        raise ConfigError(f"{where}: expected a list of IMU names or false (no IMU), got {v!r}")
+    return [str(x) for x in v]
 
 
 def load_detections(cfg) -> LoadedData:
@@ -116,12 +153,12 @@ def load_detections(cfg) -> LoadedData:
         dets[cam] = read_detections_csv(det_path, board, cam, w, h)
         cams[cam] = model if cfg.intrinsics == "file" else None
     imus = {}
-    for imu in cfg.imus:
+    for imu in _imu_list(cfg.get("imus"), "data.imus"):
         p = root / f"{imu}.csv"
         if not p.exists():
             raise ConfigError(f"data.imus: no {imu}.csv in {root}")
         imus[imu] = read_imu_csv(p, imu, noise=(float(cfg.gyro_noise_density), float(cfg.accel_noise_density)))
-    rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu)
+    rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu if imus else None)
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     if begin > 0 or dur > 0:  # e.g. calibrating parts of one recording to check repeatability
         rig = rig.window(begin, dur)
@@ -131,18 +168,28 @@ def load_detections(cfg) -> LoadedData:
 
 
 def board_from_config(b, where: str = "data.board"):
-    """CalibrationBoard from a mapping {type, cols, rows, spacing, radius_rate} (eKalibr's CirclePattern:
-    Type, Cols, Rows, SpacingMeters, RadiusRate); unknown keys are refused."""
+    """CalibrationBoard from a Kalibr ``target.yaml`` path (aprilgrid, checkerboard, circlegrid;
+    ``io.kalibr_target``) or a mapping {type, cols, rows, spacing, radius_rate, tag_spacing, marker_size,
+    dictionary} (eKalibr's CirclePattern: Type, Cols, Rows, SpacingMeters, RadiusRate); unknown keys are refused."""
     from ekalibr_torch.data.board import CalibrationBoard
 
     if b is None:
-        raise ConfigError(f"{where}: the calibration board is not given (type, cols, rows, spacing, radius_rate)")
+        raise ConfigError(f"{where}: the calibration board is not given (a Kalibr target.yaml, or a mapping with "
+                          "type, cols, rows, spacing, radius_rate)")
+    if isinstance(b, (str, Path)):
+        from ekalibr_torch.io.kalibr_target import read_kalibr_target
+
+        if not Path(b).is_file():
+            raise ConfigError(f"{where}: {b} is not a file (expected a Kalibr target.yaml or a board mapping)")
+        return read_kalibr_target(b)
     d = dict(b)
-    known = {"type", "cols", "rows", "spacing", "radius_rate"}
+    ints = {"cols", "rows"}
+    floats = {"spacing", "radius_rate", "tag_spacing", "marker_size"}
+    known = {"type", "dictionary"} | ints | floats
     if set(d) - known:
         raise ConfigError(f"{where}: unknown key(s) {sorted(set(d) - known)}; expected {sorted(known)}")
     try:
-        return CalibrationBoard(**{k: (v if k == "type" else (int(v) if k in ("cols", "rows") else float(v)))
+        return CalibrationBoard(**{k: (int(v) if k in ints else float(v) if k in floats else str(v))
                                    for k, v in d.items()})
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
@@ -176,7 +223,7 @@ def read_truth_yaml(path, rig_names) -> CalibrationResult:
                                             R_g_a=np.array(s["R_g_a"]))
         for n, c in d["cameras"].items():
             ex[names[n]] = Extrinsic(np.array(c["R_br_cj"]), np.array(c["p_br_cj"]), float(c["dt_cj_to_br"]))
-            model = "pinhole-radtan" if c["model"] == "pinhole_radtan" else "pinhole-equi"
+            model = canonical_name(c["model"], f"data.truth ({p})")
             cams[names[n]] = CameraCalibration(int(c["width"]), int(c["height"]), np.array(c["intrinsics_fx_fy_cx_cy"]),
                                                np.array(c["dist"]), model, is_event_camera=(c["kind"] == "event"))
         ref = names[d["reference_imu"]] if d.get("reference_imu") else next(iter(ex))
@@ -229,6 +276,10 @@ def load_recording(cfg) -> LoadedData:
         rig = rig.window(begin, dur).rebased()
     imus = dict(rig.imus)
     want_imus = cfg.get("imus")
+    if want_imus is False:  # camera-only calibration of a recording that has IMUs
+        want_imus = []
+    elif want_imus is not None:
+        want_imus = _imu_list(want_imus, "data.imus")
     if want_imus is not None:
         unknown = [n for n in want_imus if n not in imus]
         if unknown:
@@ -276,10 +327,17 @@ def load_recording(cfg) -> LoadedData:
 
 
 def load_data(cfg, seed: int) -> LoadedData:
+    """The configured source, then the Kalibr input files of ``data.kalibr`` (pipeline.kalibr_inputs); the lines
+    saying what those files set are in ``extra["messages"]``."""
+    from ekalibr_torch.pipeline.kalibr_inputs import apply_kalibr_inputs
+
     if cfg.source == "sim":
-        return load_sim(cfg, seed)
-    if cfg.source == "detections":
-        return load_detections(cfg)
-    if cfg.source == "recording":
-        return load_recording(cfg)
-    raise ConfigError(f"data.source: unknown source {cfg.source!r}; expected 'sim', 'detections' or 'recording'")
+        data = load_sim(cfg, seed)
+    elif cfg.source == "detections":
+        data = load_detections(cfg)
+    elif cfg.source == "recording":
+        data = load_recording(cfg)
+    else:
+        raise ConfigError(f"data.source: unknown source {cfg.source!r}; expected 'sim', 'detections' or 'recording'")
+    data.extra.setdefault("messages", []).extend(apply_kalibr_inputs(cfg.get("kalibr"), data))
+    return data
