@@ -7,3 +7,4 @@ detections: events         # events: run the event front end on the simulated ev
 detection_noise_px: 0.2
 intrinsics: estimate       # estimate: run the intrinsics stage (default); truth: start from and keep the true intrinsics
 imus: true                 # false: simulate the cameras only (no IMU: the multi-camera calibration runs)
+cameras: true              # false: simulate the IMUs only (no camera: the IMU-only multi-IMU calibration runs)

@@ -55,7 +55,9 @@ class InitConfig:
         estimate_gyro_bias: estimate constant gyro biases (reference: from the camera hand-eye pairs, then
             the spline is refitted to gyro - bias; others: in their rotation alignment). Not in eKalibr's
             initialiser, whose spline silently absorbs the bias (EuRoC's ADIS16448 has ~0.08 rad/s, which
-            costs 0.4 deg of hand-eye rotation there); needs >= 1 camera.
+            costs 0.4 deg of hand-eye rotation there). The reference's needs >= 1 camera; without one the
+            other IMUs' biases are relative to the reference's (omega_i - R^T omega_br, the spline keeping
+            the reference's bias).
         use_pose_covariance: weight the camera hand-eye refinement by each PnP pose's own rotation
             covariance (tilt of a small board ~10x less certain than its roll).
         max_position_std: lever arms with a larger predicted std [m] are unobservable (raise).
@@ -198,7 +200,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
         with torch.no_grad():
             R, dt, d = align_imu_rotation(spline_b0, t_i, g_i, estimate_time_offset=cfg.estimate_time_offsets,
                                           max_lag_s=cfg.max_lag_s, pad_s=cfg.time_padding_s, ref_t_ns=t_r,
-                                          ref_gyro=g_ref, estimate_gyro_bias=cfg.estimate_gyro_bias and bool(cam_names))
+                                          ref_gyro=g_ref, estimate_gyro_bias=cfg.estimate_gyro_bias)
         est.R_br_bi[n], est.dt_bi_to_br[n] = R, float(dt)
         est.gyro_bias[n] = d.pop("gyro_bias", torch.zeros(3, dtype=torch.float64))
         diag["imu_rotation"][n] = d

@@ -333,6 +333,13 @@ def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) ->
     return out
 
 
+def _imu_only_held(ref: str) -> set:
+    """What a batch without cameras holds at its initial value: gravity (the position spline absorbs any common
+    acceleration) and the reference IMU's biases and scale maps (absorbed by the splines); the other IMUs' biases
+    and maps are then estimated relative to the reference's."""
+    return {"gravity"} | {(k, ref) for k in ("bg", "ba", "mg", "ma", "Rga")}
+
+
 def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) -> set:
     """Priors relative to the reference IMU set the first sensor's parameter and fix it; returns the keys."""
     from ekalibr_torch.calib.priors import check_priors
@@ -402,6 +409,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     ref = rig.reference_imu
     imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
     cam_names = sorted(rig.detections)
+    # no camera (calib.multi_imu): gravity and the reference IMU's biases/maps are gauge freedoms of the splines
+    held = _imu_only_held(ref) if not cam_names else set()
     so3_spline = est.spline
     t0_ns, dt_ns = so3_spline.t0_ns, so3_spline.dt_ns
     # position spline initialisation (§5.9): camera-derived positions + reference accelerometer
@@ -496,7 +505,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         map_free = stage >= 2
         so3 = SO3Knots(cur["so3"], t0_ns, dt_ns, so3_spline.order, name="so3_knots")
         pos = RnKnots(cur["pos"], t0_ns, dt_ns, so3_spline.order, name="pos_knots")
-        grav = S2Var(cur["g"], name="gravity")
+        grav = S2Var(cur["g"], fixed="gravity" in held, name="gravity")
         V = {}
         for n in imu_names:
             is_ref = n == ref
@@ -515,7 +524,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
             V[("p", c)] = VectorVar(cur[("p", c)], name=f"p_br_cj {c}")
             V[("dt", c)] = TimeOffsetVar(cur[("dt", c)], fixed=not cfg.optimize_time_offsets, padding=pad,
                                          name=f"dt_cj_to_br {c}")
-        for key in fixed_by_prior:
+        for key in fixed_by_prior | (held - {"gravity"}):
             V[key].fixed = True
         costs = []
         for n in imu_names:

@@ -69,7 +69,8 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
     if result.gravity_w is not None:
         g = result.gravity_w
         sg = (result.diagnostics or {}).get("gravity_std_deg")
-        lines.append(f"gravity in w [m/s^2]: {_fmt3(g, 1.0, 4)} (|g| = {np.linalg.norm(g):.4f})"
+        prior = " (prior, not estimated)" if "gravity" in ((result.diagnostics or {}).get("not_estimated") or {}) else ""
+        lines.append(f"gravity in w [m/s^2]{prior}: {_fmt3(g, 1.0, 4)} (|g| = {np.linalg.norm(g):.4f})"
                      + (f", direction 1 sigma {float(np.linalg.norm(sg)):.4f} deg" if sg is not None else "")
                      + (f", direction error vs truth {errs['gravity_deg']:.4f} deg" if "gravity_deg" in errs else ""))
     for name, cam in result.cameras.items():
@@ -79,9 +80,13 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
             err = f"; error vs truth: f {errs[name]['f_pct']:.3f} %, c {errs[name]['c_px']:.3f} px"
         lines.append(f"camera {name} ({cam.model}, {cam.width}x{cam.height}): fx, fy, cx, cy = "
                      f"{_fmt3(cam.intrinsics, 1.0, 3)}{std}, dist = {_fmt3(cam.distortion, 1.0, 5)}{err}")
+    not_est = (result.diagnostics or {}).get("not_estimated", {})
     for name, imu in result.imus.items():
-        lines.append(f"imu {name}: gyro bias {_fmt3(imu.gyro_bias, 1.0, 5)} rad/s, accel bias "
-                     f"{_fmt3(imu.accel_bias, 1.0, 4)} m/s^2")
+        ne = not_est.get(name, {})
+        gb = "not estimated" if "gyro_bias" in ne else f"{_fmt3(imu.gyro_bias, 1.0, 5)} rad/s"
+        ab = "not estimated" if "accel_bias" in ne else f"{_fmt3(imu.accel_bias, 1.0, 4)} m/s^2"
+        why = f" ({'; '.join(sorted(set(ne.values())))})" if ne else ""
+        lines.append(f"imu {name}: gyro bias {gb}, accel bias {ab}{why}")
     return "\n".join(lines)
 
 

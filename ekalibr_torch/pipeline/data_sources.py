@@ -69,6 +69,8 @@ def load_sim(cfg, seed: int) -> LoadedData:
     scen.detection_noise_px = float(cfg.detection_noise_px)
     if not cfg.get("imus", True):  # a camera-only rig (multi-camera calibration without IMU)
         scen.imus, scen.reference_imu = [], None
+    if not cfg.get("cameras", True):  # an IMU-only rig (calib.multi_imu)
+        scen.cameras = []
     if cfg.detections not in ("events", "truth"):
         raise ConfigError(f"data.detections: expected 'events' or 'truth', got {cfg.detections!r}")
     use_events = cfg.detections == "events"

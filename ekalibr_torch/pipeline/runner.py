@@ -125,11 +125,22 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
         _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
         return _finish(cfg, out_dir, final, data, {}, timings, None)
+    imu_only = not data.rig.detections  # two or more IMUs and no camera: calib.multi_imu
+    if imu_only:
+        from ekalibr_torch.calib import multi_imu
+
+        multi_imu.check_imu_only_rig(data.rig)
+        _say(f"no camera: IMU-only calibration of {sorted(data.rig.imus)} (reference {data.rig.reference_imu!r}); "
+             f"{multi_imu.GRAVITY_NOTE}")
+        if data.truth is not None:  # the truth's gravity is in the board frame, the estimate's in br at t0
+            import dataclasses
+
+            data.truth = dataclasses.replace(data.truth, gravity_w=None)
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
-    if correct and board is not None and board.type != BoardType.CHESSBOARD:
+    if correct and board is not None and board.type != BoardType.CHESSBOARD and not imu_only:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
         _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
     priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None
@@ -142,7 +153,8 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # -------------------------------------------------------------------------------------- init
     if "init" in run:
         t0 = time.perf_counter()
-        init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype)
+        init = (multi_imu.initialize_multi_imu(data.rig, ccfg) if imu_only else
+                camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype))
         timings["init_s"] = time.perf_counter() - t0
         write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml")
         camera_imu.save_initial_state(init, out_dir / "stages" / "init")
@@ -158,8 +170,8 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # ------------------------------------------------------------------------------------- batch
     if "batch" in run:
         t0 = time.perf_counter()
-        out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                        progress=_say)
+        out = (multi_imu.batch_multi_imu(data.rig, init, ccfg, progress=_say) if imu_only else
+               camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype, progress=_say))
         timings["batch_s"] = time.perf_counter() - t0
         final = out.result
         extras = out.extras

@@ -1,0 +1,97 @@
+#!/usr/bin/env python
+"""IMU-only multi-IMU calibration benchmark (ekalibr_torch.calib.multi_imu): simulated rigs without a camera,
+hand-held at 1 rad/s RMS, against the simulator's truth.
+
+Rigs: "two" = the default scenario's two 200 Hz IMUs (60 mm apart, 4 ms offset); "three" =
+configs/sim/imu_only_three.yaml (a third 400 Hz IMU, -6 ms). For every rig and seed: initialisation then the
+three batch stages; errors of each non-reference IMU's rotation (deg), time offset (ms) and lever arm (mm),
+and per component whether the error is inside 3 reported sigma.
+
+Usage: python scripts/bench_imu_only.py [--seeds 3] [--duration 20] [--rigs two three] [--knot-dt 0.05]
+Ends with one JSON line: rot_err_deg_max, dt_err_ms_max, p_err_mm_max, fraction_within_3sigma (over every
+component of every estimated extrinsic), plus per-rig maxima and seconds per calibration.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ekalibr_torch.calib.camera_imu import CameraImuConfig
+from ekalibr_torch.calib.multi_imu import calibrate_multi_imu
+from ekalibr_torch.lie import so3_log
+from ekalibr_torch.pipeline.data_sources import truth_to_result
+from ekalibr_torch.sim import default_scenario, load_scenario, simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def scenario(rig: str, duration_s: float):
+    if rig == "two":
+        sc = default_scenario(duration_s)
+        sc.cameras = []
+    else:
+        sc = load_scenario(ROOT / "configs" / "sim" / "imu_only_three.yaml")
+        sc.duration_s = duration_s
+    return sc
+
+
+def z_scores(est, tru) -> np.ndarray:
+    """Per component (rotation tangent x3, lever arm x3, offset) error / reported sigma."""
+    dR = so3_log(torch.as_tensor(est.R_br_s.T @ tru.R_br_s)).numpy()  # right perturbation, as the std devs
+    z_r = np.degrees(dR) / est.std_rot_deg
+    z_p = (tru.p_br_s - est.p_br_s) * 1e3 / est.std_p_mm
+    z_t = (tru.dt_s_to_br - est.dt_s_to_br) * 1e3 / est.std_dt_ms
+    return np.concatenate([z_r, z_p, [z_t]])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--rigs", nargs="+", default=["two", "three"], choices=["two", "three"])
+    ap.add_argument("--knot-dt", type=float, default=0.05)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rows, zs, per_rig, secs = [], [], {}, []
+    for rig in args.rigs:
+        for seed in range(args.seeds):
+            sim = simulate(scenario(rig, args.duration), seed=seed, render=False)
+            truth = truth_to_result(sim.truth)
+            t0 = time.perf_counter()
+            out = calibrate_multi_imu(sim.rig, CameraImuConfig(knot_dt_s=args.knot_dt))
+            secs.append(time.perf_counter() - t0)
+            for n, e in out.result.extrinsics.items():
+                if n == out.result.reference:
+                    continue
+                t = truth.extrinsics[n]
+                rot = float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy())))
+                p = float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3)
+                dt = float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3)
+                z = z_scores(e, t)
+                zs.append(z)
+                rows.append((rig, seed, n, rot, p, dt, float(np.abs(z).max())))
+                r = per_rig.setdefault(rig, {"rot_err_deg_max": 0.0, "p_err_mm_max": 0.0, "dt_err_ms_max": 0.0})
+                r["rot_err_deg_max"] = max(r["rot_err_deg_max"], rot)
+                r["p_err_mm_max"] = max(r["p_err_mm_max"], p)
+                r["dt_err_ms_max"] = max(r["dt_err_ms_max"], dt)
+                print(f"{rig:<6} seed {seed} {n:<10} rot {rot:.4f} deg  p {p:.3f} mm  dt {dt:.4f} ms  "
+                      f"(1 sigma {np.linalg.norm(e.std_rot_deg):.4f} deg, {np.linalg.norm(e.std_p_mm):.3f} mm, "
+                      f"{e.std_dt_ms:.4f} ms; max |z| {np.abs(z).max():.2f})  {secs[-1]:.1f} s", flush=True)
+    z = np.concatenate(zs)
+    res = {"rot_err_deg_max": round(max(r[3] for r in rows), 5), "dt_err_ms_max": round(max(r[5] for r in rows), 5),
+           "p_err_mm_max": round(max(r[4] for r in rows), 4),
+           "fraction_within_3sigma": round(float(np.mean(np.abs(z) <= 3.0)), 4),
+           "rms_z": round(float(np.sqrt(np.mean(z ** 2))), 3), "components": int(z.size),
+           "per_rig": {k: {kk: round(vv, 5) for kk, vv in v.items()} for k, v in per_rig.items()},
+           "seeds": args.seeds, "duration_s": args.duration, "seconds_per_calibration": round(float(np.mean(secs)), 2)}
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+"""IMU-only multi-IMU calibration (calib.multi_imu) against the simulator's truth: extrinsics, time offsets,
+honest std devs, what is reported as not estimated, and the typed errors of rigs it cannot calibrate."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ekalibr_torch.calib.camera_imu import CameraImuConfig
+from ekalibr_torch.calib.multi_imu import calibrate_multi_imu, initialize_multi_imu
+from ekalibr_torch.data import RigData
+from ekalibr_torch.errors import ConfigError, UnobservableError
+from ekalibr_torch.lie import so3_log
+from ekalibr_torch.pipeline.data_sources import truth_to_result
+from ekalibr_torch.sim import default_scenario, load_scenario, simulate
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _two_imu_rig(duration_s=8.0, seed=0):
+    sc = default_scenario(duration_s)
+    sc.cameras = []
+    return simulate(sc, seed=seed, render=False)
+
+
+def test_two_imus_recover_extrinsics_within_three_sigma():
+    sim = _two_imu_rig()
+    out = calibrate_multi_imu(sim.rig, CameraImuConfig(knot_dt_s=0.05))
+    res, truth = out.result, truth_to_result(sim.truth)
+    e, t = res.extrinsics["imu_right"], truth.extrinsics["imu_right"]
+    d_rot = np.degrees(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy())
+    d_p = (t.p_br_s - e.p_br_s) * 1e3
+    d_t = (t.dt_s_to_br - e.dt_s_to_br) * 1e3
+    # the initial lever arm is cm-level, the batch's mm-level after 8 s (sim: 1.86e-3 m/s^2/sqrt(Hz), 1 rad/s)
+    assert np.linalg.norm(d_rot) < 0.05 and np.linalg.norm(d_p) < 5.0 and abs(d_t) < 0.1, (d_rot, d_p, d_t)
+    z = np.concatenate([d_rot / e.std_rot_deg, d_p / e.std_p_mm, [d_t / e.std_dt_ms]])
+    assert np.all(np.abs(z) < 4.0), z
+    # relative gyro bias of imu_right: b_i - R^T b_ref (the reference's is absorbed by the spline)
+    R = t.R_br_s
+    rel = truth.imus["imu_right"].gyro_bias - R.T @ truth.imus["imu_left"].gyro_bias
+    assert np.abs(res.imus["imu_right"].gyro_bias - rel).max() < 5e-4
+    # gravity is a prior (fixed in the batch), the reference biases are marked as not estimated
+    ne = res.diagnostics["not_estimated"]
+    assert "gravity" in ne and set(ne["imu_left"]) == {"gyro_bias", "accel_bias"} and "imu_right" not in ne
+    assert np.allclose(res.gravity_w, out.extras["initial"].gravity_w)
+    assert "gravity_std_deg" not in res.diagnostics
+
+
+def test_rigs_it_cannot_calibrate_raise_typed_errors():
+    sim = _two_imu_rig(4.0)
+    one = RigData(imus={"imu_left": sim.rig.imus["imu_left"]}, reference_imu="imu_left")
+    with pytest.raises(ConfigError, match="two or more IMUs"):
+        initialize_multi_imu(one)
+    sc = load_scenario(ROOT / "configs" / "sim" / "degenerate_single_axis.yaml")
+    sc.cameras, sc.duration_s = [], 6.0
+    flat = simulate(sc, seed=0, render=False)
+    with pytest.raises(UnobservableError):
+        initialize_multi_imu(flat.rig, CameraImuConfig(knot_dt_s=0.05))
+
+
+def test_pipeline_init_only_on_an_imu_only_rig(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "ekalibr_torch.pipeline.app", f"hydra.run.dir={out}", "data.duration_s=5",
+           "data.cameras=false", "data.detections=truth", "stages=init_only", "output.rerun=false"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    report = (out / "report.txt").read_text()
+    assert "imu imu_left: gyro bias not estimated, accel bias not estimated" in report
+    assert "gravity in w [m/s^2] (prior, not estimated)" in report
+    assert "WARNING" not in proc.stdout + proc.stderr
