@@ -54,6 +54,9 @@ class CameraImuConfig:
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
+    correspondences: "window" (one per circle at the observation time) or "async" (event cameras: the
+    time-varying centre sampled every async_step_s across its events, each sample at its own time, weighted for
+    their correlation; ``calib.correspondences``).
     """
 
     knot_dt_s: float | str = 0.05
@@ -71,6 +74,8 @@ class CameraImuConfig:
     priors: tuple = ()
     circle_radius_m: float | None = None
     noise_reestimation_rounds: int = 2
+    correspondences: str = "window"
+    async_step_s: float = 0.005
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -87,7 +92,9 @@ class CameraImuConfig:
                    bias_knot_dt_s=float(batch.get("bias_knot_dt_s", cls.bias_knot_dt_s)),
                    estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
                    circle_radius_m=batch.get("circle_radius_m"),
-                   noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)))
+                   noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)),
+                   correspondences=str(batch.get("correspondences", cls.correspondences)),
+                   async_step_s=float(batch.get("async_step_s", cls.async_step_s)))
 
 
 def _knot_dt(value) -> float | str:
@@ -285,16 +292,18 @@ MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged,
 NOISE_FACTOR_TOLERANCE = 1.2  # re-estimation stops when every group's factor is within [1/1.2, 1.2]
 
 
-def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE) -> dict:
+def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, counts: dict | None = None) -> dict:
     """{group: factor} by which each noise sigma should be multiplied so that its residuals are 1 sigma RMS,
     from the robust (loss-weighted) chi^2 per degree of freedom; {} when every factor is within
-    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart)."""
+    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart).
+    ``counts``: {group: number of independent observations} where it differs from the residual count
+    (correlated asynchronous samples, ``calib.correspondences``)."""
     out = {}
     for name in sigmas:
         st = stats.get(name)
         if st is None or st.count * st.dim < 10:
             continue
-        f = (2.0 * st.cost / (st.count * st.dim)) ** 0.5
+        f = (2.0 * st.cost / ((counts or {}).get(name, st.count) * st.dim)) ** 0.5
         if np.isfinite(f) and f > 0:
             out[name] = float(np.clip(f, 1e-2, 1e2))
     if all(1.0 / tolerance <= f <= tolerance for f in out.values()):
@@ -484,10 +493,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype)
     if fixed_by_prior:
         say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")
-    obs = {}
-    for c in cam_names:
-        _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
-        obs[c] = (t_obs, uv, pts)
+    from ekalibr_torch.calib.correspondences import visual_correspondences
+
+    obs = {c: visual_correspondences(rig.detections[c], cfg.correspondences, cfg.async_step_s, dtype)
+           for c in cam_names}
     pad = cfg.time_offset_padding_s
     for c in cam_names:
         sig[f"reprojection {c}"] = cfg.camera_sigma_px
@@ -539,9 +548,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 costs.append(BiasRandomWalk(V[("bg", n)], r.gyro_random_walk, bias_dt[n], name=f"gyro bias walk {n}"))
                 costs.append(BiasRandomWalk(V[("ba", n)], r.accel_random_walk, bias_dt[n], name=f"accel bias walk {n}"))
         for c in cam_names:
-            t_obs, uv, pts = obs[c]
-            costs.append(VisualProjectionCost(t_obs, uv, pts, so3, pos, _projector(cameras[c]), V[("R", c)],
-                                              V[("p", c)], V[("dt", c)], weight=1.0 / sig[f"reprojection {c}"],
+            o = obs[c]
+            costs.append(VisualProjectionCost(o.t_ns, o.uv, o.points_w, so3, pos, _projector(cameras[c]), V[("R", c)],
+                                              V[("p", c)], V[("dt", c)], weight=o.weight_scale / sig[f"reprojection {c}"],
                                               loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}"))
         costs += _prior_costs(cfg.priors, V, ref)
         costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
@@ -560,7 +569,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         for key, var in V.items():
             cur[key] = sol[var]
         if i_sched == len(schedule) and rounds < cfg.noise_reestimation_rounds:
-            factors = noise_factors(residual_statistics(sol), sig)
+            factors = noise_factors(residual_statistics(sol), sig,
+                                    counts={f"reprojection {c}": o.effective_count for c, o in obs.items()})
             if factors:
                 rounds += 1
                 for k, f in factors.items():
