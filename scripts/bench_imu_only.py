@@ -8,6 +8,9 @@ three batch stages; errors of each non-reference IMU's rotation (deg), time offs
 and per component whether the error is inside 3 reported sigma.
 
 Usage: python scripts/bench_imu_only.py [--seeds 3] [--duration 20] [--rigs two three] [--knot-dt 0.05]
+       python scripts/bench_imu_only.py --sweep 0.1 0.25 0.5 1.0 [--duration 10]   (how much motion is needed:
+       the two-IMU rig at each angular-rate RMS, rad/s; prints the excitation report next to the 1-sigma std devs
+       and errors, and a JSON line {"sweep": [...]})
 Ends with one JSON line: rot_err_deg_max, dt_err_ms_max, p_err_mm_max, fraction_within_3sigma (over every
 component of every estimated extrinsic), plus per-rig maxima and seconds per calibration.
 """
@@ -49,6 +52,38 @@ def z_scores(est, tru) -> np.ndarray:
     return np.concatenate([z_r, z_p, [z_t]])
 
 
+def sweep(args) -> None:
+    """Lever-arm / rotation / offset std devs and errors of the two-IMU rig against the excitation."""
+    from ekalibr_torch.errors import UnobservableError
+
+    out = []
+    for rate in args.sweep:
+        sc = scenario("two", args.duration)
+        sc.trajectory.angular_rate_rms = float(rate)
+        sim = simulate(sc, seed=0, render=False)
+        t = truth_to_result(sim.truth).extrinsics["imu_right"]
+        row = {"angular_rate_rms_rad_s": rate}
+        try:
+            res = calibrate_multi_imu(sim.rig, CameraImuConfig(knot_dt_s=args.knot_dt)).result
+        except UnobservableError as exc:
+            row["unobservable"] = str(exc)[:200]
+            out.append(row)
+            print(f"rate {rate:.2f} rad/s: UNOBSERVABLE: {exc}", flush=True)
+            continue
+        e = res.extrinsics["imu_right"]
+        ex = res.diagnostics["excitation"]["imu_left"]
+        row.update({"excitation_rate_rms_rad_s": ex["angular_rate_rms_total_rad_s"], "tilt_rms_deg": ex["tilt_rms_deg"],
+                    "std_p_mm": round(float(np.linalg.norm(e.std_p_mm)), 4),
+                    "std_rot_deg": round(float(np.linalg.norm(e.std_rot_deg)), 5),
+                    "std_dt_ms": round(float(e.std_dt_ms), 5),
+                    "p_err_mm": round(float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3), 4),
+                    "rot_err_deg": round(float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy()))), 5),
+                    "dt_err_ms": round(float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3), 5)})
+        out.append(row)
+        print(json.dumps(row), flush=True)
+    print(json.dumps({"sweep": out, "duration_s": args.duration}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
@@ -56,8 +91,11 @@ def main() -> None:
     ap.add_argument("--rigs", nargs="+", default=["two", "three"], choices=["two", "three"])
     ap.add_argument("--knot-dt", type=float, default=0.05)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--sweep", type=float, nargs="+", default=None, help="angular-rate RMS values, rad/s")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.sweep:
+        return sweep(args)
     rows, zs, per_rig, secs = [], [], {}, []
     for rig in args.rigs:
         for seed in range(args.seeds):

@@ -19,6 +19,10 @@ batch:
   estimate_gyro_rotation: false  # free each IMU's accel-to-gyro rotation R_g_a in the last stage (weak)
   circle_centre_correction: true  # circle grids: correct imaged-ellipse centres to projected circle centres
   noise_reestimation_rounds: 2  # rescale each sensor's noise to its residual RMS and re-solve (0: configured noise, eKalibr)
+  correspondences: window    # event cameras: window (centre at the window time) | async (eKalibr: centres sampled across their events)
+  async_step_s: 0.005        # async: sample spacing of the time-varying centres [s]
+  segment_max_gap_s: 0.5     # board-tracking gaps this long split the batch into segments (0: off)
+  segment_min_length_s: 1.0  # shorter segments are dropped
   priors_path: null          # eKalibr spat-temp-priori.yaml (fixed relative to the reference IMU, 1e4 soft otherwise)
 multi_camera:              # rigs without an IMU and >= 2 cameras (eKalibr-Stereo); unset keys fall back to batch.*
   reference_camera: null   # null: the camera whose continuous segments cover the longest time

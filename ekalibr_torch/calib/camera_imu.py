@@ -57,6 +57,9 @@ class CameraImuConfig:
     correspondences: "window" (one per circle at the observation time) or "async" (event cameras: the
     time-varying centre sampled every async_step_s across its events, each sample at its own time, weighted for
     their correlation; ``calib.correspondences``).
+    segment_max_gap_s, segment_min_length_s: board-tracking gaps at least this long split the batch into segments
+    (eKalibr 0.5 s, 1.0 s; ``calib.segments``): observations and IMU factors only inside segments longer than the
+    minimum. A recording with one segment is unchanged. 0 turns it off (one trajectory, IMU factors everywhere).
     """
 
     knot_dt_s: float | str = 0.05
@@ -76,6 +79,8 @@ class CameraImuConfig:
     noise_reestimation_rounds: int = 2
     correspondences: str = "window"
     async_step_s: float = 0.005
+    segment_max_gap_s: float = 0.5
+    segment_min_length_s: float = 1.0
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -94,7 +99,9 @@ class CameraImuConfig:
                    circle_radius_m=batch.get("circle_radius_m"),
                    noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)),
                    correspondences=str(batch.get("correspondences", cls.correspondences)),
-                   async_step_s=float(batch.get("async_step_s", cls.async_step_s)))
+                   async_step_s=float(batch.get("async_step_s", cls.async_step_s)),
+                   segment_max_gap_s=float(batch.get("segment_max_gap_s", cls.segment_max_gap_s)),
+                   segment_min_length_s=float(batch.get("segment_min_length_s", cls.segment_min_length_s)))
 
 
 def _knot_dt(value) -> float | str:
@@ -272,15 +279,17 @@ def _camera_position_samples(est_poses, R_br_c, p_br_c):
     return t, p
 
 
-def _stats_dict(stats, sigmas=None, noise_scale=None) -> dict:
+def _stats_dict(stats, sigmas=None, noise_scale=None, counts=None) -> dict:
     """Per group: count, rms (physical units: rad/s, m/s^2, px, where the group's sigma is known), normalised_rms
     (in units of the *configured* sigma), noise_factor (re-estimation factor, 1 when none), chi2 per dof and the
-    largest residual norm (both in units of the final sigma)."""
-    sigmas, noise_scale = sigmas or {}, noise_scale or {}
+    largest residual norm (both in units of the final sigma). ``counts``: independent observations of groups
+    whose residuals are down-weighted for their correlation (asynchronous samples): their rms is per observation."""
+    sigmas, noise_scale, counts = sigmas or {}, noise_scale or {}, counts or {}
     out = {}
     for n, s in stats.items():
         f = noise_scale.get(n, 1.0)
-        out[n] = {"count": s.count, "rms": s.rms * sigmas[n] if n in sigmas else s.rms, "normalised_rms": s.rms * f,
+        c = (s.count / counts[n]) ** 0.5 if counts.get(n) else 1.0
+        out[n] = {"count": s.count, "rms": c * (s.rms * sigmas[n] if n in sigmas else s.rms), "normalised_rms": c * s.rms * f,
                   "noise_factor": f, "chi2_per_dof": s.chi2_per_dof, "max_norm": s.max_norm}
     return out
 
@@ -394,8 +403,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     """eKalibr's continuous-time batch optimisation (pipeline §5.9, §6): position-spline initialisation, then
     ``cfg.batch_stages`` cumulative stages over splines, gravity and every extrinsic / offset / IMU intrinsic.
 
-    Uses one spline pair over the reference IMU's span (eKalibr's segmentation only matters for recordings
-    with long gaps in the board observations; here knot regularisation keeps unobserved knots determined).
+    Uses one spline pair over the reference IMU's span. Gaps in board tracking longer than
+    ``cfg.segment_max_gap_s`` split it into segments (``calib.segments``): disjoint knot ranges with their own
+    observations and IMU factors, the knots in the gaps tied by a weak knot-difference chain.
     """
     from ekalibr_torch.align import board_poses
     from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
@@ -445,6 +455,19 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         data[n] = (t[sl], g[sl], a[sl])
         sig[f"gyro {n}"] = imu[n].gyro_noise_density * imu[n].rate_hz ** 0.5
         sig[f"accel {n}"] = imu[n].accel_noise_density * imu[n].rate_hz ** 0.5
+    from ekalibr_torch.calib.correspondences import visual_correspondences
+    from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
+
+    obs = {c: visual_correspondences(rig.detections[c], cfg.correspondences, cfg.async_step_s, dtype)
+           for c in cam_names}
+    # board-tracking gaps (eKalibr §5.7): observations and IMU factors only inside the segments
+    timeline, seg_t = segment_batch_inputs(rig.detections, res0.extrinsics, data, obs, cfg.segment_max_gap_s,
+                                           cfg.segment_min_length_s)
+    eff_counts = {f"reprojection {c}": o.effective_count for c, o in obs.items() if o.samples_per_circle != 1.0}
+    if seg_t is not None:
+        say(f"batch: {len(timeline.segments)} segments of board tracking, gaps "
+            + ", ".join(f"{n:.2f} s at {a:.2f} s" for a, n in timeline.gaps) + "; IMU factors inside the segments only")
+        pos_costs += gap_bridges([pos0], seg_t)
     t_r, _, a_r = data[ref]
     ab_ref = torch.as_tensor(res0.imus[ref].accel_bias, dtype=dtype)
     pos_costs.append(AccelCost(t_r, a_r - ab_ref, so3_fixed, pos0, g0, weight=1.0 / sig[f"accel {ref}"], name="accel init"))
@@ -493,10 +516,6 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype)
     if fixed_by_prior:
         say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")
-    from ekalibr_torch.calib.correspondences import visual_correspondences
-
-    obs = {c: visual_correspondences(rig.detections[c], cfg.correspondences, cfg.async_step_s, dtype)
-           for c in cam_names}
     pad = cfg.time_offset_padding_s
     for c in cam_names:
         sig[f"reprojection {c}"] = cfg.camera_sigma_px
@@ -555,6 +574,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         costs += _prior_costs(cfg.priors, V, ref)
         costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
         costs.append(KnotRegularization(pos, cfg.knot_regularization, name="pos regularisation"))
+        if seg_t is not None:
+            costs += gap_bridges([so3, pos], seg_t)
         problem = Problem(costs)
         t_stage = time.perf_counter()
 
@@ -569,8 +590,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         for key, var in V.items():
             cur[key] = sol[var]
         if i_sched == len(schedule) and rounds < cfg.noise_reestimation_rounds:
-            factors = noise_factors(residual_statistics(sol), sig,
-                                    counts={f"reprojection {c}": o.effective_count for c, o in obs.items()})
+            factors = noise_factors(residual_statistics(sol), sig, counts=eff_counts)
             if factors:
                 rounds += 1
                 for k, f in factors.items():
@@ -627,12 +647,14 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
     if cov is not None:
         diag["limits"] = [lim.as_dict() for lim in parameter_limits(cov.matrix, covariance_blocks(cov))]
+    if timeline is not None:
+        diag["timeline"] = timeline.as_dict()
     diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel) for n in imu_names}
     if bias_w:
         diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
                                   "gyro_bias": _np(cur[("bg", n)]).reshape(-1, 3).round(7).tolist(),
                                   "accel_bias": _np(cur[("ba", n)]).reshape(-1, 3).round(6).tolist()} for n in bias_w}
-    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale), diag)
+    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale, eff_counts), diag)
     # residuals for plots, in physical units
     residuals = {}
     with torch.no_grad():

@@ -1,0 +1,62 @@
+"""Timeline segments of the camera-IMU batch (calib.segments): where the timeline breaks, what is kept, and
+which knots the gap chain ties."""
+import numpy as np
+import torch
+
+from ekalibr_torch.calib.correspondences import visual_correspondences
+from ekalibr_torch.calib.result import Extrinsic
+from ekalibr_torch.calib.segments import break_timeline, gap_bridges, segment_batch_inputs
+from ekalibr_torch.data import GridDetections
+from ekalibr_torch.optim import RnKnots
+
+S = 1_000_000_000
+
+
+def _det(t_s, name="cam"):
+    t = np.round(np.asarray(t_s) * S).astype(np.int64)
+    g = t.shape[0]
+    px = np.full((g, 2, 2), 100.0)
+    return GridDetections(t, px, np.ones((g, 2), bool), np.array([[0.0, 0, 0], [0.05, 0, 0]]), 346, 260, name)
+
+
+def test_gaps_of_half_a_second_split_and_short_segments_are_dropped():
+    # 20 Hz tracking 0-3 s, gap 2 s, 5-8 s, gap 0.3 s (kept together), 8.3-9 s, gap 1 s, an 0.5 s stub
+    t = np.concatenate([np.arange(0, 3.001, 0.05), np.arange(5, 8.001, 0.05), np.arange(8.3, 9.001, 0.05),
+                        np.arange(10, 10.501, 0.05)])
+    tl = break_timeline({"cam": _det(t)}, {"cam": 0.0}, 0.5, 1.0)
+    seg = [(a / S, b / S) for a, b in tl.segments]
+    # the 0.3 s gap does not split 5-9 s; the 0.5 s stub after the 1 s gap is too short
+    assert np.allclose(seg, [(0, 3), (5, 9)], atol=1e-6)
+    assert np.allclose(tl.gaps, [(3.0, 2.0)], atol=1e-6)
+    # the camera's offset moves the segments onto the reference clock; a second camera fills the gap
+    tl2 = break_timeline({"cam": _det(t), "cam2": _det(np.arange(2.8, 5.2, 0.05), "cam2")},
+                         {"cam": 0.01, "cam2": 0.0}, 0.5, 1.0)
+    assert len(tl2.segments) == 1 and abs(tl2.segments[0][0] / S - 0.01) < 1e-6
+
+
+def test_batch_inputs_are_restricted_to_the_segments_only_when_there_are_gaps():
+    t_cam = np.concatenate([np.arange(0, 3.001, 0.05), np.arange(5, 8.001, 0.05)])
+    det = _det(t_cam)
+    t_imu = torch.arange(0, 8 * S + 1, 5_000_000, dtype=torch.int64)
+    data = {"imu0": (t_imu, torch.zeros(t_imu.shape[0], 3), torch.zeros(t_imu.shape[0], 3))}
+    obs = {"cam": visual_correspondences(det)}
+    ex = {"imu0": Extrinsic(), "cam": Extrinsic(dt_s_to_br=0.0)}
+    tl, stamps = segment_batch_inputs({"cam": det}, ex, data, obs, 0.5, 1.0)
+    t_kept = data["imu0"][0].numpy() * 1e-9
+    assert len(tl.segments) == 2 and not np.any((t_kept > 3.0 + 1e-9) & (t_kept < 5.0 - 1e-9))
+    assert t_kept.shape[0] == 601 + 601 - 0  # 0-3 s and 5-8 s at 200 Hz, both ends included
+    assert obs["cam"].t_ns.shape[0] == 2 * t_cam.shape[0] and stamps.shape[0] == t_kept.shape[0] + 2 * t_cam.shape[0]
+    # knots inside the gap (plus the edge knots whose support barely meets data) are chained
+    knots = RnKnots(torch.zeros(170, 3, dtype=torch.float64), -S // 10, 50_000_000, 4, name="pos")
+    (bridge,) = gap_bridges([knots], stamps)
+    first = bridge.first.numpy()
+    k_gap = (np.arange(170) * 0.05 - 0.1)  # knot times
+    inner = k_gap[first][(k_gap[first] > 0.5) & (k_gap[first] < 7.5)]  # the grid's ends are weak too
+    assert np.all((inner > 2.8) & (inner < 5.1)), inner
+    assert inner.shape[0] >= int(2.0 / 0.05) - 3
+    # without gaps nothing changes
+    data2 = {"imu0": (t_imu, torch.zeros(t_imu.shape[0], 3), torch.zeros(t_imu.shape[0], 3))}
+    det2 = _det(np.arange(0, 8.001, 0.05))
+    obs2 = {"cam": visual_correspondences(det2)}
+    tl2, stamps2 = segment_batch_inputs({"cam": det2}, ex, data2, obs2, 0.5, 1.0)
+    assert len(tl2.segments) == 1 and stamps2 is None and data2["imu0"][0] is t_imu
