@@ -91,6 +91,7 @@ def summary(rows: list, secs: list) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--step", type=float, default=0.005)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/bench_async"))
@@ -101,7 +102,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     rows = {m: [] for m in args.modes}
     secs = {m: [] for m in args.modes}
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         rig, truth, cams, radius = detections(seed, args.duration, args.cache)
         if args.frontend_only:
             continue
