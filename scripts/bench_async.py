@@ -62,7 +62,7 @@ def detections(seed: int, duration: float, cache: Path):
 
 
 def errors(result, truth) -> list[tuple]:
-    """(sensor, rot_deg, p_mm, dt_ms, z (7,)) of every non-reference sensor."""
+    """(sensor, rot_deg, p_mm, dt_ms, z (7,), (std rot deg, std p mm, std dt ms)) of every non-reference sensor."""
     rows = []
     for n, e in result.extrinsics.items():
         if n == result.reference or n not in truth.extrinsics:
@@ -72,20 +72,24 @@ def errors(result, truth) -> list[tuple]:
         d_p = (t.p_br_s - e.p_br_s) * 1e3
         d_t = (t.dt_s_to_br - e.dt_s_to_br) * 1e3
         z = np.concatenate([d_r / e.std_rot_deg, d_p / e.std_p_mm, [d_t / e.std_dt_ms]])
-        rows.append((n, float(np.linalg.norm(d_r)), float(np.linalg.norm(d_p)), float(abs(d_t)), z))
+        rows.append((n, float(np.linalg.norm(d_r)), float(np.linalg.norm(d_p)), float(abs(d_t)), z,
+                     (float(np.linalg.norm(e.std_rot_deg)), float(np.linalg.norm(e.std_p_mm)), float(e.std_dt_ms))))
     return rows
 
 
 def summary(rows: list, secs: list) -> dict:
     r = np.array([x[1:4] for x in rows])
     z = np.concatenate([x[4] for x in rows])
+    sd = np.array([x[5] for x in rows])
     return {"rot_err_deg_max": round(float(r[:, 0].max()), 5), "p_err_mm_max": round(float(r[:, 1].max()), 4),
             "dt_err_ms_max": round(float(r[:, 2].max()), 5),
             "rot_err_deg_rms": round(float(np.sqrt(np.mean(r[:, 0] ** 2))), 5),
             "p_err_mm_rms": round(float(np.sqrt(np.mean(r[:, 1] ** 2))), 4),
             "dt_err_ms_rms": round(float(np.sqrt(np.mean(r[:, 2] ** 2))), 5),
             "fraction_within_3sigma": round(float(np.mean(np.abs(z) <= 3)), 4),
-            "rms_z": round(float(np.sqrt(np.mean(z ** 2))), 3), "seconds_per_batch": round(float(np.mean(secs)), 1)}
+            "rms_z": round(float(np.sqrt(np.mean(z ** 2))), 3),
+            "std_rot_deg_mean": round(float(sd[:, 0].mean()), 5), "std_p_mm_mean": round(float(sd[:, 1].mean()), 4),
+            "std_dt_ms_mean": round(float(sd[:, 2].mean()), 5), "seconds_per_batch": round(float(np.mean(secs)), 1)}
 
 
 def main() -> None:
@@ -112,8 +116,9 @@ def main() -> None:
             t0 = time.perf_counter()
             out = batch_optimize(rig, cams, init, cfg)
             secs[mode].append(time.perf_counter() - t0)
-            for n, rot, p, dt, z in errors(out.result, truth):
-                rows[mode].append((n, rot, p, dt, z))
+            for row in errors(out.result, truth):
+                n, rot, p, dt, z, _ = row
+                rows[mode].append(row)
                 print(f"seed {seed} {mode:<6} {n:<10} rot {rot:.4f} deg  p {p:.3f} mm  dt {dt:.4f} ms  "
                       f"max |z| {np.abs(z).max():.2f}", flush=True)
             ns = out.result.diagnostics.get("noise_scale", {})

@@ -70,8 +70,9 @@ def main() -> None:
             out = batch_optimize(rig, cams, init, cfg)
             tl = out.result.diagnostics.get("timeline")
             nseg[v] = len(tl["segments_s"]) if tl else 1
-            for n, rot, p, dt, z in ba.errors(out.result, truth_to_result(sim.truth)):
-                rows[v].append((n, rot, p, dt, z))
+            for row in ba.errors(out.result, truth_to_result(sim.truth)):
+                n, rot, p, dt, z, _ = row
+                rows[v].append(row)
                 print(f"seed {seed} {v:<16} {n:<10} rot {rot:.4f} deg  p {p:.3f} mm  dt {dt:.4f} ms  "
                       f"max |z| {np.abs(z).max():.2f}", flush=True)
     res = {v: dict(ba.summary(rows[v], [0.0]), segments=nseg[v]) for v in variants}
@@ -80,6 +81,8 @@ def main() -> None:
     res["ratio_p_err"] = round(res["gaps"]["p_err_mm_max"] / res["no_gaps"]["p_err_mm_max"], 3)
     res["ratio_rot_err"] = round(res["gaps"]["rot_err_deg_max"] / res["no_gaps"]["rot_err_deg_max"], 3)
     res["ratio_dt_err"] = round(res["gaps"]["dt_err_ms_max"] / res["no_gaps"]["dt_err_ms_max"], 3)
+    for k in ("rot_deg", "p_mm", "dt_ms"):  # precision: the reported std devs, less noisy than 3 seeds' errors
+        res[f"ratio_std_{k}"] = round(res["gaps"][f"std_{k}_mean"] / res["no_gaps"][f"std_{k}_mean"], 3)
     res.update({"seeds": args.seeds, "tracked_s": args.tracked, "gap_s": args.gap})
     print(json.dumps(res))
 
