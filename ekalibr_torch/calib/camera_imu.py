@@ -85,8 +85,13 @@ class CameraImuConfig:
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
         """From the Hydra ``stages`` group (init / batch sub-sections)."""
+        from ekalibr_torch.calib.correspondences import MODES
+
         init = stages.get("init", {}) or {}
         batch = stages.get("batch", {}) or {}
+        if str(batch.get("correspondences", cls.correspondences)) not in MODES:
+            raise ConfigError(f"stages.batch.correspondences: expected one of {list(MODES)}, got "
+                              f"{batch.get('correspondences')!r}")
         return cls(knot_dt_s=_knot_dt(batch.get("knot_dt_s", init.get("knot_dt_s", 0.05))),
                    quadrature=str(init.get("quadrature", "cubic")),
                    batch_stages=int(batch.get("stages", 3)), max_iterations=int(batch.get("max_iterations", 50)),

@@ -60,6 +60,13 @@ def test_window_mode_and_detections_without_velocity_keep_the_window_centre():
         visual_correspondences(det, "sync")
     with pytest.raises(ConfigError, match="async_step_s"):
         visual_correspondences(det, "async", 0.0)
+    from ekalibr_torch.calib.camera_imu import CameraImuConfig
+
+    cfg = CameraImuConfig.from_mapping({"batch": {"correspondences": "async", "async_step_s": 0.01,
+                                                  "segment_max_gap_s": 0.0}})
+    assert (cfg.correspondences, cfg.async_step_s, cfg.segment_max_gap_s) == ("async", 0.01, 0.0)
+    with pytest.raises(ConfigError, match="stages.batch.correspondences"):
+        CameraImuConfig.from_mapping({"batch": {"correspondences": "sync"}})
 
 
 def test_async_samples_match_the_simulator_centres_at_their_own_times():
