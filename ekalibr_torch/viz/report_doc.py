@@ -123,13 +123,17 @@ def report_html(result, truth=None, extras: dict | None = None, detections: dict
     parts.append(_table(["camera", "model", "fx", "fy", "cx", "cy", "1 sigma", "distortion", "error vs truth"], crow,
                         "intrinsics"))
     irow = []
+    not_est = (result.diagnostics or {}).get("not_estimated") or {}  # priors of an IMU-only rig (calib.multi_imu)
     for name, m in result.imus.items():
-        irow.append(f'<tr data-imu="{e(name)}"><td class="l">{e(name)}</td>' + "".join(_num(v, 5) for v in m.gyro_bias)
-                    + "".join(_num(v, 4) for v in m.accel_bias) + "</tr>")
+        ne = not_est.get(name, {})
+        gb = '<td colspan="3">not estimated</td>' if "gyro_bias" in ne else "".join(_num(v, 5) for v in m.gyro_bias)
+        ab = '<td colspan="3">not estimated</td>' if "accel_bias" in ne else "".join(_num(v, 4) for v in m.accel_bias)
+        irow.append(f'<tr data-imu="{e(name)}"><td class="l">{e(name)}</td>' + gb + ab + "</tr>")
     if irow:
         parts.append(_table(["IMU", "bg x", "bg y", "bg z", "ba x", "ba y", "ba z"], irow, "biases"))
     if result.gravity_w is not None:
-        parts.append(f"<p>gravity in w: {', '.join(f'{g:+.4f}' for g in result.gravity_w)} m/s^2 "
+        prior = " (prior, not estimated)" if "gravity" in not_est else ""
+        parts.append(f"<p>gravity in w{prior}: {', '.join(f'{g:+.4f}' for g in result.gravity_w)} m/s^2 "
                      f"(|g| = {np.linalg.norm(result.gravity_w):.4f})</p>")
     parts.append("</section>")
     if result.residual_stats:

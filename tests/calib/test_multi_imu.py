@@ -69,4 +69,7 @@ def test_pipeline_init_only_on_an_imu_only_rig(tmp_path):
     report = (out / "report.txt").read_text()
     assert "imu imu_left: gyro bias not estimated, accel bias not estimated" in report
     assert "gravity in w [m/s^2] (prior, not estimated)" in report
+    html = (out / "report.html").read_text() if (out / "report.html").exists() else None
+    if html is not None:
+        assert "not estimated" in html
     assert "WARNING" not in proc.stdout + proc.stderr
