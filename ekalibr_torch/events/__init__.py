@@ -4,6 +4,9 @@ Public entry point: ``extract_grids(events, board, config) -> (GridDetections, F
 The stage functions are exported too, for tests, visualisation and experiments. A small analytic event
 generator with exact disc centres lives in ``ekalibr_torch.events._synthetic`` (tests and benchmarks).
 """
+from ekalibr_torch.events._blinking import BlinkingConfig as BlinkingConfig
+from ekalibr_torch.events._blinking import BlinkingDiagnostics as BlinkingDiagnostics
+from ekalibr_torch.events._blinking import extract_blinking_views as extract_blinking_views
 from ekalibr_torch.events._clusters import CHASE as CHASE
 from ekalibr_torch.events._clusters import OTHER as OTHER
 from ekalibr_torch.events._clusters import RUN as RUN
@@ -28,6 +31,9 @@ from ekalibr_torch.events._sae import trigger_indices as trigger_indices
 from ekalibr_torch.events._tracking import track_incomplete as track_incomplete
 
 __all__ = [
+    "BlinkingConfig",
+    "BlinkingDiagnostics",
+    "extract_blinking_views",
     "CHASE",
     "OTHER",
     "RUN",

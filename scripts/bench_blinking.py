@@ -1,0 +1,104 @@
+"""Benchmark: intrinsics of a real DVS128 from a blinking checkerboard (dvs128-blinking-checkerboard, AEDAT 2.0).
+
+Each of the 11 jAER recordings is one still view of a 10 x 6-square checkerboard (9 x 5 inner corners)
+flashing on a monitor. For every file: ekalibr_torch.io.aedat2 reads it, the blinking front end
+(ekalibr_torch.events.extract_blinking_views) finds the blink period, the still segments and the board;
+the views of all files (stamps shifted so the files follow each other) then go to the intrinsics stage
+(calib.intrinsics.calibrate_intrinsics: OpenCV init, BA, HAC / white std devs). Repeatability: the views are
+split into two disjoint halves (alternating, each with half the complete views) and calibrated separately;
+z = (fx_a - fx_b) / sqrt(std_a^2 + std_b^2) should be within 3.
+Ends with one JSON line:
+    {"views_found", "views_total", "complete", "rms_px", "fx", "fy", "cx", "cy", "fx_std", "fy_std", "cx_std",
+     "cy_std", "halves_fx_z"}
+
+Usage: python scripts/bench_blinking.py [--data ../shared/data/dvs128-blinking-checkerboard] [--model pinhole-radtan]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ekalibr_torch.calib.intrinsics import IntrinsicsConfig, calibrate_intrinsics
+from ekalibr_torch.data import BoardType, CalibrationBoard, GridDetections
+from ekalibr_torch.events import BlinkingConfig, extract_blinking_views
+from ekalibr_torch.io.aedat2 import read_aedat2
+
+#: the recordings' board (SOURCE.txt): 10 x 6 squares of 55 mm on the monitor
+BOARD = CalibrationBoard(BoardType.CHESSBOARD, 9, 5, 0.055)
+
+
+def merge(dets: list[GridDetections], gap_ns: int = 1_000_000_000) -> GridDetections:
+    """Views of several recordings as one camera's detections, later files shifted to follow earlier ones."""
+    t, px, va, off = [], [], [], 0
+    for d in dets:
+        if len(d) == 0:
+            continue
+        t.append(d.t_ns - d.t_ns[0] + off)
+        px.append(d.pixels)
+        va.append(d.valid)
+        off = int(t[-1][-1]) + gap_ns
+    v = np.concatenate(va)
+    d0 = dets[0]
+    return GridDetections(np.concatenate(t), np.concatenate(px), v, d0.board_points, d0.width, d0.height, d0.name,
+                          v.all(axis=1))
+
+
+def calibrate(det: GridDetections, model: str):
+    res = calibrate_intrinsics(det, model=model, config=IntrinsicsConfig(min_complete_grids=3))
+    return res, res.camera.intrinsics.detach().numpy(), res.std_intrinsics.numpy()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data"
+                                          / "dvs128-blinking-checkerboard"))
+    ap.add_argument("--model", default="pinhole-radtan", choices=["pinhole-radtan", "pinhole-equi"])
+    a = ap.parse_args()
+    files = sorted(Path(a.data).glob("*.aedat"), key=lambda p: (len(p.stem), p.stem))
+    if not files:
+        sys.exit(f"bench_blinking: no .aedat files in {a.data}")
+    dets, n_found, n_complete = [], 0, 0
+    tic = time.perf_counter()
+    for f in files:
+        ev = next(iter(read_aedat2(f).events.values()))
+        det, diag = extract_blinking_views(ev, BOARD, BlinkingConfig())
+        n_found += int(len(det) > 0)
+        n_complete += int(det.complete.any())
+        dets.append(det)
+        print(f"{f.name}: {len(ev)} events, {diag.messages[-1]}; views: {diag.found}", flush=True)
+    t_front = time.perf_counter() - tic
+    det = merge(dets)
+    res, k, s = calibrate(det, a.model)
+    dist = res.camera.distortion.detach().numpy()
+    print(f"front end: {t_front:.1f} s for {len(files)} files; {len(det)} views "
+          f"({int(det.complete.sum())} complete, {int((~det.complete).sum())} partial chessboard sub-grids)")
+    print(f"intrinsics ({a.model}, {res.diagnostics.get('covariance')} std): fx fy cx cy = {np.round(k, 2).tolist()} "
+          f"+- {np.round(s, 2).tolist()} px; dist {np.round(dist, 4).tolist()}; RMS {res.rms_px:.3f} px over "
+          f"{int(res.used.sum())} views; invalid projections {res.diagnostics.get('num_invalid_projections')}")
+    # repeatability: two disjoint halves, each with half of the complete views (the OpenCV init needs them)
+    idx_c, idx_p = np.nonzero(det.complete)[0], np.nonzero(~det.complete)[0]
+    half_a = np.sort(np.r_[idx_c[0::2], idx_p[0::2]])
+    half_b = np.sort(np.r_[idx_c[1::2], idx_p[1::2]])
+    z = float("nan")
+    try:
+        _, ka, sa = calibrate(det.select(half_a), a.model)
+        _, kb, sb = calibrate(det.select(half_b), a.model)
+        z = float((ka[0] - kb[0]) / np.hypot(sa[0], sb[0]))
+        print(f"halves ({len(half_a)} / {len(half_b)} views): fx {ka[0]:.2f} +- {sa[0]:.2f} vs {kb[0]:.2f} +- "
+              f"{sb[0]:.2f} px -> z = {z:.2f}")
+    except Exception as exc:  # a half may be too small to calibrate: say so, keep the full result
+        print(f"halves: not calibratable ({type(exc).__name__}: {exc})")
+    print(json.dumps({"views_found": n_found, "views_total": len(files), "complete": n_complete,
+                      "views": len(det), "rms_px": round(res.rms_px, 4),
+                      **{n: round(float(v), 3) for n, v in zip(("fx", "fy", "cx", "cy"), k)},
+                      **{f"{n}_std": round(float(v), 3) for n, v in zip(("fx", "fy", "cx", "cy"), s)},
+                      "halves_fx_z": round(z, 3)}))
+
+
+if __name__ == "__main__":
+    main()
