@@ -6,12 +6,13 @@ one still period is an image of the board. Steps:
 
 1. **Blink period** from the event rate: the rate in ``bin_ms`` bins, its autocorrelation, the first lag in
    [min_period_ms, max_period_ms] whose peak reaches ``0.5`` of the largest one (the fundamental, not a
-   multiple), refined by a parabola through the peak. ``period_ms`` fixes it instead.
+   multiple), refined by a parabola through the peak; the signed (ON - OFF) rate's period where it is twice
+   that (ON and OFF bursts apart: the full cycle). ``period_ms`` fixes it instead.
 2. **Period images**: ON and OFF counts per pixel for every period; period boundaries at the phase of
    lowest mean rate, so no switch is cut in two.
 3. **Still segments**: consecutive period images whose normalised cross-correlation exceeds
-   ``still_correlation`` belong to one segment; a drop (the camera moved) or a period with few events (a gap,
-   the recording's cut ends) ends it; segments of fewer than ``min_periods`` periods are dropped. One view per
+   ``still_correlation`` belong to one segment; a drop (the camera moved) or a period with few events (under
+   a quarter of the 90th percentile: a gap, the recording's cut ends) ends it; segments of fewer than ``min_periods`` periods are dropped. One view per
    segment, accumulated polarity-aware: ``min(sum ON, sum OFF)`` per pixel -- a pixel on the flashing pattern
    fires both polarities (on and off switch), background noise, hot pixels and moving edges mostly one.
 4. **Board detection** on the view image: normalised to its 99th percentile, non-local-means denoised, divided
@@ -48,6 +49,8 @@ class BlinkingConfig:
         min_period_ms, max_period_ms: the period search range.
         still_correlation: NCC of consecutive period images above which the camera is still.
         min_periods: fewer periods in a still segment drop it.
+        max_gap_s: a pause without events longer than this splits the stream into runs treated separately
+            (recordings joined one after the other, a paused camera).
         min_detect_size: the view image is upsampled until its smaller side has at least this many pixels.
         denoise_h: strength of cv2.fastNlMeansDenoising on the 8-bit view image (0 = off).
         partial_chessboards: accept the largest chessboard sub-grid when the whole board is not found.
@@ -60,9 +63,10 @@ class BlinkingConfig:
     period_ms: float | None = None
     bin_ms: float = 1.0
     min_period_ms: float = 4.0
-    max_period_ms: float = 1000.0
+    max_period_ms: float = 500.0
     still_correlation: float = 0.6
     min_periods: int = 1
+    max_gap_s: float = 0.25
     min_detect_size: int = 360
     denoise_h: float = 15.0
     partial_chessboards: bool = True
@@ -80,6 +84,8 @@ class BlinkingConfig:
             raise ConfigError(f"blinking.still_correlation must be in [-1, 1), got {self.still_correlation}")
         if int(self.min_periods) < 1:
             raise ConfigError(f"blinking.min_periods must be >= 1, got {self.min_periods}")
+        if not float(self.max_gap_s) * 1e3 > float(self.max_period_ms) / 4:
+            raise ConfigError(f"blinking.max_gap_s must exceed a quarter of max_period_ms, got {self.max_gap_s} s")
         if not 0 < float(self.min_partial_fraction) <= 1:
             raise ConfigError(f"blinking.min_partial_fraction must be in (0, 1], got {self.min_partial_fraction}")
 
@@ -97,11 +103,35 @@ class BlinkingDiagnostics:
     messages: list = field(default_factory=list)
 
 
-def blink_period_ns(t_ns: np.ndarray, cfg: BlinkingConfig = BlinkingConfig()) -> int:
-    """The blink period of an event stream from the autocorrelation of its event rate.
+def _rate_period_bins(rate: np.ndarray, lo: int, hi: int) -> tuple[float, float]:
+    """(period in bins, autocorrelation peak) of a rate signal: the first autocorrelation peak in [lo, hi)
+    reaching half the largest one (the fundamental, not a multiple), refined by a parabola; (nan, 0) if none."""
+    rate = rate - rate.mean()
+    if not np.any(rate):
+        return float("nan"), 0.0
+    n = len(rate)
+    spec = np.fft.rfft(rate, 2 * n)
+    ac = np.fft.irfft(spec * np.conj(spec))[:hi + 1]
+    ac /= ac[0]
+    peaks = [k for k in range(lo, hi) if ac[k] >= ac[k - 1] and ac[k] >= ac[k + 1] and ac[k] > 0]
+    if not peaks:
+        return float("nan"), 0.0
+    best = max(ac[k] for k in peaks)
+    k = next(k for k in peaks if ac[k] >= 0.5 * best)
+    a, b, c = ac[k - 1], ac[k], ac[k + 1]
+    den = a - 2 * b + c
+    return k + (0.5 * (a - c) / den if den < 0 else 0.0), float(best)
+
+
+def blink_period_ns(t_ns: np.ndarray, cfg: BlinkingConfig = BlinkingConfig(), polarity: np.ndarray | None = None) -> int:
+    """The blink period (pattern on + off) of an event stream from the autocorrelation of its event rate.
+
+    The total rate peaks at both switches; where the ON and OFF bursts are separate (a slow blink) the
+    signed rate (ON - OFF, with ``polarity``) has twice that period, the full cycle, and is taken.
 
     Args:
         t_ns: (N,) int64 sorted event stamps.
+        polarity: optional (N,) bool.
 
     Raises:
         UnobservableError: the recording is shorter than two periods or its rate shows no periodicity.
@@ -111,30 +141,25 @@ def blink_period_ns(t_ns: np.ndarray, cfg: BlinkingConfig = BlinkingConfig()) ->
     bin_ns = float(cfg.bin_ms) * 1e6
     if len(t_ns) < 2:
         raise UnobservableError("blinking front end: fewer than 2 events")
-    rate = np.bincount(((t_ns - t_ns[0]) // int(bin_ns)).astype(np.int64)).astype(np.float64)
-    rate -= rate.mean()
+    b = ((t_ns - t_ns[0]) // int(bin_ns)).astype(np.int64)
+    n = int(b[-1]) + 1
     lo = max(1, int(math.floor(cfg.min_period_ms / cfg.bin_ms)))
-    hi = min(len(rate) // 2 + 1, int(math.ceil(cfg.max_period_ms / cfg.bin_ms)) + 1)
-    if hi <= lo + 2 or not np.any(rate):
-        raise UnobservableError(f"blinking front end: {len(rate) * cfg.bin_ms:.0f} ms of events is too short to "
-                                f"find a blink period >= {cfg.min_period_ms} ms (need two periods)")
-    n = len(rate)
-    spec = np.fft.rfft(rate, 2 * n)
-    ac = np.fft.irfft(spec * np.conj(spec))[:hi + 1]
-    ac /= ac[0]
-    peaks = [k for k in range(lo, hi) if ac[k] >= ac[k - 1] and ac[k] >= ac[k + 1] and ac[k] > 0]
-    if not peaks:
-        raise UnobservableError("blinking front end: the event rate shows no blink period in "
-                                f"[{cfg.min_period_ms}, {cfg.max_period_ms}] ms (is the pattern flashing?)")
-    best = max(ac[k] for k in peaks)
-    if best < 0.2:
-        raise UnobservableError(f"blinking front end: the event rate is not periodic (autocorrelation peak "
-                                f"{best:.2f} < 0.2; is the camera still and the pattern flashing?)")
-    k = next(k for k in peaks if ac[k] >= 0.5 * best)
-    a, b, c = ac[k - 1], ac[k], ac[k + 1]
-    den = a - 2 * b + c
-    frac = 0.5 * (a - c) / den if den < 0 else 0.0
-    return int(round((k + frac) * bin_ns))
+    hi = min(n // 2 + 1, int(math.ceil(cfg.max_period_ms / cfg.bin_ms)) + 1)
+    if hi <= lo + 2:
+        raise UnobservableError(f"blinking front end: {n * cfg.bin_ms:.0f} ms of events is too short to find a "
+                                f"blink period >= {cfg.min_period_ms} ms (need two periods)")
+    k_tot, best = _rate_period_bins(np.bincount(b, minlength=n).astype(np.float64), lo, hi)
+    if not best >= 0.2:
+        raise UnobservableError(f"blinking front end: the event rate is not periodic in [{cfg.min_period_ms}, "
+                                f"{cfg.max_period_ms}] ms (autocorrelation peak {best:.2f} < 0.2; is the camera "
+                                "still and the pattern flashing?)")
+    k = k_tot
+    if polarity is not None:
+        sign = np.where(np.asarray(polarity, bool), 1.0, -1.0)
+        k_sgn, best_sgn = _rate_period_bins(np.bincount(b, weights=sign, minlength=n), lo, hi)
+        if best_sgn >= 0.2 and abs(k_sgn / k_tot - 2.0) < 0.1:
+            k = k_sgn
+    return int(round(k * bin_ns))
 
 
 def period_images(ev: EventStream, period_ns: int, bin_ms: float = 1.0):
@@ -171,7 +196,8 @@ def still_segments(on: np.ndarray, off: np.ndarray, counts: np.ndarray, cfg: Bli
     flat = np.stack([cv2.GaussianBlur(a, (0, 0), 2.0) for a in on + off]).reshape(K, -1).astype(np.float64)
     flat -= flat.mean(axis=1, keepdims=True)
     norm = np.linalg.norm(flat, axis=1)
-    active = (counts >= 0.5 * np.median(counts[counts > 0])) & (norm > 0)
+    # gaps (the camera moving between views, noise only) and the cut ends have far fewer events
+    active = (counts >= 0.25 * np.percentile(counts, 90)) & (norm > 0)
     segs, start = [], None
     for k in range(K):
         if not active[k]:
@@ -326,26 +352,39 @@ def extract_blinking_views(events: EventStream, board: CalibrationBoard,
     if len(events) == 0:
         diag.messages.append("no events")
         return empty, diag
-    period = blink_period_ns(events.t_ns, cfg)
-    diag.period_ms = period / 1e6
-    on, off, t_begin, counts = period_images(events, period, cfg.bin_ms)
-    diag.num_periods = int(on.shape[0])
-    ts, pix, val = [], [], []
-    for a, b in still_segments(on, off, counts, cfg):
-        acc = segment_image(on[a:b], off[a:b])
-        img, up = view_image(acc, cfg)
-        got = detect_in_view(img, up, board, cfg)
-        t0, t1 = int(t_begin[a]), int(t_begin[b - 1]) + period
-        diag.segments.append((t0, t1, b - a))
-        diag.found.append(got[2] if got is not None else "not found")
-        if cfg.keep_images:
-            diag.images.append(img)
-        if got is not None:
-            ts.append((t0 + t1) // 2)
-            pix.append(got[0])
-            val.append(got[1])
+    # recordings joined with pauses between them (or a paused camera): each run of events on its own
+    cut = np.nonzero(np.diff(events.t_ns) > int(cfg.max_gap_s * 1e9))[0] + 1
+    bounds = np.r_[0, cut, len(events)]
+    ts, pix, val, periods = [], [], [], []
+    for i0, i1 in zip(bounds[:-1], bounds[1:]):
+        chunk = events.slice_time(int(events.t_ns[i0]), int(events.t_ns[i1 - 1]) + 1)
+        try:
+            period = blink_period_ns(chunk.t_ns, cfg, chunk.polarity)
+        except UnobservableError as exc:
+            if len(bounds) == 2:
+                raise
+            diag.messages.append(f"events {i0}..{i1}: {exc}")
+            continue
+        periods.append(period / 1e6)
+        on, off, t_begin, counts = period_images(chunk, period, cfg.bin_ms)
+        diag.num_periods += int(on.shape[0])
+        for a, b in still_segments(on, off, counts, cfg):
+            acc = segment_image(on[a:b], off[a:b])
+            img, up = view_image(acc, cfg)
+            got = detect_in_view(img, up, board, cfg)
+            t0, t1 = int(t_begin[a]), int(t_begin[b - 1]) + period
+            diag.segments.append((t0, t1, b - a))
+            diag.found.append(got[2] if got is not None else "not found")
+            if cfg.keep_images:
+                diag.images.append(img)
+            if got is not None:
+                ts.append((t0 + t1) // 2)
+                pix.append(got[0])
+                val.append(got[1])
+    diag.period_ms = float(np.median(periods)) if periods else float("nan")
     n_found = len(ts)
-    diag.messages.append(f"blink period {diag.period_ms:.2f} ms, {diag.num_periods} periods, "
+    diag.messages.append(f"blink period {diag.period_ms:.2f} ms (median of {len(periods)} event runs), "
+                         f"{diag.num_periods} periods, "
                          f"{len(diag.segments)} still segments, board found in {n_found} "
                          f"({sum(f == 'complete' for f in diag.found)} complete)")
     if not n_found:

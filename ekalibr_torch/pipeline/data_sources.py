@@ -60,8 +60,30 @@ def _no_render_kwargs() -> dict:
     return {"render": False} if "render" in inspect.signature(simulate).parameters else {}
 
 
+def _load_blinking_sim(d: dict, path, seed: int) -> LoadedData:
+    """A simulated blinking-board recording (``kind: blinking`` scenario, ekalibr_torch.sim._blinking): one
+    still event camera, no IMU; the truth holds its intrinsics."""
+    from ekalibr_torch.sim._blinking import blinking_from_dict, simulate_blinking
+
+    sc = blinking_from_dict(d)
+    res = simulate_blinking(sc, seed)
+    name = sc.camera.name
+    m = res.camera
+    truth = CalibrationResult(name, {name: Extrinsic()}, {name: CameraCalibration(
+        int(m.width), int(m.height), m.intrinsics.detach().numpy(), m.distortion.detach().numpy(), "pinhole-radtan",
+        is_event_camera=True)}, {}, np.zeros(3))
+    rig = RigData(events={name: res.events})
+    return LoadedData(rig, {name: None}, False, truth, res, f"simulated blinking board {sc.name!r} ({path}), "
+                      f"{sc.views} views, seed {seed}", board=sc.board)
+
+
 def load_sim(cfg, seed: int) -> LoadedData:
     from ekalibr_torch.sim import default_scenario, load_scenario, simulate
+
+    if cfg.scenario not in (None, "default") and Path(str(cfg.scenario)).is_file():
+        d = yaml.safe_load(Path(str(cfg.scenario)).read_text())
+        if isinstance(d, dict) and d.get("kind") == "blinking":
+            return _load_blinking_sim(d, cfg.scenario, seed)
 
     scen = default_scenario(float(cfg.duration_s)) if cfg.scenario in (None, "default") else load_scenario(cfg.scenario)
     if cfg.scenario not in (None, "default"):
@@ -198,6 +220,50 @@ def read_truth_yaml(path, rig_names) -> CalibrationResult:
                               f"({type(exc).__name__}: {exc})") from None
 
 
+EVENT_FILE_SUFFIXES = (".aedat",)
+
+
+def event_file_series(path: Path) -> list[Path]:
+    """The event files of a folder holding one recording per file (e.g. one blinking-board view per jAER
+    AEDAT 2.0 file), in natural order (``x_2`` before ``x_10``); [] when ``path`` is not such a folder."""
+    import re
+
+    if not path.is_dir():
+        return []
+    files = [f for f in path.iterdir() if f.suffix.lower() in EVENT_FILE_SUFFIXES and f.is_file()]
+    key = lambda f: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", f.name)]  # noqa: E731
+    return sorted(files, key=key)
+
+
+def concat_event_files(files: list[Path], gap_ns: int = 1_000_000_000) -> RigData:
+    """One camera's events from several files, each shifted to start ``gap_ns`` after the previous one ends
+    (the gap separates their still segments). Every file must hold one event camera of one resolution."""
+    from ekalibr_torch.data import EventStream
+    from ekalibr_torch.io import read_any
+
+    parts, t_next = [], 0
+    for f in files:
+        rig = read_any(f)
+        if len(rig.events) != 1 or rig.imus:
+            raise ConfigError(f"data.path: {f} holds {len(rig.events)} event cameras and {len(rig.imus)} IMUs; a "
+                              "folder of event files must hold one event camera per file and no IMU")
+        ev = next(iter(rig.events.values()))
+        if parts and (ev.width, ev.height) != (parts[0].width, parts[0].height):
+            raise ConfigError(f"data.path: {f} is {ev.width}x{ev.height}, {files[0]} is "
+                              f"{parts[0].width}x{parts[0].height}: one camera per folder")
+        if len(ev) == 0:
+            continue
+        ev = ev.shifted(t_next - int(ev.t_ns[0]))
+        parts.append(ev)
+        t_next = int(ev.t_ns[-1]) + gap_ns
+    if not parts:
+        raise ConfigError(f"data.path: the event files {[f.name for f in files]} hold no events")
+    e0 = parts[0]
+    cat = lambda a: np.concatenate([getattr(e, a) for e in parts])  # noqa: E731
+    ev = EventStream(cat("x"), cat("y"), cat("t_ns"), cat("polarity"), e0.width, e0.height, "cam0")
+    return RigData(events={"cam0": ev})
+
+
 def load_recording(cfg) -> LoadedData:
     """A raw recording (ROS1/ROS2 bag, AEDAT4, npz, EuRoC or ECD folder) read by ``ekalibr_torch.io.read_any``;
     the frontend stage then extracts the board from each camera's events or frames."""
@@ -208,7 +274,8 @@ def load_recording(cfg) -> LoadedData:
     if not cfg.get("path"):
         raise ConfigError("data.path: give the recording (a ROS bag, AEDAT4 file, npz, or EuRoC / ECD folder)")
     path = Path(cfg.path)
-    fmt = detect_format(path)
+    files = event_file_series(path)
+    fmt = f"{len(files)} event files" if files else detect_format(path)
     topics = dict(cfg.get("topics") or {})
     kwargs: dict = {}
     if fmt in ("rosbag1", "rosbag2"):
@@ -223,8 +290,8 @@ def load_recording(cfg) -> LoadedData:
         raise ConfigError(f"data.topics: only bags have topics; {path} is {fmt}")
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     is_bag = fmt in ("rosbag1", "rosbag2")
-    rig = read_any(path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0,
-                   **kwargs)
+    rig = concat_event_files(files) if files else read_any(
+        path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0, **kwargs)
     if not is_bag and (begin > 0 or dur > 0):  # bags are cut while reading; everything else here
         rig = rig.window(begin, dur).rebased()
     imus = dict(rig.imus)

@@ -177,7 +177,9 @@ def _frontend_config(cfg, keep_images: bool):
 
     from ekalibr_torch.events import FrontEndConfig
 
-    given = dict(cfg.stages.get("frontend") or {})
+    from ekalibr_torch.pipeline.frontend_modes import split_frontend_config
+
+    _, given, _ = split_frontend_config(cfg.stages.get("frontend") or {})
     fields = {f.name for f in dataclasses.fields(FrontEndConfig)}
     unknown = sorted(set(given) - fields)
     if unknown:
@@ -228,21 +230,19 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
         for n in todo:
             tic = time.perf_counter()
             if n in rig.events:
-                from ekalibr_torch.events import extract_grids
+                from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
 
-                det, diag = extract_grids(rig.events[n], board, fcfg)
-                if diag.images:
-                    images[n] = diag.images
-                rate = diag.num_complete / max(1, diag.num_windows)
-                summary[n] = {"kind": "events", "events": int(diag.num_events), "windows": int(diag.num_windows),
-                              "complete": int(diag.num_complete), "tracked_incomplete": int(diag.num_tracked),
-                              "dropped_incomplete": int(diag.num_dropped), "messages": list(diag.messages),
-                              "edge_offset_px": diag.edge_offset_px,
-                              "timings_s": {k: round(float(v), 3) for k, v in diag.timings_s.items()}}
-                _say(f"frontend {n}: {diag.num_events} events, {diag.num_windows} windows -> {diag.num_complete} "
-                     f"complete grids ({100 * rate:.0f} %) + {diag.num_tracked} tracked incomplete "
-                     f"({time.perf_counter() - tic:.1f} s)")
-                for m in diag.messages:
+                mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
+                det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, rig.imus,
+                                                                 rig.reference_imu, fcfg)
+                if imgs and mode == "circles":
+                    images[n] = imgs
+                elif imgs:
+                    from ekalibr_torch.pipeline.frontend_modes import write_view_images
+
+                    write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summary[n].get("found"))
+                _say(f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)")
+                for m in msgs[1:]:
                     _say(f"frontend {n}: {m}")
             else:
                 from ekalibr_torch.frames import detect_grids
