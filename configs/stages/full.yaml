@@ -3,9 +3,8 @@ run: [frontend, intrinsics, init, batch]
 frontend:                  # FrontEndConfig overrides for the event front end, e.g.
                            #   +stages.frontend.ransac_inlier_ratio_thd=0.8 +stages.frontend.decay_s=0.015
   mode: circles            # event cameras: circles (eKalibr's circle grids from raw events) | blinking (still
-                           # camera, pattern flashing on a monitor; +stages.frontend.blinking.<BlinkingConfig field>)
-                           # | accumulate (event images of a moving camera -> frame detectors, AprilGrid/chessboard;
-                           # +stages.frontend.accumulate.<AccumulateConfig field>); docs/recording.md
+                           # camera, pattern flashing on a monitor; +stages.frontend.blinking.<BlinkingConfig field>);
+                           # docs/recording.md
 init:
   knot_dt_s: auto          # the batch's setting is used (kept for the init-only runs)
   quadrature: cubic

@@ -4,9 +4,6 @@
   every other ``stages.frontend`` key is a FrontEndConfig field.
 * ``blinking``: a still camera watching a pattern flashing on a monitor (``events.extract_blinking_views``);
   ``stages.frontend.blinking`` holds BlinkingConfig fields.
-* ``accumulate``: fixed-time / fixed-count event images of a moving camera, gyro-compensated where an IMU
-  is present, detected by the frame front end (``events.extract_accumulated``); ``stages.frontend.accumulate``
-  holds AccumulateConfig fields.
 
 Plain Python (no Hydra): the runner passes the ``stages.frontend`` mapping.
 """
@@ -16,7 +13,7 @@ import dataclasses
 
 from ekalibr_torch.errors import ConfigError
 
-MODES = ("circles", "blinking", "accumulate")
+MODES = ("circles", "blinking")
 
 
 def split_frontend_config(given: dict) -> tuple[str, dict, dict]:
@@ -25,7 +22,7 @@ def split_frontend_config(given: dict) -> tuple[str, dict, dict]:
     mode = str(given.pop("mode", "circles") or "circles")
     if mode not in MODES:
         raise ConfigError(f"stages.frontend.mode: expected one of {list(MODES)}, got {mode!r}")
-    own = {m: dict(given.pop(m, None) or {}) for m in ("blinking", "accumulate")}
+    own = {m: dict(given.pop(m, None) or {}) for m in MODES[1:]}
     return mode, given, own.get(mode, {})
 
 
@@ -37,13 +34,13 @@ def _build(cls, d: dict, where: str):
     return cls(**d)
 
 
-def run_event_frontend(mode: str, own: dict, events, board, imus: dict, reference_imu, circles_config):
+def run_event_frontend(mode: str, own: dict, events, board, circles_config):
     """Board observations of one event camera by the chosen mode.
 
     Returns:
         (GridDetections, summary dict for stages/frontend/summary.yaml, intermediate images, messages): the
-        images are the circle front end's WindowImages (for the rerun recording), or the blinking /
-        accumulate modes' uint8 view images (:func:`write_view_images`).
+        images are the circle front end's WindowImages (for the rerun recording), or the blinking mode's
+        uint8 view images (:func:`write_view_images`).
     """
     if mode == "blinking":
         from ekalibr_torch.events import BlinkingConfig, extract_blinking_views
@@ -54,16 +51,6 @@ def run_event_frontend(mode: str, own: dict, events, board, imus: dict, referenc
                    "blink_period_ms": round(float(diag.period_ms), 3), "periods": int(diag.num_periods),
                    "still_segments": len(diag.segments), "views": int(len(det)),
                    "complete": int(det.complete.sum()), "found": list(diag.found), "messages": list(diag.messages)}
-        return det, summary, list(diag.images), list(diag.messages)
-    if mode == "accumulate":
-        from ekalibr_torch.events import AccumulateConfig, extract_accumulated
-
-        cfg = _build(AccumulateConfig, own, "stages.frontend.accumulate")
-        imu = imus.get(reference_imu) if imus else None
-        det, diag = extract_accumulated(events, board, cfg, imu=imu)
-        summary = {"kind": "events", "mode": "accumulate", "events": int(len(events)), "images": int(diag.num_images),
-                   "found": int(len(det)), "complete": int(det.complete.sum()),
-                   "motion_compensated": bool(diag.compensated), "messages": list(diag.messages)}
         return det, summary, list(diag.images), list(diag.messages)
     from ekalibr_torch.events import extract_grids
 
@@ -80,7 +67,7 @@ def run_event_frontend(mode: str, own: dict, events, board, imus: dict, referenc
 
 
 def write_view_images(folder, images: list, det, found: list | None = None) -> None:
-    """The blinking / accumulate modes' view images as PNGs (``view_<k>.png``) with the detected board points
+    """The blinking mode's view images as PNGs (``view_<k>.png``) with the detected board points
     drawn (green: found, first point red), so a user can see what the detector saw."""
     from pathlib import Path
 

@@ -115,7 +115,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     if sigma is None and cfg.data.get("detection_noise_px"):
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
-        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
+        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings, intr_std)
     if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
         from ekalibr_torch.calib.camera_imu import camera_calibration
 
@@ -233,8 +233,7 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
                 from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
 
                 mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
-                det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, rig.imus,
-                                                                 rig.reference_imu, fcfg)
+                det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg)
                 if imgs and mode == "circles":
                     images[n] = imgs
                 elif imgs:
@@ -308,7 +307,8 @@ def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, ti
     return summary
 
 
-def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict) -> dict:
+def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict,
+                     intr_std: dict | None = None) -> dict:
     """No IMU: intrinsics only (one camera) or the multi-camera calibration (>= 2 cameras, eKalibr-Stereo)."""
     from ekalibr_torch.calib.camera_imu import camera_calibration
     from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
@@ -319,6 +319,8 @@ def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, 
     if len(names) == 1:
         _say(f"no IMU and one camera ({names[0]!r}): intrinsics only")
         final = CalibrationResult(names[0], cameras={names[0]: camera_calibration(cameras[names[0]])})
+        if intr_std and names[0] in intr_std:  # the intrinsics stage's std devs reach the outputs
+            final.cameras[names[0]].std_intrinsics, final.cameras[names[0]].std_distortion = intr_std[names[0]]
         truth = relative_to(data.truth, names[0]) if data.truth is not None else None
         return _finish(cfg, out_dir, final, data, {}, timings, truth)
     mcfg = MultiCameraConfig.from_mapping(cfg.stages)
