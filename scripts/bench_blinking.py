@@ -11,7 +11,11 @@ Ends with one JSON line:
     {"views_found", "views_total", "complete", "rms_px", "fx", "fy", "cx", "cy", "fx_std", "fy_std", "cx_std",
      "cy_std", "halves_fx_z"}
 
+With ``--sim configs/sim/blinking.yaml`` it runs the simulated blinking board instead and ends with
+    {"views_found", "views_total", "rms_px", "fx_err_pct", "fy_err_pct", "cx_err_px", "cy_err_px", "fx_std", ...}
+
 Usage: python scripts/bench_blinking.py [--data ../shared/data/dvs128-blinking-checkerboard] [--model pinhole-radtan]
+       python scripts/bench_blinking.py --sim configs/sim/blinking.yaml [--seed 0]
 """
 from __future__ import annotations
 
@@ -53,12 +57,40 @@ def calibrate(det: GridDetections, model: str):
     return res, res.camera.intrinsics.detach().numpy(), res.std_intrinsics.numpy()
 
 
+def bench_sim(a) -> None:
+    import yaml
+
+    from ekalibr_torch.sim._blinking import blinking_from_dict, simulate_blinking
+
+    sc = blinking_from_dict(yaml.safe_load(Path(a.sim).read_text()))
+    tic = time.perf_counter()
+    res = simulate_blinking(sc, a.seed)
+    print(f"simulated {sc.views} views, {len(res.events)} events ({time.perf_counter() - tic:.1f} s)")
+    tic = time.perf_counter()
+    det, diag = extract_blinking_views(res.events, sc.board, BlinkingConfig())
+    print(f"front end ({time.perf_counter() - tic:.1f} s): {diag.messages[-1]}")
+    r, k, s = calibrate(det, a.model)
+    truth = res.camera.intrinsics.detach().numpy()
+    err = k - truth
+    print(f"fx fy cx cy = {np.round(k, 3).tolist()} +- {np.round(s, 3).tolist()}; truth {truth.tolist()}; "
+          f"errors f {np.round(100 * err[:2] / truth[:2], 3).tolist()} %, c {np.round(err[2:], 3).tolist()} px; "
+          f"RMS {r.rms_px:.3f} px")
+    print(json.dumps({"views_found": int(len(det)), "views_total": sc.views, "rms_px": round(r.rms_px, 4),
+                      "fx_err_pct": round(100 * err[0] / truth[0], 4), "fy_err_pct": round(100 * err[1] / truth[1], 4),
+                      "cx_err_px": round(float(err[2]), 3), "cy_err_px": round(float(err[3]), 3),
+                      **{f"{n}_std": round(float(v), 3) for n, v in zip(("fx", "fy", "cx", "cy"), s)}}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[1].parent / "shared" / "data"
                                           / "dvs128-blinking-checkerboard"))
     ap.add_argument("--model", default="pinhole-radtan", choices=["pinhole-radtan", "pinhole-equi"])
+    ap.add_argument("--sim", default=None, help="a kind: blinking scenario YAML (configs/sim/blinking.yaml)")
+    ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
+    if a.sim:
+        return bench_sim(a)
     files = sorted(Path(a.data).glob("*.aedat"), key=lambda p: (len(p.stem), p.stem))
     if not files:
         sys.exit(f"bench_blinking: no .aedat files in {a.data}")

@@ -316,15 +316,26 @@ def detect_in_view(img: np.ndarray, up: int, board: CalibrationBoard, cfg: Blink
         sub = CalibrationBoard(BoardType.CHESSBOARD, m, n, board.spacing)
         for cand in (255 - img, img):
             got = detect_points(cand, sub)
-            if got is None or not _is_chessboard(img, got[0], m, n, cfg.min_saddle_contrast):
+            pts = got[0] if got is not None else _sb_exhaustive(cand, m, n)
+            if pts is None or not _is_chessboard(img, pts, m, n, cfg.min_saddle_contrast):
                 continue
             ids = (np.arange(n)[:, None] * board.cols + np.arange(m)[None, :]).ravel()
             pix = np.full((board.num_points, 2), -1.0)
             valid = np.zeros(board.num_points, bool)
-            pix[ids] = back(got[0])
+            pix[ids] = back(pts)
             valid[ids] = True
             return pix, valid, f"partial {m} x {n}"
     return None
+
+
+def _sb_exhaustive(img: np.ndarray, m: int, n: int) -> np.ndarray | None:
+    """OpenCV's sector-based detector in its exhaustive, sub-pixel-accurate setting (slower; the last try)."""
+    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    try:
+        ok, corners = cv2.findChessboardCornersSB(img, (m, n), flags=flags)
+    except cv2.error:
+        return None
+    return corners.reshape(-1, 2).astype(np.float64) if ok and corners is not None else None
 
 
 def extract_blinking_views(events: EventStream, board: CalibrationBoard,
