@@ -596,6 +596,10 @@ def load_scenario(path) -> Scenario:
 
     with open(path, "r", encoding="utf-8") as fh:
         d = yaml.safe_load(fh)
+    if isinstance(d, dict) and d.get("kind") == "blinking":
+        raise ConfigError(f"{path}: a blinking-board scenario (sim._blinking), not a rig scenario: run it with "
+                          f"`ekalibr-torch data.scenario={path} stages.frontend.mode=blinking` or "
+                          f"`python scripts/bench_blinking.py --sim {path}`")
     if isinstance(d, dict) and "scenario" in d and len(d) == 1:
         d = d["scenario"]
     return scenario_from_dict(d)

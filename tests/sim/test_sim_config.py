@@ -43,7 +43,14 @@ def test_default_scenario_is_a_davis346_stereo_rig():
 
 def test_yaml_configs_mirror_the_dataclasses():
     assert scenario_to_dict(load_scenario(CONFIGS / "default.yaml")) == scenario_to_dict(default_scenario())
+    import yaml
+
+    from ekalibr_torch.sim._blinking import BlinkingScenario, blinking_from_dict
+
     for path in sorted(CONFIGS.glob("*.yaml")):
+        if (yaml.safe_load(path.read_text()) or {}).get("kind") == "blinking":  # sim._blinking's own layout
+            assert isinstance(blinking_from_dict(yaml.safe_load(path.read_text())), BlinkingScenario)
+            continue
         sc = load_scenario(path)
         assert isinstance(sc, Scenario)
         assert scenario_to_dict(scenario_from_dict(scenario_to_dict(sc))) == scenario_to_dict(sc)
