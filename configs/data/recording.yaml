@@ -19,8 +19,10 @@ gyro_noise_density: null   # rad/s/sqrt(Hz) for every IMU (null: the reader's va
 accel_noise_density: null  # m/s^2/sqrt(Hz)
 imu_noise: null            # per IMU: {name: [gyro density, accel density]}
 use_recorded_detections: false  # true: use detections stored in the recording (npz) instead of the front end
-board:                     # the calibration board (eKalibr's CirclePattern)
-  type: asymmetric_grid    # asymmetric_grid | symmetric_grid (intrinsics only) | chessboard (frames only)
+board:                     # the calibration board (eKalibr's CirclePattern), or a Kalibr target.yaml path:
+                           #   data.board=path/to/target.yaml (aprilgrid, checkerboard, circlegrid)
+  type: asymmetric_grid    # asymmetric_grid | symmetric_grid (intrinsics only) | chessboard (frames, blinking)
+                           # | aprilgrid (+tag_spacing; frames) | charuco (+marker_size, dictionary; frames)
   cols: 4
   rows: 11
   spacing: 0.05            # metres; asymmetric grids: HALF the centre distance along a row (eKalibr/OpenCV)
