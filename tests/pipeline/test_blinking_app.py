@@ -47,6 +47,6 @@ def test_blinking_mode_intrinsics_from_simulated_events(tmp_path):
 
 
 def test_unknown_frontend_mode_is_refused(tmp_path):
-    (tmp_path / "blink.yaml").write_text(SCENARIO)
+    (tmp_path / "blink.yaml").write_text(SCENARIO.replace("views: 16", "views: 2"))
     proc, _ = _run(tmp_path, f"data.scenario={tmp_path / 'blink.yaml'}", "stages.frontend.mode=flashing")
     assert proc.returncode == 2 and "stages.frontend.mode" in proc.stderr
