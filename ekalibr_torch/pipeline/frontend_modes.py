@@ -34,8 +34,9 @@ def _build(cls, d: dict, where: str):
     return cls(**d)
 
 
-def run_event_frontend(mode: str, own: dict, events, board, circles_config):
-    """Board observations of one event camera by the chosen mode.
+def run_event_frontend(mode: str, own: dict, events, board, circles_config, progress=None):
+    """Board observations of one event camera by the chosen mode (``progress``: the circle front end's
+    per-window progress callback).
 
     Returns:
         (GridDetections, summary dict for stages/frontend/summary.yaml, intermediate images, messages): the
@@ -54,7 +55,7 @@ def run_event_frontend(mode: str, own: dict, events, board, circles_config):
         return det, summary, list(diag.images), list(diag.messages)
     from ekalibr_torch.events import extract_grids
 
-    det, diag = extract_grids(events, board, circles_config)
+    det, diag = extract_grids(events, board, circles_config, **({} if progress is None else {'progress': progress}))
     summary = {"kind": "events", "events": int(diag.num_events), "windows": int(diag.num_windows),
                "complete": int(diag.num_complete), "tracked_incomplete": int(diag.num_tracked),
                "dropped_incomplete": int(diag.num_dropped), "messages": list(diag.messages),
