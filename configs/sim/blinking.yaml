@@ -1,7 +1,7 @@
 # A still event camera (240 x 180, strong radial distortion) in front of a monitor flashing a 10 x 7-square
 # chessboard (9 x 6 inner corners, 30 mm) at 15 Hz, 60 views of 3 blink periods each; the camera moves for 0.2 s
 # between views. Intrinsics from the blinking front end against the truth:
-#   ekalibr-torch data.scenario=configs/sim/blinking.yaml stages.frontend.mode=blinking
+#   ekalibr-torch sim=blinking stages.frontend.mode=blinking
 # Conventions: dist in OpenCV order (k1, k2, p1, p2, k3); intensities relative; see ekalibr_torch/sim/_blinking.py.
 kind: blinking
 name: blinking_chessboard_240x180

@@ -74,7 +74,8 @@ def _load_blinking_sim(d: dict, path, seed: int) -> LoadedData:
         int(m.width), int(m.height), m.intrinsics.detach().numpy(), m.distortion.detach().numpy(), "pinhole-radtan",
         is_event_camera=True)}, {}, np.zeros(3))
     rig = RigData(events={name: res.events})
-    return LoadedData(rig, {name: None}, False, truth, res, f"simulated blinking board {sc.name!r} ({path}), "
+    where = f" ({path})" if isinstance(path, (str, Path)) else ""
+    return LoadedData(rig, {name: None}, False, truth, res, f"simulated blinking board {sc.name!r}{where}, "
                       f"{sc.views} views, seed {seed}", board=sc.board)
 
 

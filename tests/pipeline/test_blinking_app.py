@@ -39,8 +39,11 @@ def test_blinking_mode_intrinsics_from_simulated_events(tmp_path):
     cam = read_ekalibr_param(out / "ekalibr_param.yaml").cameras["cam0"]
     truth = np.array([140.0, 139.0, 80.7, 59.2])
     err = np.asarray(cam.intrinsics) - truth
-    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("intrinsics cam0:"))
-    std = np.array(yaml.safe_load(line.split("1 sigma ")[1].split(")")[0]))  # the intrinsics stage's (HAC) std
+    import re
+
+    hit = re.search(r"intrinsics cam0[^\n]*?1 sigma (\[[^\]]+\])", proc.stdout)
+    assert hit, proc.stdout[-2000:]
+    std = np.array(yaml.safe_load(hit.group(1)))  # the intrinsics stage's std devs
     assert np.all(np.abs(err[:2]) / truth[:2] < 0.01), err
     # the principal point of 16 views of a 160 x 120 sensor is only known to ~0.5-1 px: within 4 reported sigma
     assert np.all(std > 0) and np.all(np.abs(err) < 4 * std), (err, std)
