@@ -19,10 +19,12 @@ gyro_noise_density: null   # rad/s/sqrt(Hz) for every IMU (null: the reader's va
 accel_noise_density: null  # m/s^2/sqrt(Hz)
 imu_noise: null            # per IMU: {name: [gyro density, accel density]}
 use_recorded_detections: false  # true: use detections stored in the recording (npz) instead of the front end
-board:                     # the calibration board (eKalibr's CirclePattern)
-  type: asymmetric_grid    # asymmetric_grid | symmetric_grid (intrinsics only) | chessboard (frames only)
-  cols: 4                  # circles (or inner corners) per row
-  rows: 11                 # rows of circles (or inner corners)
+board:                     # the calibration board (eKalibr's CirclePattern), or a Kalibr target.yaml path:
+                           #   data.board=path/to/target.yaml (aprilgrid, checkerboard, circlegrid)
+  type: asymmetric_grid    # asymmetric_grid | symmetric_grid (intrinsics only) | chessboard (frames, blinking)
+                           # | aprilgrid (+tag_spacing; frames) | charuco (+marker_size, dictionary; frames)
+  cols: 4                  # circles (or inner corners; AprilGrid: tags; ChArUco: squares) per row
+  rows: 11                 # rows of circles (or inner corners; AprilGrid: tags; ChArUco: squares)
   spacing: 0.05            # metres; asymmetric grids: HALF the centre distance along a row (eKalibr/OpenCV)
   radius_rate: 2.5         # circle radius = spacing / radius_rate
 intrinsics: estimate       # estimate: the intrinsics stage; file: read intrinsics_files and keep them fixed

@@ -92,7 +92,10 @@ def normalise_overrides(argv: list[str]) -> list[str]:
     out = []
     for a in argv:
         if a.startswith("stages.frontend.") and "=" in a:
-            fields = fields if fields is not None else frontend_fields()
+            if fields is None:  # FrontEndConfig fields, the mode and the modes' own sections
+                from ekalibr_torch.pipeline.frontend_modes import MODES
+
+                fields = frontend_fields() | {"mode", *MODES[1:]}
             if a.split("=", 1)[0].split(".")[2] in fields:
                 a = "++" + a
         out.append(a)

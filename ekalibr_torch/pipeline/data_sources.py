@@ -61,6 +61,45 @@ def _no_render_kwargs() -> dict:
     return {"render": False} if "render" in inspect.signature(simulate).parameters else {}
 
 
+def _load_blinking_sim(d: dict, path, seed: int) -> LoadedData:
+    """A simulated blinking-board recording (``kind: blinking`` scenario, ekalibr_torch.sim._blinking): one
+    still event camera, no IMU; the truth holds its intrinsics."""
+    from ekalibr_torch.sim._blinking import blinking_from_dict, simulate_blinking
+
+    sc = blinking_from_dict(d)
+    res = simulate_blinking(sc, seed)
+    name = sc.camera.name
+    m = res.camera
+    truth = CalibrationResult(name, {name: Extrinsic()}, {name: CameraCalibration(
+        int(m.width), int(m.height), m.intrinsics.detach().numpy(), m.distortion.detach().numpy(), "pinhole-radtan",
+        is_event_camera=True)}, {}, np.zeros(3))
+    rig = RigData(events={name: res.events})
+    where = f" ({path})" if isinstance(path, (str, Path)) else ""
+    return LoadedData(rig, {name: None}, False, truth, res, f"simulated blinking board {sc.name!r}{where}, "
+                      f"{sc.views} views, seed {seed}", board=sc.board)
+
+
+def _blinking_scenario(scenario) -> dict | None:
+    """The mapping of ``data.scenario`` when it is a blinking-board scenario (``kind: blinking``), else None."""
+    if scenario in (None, "default"):
+        return None
+    if hasattr(scenario, "keys"):
+        from omegaconf import OmegaConf
+
+        d = OmegaConf.to_container(scenario, resolve=True) if OmegaConf.is_config(scenario) else dict(scenario)
+    else:
+        path = Path(str(scenario))
+        if not path.exists():
+            from ekalibr_torch.pipeline.app import config_dir
+
+            root = config_dir()
+            path = root / "sim" / f"{scenario}.yaml" if root is not None else path
+        if not path.is_file():
+            return None
+        d = yaml.safe_load(path.read_text())
+    return d if isinstance(d, dict) and d.get("kind") == "blinking" else None
+
+
 def resolve_scenario(scenario, duration_s: float):
     """The simulated Scenario of ``data.scenario``: "default" / None, a mapping (the ``sim=NAME`` config group),
     a scenario name of the package's configs/sim/ (e.g. "degenerate_pure_rotation") or a YAML path."""
@@ -89,6 +128,9 @@ def resolve_scenario(scenario, duration_s: float):
 def load_sim(cfg, seed: int) -> LoadedData:
     from ekalibr_torch.sim import simulate
 
+    blinking = _blinking_scenario(cfg.get("scenario"))
+    if blinking is not None:
+        return _load_blinking_sim(blinking, cfg.get("scenario"), seed)
     scen = resolve_scenario(cfg.get("scenario"), float(cfg.duration_s))
     scen.detection_noise_px = float(cfg.detection_noise_px)
     if not cfg.get("imus", True):  # a camera-only rig (multi-camera calibration without IMU)
@@ -237,6 +279,50 @@ def read_truth_yaml(path, rig_names) -> CalibrationResult:
                               f"({type(exc).__name__}: {exc})") from None
 
 
+EVENT_FILE_SUFFIXES = (".aedat",)
+
+
+def event_file_series(path: Path) -> list[Path]:
+    """The event files of a folder holding one recording per file (e.g. one blinking-board view per jAER
+    AEDAT 2.0 file), in natural order (``x_2`` before ``x_10``); [] when ``path`` is not such a folder."""
+    import re
+
+    if not path.is_dir():
+        return []
+    files = [f for f in path.iterdir() if f.suffix.lower() in EVENT_FILE_SUFFIXES and f.is_file()]
+    key = lambda f: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", f.name)]  # noqa: E731
+    return sorted(files, key=key)
+
+
+def concat_event_files(files: list[Path], gap_ns: int = 1_000_000_000) -> RigData:
+    """One camera's events from several files, each shifted to start ``gap_ns`` after the previous one ends
+    (the gap separates their still segments). Every file must hold one event camera of one resolution."""
+    from ekalibr_torch.data import EventStream
+    from ekalibr_torch.io import read_any
+
+    parts, t_next = [], 0
+    for f in files:
+        rig = read_any(f)
+        if len(rig.events) != 1 or rig.imus:
+            raise ConfigError(f"data.path: {f} holds {len(rig.events)} event cameras and {len(rig.imus)} IMUs; a "
+                              "folder of event files must hold one event camera per file and no IMU")
+        ev = next(iter(rig.events.values()))
+        if parts and (ev.width, ev.height) != (parts[0].width, parts[0].height):
+            raise ConfigError(f"data.path: {f} is {ev.width}x{ev.height}, {files[0]} is "
+                              f"{parts[0].width}x{parts[0].height}: one camera per folder")
+        if len(ev) == 0:
+            continue
+        ev = ev.shifted(t_next - int(ev.t_ns[0]))
+        parts.append(ev)
+        t_next = int(ev.t_ns[-1]) + gap_ns
+    if not parts:
+        raise ConfigError(f"data.path: the event files {[f.name for f in files]} hold no events")
+    e0 = parts[0]
+    cat = lambda a: np.concatenate([getattr(e, a) for e in parts])  # noqa: E731
+    ev = EventStream(cat("x"), cat("y"), cat("t_ns"), cat("polarity"), e0.width, e0.height, "cam0")
+    return RigData(events={"cam0": ev})
+
+
 def load_recording(cfg) -> LoadedData:
     """A raw recording (ROS1/ROS2 bag, AEDAT 2/3.1/4, Prophesee RAW, HDF5 events, npz, EuRoC / ECD / image folder)
     read by ``ekalibr_torch.io.read_any``;
@@ -249,7 +335,8 @@ def load_recording(cfg) -> LoadedData:
         raise ConfigError("data.path: give the recording (a ROS bag, AEDAT / Prophesee RAW / HDF5 file, npz, or a "
                           "EuRoC / ECD / image folder)")
     path = Path(cfg.path)
-    fmt = detect_format(path)
+    files = event_file_series(path)
+    fmt = f"{len(files)} event files" if files else detect_format(path)
     topics = dict(cfg.get("topics") or {})
     kwargs: dict = {}
     if fmt in ("rosbag1", "rosbag2"):
@@ -272,8 +359,8 @@ def load_recording(cfg) -> LoadedData:
         kwargs.update(width=int(res[0]), height=int(res[1]))
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     is_bag = fmt in ("rosbag1", "rosbag2")
-    rig = read_any(path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0,
-                   **kwargs)
+    rig = concat_event_files(files) if files else read_any(
+        path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0, **kwargs)
     if not is_bag and (begin > 0 or dur > 0):  # bags are cut while reading; everything else here
         rig = rig.window(begin, dur).rebased()
     imus = dict(rig.imus)

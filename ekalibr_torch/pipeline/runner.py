@@ -130,7 +130,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     if sigma is None and cfg.data.get("detection_noise_px"):
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
-        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
+        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings, intr_std)
     if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
         from ekalibr_torch.calib.camera_imu import camera_calibration
 
@@ -228,7 +228,9 @@ def _frontend_config(cfg, keep_images: bool):
 
     from ekalibr_torch.events import FrontEndConfig
 
-    given = dict(cfg.stages.get("frontend") or {})
+    from ekalibr_torch.pipeline.frontend_modes import split_frontend_config
+
+    _, given, _ = split_frontend_config(cfg.stages.get("frontend") or {})
     fields = {f.name for f in dataclasses.fields(FrontEndConfig)}
     unknown = sorted(set(given) - fields)
     if unknown:
@@ -281,27 +283,26 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
         for n in todo:
             tic = time.perf_counter()
             if n in rig.events:
-                from ekalibr_torch.events import extract_grids
+                from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
 
                 from ekalibr_torch.pipeline.progress import WindowProgress
 
-                bar = WindowProgress(n)
+                mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
+                bar = WindowProgress(n) if mode == "circles" else None
                 try:
-                    det, diag = extract_grids(rig.events[n], board, fcfg, progress=bar)
+                    det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg,
+                                                                     progress=bar)
                 finally:
-                    bar.close()
-                if diag.images:
-                    images[n] = diag.images
-                rate = diag.num_complete / max(1, diag.num_windows)
-                summary[n] = {"kind": "events", "events": int(diag.num_events), "windows": int(diag.num_windows),
-                              "complete": int(diag.num_complete), "tracked_incomplete": int(diag.num_tracked),
-                              "dropped_incomplete": int(diag.num_dropped), "messages": list(diag.messages),
-                              "edge_offset_px": diag.edge_offset_px,
-                              "timings_s": {k: round(float(v), 3) for k, v in diag.timings_s.items()}}
-                _say(f"frontend {n}: {diag.num_events} events, {diag.num_windows} windows -> {diag.num_complete} "
-                     f"complete grids ({100 * rate:.0f} %) + {diag.num_tracked} tracked incomplete "
-                     f"({time.perf_counter() - tic:.1f} s)")
-                for m in diag.messages:
+                    if bar is not None:
+                        bar.close()
+                if imgs and mode == "circles":
+                    images[n] = imgs
+                elif imgs:
+                    from ekalibr_torch.pipeline.frontend_modes import write_view_images
+
+                    write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summary[n].get("found"))
+                _say(f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)")
+                for m in msgs[1:]:
                     _say(f"frontend {n}: {m}")
             else:
                 from ekalibr_torch.frames import detect_grids
@@ -389,7 +390,8 @@ def _write_run_summary(out_dir: Path, summary: dict) -> None:
                       overwrite=True)
 
 
-def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict) -> dict:
+def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict,
+                     intr_std: dict | None = None) -> dict:
     """No IMU: intrinsics only (one camera) or the multi-camera calibration (>= 2 cameras, eKalibr-Stereo)."""
     from ekalibr_torch.calib.camera_imu import camera_calibration
     from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
@@ -400,6 +402,8 @@ def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, 
     if len(names) == 1:
         _say(f"no IMU and one camera ({names[0]!r}): intrinsics only")
         final = CalibrationResult(names[0], cameras={names[0]: camera_calibration(cameras[names[0]])})
+        if intr_std and names[0] in intr_std:  # the intrinsics stage's std devs reach the outputs
+            final.cameras[names[0]].std_intrinsics, final.cameras[names[0]].std_distortion = intr_std[names[0]]
         truth = relative_to(data.truth, names[0]) if data.truth is not None else None
         return _finish(cfg, out_dir, final, data, {}, timings, truth)
     mcfg = MultiCameraConfig.from_mapping(cfg.stages)
