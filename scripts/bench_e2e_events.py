@@ -11,9 +11,14 @@ simulate and about a minute of front end per camera. ``--duration`` gives a shor
 Acceptance (issue 6): camera-IMU rotation < 0.05 deg, translation < 2 mm, time offset < 0.1 ms (every camera and
 the second IMU against the simulator truth); fx, fy within 0.3 %, cx, cy within 1 px.
 
-Usage: python scripts/bench_e2e_events.py [--duration 30] [--seed 0] [--cache DIR] [--out DIR] [--threads 1]
+Usage: python scripts/bench_e2e_events.py [--duration 30] [--seed 0] [--seeds N] [--cache DIR] [--out DIR]
+                                         [--threads 1] [--override KEY=VALUE ...]
 Prints the parameter table and per-sensor errors, then one JSON line: rot_err_deg_max, p_err_mm_max,
-dt_err_ms_max, fx_err_pct_max, cx_err_px_max, per-camera grid counts, timings, pass.
+dt_err_ms_max, dt_err_ms (signed, per sensor), dt_z (time-offset error / reported sigma), dt_z_abs_max,
+fx_err_pct_max, cx_err_px_max, noise_scale, warnings, per-camera grid counts, timings, pass. With ``--seeds N``
+(seeds seed .. seed + N - 1, run one after the other) the line holds the maxima over the seeds, a per-seed list
+and ``pass`` = every seed passes and every time offset is within 3 reported sigma. Issue 14 acceptance (seed 0,
+30 s): dt_err_ms_max <= 0.02, rot_err_deg_max <= 0.02, p_err_mm_max <= 0.6; seeds 0-4 within 3 sigma.
 """
 from __future__ import annotations
 
@@ -63,15 +68,37 @@ def _install_cache(cache_dir: Path | None, stats: dict) -> None:
     sim.simulate = simulate
 
 
-def _install_frontend_probe(stats: dict) -> None:
-    """Record the front end's per-camera diagnostics and wall/CPU time."""
+def _frontend_key(ev, board, config) -> str:
+    """Cache key of one front-end run: the events, board, config and the front end's source files."""
+    h = hashlib.sha1()
+    for a in (ev.t_ns, ev.x, ev.y, ev.polarity):
+        h.update(memoryview(a).cast("B"))
+    h.update(repr((board, config, ev.name, ev.width, ev.height)).encode())
+    for f in sorted((ROOT / "ekalibr_torch" / "events").glob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _install_frontend_probe(stats: dict, cache_dir: Path | None = None) -> None:
+    """Record the front end's per-camera diagnostics and wall/CPU time; with ``cache_dir``, keep its output
+    (keyed by the events, the config and the source of ekalibr_torch/events) so that reruns skip it."""
     import ekalibr_torch.events as events
 
     original = events.extract_grids
 
     def extract_grids(ev, board, config=None):
         w0, c0 = time.perf_counter(), time.process_time()
-        det, diag = original(ev, board, config)
+        key = None if cache_dir is None else cache_dir / f"e2e_frontend_{_frontend_key(ev, board, config)}.pkl"
+        if key is not None and key.exists():
+            with open(key, "rb") as f:
+                det, diag = pickle.load(f)
+        else:
+            det, diag = original(ev, board, config)
+            if key is not None:
+                tmp = key.with_suffix(".tmp")
+                with open(tmp, "wb") as f:
+                    pickle.dump((det, diag), f, protocol=pickle.HIGHEST_PROTOCOL)
+                tmp.rename(key)
         stats.setdefault("frontend", {})[ev.name] = {
             "events": len(ev), "wall_s": round(time.perf_counter() - w0, 2), "cpu_s": round(time.process_time() - c0, 2),
             "windows": diag.num_windows, "complete": diag.num_complete, "tracked": diag.num_tracked,
@@ -83,51 +110,67 @@ def _install_frontend_probe(stats: dict) -> None:
     events.extract_grids = extract_grids
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds (default: the 30 s scenario)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--cache", type=Path, default=None, help="folder caching the simulation between runs")
-    ap.add_argument("--out", type=Path, default=None, help="run directory (default: a temporary folder)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core box)")
-    ap.add_argument("--override", action="append", default=[], help="extra Hydra override, e.g. stages.batch.stages=2")
-    args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+def _install_result_probe(stats: dict) -> None:
+    """Keep the final CalibrationResult (for the reported std devs) when the runner scores it."""
+    import ekalibr_torch.pipeline.runner as runner
 
+    original = runner.parameter_errors
+
+    def parameter_errors(result, truth):
+        stats["result"], stats["truth"] = result, truth
+        return original(result, truth)
+
+    runner.parameter_errors = parameter_errors
+
+
+def _run_seed(args, seed: int, stats: dict) -> dict:
+    """One pipeline run (front end -> intrinsics -> init -> batch) of the scenario with ``seed``."""
     from hydra import compose, initialize_config_dir
-
-    stats: dict = {}
-    _install_cache(args.cache, stats)
-    _install_frontend_probe(stats)
-    overrides = ["data=sim", "data.detections=events", "data.intrinsics=estimate", f"data.duration_s={args.duration}",
-                 f"seed={args.seed}", "output.plots=false", "output.rerun=false", "print_table=true", *args.override]
-    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=overrides)
 
     from ekalibr_torch.pipeline.runner import run_pipeline
 
-    out_dir = args.out or Path(tempfile.mkdtemp(prefix="e2e_events_"))
+    overrides = ["data=sim", "data.detections=events", "data.intrinsics=estimate", f"data.duration_s={args.duration}",
+                 f"seed={seed}", "output.plots=false", "output.rerun=false", "print_table=true", *args.override]
+    with initialize_config_dir(config_dir=str(ROOT / "configs"), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=overrides)
+    stats.pop("frontend", None)
+    out_dir = (args.out / f"seed{seed}" if len(args.seeds) > 1 else args.out) if args.out else \
+        Path(tempfile.mkdtemp(prefix="e2e_events_"))
     t0 = time.perf_counter()
     summary = run_pipeline(cfg, out_dir)
     total = time.perf_counter() - t0
     err = summary.get("errors", {})
+    result, truth = stats.get("result"), stats.get("truth")
 
     cams = sorted(stats.get("frontend", {}))
     ext = {k: v for k, v in err.items() if isinstance(v, dict) and "rot_deg" in v}
     intr = {k: v for k, v in err.items() if isinstance(v, dict) and "f_pct" in v}
-    print("\nerrors vs truth (the reference IMU is the frame br):")
+    # time-offset error in reported sigmas (signed: estimate - truth)
+    dt_z, dt_signed = {}, {}
+    if result is not None and truth is not None:
+        for k in ext:
+            e, t = result.extrinsics[k], truth.extrinsics[k]
+            dt_signed[k] = round((e.dt_s_to_br - t.dt_s_to_br) * 1e3, 5)
+            if e.std_dt_ms:
+                dt_z[k] = round(dt_signed[k] / e.std_dt_ms, 2)
+    print(f"\nerrors vs truth, seed {seed} (the reference IMU is the frame br):")
     for k, v in ext.items():
-        print(f"  {k:<12} rotation {v['rot_deg']:.4f} deg, translation {v['p_mm']:.3f} mm, time offset {v['dt_ms']:.4f} ms")
+        print(f"  {k:<12} rotation {v['rot_deg']:.4f} deg, translation {v['p_mm']:.3f} mm, time offset "
+              f"{v['dt_ms']:.4f} ms ({dt_z.get(k, float('nan')):+.2f} sigma)")
     for k, v in intr.items():
         print(f"  {k:<12} focal {v['f_pct']:.4f} % (max of fx, fy), principal point {v['c_px']:.3f} px (max of cx, cy)")
     res = {
-        "duration_s": args.duration, "seed": args.seed,
+        "duration_s": args.duration, "seed": seed,
         "rot_err_deg_max": round(max(v["rot_deg"] for v in ext.values()), 5) if ext else None,
         "p_err_mm_max": round(max(v["p_mm"] for v in ext.values()), 4) if ext else None,
         "dt_err_ms_max": round(max(v["dt_ms"] for v in ext.values()), 5) if ext else None,
+        "dt_err_ms": dt_signed, "dt_z": dt_z,
+        "dt_z_abs_max": round(max(abs(z) for z in dt_z.values()), 2) if dt_z else None,
         "fx_err_pct_max": round(max(v["f_pct"] for v in intr.values()), 4) if intr else None,
         "cx_err_px_max": round(max(v["c_px"] for v in intr.values()), 4) if intr else None,
         "gravity_err_deg": None if err.get("gravity_deg") is None else round(err["gravity_deg"], 5),
+        "noise_scale": (result.diagnostics.get("noise_scale") if result is not None else None),
+        "warnings": (result.diagnostics.get("warnings", []) if result is not None else None),
         "grids": {c: {k: stats["frontend"][c][k] for k in ("windows", "complete", "tracked")} for c in cams},
         "frontend_cpu_s": {c: stats["frontend"][c]["cpu_s"] for c in cams},
         "simulate_s": round(stats.get("simulate_s", float("nan")), 1), "total_s": round(total, 1),
@@ -136,7 +179,44 @@ def main() -> None:
     ok = (ext and intr and res["rot_err_deg_max"] < 0.05 and res["p_err_mm_max"] < 2.0 and res["dt_err_ms_max"] < 0.1
           and res["fx_err_pct_max"] < 0.3 and res["cx_err_px_max"] < 1.0)
     res["pass"] = bool(ok)
-    print(json.dumps(res))
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=30.0, help="simulated seconds (default: the 30 s scenario)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seeds", type=int, default=None,
+                    help="run seeds seed .. seed + N - 1 one after the other; the JSON line then holds the maxima "
+                         "over the seeds and a per-seed list (pass: every seed passes and every time offset is "
+                         "within 3 reported sigma)")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="folder caching the simulation and the front end's output between runs")
+    ap.add_argument("--out", type=Path, default=None, help="run directory (default: a temporary folder)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core box)")
+    ap.add_argument("--override", action="append", default=[], help="extra Hydra override, e.g. stages.batch.stages=2")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    args.seeds = [args.seed] if args.seeds is None else list(range(args.seed, args.seed + int(args.seeds)))
+
+    stats: dict = {}
+    _install_cache(args.cache, stats)
+    _install_frontend_probe(stats, args.cache)
+    _install_result_probe(stats)
+    runs = [_run_seed(args, s, stats) for s in args.seeds]
+    if len(runs) == 1:
+        print(json.dumps(runs[0]))
+        return
+    keys = ("rot_err_deg_max", "p_err_mm_max", "dt_err_ms_max", "dt_z_abs_max", "fx_err_pct_max", "cx_err_px_max")
+    out = {"duration_s": args.duration, "seeds": args.seeds}
+    for k in keys:
+        vals = [r[k] for r in runs if r[k] is not None]
+        out[k] = max(vals) if vals else None
+    out["per_seed"] = [{k: r[k] for k in ("seed", "rot_err_deg_max", "p_err_mm_max", "dt_err_ms", "dt_z", "pass")}
+                       for r in runs]
+    out["warnings"] = sum(len(r["warnings"] or []) for r in runs)
+    out["pass"] = bool(all(r["pass"] for r in runs) and out["dt_z_abs_max"] is not None and out["dt_z_abs_max"] <= 3.0)
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ batch:
   estimate_gyro_rotation: false  # free each IMU's accel-to-gyro rotation R_g_a in the last stage (weak)
   circle_centre_correction: true  # circle grids: correct imaged-ellipse centres to projected circle centres
   noise_reestimation_rounds: 2  # rescale each sensor's noise to its residual RMS and re-solve (0: configured noise, eKalibr)
+  noise_reestimation_lower: false  # false: re-estimation only raises sigmas (docs/solver.md); true: also lowers them
   priors_path: null          # eKalibr spat-temp-priori.yaml (fixed relative to the reference IMU, 1e4 soft otherwise)
 multi_camera:              # rigs without an IMU and >= 2 cameras (eKalibr-Stereo); unset keys fall back to batch.*
   reference_camera: null   # null: the camera whose continuous segments cover the longest time

@@ -51,6 +51,11 @@ class CameraImuConfig:
     IMU densities are routinely several times too small for a moving rig (EuRoC imu_april: gyro 7.7, accel 6.5
     sigma, reprojection 0.5 sigma at 0.8 px); left uncorrected, the misweighting biases the lever arm by mm and
     makes the reported std devs too small. 0: keep the configured noise (eKalibr).
+    noise_reestimation_lower: False (default): the re-estimation only raises sigmas, never above the
+    configured weight (docs/solver.md, "Noise re-estimation"): residuals smaller than the configured noise do
+    not show that the detections are that accurate (event-camera centre errors that the trajectory absorbs
+    leave 0.03 px residuals for a 0.2 px noise and biased the time offsets by 15 sigma once weighted by them).
+    True: rescale both ways (variance-component estimation).
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
@@ -71,6 +76,7 @@ class CameraImuConfig:
     priors: tuple = ()
     circle_radius_m: float | None = None
     noise_reestimation_rounds: int = 2
+    noise_reestimation_lower: bool = False
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -87,7 +93,8 @@ class CameraImuConfig:
                    bias_knot_dt_s=float(batch.get("bias_knot_dt_s", cls.bias_knot_dt_s)),
                    estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
                    circle_radius_m=batch.get("circle_radius_m"),
-                   noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)))
+                   noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)),
+                   noise_reestimation_lower=bool(batch.get("noise_reestimation_lower", cls.noise_reestimation_lower)))
 
 
 def _knot_dt(value) -> float | str:
@@ -285,16 +292,24 @@ MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged,
 NOISE_FACTOR_TOLERANCE = 1.2  # re-estimation stops when every group's factor is within [1/1.2, 1.2]
 
 
-def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE) -> dict:
+def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, lower: bool = False,
+                  scale: dict | None = None) -> dict:
     """{group: factor} by which each noise sigma should be multiplied so that its residuals are 1 sigma RMS,
     from the robust (loss-weighted) chi^2 per degree of freedom; {} when every factor is within
-    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart)."""
+    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart).
+
+    ``lower`` False (the default): a sigma is never brought below its configured value, ``scale[group]`` being
+    the product of the factors already applied (1 when None): small residuals do not prove accurate
+    detections when the trajectory absorbs their errors (docs/solver.md, "Noise re-estimation")."""
     out = {}
+    scale = scale or {}
     for name in sigmas:
         st = stats.get(name)
         if st is None or st.count * st.dim < 10:
             continue
         f = (2.0 * st.cost / (st.count * st.dim)) ** 0.5
+        if not lower:
+            f = max(f, 1.0 / scale.get(name, 1.0))
         if np.isfinite(f) and f > 0:
             out[name] = float(np.clip(f, 1e-2, 1e2))
     if all(1.0 / tolerance <= f <= tolerance for f in out.values()):
@@ -551,7 +566,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         for key, var in V.items():
             cur[key] = sol[var]
         if i_sched == len(schedule) and rounds < cfg.noise_reestimation_rounds:
-            factors = noise_factors(residual_statistics(sol), sig)
+            factors = noise_factors(residual_statistics(sol), sig, lower=cfg.noise_reestimation_lower,
+                                    scale=noise_scale)
             if factors:
                 rounds += 1
                 for k, f in factors.items():

@@ -51,6 +51,9 @@ class FrontEndConfig:
             finder (our addition; see ``ekalibr_torch.events._grid``). False gives eKalibr's behaviour.
         track_incomplete: run the incomplete-grid tracker (eKalibr-Stereo, pipeline.md §2.9).
         refine_ellipses: refine grid circles into time-varying ellipses (pipeline.md §2.8).
+        curvature_correction: move each centre from its window's straight-line fit to the curved trajectory,
+            with the acceleration from the neighbouring observations (our addition, ``_curvature.py``: removes
+            the -q T^2 / 12 error of the linear centre model at the window's end). False: eKalibr's behaviour.
         keep_images: keep per-window intermediate images (time surface, polarity, flows, cluster labels and
             types, circles) in ``FrontEndDiagnostics.images``, for visualisation (``ekalibr_torch.viz``). Costs
             memory: 6 bytes per pixel (uint8 surface, bool polarity, int32 labels) plus 32 bytes per normal flow,
@@ -95,6 +98,7 @@ class FrontEndConfig:
     grid_prior: bool = True
     track_incomplete: bool = True
     refine_ellipses: bool = True
+    curvature_correction: bool = True
     keep_images: bool = False
     keep_images_every: int = 1
     seed: int = 0

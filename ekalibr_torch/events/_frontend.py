@@ -22,6 +22,7 @@ from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
 from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages
+from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha
 from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
 from ekalibr_torch.events._grid import find_grid_in_points, match_to_prediction
 from ekalibr_torch.events._normal_flow import estimate_normal_flows
@@ -369,6 +370,10 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
     pixels = np.where(valid[..., None], centers[u0], -1.0)
     velocity = np.where(valid[..., None], vel[u0], 0.0)
     t_ns = diag.window_t_ns[sel]
+    if config.curvature_correction:
+        alpha, _ = line_end_alpha(ps.ev_pair, ps.ev_t, Q)
+        pixels, _ = correct_curvature((t_ns - t_ns[0]) * 1e-9, pixels, valid, velocity, np.where(valid, t_mean[u0], 0.0),
+                                      np.where(valid, alpha[u0], 0.0), max_gap_s=1.5 * config.decay_s)
     lo = np.where(valid, t_lo[u0], np.inf).min(1)
     hi = np.where(valid, t_hi[u0], -np.inf).max(1)
     span = np.stack([t_ns + np.rint(lo * 1e9).astype(np.int64), t_ns + np.rint(hi * 1e9).astype(np.int64)], 1)

@@ -147,6 +147,19 @@ def _mat(t: np.ndarray) -> list[list[float]]:
     return [[float(x) for x in row] for row in t]
 
 
+K3_DROP_TOLERANCE_PX = 0.05  # dropping k3 (Kalibr has none) is reported when it moves an image corner more
+
+
+def _k3_shift_px(cam, k3: float) -> float:
+    """Image displacement (px) at the farthest image corner of the radial term k3 r^6 (normalised radius r of
+    the corner without distortion: an upper bound for barrel distortion)."""
+    fx, fy, cx, cy = (float(v) for v in np.asarray(cam.intrinsics, dtype=np.float64))
+    u = np.array([0.0, cam.width]) - cx
+    v = np.array([0.0, cam.height]) - cy
+    r = float(np.sqrt(((u[:, None] / fx) ** 2 + (v[None, :] / fy) ** 2).max()))
+    return abs(float(k3)) * r ** 7 * max(fx, fy)
+
+
 def kalibr_camchain_dict(result: CalibrationResult) -> dict:
     """Kalibr camchain(-imucam) tree: cam0, cam1, ... in the order of ``result.cameras``."""
     out = {}
@@ -156,8 +169,10 @@ def kalibr_camchain_dict(result: CalibrationResult) -> dict:
         c = result.cameras[n]
         d = np.asarray(c.distortion, dtype=np.float64)
         if c.model == "pinhole-radtan":
-            if abs(d[4]) > 0:
-                warnings.warn(f"Kalibr's radtan model has no k3: dropping k3 = {d[4]:.3g} of camera {n}", stacklevel=2)
+            shift = _k3_shift_px(c, d[4])
+            if shift > K3_DROP_TOLERANCE_PX:  # a k3 at the noise level of its estimate moves nothing visible
+                warnings.warn(f"Kalibr's radtan model has no k3: dropping k3 = {d[4]:.3g} of camera {n} moves the "
+                              f"image corners by {shift:.3g} px", stacklevel=2)
             dist, dmodel = [float(x) for x in d[:4]], "radtan"
         else:
             dist, dmodel = [float(x) for x in d], "equidistant"

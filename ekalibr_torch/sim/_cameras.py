@@ -11,7 +11,7 @@ from ekalibr_torch.data.events import EventStream
 from ekalibr_torch.data.frames import Frames
 from ekalibr_torch.sim._config import CameraSpec, Scenario
 from ekalibr_torch.sim._events import EventGenerator, assemble_stream, noise_events
-from ekalibr_torch.sim._geometry import (circle_boundary, paper_outline, pixel_rays, project_np,
+from ekalibr_torch.sim._geometry import (circle_boundary, paper_outline, pixel_areas, pixel_rays, project_np,
                                          quat_wxyz_to_matrix_np, to_camera)
 from ekalibr_torch.sim._render import BoardScene, edge_band, homography_inv, render_band, render_intensity
 from ekalibr_torch.sim._trajectory import sensor_pose
@@ -32,6 +32,7 @@ class CameraRig:
         self.dt = float(spec.dt_cj_to_br)
         self.W, self.H = int(spec.width), int(spec.height)
         self._rays = None
+        self._areas = None
         board = scene.board
         # image motion is bounded at the paper's outline and the circle centres (the motion field of a plane
         # is smooth: interior points move like a blend of these)
@@ -44,6 +45,15 @@ class CameraRig:
             xy, ok = pixel_rays(self.model)
             self._rays = (torch.as_tensor(xy, dtype=torch.float32), torch.as_tensor(ok))
         return self._rays
+
+    @property
+    def pixel_area(self) -> torch.Tensor:
+        """(H*W,) float64 pixel areas in undistorted normalised coordinates (the lens distortion's footprint)."""
+        if self._areas is None:
+            xy, ok = self.rays
+            self._areas = torch.as_tensor(pixel_areas(xy.double().numpy(), ok.numpy(), self.W, self.H,
+                                                      self.spec.fx, self.spec.fy))
+        return self._areas
 
     def pose(self, t_s: np.ndarray):
         return sensor_pose(self.so3, self.pos, t_s, self.dt, self.R_br_c, self.p_br_c)
@@ -65,12 +75,13 @@ class CameraRig:
     def render(self, t_s: np.ndarray, pix: np.ndarray | None = None) -> torch.Tensor:
         """(K, N) float32 intensity at camera times t_s for pixel indices pix (None: all pixels)."""
         xy, ok = self.rays
+        area = self.pixel_area
         if pix is not None:
             pt = torch.as_tensor(pix)
-            xy, ok = xy[pt], ok[pt]
+            xy, ok, area = xy[pt], ok[pt], area[pt]
         R, p = self.pose(np.asarray(t_s, dtype=np.float64))
         A = homography_inv(R, p)
-        return render_intensity(self.scene, xy, ok, A, self.spec.fx, self.spec.fy)
+        return render_intensity(self.scene, xy, ok, A, self.spec.fx, self.spec.fy, area)
 
     # ---------------------------------------------------------------------------------------------- #
     def max_motion_px(self, t_grid: np.ndarray) -> np.ndarray:
@@ -147,6 +158,7 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
     L0 = torch.log(cam.render(times[:1]) + eps)[0].numpy()
     gen = EventGenerator(cam.W, cam.H, spec, rng, L0, t0)
     xy_all, ok_all = cam.rays
+    area_all = cam.pixel_area
     cum = np.concatenate([[0.0], np.cumsum(motion)])
     R_all, p_all = cam.pose(times)
     outline_uv, outline_ok = cam.project_world(None, cam.outline, (R_all, p_all))
@@ -166,16 +178,16 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
             ys = np.arange(y0, y1)
             pix = (ys[:, None] * cam.W + xs[None, :]).ravel()
             pt = torch.as_tensor(pix)
-            xy, ok = xy_all[pt], ok_all[pt]
+            xy, ok, area = xy_all[pt], ok_all[pt], area_all[pt]
             # the middle pose in motion: every step of the chunk is within chunk_motion of it
             m = int(np.searchsorted(cum, 0.5 * (cum[i - 1] + cum[j - 1]))) if j - 1 > i - 1 else i - 1
             m = int(np.clip(m, i - 1, j - 1))
             band = edge_band(cam.scene, xy, ok, homography_inv(R_all[m:m + 1], p_all[m:m + 1]), cam.spec.fx,
-                             cam.spec.fy, 0.5 * chunk_motion + 1.5)
+                             cam.spec.fy, 0.5 * chunk_motion + 1.5, area)
             if band.index.size:
                 bi = torch.as_tensor(band.index)
                 I = render_band(cam.scene, xy[bi], ok[bi], homography_inv(R_all[i:j], p_all[i:j]), cam.spec.fx,
-                                cam.spec.fy, band)
+                                cam.spec.fy, band, area[bi])
                 L = torch.log(I + eps).numpy()
                 gen.feed(tk, pix[band.index], L)
                 n_rendered += L.size

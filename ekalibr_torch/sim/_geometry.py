@@ -70,6 +70,28 @@ def pixel_rays(cam) -> tuple[np.ndarray, np.ndarray]:
     return np.where(ok[:, None], xy, 0.0), ok
 
 
+def pixel_areas(xy: np.ndarray, ok: np.ndarray, width: int, height: int, fx: float, fy: float) -> np.ndarray:
+    """(H*W,) area of every pixel in undistorted normalised coordinates: |det d(x, y) / d(u, v)| of the
+    undistortion map ``xy`` of :func:`pixel_rays` (central differences of the neighbouring pixels' rays).
+    1 / (fx fy) for a pinhole and where a neighbour has no valid ray; larger towards the border of a barrel
+    (k1 < 0) lens, whose outer pixels see more of the scene each."""
+    h, w = int(height), int(width)
+    g = xy.reshape(h, w, 2)
+    valid = ok.reshape(h, w)
+    du = np.gradient(g, axis=1)
+    dv = np.gradient(g, axis=0)
+    area = np.abs(du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0])
+    # a neighbour without a ray spoils the difference: keep the pinhole value there
+    good = valid.copy()
+    good[:, 1:] &= valid[:, :-1]
+    good[:, :-1] &= valid[:, 1:]
+    good[1:] &= valid[:-1]
+    good[:-1] &= valid[1:]
+    pin = 1.0 / (float(fx) * float(fy))
+    area = np.where(good & np.isfinite(area) & (area > 0), area, pin)
+    return area.reshape(-1)
+
+
 def board_paper(board: CalibrationBoard, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """(lo (2,), hi (2,)) corners of the white paper in the board plane, metres."""
     pts = board.points()[:, :2]

@@ -3,7 +3,10 @@
 Each pixel centre's ray (undistorted normalised coordinates, precomputed once per camera with the library's
 undistortion) is intersected with the board plane z_w = 0 through the plane homography
 ``[X, Y, 1] ~ A [x, y, 1]`` with ``A = [r1 r2 t]^-1`` of T_c_w. The pixel footprint on the board is
-``sqrt(|det A| / |w|^3 / (fx fy))`` metres (the Jacobian determinant of the projective map). Coverage of
+``sqrt(|det A| / |w|^3 * a)`` metres (the Jacobian determinant of the projective map) with ``a`` the pixel's
+area in undistorted normalised coordinates: ``1 / (fx fy)`` for a pinhole, the local area of the undistortion
+map with a lens distortion (:func:`~ekalibr_torch.sim._geometry.pixel_areas`; a barrel lens gives the outer
+pixels a larger footprint, so their edges are as wide in pixels as the central ones, as on a sensor). Coverage of
 a circle (or paper edge, or chessboard square) is the linear ramp ``clip(0.5 - d / footprint, 0, 1)`` of
 the signed distance d to its boundary -- the exact box-filter coverage of a straight edge, a close one for
 circles many pixels wide -- so intensity varies continuously with the pose, which the event generator needs.
@@ -54,8 +57,10 @@ def homography_inv(R_w_c: np.ndarray, p_w_c: np.ndarray) -> np.ndarray:
     return np.linalg.inv(H)
 
 
-def _board_coords(rays_xy: torch.Tensor, ray_ok: torch.Tensor, A: np.ndarray, fx: float, fy: float):
-    """(X, Y, inv_fp, front), each (K, N): board coordinates of the pixel rays, pixels per metre, hit mask."""
+def _board_coords(rays_xy: torch.Tensor, ray_ok: torch.Tensor, A: np.ndarray, fx: float, fy: float,
+                  pixel_area: torch.Tensor | None = None):
+    """(X, Y, inv_fp, front), each (K, N): board coordinates of the pixel rays, pixels per metre, hit mask.
+    ``pixel_area``: (N,) area of each pixel in undistorted normalised coordinates (None: 1 / (fx fy))."""
     dtype = rays_xy.dtype
     At = torch.as_tensor(A, dtype=torch.float64)
     detA = torch.linalg.det(At).abs().clamp_min(1e-30)
@@ -68,14 +73,17 @@ def _board_coords(rays_xy: torch.Tensor, ray_ok: torch.Tensor, A: np.ndarray, fx
     iw = 1.0 / w
     X = P[..., 0] * iw
     Y = P[..., 1] * iw
-    # 1 / footprint = sqrt(|w|^3 fx fy / |det A|)
-    scale = torch.sqrt(float(fx * fy) / detA).to(dtype)[:, None]
+    # 1 / footprint = sqrt(|w|^3 / (|det A| pixel_area)), pixel_area = 1 / (fx fy) for a pinhole
+    if pixel_area is None:
+        scale = torch.sqrt(float(fx * fy) / detA).to(dtype)[:, None]
+    else:
+        scale = torch.rsqrt(detA[:, None] * torch.as_tensor(pixel_area, dtype=torch.float64)[None]).to(dtype)
     inv_fp = w * torch.sqrt(w) * scale
     return X, Y, inv_fp, front
 
 
 def render_intensity(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Tensor, A: np.ndarray,
-                     fx: float, fy: float) -> torch.Tensor:
+                     fx: float, fy: float, pixel_area: torch.Tensor | None = None) -> torch.Tensor:
     """Intensity in [0, 1] of N pixels for K poses.
 
     Args:
@@ -84,11 +92,12 @@ def render_intensity(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Ten
         ray_ok: (N,) bool, False where the pixel has no valid ray (rendered as background).
         A: (K, 3, 3) inverse plane homographies (:func:`homography_inv`).
         fx, fy: focal lengths in pixels (footprint scale).
+        pixel_area: (N,) pixel areas in undistorted normalised coordinates (None: the pinhole 1 / (fx fy)).
 
     Returns:
         (K, N) float32 intensities.
     """
-    X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A, fx, fy)
+    X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A, fx, fy, pixel_area)
     b = scene.board
     s = float(b.spacing)
     paper = _paper_cov(scene, X, Y, inv_fp) * front
@@ -177,9 +186,9 @@ class EdgeBand:
 
 
 def edge_band(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Tensor, A_mid: np.ndarray, fx: float,
-              fy: float, band_px: float) -> EdgeBand:
+              fy: float, band_px: float, pixel_area: torch.Tensor | None = None) -> EdgeBand:
     """Select the pixels within ``band_px`` of any edge (circle, paper, squares) at the pose A_mid (1, 3, 3)."""
-    X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A_mid, fx, fy)
+    X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A_mid, fx, fy, pixel_area)
     X, Y, inv_fp, front = X[0], Y[0], inv_fp[0], front[0]
     b = scene.board
     near = (_paper_sd(scene, X, Y) * inv_fp).abs() < band_px
@@ -201,11 +210,12 @@ def edge_band(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Tensor, A_
 
 
 def render_band(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Tensor, A: np.ndarray, fx: float,
-                fy: float, band: EdgeBand) -> torch.Tensor:
-    """(K, len(band.index)) intensities of the band pixels (rays_xy/ray_ok already restricted to them)."""
+                fy: float, band: EdgeBand, pixel_area: torch.Tensor | None = None) -> torch.Tensor:
+    """(K, len(band.index)) intensities of the band pixels (rays_xy/ray_ok/pixel_area already restricted to
+    them)."""
     if band.cx is None:
-        return render_intensity(scene, rays_xy, ray_ok, A, fx, fy)
-    X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A, fx, fy)
+        return render_intensity(scene, rays_xy, ray_ok, A, fx, fy, pixel_area)
+    X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A, fx, fy, pixel_area)
     paper = _paper_cov(scene, X, Y, inv_fp) * front
     dark = _disc_cov(scene.board, X, Y, band.cx[None], band.cy[None], inv_fp) * band.has_circle[None]
     return _combine(scene, paper, dark)

@@ -63,5 +63,25 @@ def test_noise_factors_stop_inside_tolerance():
     assert noise_factors(st, sig) == {}
     st["gyro a"] = SimpleNamespace(count=100, dim=3, cost=0.5 * 300 * 49.0)
     f = noise_factors(st, sig)
-    assert f["gyro a"] == pytest.approx(7.0) and f["reprojection c"] == pytest.approx(0.95)
+    # by default a sigma is never lowered below its configured value (docs/solver.md, "Noise re-estimation")
+    assert f["gyro a"] == pytest.approx(7.0) and f["reprojection c"] == pytest.approx(1.0)
+    assert noise_factors(st, sig, lower=True)["reprojection c"] == pytest.approx(0.95)
     assert "so3 regularisation" not in f
+
+
+def test_noise_factors_never_raise_a_weight_above_the_configured_one():
+    from types import SimpleNamespace
+
+    # the camera's residuals are 1/7 of its configured sigma (event front end: errors absorbed by the trajectory)
+    st = {"reprojection c": SimpleNamespace(count=5000, dim=2, cost=0.5 * 10000 / 49.0),
+          "gyro a": SimpleNamespace(count=6000, dim=3, cost=0.5 * 18000 * 4.0)}
+    sig = {"reprojection c": 0.2, "gyro a": 0.01}
+    f = noise_factors(st, sig)
+    assert f["reprojection c"] == pytest.approx(1.0) and f["gyro a"] == pytest.approx(2.0)
+    assert noise_factors(st, sig, lower=True)["reprojection c"] == pytest.approx(1.0 / 7.0)
+    # a sigma raised in an earlier round may come back down, but not below the configured value
+    st["gyro a"] = SimpleNamespace(count=6000, dim=3, cost=0.5 * 18000 * 0.25)
+    assert noise_factors(st, sig, scale={"gyro a": 2.0})["gyro a"] == pytest.approx(0.5)
+    assert noise_factors(st, sig, scale={"gyro a": 1.5})["gyro a"] == pytest.approx(1.0 / 1.5)
+    st["reprojection c"] = SimpleNamespace(count=5000, dim=2, cost=0.5 * 10000)
+    assert noise_factors(st, sig, scale={"gyro a": 1.0}) == {}

@@ -250,3 +250,32 @@ def test_degenerate_streams_do_not_crash(w, h, n):
     ev = EventStream(rng.integers(0, w, n), rng.integers(0, h, n), t, rng.random(n) < 0.5, w, h, "tiny")
     det, diag = extract_grids(ev, CalibrationBoard(), FrontEndConfig(keep_images=True))
     assert len(det) == 0 and diag.messages
+
+
+# ------------------------------------------------------------------------------- observation timing (issue 14)
+def _timing_regression(seq, det):
+    """Least squares d = tau v + kappa q over the valid points: d the centre error against the exact centres,
+    v / q the true image velocity / acceleration at the stamp. Returns (tau s, kappa s^2, rms of d px)."""
+    h = 2_000_000
+    v = seq.true_velocities(det.t_ns)
+    q = (seq.true_velocities(det.t_ns + h) - seq.true_velocities(det.t_ns - h)) / (2 * h * 1e-9)
+    d = (det.pixels - seq.true_centers(det.t_ns))[det.valid]
+    A = np.stack([v[det.valid].reshape(-1), q[det.valid].reshape(-1)], 1)
+    tau, kappa = np.linalg.lstsq(A, d.reshape(-1), rcond=None)[0]
+    return float(tau), float(kappa), float(np.sqrt((d ** 2).sum(1).mean()))
+
+
+def test_observation_is_where_the_board_was_at_its_stamp(asym_run):
+    """The observation's centres are the board's at the observation stamp: no time shift along the velocity,
+    and no error along the acceleration (a straight line fitted over a 20 ms window and read at its end misses
+    a curved trajectory by -q T^2 / 12; the curvature correction removes it). This sequence's circular
+    translation (40 px radius, 1 Hz) has |q| ~ 1600 px/s^2, i.e. a 0.05 px error without the correction."""
+    seq, det, diag = asym_run
+    T = FrontEndConfig().decay_s
+    tau, kappa, rms = _timing_regression(seq, det)
+    assert abs(tau) < 2.5e-5, tau  # 0.025 ms (0.006 px at 250 px/s); the batch's time offsets: <= 0.02 ms
+    assert abs(kappa) < 0.2 * T * T / 12, (kappa, -T * T / 12)
+    det0, _ = extract_grids(seq.events, seq.board, FrontEndConfig(curvature_correction=False))
+    tau0, kappa0, rms0 = _timing_regression(seq, det0)
+    assert -1.3 * T * T / 12 < kappa0 < -0.7 * T * T / 12, (kappa0, -T * T / 12)
+    assert rms < rms0

@@ -98,6 +98,21 @@ def test_k3_dropped_with_warning(result, tmp_path):
         write_kalibr_camchain(result, tmp_path / "c.yaml")
 
 
+def test_k3_at_noise_level_dropped_silently(result, tmp_path):
+    """k3 = -3e-4 (an estimate at its noise level, the default simulated rig's) moves the corners of a
+    346x260, f = 300 px image by 3e-4 r^7 f = 0.009 px: below the 0.05 px reported."""
+    import warnings
+
+    result.cameras["/cam0"].distortion[4] = -3e-4
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        write_kalibr_camchain(result, tmp_path / "c.yaml")
+    r = np.hypot(173.9 / 301.0, 130.4 / 302.5)
+    result.cameras["/cam0"].distortion[4] = 1.5 * 0.05 / (r ** 7 * 302.5)  # 1.5x the tolerance at the corner
+    with pytest.warns(UserWarning, match="px"):
+        write_kalibr_camchain(result, tmp_path / "d.yaml")
+
+
 def test_writes_are_atomic_and_never_overwrite(result, tmp_path):
     p = write_ekalibr_param(result, tmp_path / "x.yaml")
     before = p.read_text()
