@@ -18,7 +18,8 @@ Usage: python scripts/bench_frontend_timing.py [--seeds 0 1 2] [--duration 8] [-
 Ends with one JSON line: tau_ms (all), tau_ms_per_camera, tau_ms_per_seed, tau_ms_by_speed, tau_ms_by_direction,
 tau_abs_ms_max (largest |tau| over cameras and seeds), tau_sem_ms, along_px, cross_px, rms_px, and the joint
 regression d = tau v + kappa q on the true image acceleration q: joint_tau_ms, accel_coef_s2 (kappa; -T^2 / 12 =
--3.3e-5 s^2 for a straight line fitted over a 20 ms window and read at its end), rms_after_regression_px.
+-3.3e-5 s^2 for a straight line fitted over a 20 ms window and read at its end), rms_after_regression_px,
+along_px_by_image_radius (mean along-motion error by distance from the image centre, px).
 """
 from __future__ import annotations
 
@@ -117,7 +118,8 @@ def main() -> None:
             t1 = time.perf_counter()
             det, diag = extract_grids(ev, board, cfg)
             d, v, ok, acc = measure(det, _hermite_truth(truth))
-            rows.append((seed, name, d, v, ok, (det.t_ns - det.t_ns[0]) * 1e-9, diag.edge_offset_px, acc))
+            rows.append((seed, name, d, v, ok, (det.t_ns - det.t_ns[0]) * 1e-9, diag.edge_offset_px, acc,
+                         det.pixels, np.array([ev.width / 2.0, ev.height / 2.0])))
             print(f"seed {seed} {name}: {len(ev)} events, {len(det)} observations, edge offset "
                   f"{diag.edge_offset_px:.3f} px, tau {_tau(d, v, ok) * 1e3:+.4f} ms (sim {t_sim:.0f} s, front end "
                   f"{time.perf_counter() - t1:.0f} s)", flush=True)
@@ -175,6 +177,14 @@ def main() -> None:
     res["along_px"] = round(float((d_all * u).sum(1).mean()), 5)
     res["cross_px"] = round(float((d_all[:, 0] * -u[:, 1] + d_all[:, 1] * u[:, 0]).mean()), 5)
     res["rms_px"] = round(float(np.sqrt((d_all ** 2).sum(1).mean())), 4)
+    # along-motion error by distance from the image centre: a DVS edge offset that changes over the image (the
+    # simulator once rendered the pinhole pixel footprint through a barrel lens) shows as a lead at the centre
+    # and a lag at the border, whatever the speed
+    c_all = np.concatenate([r[8][r[4]] for r in rows])
+    rad = np.linalg.norm(c_all - np.array([r[9] for r in rows for _ in range(int(r[4].sum()))]), axis=1)
+    al_all = (d_all * u).sum(1)
+    res["along_px_by_image_radius"] = {f"{lo}-{lo + 40}px": round(float(al_all[(rad >= lo) & (rad < lo + 40)].mean()), 4)
+                                       for lo in range(0, 200, 40) if ((rad >= lo) & (rad < lo + 40)).sum() >= 50}
     # joint least squares d = tau v + kappa q (q: true image acceleration): a line fitted over a window of length
     # T and read at its end gives kappa = -T^2 / 12 (-3.33e-5 s^2 at 20 ms); 0 once that is corrected
     a_all = np.concatenate([r[7][r[4]] for r in rows])
