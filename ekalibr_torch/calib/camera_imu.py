@@ -51,11 +51,11 @@ class CameraImuConfig:
     IMU densities are routinely several times too small for a moving rig (EuRoC imu_april: gyro 7.7, accel 6.5
     sigma, reprojection 0.5 sigma at 0.8 px); left uncorrected, the misweighting biases the lever arm by mm and
     makes the reported std devs too small. 0: keep the configured noise (eKalibr).
-    noise_reestimation_lower: False (default): the re-estimation only raises sigmas, never above the
-    configured weight (docs/solver.md, "Noise re-estimation"): residuals smaller than the configured noise do
-    not show that the detections are that accurate (event-camera centre errors that the trajectory absorbs
-    leave 0.03 px residuals for a 0.2 px noise and biased the time offsets by 15 sigma once weighted by them).
-    True: rescale both ways (variance-component estimation).
+    noise_reestimation_lower: False (default): the re-estimation only raises sigmas, so no sensor gets more
+    weight than configured (docs/pipeline.md, "Noise re-estimation"): residuals smaller than the configured
+    noise do not show that the detections are that accurate (the trajectory absorbs errors correlated with
+    the motion: event centres 0.04 px off left 0.028 px residuals for a configured 0.2 px, and weighting by
+    them moved the time offsets by 15 sigma). True: rescale both ways (variance-component estimation).
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
@@ -300,7 +300,7 @@ def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, lowe
 
     ``lower`` False (the default): a sigma is never brought below its configured value, ``scale[group]`` being
     the product of the factors already applied (1 when None): small residuals do not prove accurate
-    detections when the trajectory absorbs their errors (docs/solver.md, "Noise re-estimation")."""
+    detections when the trajectory absorbs their errors (docs/pipeline.md, "Noise re-estimation")."""
     out = {}
     scale = scale or {}
     for name in sigmas:

@@ -63,7 +63,7 @@ def test_noise_factors_stop_inside_tolerance():
     assert noise_factors(st, sig) == {}
     st["gyro a"] = SimpleNamespace(count=100, dim=3, cost=0.5 * 300 * 49.0)
     f = noise_factors(st, sig)
-    # by default a sigma is never lowered below its configured value (docs/solver.md, "Noise re-estimation")
+    # by default a sigma is never lowered below its configured value (docs/pipeline.md, "Noise re-estimation")
     assert f["gyro a"] == pytest.approx(7.0) and f["reprojection c"] == pytest.approx(1.0)
     assert noise_factors(st, sig, lower=True)["reprojection c"] == pytest.approx(0.95)
     assert "so3 regularisation" not in f
