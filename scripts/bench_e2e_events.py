@@ -35,6 +35,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def pickle_atomic(path: Path, obj) -> None:
+    """Pickle ``obj`` to ``path`` through a temporary file (a killed run leaves no truncated cache entry)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
+    tmp.rename(path)
+
+
 def _install_cache(cache_dir: Path | None, stats: dict) -> None:
     """Wrap ekalibr_torch.sim.simulate (what load_sim calls) with an on-disk pickle cache."""
     import ekalibr_torch.sim as sim
@@ -58,11 +67,7 @@ def _install_cache(cache_dir: Path | None, stats: dict) -> None:
         stats["simulate_s"] = time.perf_counter() - t0
         stats["simulate_cached"] = False
         if key is not None:
-            cache_dir.mkdir(parents=True, exist_ok=True)
-            tmp = key.with_suffix(".tmp")
-            with open(tmp, "wb") as f:
-                pickle.dump(res, f, protocol=pickle.HIGHEST_PROTOCOL)
-            tmp.rename(key)
+            pickle_atomic(key, res)
         return res
 
     sim.simulate = simulate
@@ -95,10 +100,7 @@ def _install_frontend_probe(stats: dict, cache_dir: Path | None = None) -> None:
         else:
             det, diag = original(ev, board, config)
             if key is not None:
-                tmp = key.with_suffix(".tmp")
-                with open(tmp, "wb") as f:
-                    pickle.dump((det, diag), f, protocol=pickle.HIGHEST_PROTOCOL)
-                tmp.rename(key)
+                pickle_atomic(key, (det, diag))
         stats.setdefault("frontend", {})[ev.name] = {
             "events": len(ev), "wall_s": round(time.perf_counter() - w0, 2), "cpu_s": round(time.process_time() - c0, 2),
             "windows": diag.num_windows, "complete": diag.num_complete, "tracked": diag.num_tracked,

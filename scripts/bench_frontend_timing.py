@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_e2e_events import pickle_atomic  # noqa: E402
 from bench_frontend import _hermite_truth  # noqa: E402
 
 from ekalibr_torch.events import FrontEndConfig, extract_grids  # noqa: E402
@@ -58,11 +59,7 @@ def _simulate(duration: float, seed: int, cache: Path | None):
     res = sim.simulate(sc, seed=seed, workers=2)
     out = {c.name: (res.rig.events[c.name], res.truth.detections[c.name]) for c in sc.cameras}, sc.board
     if key is not None:
-        cache.mkdir(parents=True, exist_ok=True)
-        tmp = key.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            pickle.dump(out, f, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp.rename(key)
+        pickle_atomic(key, out)
     return out
 
 
