@@ -18,7 +18,7 @@ from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation,
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.sensors import PinholeRadtan
+from ekalibr_torch.sensors.models import model_name
 
 
 @dataclass
@@ -56,9 +56,16 @@ class CameraImuConfig:
     noise do not show that the detections are that accurate (the trajectory absorbs errors correlated with
     the motion: event centres 0.04 px off left 0.028 px residuals for a configured 0.2 px, and weighting by
     them moved the time offsets by 15 sigma). True: rescale both ways (variance-component estimation).
+    gravity_norm: |g| in m/s^2 at the recording site (eKalibr's GravityNorm); the batch keeps it (S2 gravity).
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
+    correspondences: "window" (one per circle at the observation time) or "async" (event cameras: the
+    time-varying centre sampled every async_step_s across its events, each sample at its own time, weighted for
+    their correlation; ``calib.correspondences``).
+    segment_max_gap_s, segment_min_length_s: board-tracking gaps at least this long split the batch into segments
+    (eKalibr 0.5 s, 1.0 s; ``calib.segments``): observations and IMU factors only inside segments longer than the
+    minimum. A recording with one segment is unchanged. 0 turns it off (one trajectory, IMU factors everywhere).
     """
 
     knot_dt_s: float | str = 0.05
@@ -77,12 +84,22 @@ class CameraImuConfig:
     circle_radius_m: float | None = None
     noise_reestimation_rounds: int = 2
     noise_reestimation_lower: bool = False
+    correspondences: str = "window"
+    async_step_s: float = 0.005
+    segment_max_gap_s: float = 0.5
+    segment_min_length_s: float = 1.0
+    gravity_norm: float = 9.81
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
         """From the Hydra ``stages`` group (init / batch sub-sections)."""
+        from ekalibr_torch.calib.correspondences import MODES
+
         init = stages.get("init", {}) or {}
         batch = stages.get("batch", {}) or {}
+        if str(batch.get("correspondences", cls.correspondences)) not in MODES:
+            raise ConfigError(f"stages.batch.correspondences: expected one of {list(MODES)}, got "
+                              f"{batch.get('correspondences')!r}")
         return cls(knot_dt_s=_knot_dt(batch.get("knot_dt_s", init.get("knot_dt_s", 0.05))),
                    quadrature=str(init.get("quadrature", "cubic")),
                    batch_stages=int(batch.get("stages", 3)), max_iterations=int(batch.get("max_iterations", 50)),
@@ -94,7 +111,11 @@ class CameraImuConfig:
                    estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
                    circle_radius_m=batch.get("circle_radius_m"),
                    noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)),
-                   noise_reestimation_lower=bool(batch.get("noise_reestimation_lower", cls.noise_reestimation_lower)))
+                   noise_reestimation_lower=bool(batch.get("noise_reestimation_lower", cls.noise_reestimation_lower)),
+                   correspondences=str(batch.get("correspondences", cls.correspondences)),
+                   async_step_s=float(batch.get("async_step_s", cls.async_step_s)),
+                   segment_max_gap_s=float(batch.get("segment_max_gap_s", cls.segment_max_gap_s)),
+                   segment_min_length_s=float(batch.get("segment_min_length_s", cls.segment_min_length_s)))
 
 
 def _knot_dt(value) -> float | str:
@@ -169,7 +190,7 @@ def _np(x) -> np.ndarray:
 
 
 def camera_calibration(model) -> CameraCalibration:
-    kind = "pinhole-radtan" if isinstance(model, PinholeRadtan) else "pinhole-equi"
+    kind = model_name(model)
     return CameraCalibration(int(model.width), int(model.height), _np(model.intrinsics), _np(model.distortion), kind)
 
 
@@ -237,7 +258,7 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
-                      time_padding_s=cfg.time_offset_padding_s)
+                      time_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
     est = align_initialize(rig, None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
@@ -258,11 +279,9 @@ class BatchOutput:
 
 def _projector(model):
     """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
-    from ekalibr_torch.sensors import project_kb4, project_radtan
+    from ekalibr_torch.sensors.models import projector
 
-    intr, dist = model.intrinsics.detach(), model.distortion.detach()
-    fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
-    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+    return projector(model)
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):
@@ -272,15 +291,17 @@ def _camera_position_samples(est_poses, R_br_c, p_br_c):
     return t, p
 
 
-def _stats_dict(stats, sigmas=None, noise_scale=None) -> dict:
+def _stats_dict(stats, sigmas=None, noise_scale=None, counts=None) -> dict:
     """Per group: count, rms (physical units: rad/s, m/s^2, px, where the group's sigma is known), normalised_rms
     (in units of the *configured* sigma), noise_factor (re-estimation factor, 1 when none), chi2 per dof and the
-    largest residual norm (both in units of the final sigma)."""
-    sigmas, noise_scale = sigmas or {}, noise_scale or {}
+    largest residual norm (both in units of the final sigma). ``counts``: independent observations of groups
+    whose residuals are down-weighted for their correlation (asynchronous samples): their rms is per observation."""
+    sigmas, noise_scale, counts = sigmas or {}, noise_scale or {}, counts or {}
     out = {}
     for n, s in stats.items():
         f = noise_scale.get(n, 1.0)
-        out[n] = {"count": s.count, "rms": s.rms * sigmas[n] if n in sigmas else s.rms, "normalised_rms": s.rms * f,
+        c = (s.count / counts[n]) ** 0.5 if counts.get(n) else 1.0
+        out[n] = {"count": s.count, "rms": c * (s.rms * sigmas[n] if n in sigmas else s.rms), "normalised_rms": c * s.rms * f,
                   "noise_factor": f, "chi2_per_dof": s.chi2_per_dof, "max_norm": s.max_norm}
     return out
 
@@ -292,11 +313,13 @@ MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged,
 NOISE_FACTOR_TOLERANCE = 1.2  # re-estimation stops when every group's factor is within [1/1.2, 1.2]
 
 
-def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, lower: bool = False,
-                  scale: dict | None = None) -> dict:
+def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, counts: dict | None = None,
+                  lower: bool = False, scale: dict | None = None) -> dict:
     """{group: factor} by which each noise sigma should be multiplied so that its residuals are 1 sigma RMS,
     from the robust (loss-weighted) chi^2 per degree of freedom; {} when every factor is within
     ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart).
+    ``counts``: {group: number of independent observations} where it differs from the residual count
+    (correlated asynchronous samples, ``calib.correspondences``).
 
     ``lower`` False (the default): a sigma is never brought below its configured value, ``scale[group]`` being
     the product of the factors already applied (1 when None): small residuals do not prove accurate
@@ -307,7 +330,7 @@ def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, lowe
         st = stats.get(name)
         if st is None or st.count * st.dim < 10:
             continue
-        f = (2.0 * st.cost / (st.count * st.dim)) ** 0.5
+        f = (2.0 * st.cost / ((counts or {}).get(name, st.count) * st.dim)) ** 0.5
         if not lower:
             f = max(f, 1.0 / scale.get(name, 1.0))
         if np.isfinite(f) and f > 0:
@@ -346,6 +369,13 @@ def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) ->
             out.append(f"{name}: the configured noise is off by a factor {noise_scale[name]:.3g} (re-estimated from "
                        f"the residuals); check this sensor's noise settings{hint}")
     return out
+
+
+def _imu_only_held(ref: str) -> set:
+    """What a batch without cameras holds at its initial value: gravity (the position spline absorbs any common
+    acceleration) and the reference IMU's biases and scale maps (absorbed by the splines); the other IMUs' biases
+    and maps are then estimated relative to the reference's."""
+    return {"gravity"} | {(k, ref) for k in ("bg", "ba", "mg", "ma", "Rga")}
 
 
 def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) -> set:
@@ -393,8 +423,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     """eKalibr's continuous-time batch optimisation (pipeline §5.9, §6): position-spline initialisation, then
     ``cfg.batch_stages`` cumulative stages over splines, gravity and every extrinsic / offset / IMU intrinsic.
 
-    Uses one spline pair over the reference IMU's span (eKalibr's segmentation only matters for recordings
-    with long gaps in the board observations; here knot regularisation keeps unobserved knots determined).
+    Uses one spline pair over the reference IMU's span. Gaps in board tracking longer than
+    ``cfg.segment_max_gap_s`` split it into segments (``calib.segments``): disjoint knot ranges with their own
+    observations and IMU factors, the knots in the gaps tied by a weak knot-difference chain.
     """
     from ekalibr_torch.align import board_poses
     from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
@@ -417,6 +448,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     ref = rig.reference_imu
     imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
     cam_names = sorted(rig.detections)
+    # no camera (calib.multi_imu): gravity and the reference IMU's biases/maps are gauge freedoms of the splines
+    held = _imu_only_held(ref) if not cam_names else set()
     so3_spline = est.spline
     t0_ns, dt_ns = so3_spline.t0_ns, so3_spline.dt_ns
     # position spline initialisation (§5.9): camera-derived positions + reference accelerometer
@@ -442,6 +475,19 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         data[n] = (t[sl], g[sl], a[sl])
         sig[f"gyro {n}"] = imu[n].gyro_noise_density * imu[n].rate_hz ** 0.5
         sig[f"accel {n}"] = imu[n].accel_noise_density * imu[n].rate_hz ** 0.5
+    from ekalibr_torch.calib.correspondences import visual_correspondences
+    from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
+
+    obs = {c: visual_correspondences(rig.detections[c], cfg.correspondences, cfg.async_step_s, dtype)
+           for c in cam_names}
+    # board-tracking gaps (eKalibr §5.7): observations and IMU factors only inside the segments
+    timeline, seg_t = segment_batch_inputs(rig.detections, res0.extrinsics, data, obs, cfg.segment_max_gap_s,
+                                           cfg.segment_min_length_s)
+    eff_counts = {f"reprojection {c}": o.effective_count for c, o in obs.items() if o.samples_per_circle != 1.0}
+    if seg_t is not None:
+        say(f"batch: {len(timeline.segments)} segments of board tracking, gaps "
+            + ", ".join(f"{n:.2f} s at {a:.2f} s" for a, n in timeline.gaps) + "; IMU factors inside the segments only")
+        pos_costs += gap_bridges([pos0], seg_t)
     t_r, _, a_r = data[ref]
     ab_ref = torch.as_tensor(res0.imus[ref].accel_bias, dtype=dtype)
     pos_costs.append(AccelCost(t_r, a_r - ab_ref, so3_fixed, pos0, g0, weight=1.0 / sig[f"accel {ref}"], name="accel init"))
@@ -490,10 +536,6 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype)
     if fixed_by_prior:
         say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")
-    obs = {}
-    for c in cam_names:
-        _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
-        obs[c] = (t_obs, uv, pts)
     pad = cfg.time_offset_padding_s
     for c in cam_names:
         sig[f"reprojection {c}"] = cfg.camera_sigma_px
@@ -511,7 +553,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         map_free = stage >= 2
         so3 = SO3Knots(cur["so3"], t0_ns, dt_ns, so3_spline.order, name="so3_knots")
         pos = RnKnots(cur["pos"], t0_ns, dt_ns, so3_spline.order, name="pos_knots")
-        grav = S2Var(cur["g"], name="gravity")
+        grav = S2Var(cur["g"], fixed="gravity" in held, name="gravity")
         V = {}
         for n in imu_names:
             is_ref = n == ref
@@ -530,7 +572,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
             V[("p", c)] = VectorVar(cur[("p", c)], name=f"p_br_cj {c}")
             V[("dt", c)] = TimeOffsetVar(cur[("dt", c)], fixed=not cfg.optimize_time_offsets, padding=pad,
                                          name=f"dt_cj_to_br {c}")
-        for key in fixed_by_prior:
+        for key in fixed_by_prior | (held - {"gravity"}):
             V[key].fixed = True
         costs = []
         for n in imu_names:
@@ -545,13 +587,15 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 costs.append(BiasRandomWalk(V[("bg", n)], r.gyro_random_walk, bias_dt[n], name=f"gyro bias walk {n}"))
                 costs.append(BiasRandomWalk(V[("ba", n)], r.accel_random_walk, bias_dt[n], name=f"accel bias walk {n}"))
         for c in cam_names:
-            t_obs, uv, pts = obs[c]
-            costs.append(VisualProjectionCost(t_obs, uv, pts, so3, pos, _projector(cameras[c]), V[("R", c)],
-                                              V[("p", c)], V[("dt", c)], weight=1.0 / sig[f"reprojection {c}"],
+            o = obs[c]
+            costs.append(VisualProjectionCost(o.t_ns, o.uv, o.points_w, so3, pos, _projector(cameras[c]), V[("R", c)],
+                                              V[("p", c)], V[("dt", c)], weight=o.weight_scale / sig[f"reprojection {c}"],
                                               loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}"))
         costs += _prior_costs(cfg.priors, V, ref)
         costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
         costs.append(KnotRegularization(pos, cfg.knot_regularization, name="pos regularisation"))
+        if seg_t is not None:
+            costs += gap_bridges([so3, pos], seg_t)
         problem = Problem(costs)
         t_stage = time.perf_counter()
 
@@ -566,8 +610,8 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         for key, var in V.items():
             cur[key] = sol[var]
         if i_sched == len(schedule) and rounds < cfg.noise_reestimation_rounds:
-            factors = noise_factors(residual_statistics(sol), sig, lower=cfg.noise_reestimation_lower,
-                                    scale=noise_scale)
+            factors = noise_factors(residual_statistics(sol), sig, counts=eff_counts,
+                                    lower=cfg.noise_reestimation_lower, scale=noise_scale)
             if factors:
                 rounds += 1
                 for k, f in factors.items():
@@ -624,12 +668,14 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
     if cov is not None:
         diag["limits"] = [lim.as_dict() for lim in parameter_limits(cov.matrix, covariance_blocks(cov))]
+    if timeline is not None:
+        diag["timeline"] = timeline.as_dict()
     diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel) for n in imu_names}
     if bias_w:
         diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
                                   "gyro_bias": _np(cur[("bg", n)]).reshape(-1, 3).round(7).tolist(),
                                   "accel_bias": _np(cur[("ba", n)]).reshape(-1, 3).round(6).tolist()} for n in bias_w}
-    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale), diag)
+    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale, eff_counts), diag)
     # residuals for plots, in physical units
     residuals = {}
     with torch.no_grad():
