@@ -91,14 +91,14 @@ def _install_frontend_probe(stats: dict, cache_dir: Path | None = None) -> None:
 
     original = events.extract_grids
 
-    def extract_grids(ev, board, config=None):
+    def extract_grids(ev, board, config=None, **kw):
         w0, c0 = time.perf_counter(), time.process_time()
         key = None if cache_dir is None else cache_dir / f"e2e_frontend_{_frontend_key(ev, board, config)}.pkl"
         if key is not None and key.exists():
             with open(key, "rb") as f:
                 det, diag = pickle.load(f)
         else:
-            det, diag = original(ev, board, config)
+            det, diag = original(ev, board, config, **kw)
             if key is not None:
                 pickle_atomic(key, (det, diag))
         stats.setdefault("frontend", {})[ev.name] = {
