@@ -8,7 +8,8 @@ centres + noise; the reprojection sigma is set to that noise.
 
 Usage: python scripts/bench_consistency.py [--seeds 20] [--duration 30] [--stages 3] [--workers 2]
 Ends with one JSON line: fraction_within_3sigma, seeds (plus per-kind fractions, the worst errors over the
-seeds and the fraction of seeds within the issue's targets: rotation < 0.02 deg, p < 1 mm, dt < 0.05 ms).
+seeds and the fraction of seeds within the issue's targets: rotation < 0.02 deg, p < 1 mm, dt < 0.05 ms), the same fraction with the
+plain inverse-Hessian std devs (fraction_within_3sigma_hessian) and the mean reported std devs (mean_std).
 """
 from __future__ import annotations
 
@@ -38,17 +39,28 @@ def run_seed(seed: int, duration: float, stages: int, noise_px: float) -> dict:
     out = batch_optimize(sim.rig, cams, initialize(sim.rig, cams, cfg), cfg)
     truth = truth_to_result(sim.truth)
     inside = {"rot": [], "p": [], "dt": []}
+    inside_h = {"rot": [], "p": [], "dt": []}  # with the plain inverse-Hessian std devs
+    std = {"rot": [], "p": [], "dt": []}
+    ratio = (out.result.diagnostics.get("covariance") or {}).get("std_ratio_to_hessian") or {}
     for name, e in out.result.extrinsics.items():
         if name == out.result.reference or e.std_rot_deg is None:
             continue
         t = truth.extrinsics[name]
+        kind = "cj" if name in out.result.cameras else "bi"
         d_rot = so3_log(torch.as_tensor(t.R_br_s.T @ e.R_br_s)).numpy() * 180 / np.pi
-        inside["rot"] += [bool(x) for x in np.abs(d_rot) <= 3 * e.std_rot_deg]
-        inside["p"] += [bool(x) for x in np.abs((e.p_br_s - t.p_br_s) * 1e3) <= 3 * e.std_p_mm]
-        inside["dt"].append(bool(abs((e.dt_s_to_br - t.dt_s_to_br) * 1e3) <= 3 * e.std_dt_ms))
+        errs = {"rot": np.abs(d_rot), "p": np.abs((e.p_br_s - t.p_br_s) * 1e3),
+                "dt": np.array([abs((e.dt_s_to_br - t.dt_s_to_br) * 1e3)])}
+        stds = {"rot": np.asarray(e.std_rot_deg), "p": np.asarray(e.std_p_mm), "dt": np.array([e.std_dt_ms])}
+        keys = {"rot": f"R_br_{kind} {name}", "p": f"p_br_{kind} {name}", "dt": f"dt_{kind}_to_br {name}"}
+        for k in inside:
+            r = np.asarray(ratio.get(keys[k], np.ones_like(stds[k])))
+            inside[k] += [bool(x) for x in errs[k] <= 3 * stds[k]]
+            inside_h[k] += [bool(x) for x in errs[k] <= 3 * stds[k] / r]
+            std[k] += stds[k].tolist()
+            std.setdefault("ratio", []).extend(r.tolist())
     err = parameter_errors(out.result, truth)
     sensors = [k for k in err if isinstance(err[k], dict) and "rot_deg" in err[k]]
-    return {"seed": seed, "inside": inside, "rot": max(err[k]["rot_deg"] for k in sensors),
+    return {"seed": seed, "inside": inside, "inside_hessian": inside_h, "std": std, "rot": max(err[k]["rot_deg"] for k in sensors),
             "p": max(err[k]["p_mm"] for k in sensors), "dt": max(err[k]["dt_ms"] for k in sensors),
             "g": err.get("gravity_deg")}
 
@@ -63,6 +75,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     inside = {"rot": [], "p": [], "dt": []}
+    inside_h = {"rot": [], "p": [], "dt": []}
+    stds = {"rot": [], "p": [], "dt": []}
     rows = []
     t0 = time.perf_counter()
     jobs = [(s, args.duration, args.stages, args.noise_px) for s in range(args.seeds)]
@@ -75,6 +89,8 @@ def main() -> None:
     for r in results:
         for k in inside:
             inside[k] += r["inside"][k]
+            inside_h[k] += r["inside_hessian"][k]
+            stds[k] += r["std"][k]
         rows.append(r)
         print(f"seed {r['seed']:2d}: max rot {r['rot']:.4f} deg, p {r['p']:.3f} mm, dt {r['dt']:.4f} ms, "
               f"gravity {r['g']:.4f} deg; within 3 sigma {np.mean(sum(r['inside'].values(), [])):.3f}", flush=True)
@@ -83,7 +99,12 @@ def main() -> None:
            **{f"fraction_{k}": float(np.mean(v)) for k, v in inside.items()},
            "rot_err_deg_max": max(r["rot"] for r in rows), "p_err_mm_max": max(r["p"] for r in rows),
            "dt_err_ms_max": max(r["dt"] for r in rows), "gravity_err_deg_max": max(r["g"] for r in rows),
-           "fraction_seeds_within_targets": float(np.mean(ok)), "seconds": round(time.perf_counter() - t0, 1)}
+           "fraction_seeds_within_targets": float(np.mean(ok)),
+           "fraction_within_3sigma_hessian": float(np.mean(sum(inside_h.values(), []))),
+           "mean_std": {"rot_deg": round(float(np.mean(stds["rot"])), 5), "p_mm": round(float(np.mean(stds["p"])), 4),
+                        "dt_ms": round(float(np.mean(stds["dt"])), 5)},
+           "std_ratio_to_hessian_mean": round(float(np.mean(sum((r["std"].get("ratio", [1.0]) for r in rows), []))), 3),
+           "std_ratio_to_hessian_max": round(float(np.max(sum((r["std"].get("ratio", [1.0]) for r in rows), []))), 3), "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(res))
 
 

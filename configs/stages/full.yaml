@@ -20,6 +20,11 @@ batch:
   circle_centre_correction: true  # circle grids: correct imaged-ellipse centres to projected circle centres
   noise_reestimation_rounds: 2  # rescale each sensor's noise to its residual RMS and re-solve (0: configured noise, eKalibr)
   priors_path: null          # eKalibr spat-temp-priori.yaml (fixed relative to the reference IMU, 1e4 soft otherwise)
+  covariance: hac            # hac: sandwich over 0.1 s time bins, Newey-West (holds on real data); hessian: inverse Hessian
+  covariance_bin_s: 0.1
+  covariance_bandwidth_s: null  # Bartlett kernel width [s]; null: Andrews' rule
+  observability: {}          # UNOBSERVABLE bounds (1 sigma), e.g. {lever_arm_m: 0.1, rotation_deg: 1.0,
+                             #   time_offset_ms: 5.0, gravity_deg: 1.0, correlation: 0.99, imu_map: 0.02}
 multi_camera:              # rigs without an IMU and >= 2 cameras (eKalibr-Stereo); unset keys fall back to batch.*
   reference_camera: null   # null: the camera whose continuous segments cover the longest time
   segment_max_gap_s: 0.1

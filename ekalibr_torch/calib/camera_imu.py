@@ -16,6 +16,7 @@ import torch
 
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.calib.verdicts import batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.sensors import PinholeRadtan
@@ -54,6 +55,12 @@ class CameraImuConfig:
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
+    covariance: "hac" (default): sandwich covariance with Newey-West over time bins of ``covariance_bin_s``
+    (``optim.batch_covariance``; holds with time-correlated residuals and model error); "hessian": the plain
+    inverse Gauss-Newton Hessian (eKalibr/Ceres). Both are computed; where they differ by more than 2x it is
+    logged and reported. covariance_bandwidth_s: the Bartlett width [s], None: Andrews' rule.
+    observability: :class:`ekalibr_torch.calib.verdicts.ObservabilityBounds` (the std dev and correlation
+    limits beyond which a parameter is reported UNOBSERVABLE).
     """
 
     knot_dt_s: float | str = 0.05
@@ -71,6 +78,10 @@ class CameraImuConfig:
     priors: tuple = ()
     circle_radius_m: float | None = None
     noise_reestimation_rounds: int = 2
+    covariance: str = "hac"
+    covariance_bin_s: float = 0.1
+    covariance_bandwidth_s: float | None = None
+    observability: object = None
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -87,7 +98,21 @@ class CameraImuConfig:
                    bias_knot_dt_s=float(batch.get("bias_knot_dt_s", cls.bias_knot_dt_s)),
                    estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
                    circle_radius_m=batch.get("circle_radius_m"),
-                   noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)))
+                   noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)),
+                   covariance=str(batch.get("covariance", cls.covariance)),
+                   covariance_bin_s=float(batch.get("covariance_bin_s", cls.covariance_bin_s)),
+                   covariance_bandwidth_s=_opt_float(batch.get("covariance_bandwidth_s")),
+                   observability=_bounds(batch.get("observability")))
+
+
+def _opt_float(v) -> float | None:
+    return None if v is None else float(v)
+
+
+def _bounds(mapping):
+    from ekalibr_torch.calib.verdicts import ObservabilityBounds
+
+    return ObservabilityBounds.from_mapping(mapping)
 
 
 def _knot_dt(value) -> float | str:
@@ -242,7 +267,8 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
 @dataclass
 class BatchOutput:
     """Result of :func:`batch_optimize`: the CalibrationResult (with std devs and residual statistics) and
-    extras for outputs: splines (R_w_br, p_w_br), residuals per group (t_ns, values) for plots, sigmas."""
+    extras for outputs: splines (R_w_br, p_w_br), residuals per group (t_ns, values) for plots, sigmas, the last
+    stage's ``solution`` (optim.Solution) and its ``covariance`` (optim.BatchCovariance, both std devs)."""
 
     result: CalibrationResult
     extras: dict = field(default_factory=dict)
@@ -333,6 +359,19 @@ def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) ->
     return out
 
 
+def _weak_maps(sol, cfg: CameraImuConfig) -> tuple[dict, object]:
+    """({"gyro_map <imu>" / "accel_map <imu>": reason} of the free IMU maps the solution does not determine,
+    the BatchCovariance it was judged by, or None when the Hessian is singular)."""
+    from ekalibr_torch.calib.observability import covariance_blocks
+    from ekalibr_torch.optim import batch_covariance
+
+    try:
+        bc = batch_covariance(sol, cfg.covariance, cfg.covariance_bin_s, cfg.covariance_bandwidth_s)
+    except Exception:  # noqa: BLE001 - a singular Hessian: reported by the final covariance, not here
+        return {}, None
+    return weak_imu_maps(bc.reported.matrix, covariance_blocks(bc.reported), cfg.observability), bc
+
+
 def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) -> set:
     """Priors relative to the reference IMU set the first sensor's parameter and fix it; returns the keys."""
     from ekalibr_torch.calib.priors import check_priors
@@ -384,7 +423,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     from ekalibr_torch.align import board_poses
     from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
                                      Problem, RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar, VectorVar,
-                                     VisualProjectionCost, bias_interpolation, bias_knot_count, estimate_covariance,
+                                     VisualProjectionCost, batch_covariance, bias_interpolation, bias_knot_count,
                                      residual_statistics, solve)
     from ekalibr_torch.spline import RnSpline
 
@@ -489,6 +528,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     schedule = list(range(n_stages))
     rounds = 0
     i_sched = 0
+    frozen_maps, maps_checked, bcov_checked = {}, False, None
     while i_sched < len(schedule):
         stage = schedule[i_sched]
         i_sched += 1
@@ -506,8 +546,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                                          padding=pad, name=f"dt_bi_to_br {n}")
             V[("bg", n)] = VectorVar(cur[("bg", n)], fixed=not imu_free, name=f"gyro_bias {n}")
             V[("ba", n)] = VectorVar(cur[("ba", n)], fixed=not imu_free, name=f"accel_bias {n}")
-            V[("mg", n)] = VectorVar(cur[("mg", n)], fixed=not map_free, name=f"gyro_map {n}")
-            V[("ma", n)] = VectorVar(cur[("ma", n)], fixed=not map_free, name=f"accel_map {n}")
+            V[("mg", n)] = VectorVar(cur[("mg", n)], fixed=not map_free or f"gyro_map {n}" in frozen_maps,
+                                     name=f"gyro_map {n}")
+            V[("ma", n)] = VectorVar(cur[("ma", n)], fixed=not map_free or f"accel_map {n}" in frozen_maps,
+                                     name=f"accel_map {n}")
             V[("Rga", n)] = SO3Var(cur[("Rga", n)], fixed=not (map_free and cfg.estimate_gyro_rotation),
                                    name=f"R_g_a {n}")
         for c in cam_names:
@@ -562,10 +604,27 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 schedule.append(stage)
                 say(f"batch: noise re-estimated from the residuals (round {rounds}): "
                     + ", ".join(f"{k} x{f:.3g}" for k, f in factors.items()) + f"; stage {stage} again")
+        if i_sched == len(schedule) and map_free and not maps_checked:
+            # weakly observed IMU scale/misalignment maps absorb rotation: freeze them at their prior
+            maps_checked = True
+            weak, bcov_checked = _weak_maps(sol, cfg)
+            if weak:
+                bcov_checked = None
+                frozen_maps.update(weak)
+                for k in weak:
+                    kind, n = k.split(" ", 1)
+                    cur[("mg" if kind == "gyro_map" else "ma", n)] = torch.as_tensor(
+                        getattr(res0.imus[n], kind), dtype=dtype)
+                schedule.append(stage)
+                say("batch: IMU maps frozen at their prior (weakly observed; rotate and accelerate the rig "
+                    "about all axes to calibrate them): " + ", ".join(f"{k} ({r})" for k, r in weak.items())
+                    + f"; stage {stage} again")
     # uncertainty and statistics of the last stage
-    cov = None
+    cov, bcov = None, None
     try:
-        cov = estimate_covariance(sol)
+        bcov = bcov_checked or batch_covariance(sol, cfg.covariance, cfg.covariance_bin_s, cfg.covariance_bandwidth_s)
+        cov = bcov.reported
+        say("batch: " + bcov.summary())
     except Exception as exc:  # reported, not fatal: the estimate itself is still valid
         say(f"batch: covariance not available ({exc})")
     stats = residual_statistics(sol)
@@ -606,8 +665,17 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     if cov is not None and grav in cov.offsets:
         # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
         diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
+    if bcov is not None:
+        diag["covariance"] = bcov.as_dict()
     if cov is not None:
         diag["limits"] = [lim.as_dict() for lim in parameter_limits(cov.matrix, covariance_blocks(cov))]
+        verdicts = batch_verdicts(cov, res0, cfg.observability)
+        for line in format_verdicts(verdicts):
+            say(f"batch: {line}")
+        if verdicts:
+            diag["unobservable"] = verdicts
+    if frozen_maps:
+        diag["frozen_imu_maps"] = frozen_maps
     diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel) for n in imu_names}
     if bias_w:
         diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
@@ -623,5 +691,6 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 residuals[cst.name] = (cst.t.cpu().numpy(), r.cpu().numpy())
     extras = {"so3_spline": SO3Knots.to_spline(so3, cur["so3"]), "pos_spline": RnSpline(cur["pos"], t0_ns, dt_ns,
                                                                                       so3_spline.order),
-              "residuals": residuals, "sigmas": {k: v for k, v in sig.items() if k in residuals}}
+              "residuals": residuals, "sigmas": {k: v for k, v in sig.items() if k in residuals},
+              "solution": sol, "covariance": bcov}
     return BatchOutput(result, extras, summaries)

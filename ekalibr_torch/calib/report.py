@@ -9,6 +9,7 @@ import torch
 
 from ekalibr_torch.calib.observability import format_limits
 from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.calib.verdicts import format_verdicts
 from ekalibr_torch.lie import so3_log
 
 
@@ -85,12 +86,36 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
     return "\n".join(lines)
 
 
+def format_covariance(cov: dict, factor: float = 2.0) -> list[str]:
+    """Report lines of the batch covariance diagnostics: the method and, per parameter whose reported std dev
+    differs from the inverse-Hessian one by more than ``factor``, both std devs' ratio."""
+    if cov.get("method") != "hac":
+        return ["std devs: inverse Gauss-Newton Hessian (stages.batch.covariance=hessian)"]
+    lines = [f"std devs: HAC sandwich (residual scores in {cov.get('n_bins')} time bins of {cov.get('bin_s')} s, "
+             f"Newey-West over {cov.get('bandwidth_s')} s; accounts for time-correlated residuals and model error, "
+             "never below the inverse Hessian)"]
+    big = {k: max(v) for k, v in (cov.get("std_ratio_to_hessian") or {}).items() if v and max(v) > factor}
+    if big:
+        lines.append(f"  reported std / inverse-Hessian std, where more than {factor:g}x (the plain inverse Hessian "
+                     "would understate these):")
+        lines += [f"    {k:<26} x{v:.3g}" for k, v in sorted(big.items(), key=lambda kv: -kv[1])]
+    else:
+        lines.append(f"  within {factor:g}x of the inverse-Hessian std devs for every parameter")
+    return lines
+
+
 def format_report(result: CalibrationResult, truth: CalibrationResult | None = None) -> str:
     parts = ["ekalibr_torch calibration report", "=" * 32, ""]
     warnings = (result.diagnostics or {}).get("warnings", [])
     if warnings:
         parts += [f"WARNING: {w}" for w in warnings] + [""]
+    verdicts = (result.diagnostics or {}).get("unobservable") or []
+    if verdicts:
+        parts += format_verdicts(verdicts) + [""]
     parts += [format_parameter_table(result, truth), ""]
+    cov = (result.diagnostics or {}).get("covariance")
+    if cov:
+        parts += format_covariance(cov) + [""]
     if result.residual_stats:
         parts.append("residuals (rms in rad/s, m/s^2, px; normalised = in units of the configured noise sigma, ~1 means "
                      "the noise model fits; noise factor = the batch's re-estimation of that sigma, used for the std devs)")
@@ -101,6 +126,7 @@ def format_report(result: CalibrationResult, truth: CalibrationResult | None = N
         parts.append("")
     diag = dict(result.diagnostics or {})
     limits, excitation = diag.pop("limits", None), diag.pop("excitation", None)
+    diag.pop("unobservable", None), diag.pop("covariance", None)
     if limits or excitation:
         parts += format_limits(limits or [], excitation) + [""]
     if diag:

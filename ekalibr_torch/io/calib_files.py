@@ -102,9 +102,31 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
     return {"CalibParam": tree}
 
 
+def _with_verdicts(result: CalibrationResult, tree_fn) -> str:
+    """YAML text of ``tree_fn(result)`` with UNOBSERVABLE parameters written as their prior and a comment header
+    naming them and why (``calib.verdicts.exportable``)."""
+    from ekalibr_torch.calib.verdicts import exportable
+
+    out, notes = exportable(result)
+    head = "".join(f"# {line}\n" for line in notes)
+    return head + yaml.safe_dump(tree_fn(out), sort_keys=False)
+
+
 def write_ekalibr_param(result: CalibrationResult, path, overwrite: bool = False) -> Path:
-    """Write eKalibr's ekalibr_param YAML (same field names and conventions as eKalibr)."""
-    return atomic_write_text(path, yaml.safe_dump(ekalibr_param_dict(result), sort_keys=False), overwrite)
+    """Write eKalibr's ekalibr_param YAML (same field names and conventions as eKalibr). Parameters the data did
+    not determine (``diagnostics["unobservable"]``) are written as their prior, listed in a comment header and
+    under a top-level ``Unobservable`` key (outside eKalibr's ``CalibParam``)."""
+    from ekalibr_torch.calib.verdicts import unobservable
+
+    def tree(r):
+        d = ekalibr_param_dict(r)
+        v = unobservable(result)
+        if v:
+            d["Unobservable"] = [{"parameter": x["parameter"], "reason": x["reason"], "fix": x.get("fix", ""),
+                                  "written_as": "prior"} for x in v]
+        return d
+
+    return atomic_write_text(path, _with_verdicts(result, tree), overwrite)
 
 
 def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
@@ -196,11 +218,11 @@ def kalibr_imu_dict(result: CalibrationResult) -> dict:
 
 
 def write_kalibr_camchain(result: CalibrationResult, path, overwrite: bool = False) -> Path:
-    return atomic_write_text(path, yaml.safe_dump(kalibr_camchain_dict(result), sort_keys=False), overwrite)
+    return atomic_write_text(path, _with_verdicts(result, kalibr_camchain_dict), overwrite)
 
 
 def write_kalibr_imu(result: CalibrationResult, path, overwrite: bool = False) -> Path:
-    return atomic_write_text(path, yaml.safe_dump(kalibr_imu_dict(result), sort_keys=False), overwrite)
+    return atomic_write_text(path, _with_verdicts(result, kalibr_imu_dict), overwrite)
 
 
 def read_kalibr_camchain(path, reference: str = "imu0") -> CalibrationResult:

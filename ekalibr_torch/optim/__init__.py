@@ -17,6 +17,8 @@ from ekalibr_torch.optim._covariance import Covariance as Covariance
 from ekalibr_torch.optim._covariance import ResidualStats as ResidualStats
 from ekalibr_torch.optim._covariance import estimate_covariance as estimate_covariance
 from ekalibr_torch.optim._covariance import residual_statistics as residual_statistics
+from ekalibr_torch.optim._sandwich import BatchCovariance as BatchCovariance
+from ekalibr_torch.optim._sandwich import batch_covariance as batch_covariance
 from ekalibr_torch.optim._linear import Factorization as Factorization
 from ekalibr_torch.optim._linear import NormalEquations as NormalEquations
 from ekalibr_torch.optim._problem import Problem as Problem
@@ -46,7 +48,7 @@ from ekalibr_torch.optim.spline_jacobians import so3_local_jacobians as so3_loca
 __all__ = [
     "VisualProjectionCost",
     "AccelCost", "AutoDiffCost", "Cost", "GyroCost", "KnotRegularization", "Linearization", "PositionCost",
-    "PriorCost", "SO3Cost", "Covariance", "ResidualStats", "estimate_covariance", "residual_statistics",
+    "PriorCost", "SO3Cost", "BatchCovariance", "batch_covariance", "Covariance", "ResidualStats", "estimate_covariance", "residual_statistics",
     "Factorization", "NormalEquations", "Problem", "CauchyLoss", "HuberLoss", "irls_weights", "Solution",
     "SolverConfig", "SolveSummary", "solve", "KnotVariable", "NuisanceBlocks", "RnKnots", "S2Var", "SO3Knots",
     "SO3Var", "TimeOffsetVar", "Values", "Variable", "VectorVar", "s2_basis", "SO3LocalJacobians",

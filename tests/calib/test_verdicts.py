@@ -1,0 +1,197 @@
+"""Observability verdicts: canonical correlation against a closed form, the bounds, exports written as the
+prior, and the verdicts of the batch on short simulations of each degenerate motion (configs/sim/degenerate_*)
+and of planar vehicle motion, against what the motion leaves undetermined."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
+from ekalibr_torch.calib.verdicts import (ObservabilityBounds, canonical_correlation, exportable,
+                                          observability_verdicts, weak_imu_maps)
+from ekalibr_torch.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_canonical_correlation_matches_the_closed_form():
+    # two scalar blocks: the canonical correlation is |Pearson correlation|
+    S = np.array([[4.0, -1.8], [-1.8, 1.0]])
+    assert canonical_correlation(S, np.array([0]), np.array([1])) == pytest.approx(0.9, abs=1e-12)
+    # block a = (x1, x2) independent, b = x1 + noise: the largest is corr(x1, b)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(200000, 3))
+    b = x[:, 0] + 0.5 * x[:, 2]
+    Z = np.column_stack([x[:, 0], x[:, 1], b])
+    S = np.cov(Z.T)
+    expected = 1.0 / math.sqrt(1.25)
+    assert canonical_correlation(S, np.array([0, 1]), np.array([2])) == pytest.approx(expected, abs=5e-3)
+
+
+def _blocks(*names_dofs):
+    out, o = {}, 0
+    for n, d in names_dofs:
+        out[n] = (o, d)
+        o += d
+    return out, o
+
+
+def test_bounds_and_correlations_give_verdicts():
+    blocks, n = _blocks(("p_br_bi imu1", 3), ("dt_bi_to_br imu1", 1), ("gravity", 2), ("accel_bias imu0", 3),
+                        ("p_br_cj cam0", 3), ("p_br_cj cam1", 3))
+    S = np.eye(n) * 1e-8
+    S[0, 0] = 0.2 ** 2  # lever arm x: 20 cm 1-sigma
+    S[3, 3] = 0.004 ** 2  # time offset 4 ms: inside 5 ms
+    # gravity x and accel bias x 0.999 correlated, both small
+    S[4, 4], S[6, 6] = 1e-8, 1e-6
+    S[4, 6] = S[6, 4] = 0.999 * math.sqrt(1e-8 * 1e-6)
+    # the two cameras' lever arms co-vary (shared reference): not a verdict
+    S[9, 12] = S[12, 9] = 0.9999e-8
+    v = {x.parameter: x for x in observability_verdicts(S, blocks)}
+    assert set(v) == {"p_br_bi imu1", "gravity"}
+    assert v["p_br_bi imu1"].kind == "lever_arm" and "exceeds the bound 0.1 m" in v["p_br_bi imu1"].reason
+    assert v["gravity"].correlated_with == "accel_bias imu0" and v["gravity"].correlation > 0.99
+    assert "tilt" in v["gravity"].fix
+    tight = ObservabilityBounds(time_offset_ms=3.0)
+    assert "dt_bi_to_br imu1" in {x.parameter for x in observability_verdicts(S, blocks, tight)}
+    with pytest.raises(ConfigError, match="lever_arm_m"):
+        ObservabilityBounds(lever_arm_m=-1)
+    with pytest.raises(ConfigError, match="unknown keys"):
+        ObservabilityBounds.from_mapping({"lever_arm": 0.1})
+
+
+def test_weak_imu_maps():
+    blocks, n = _blocks(("gyro_map imu0", 6), ("R_br_cj cam0", 3), ("accel_map imu0", 6))
+    S = np.eye(n) * 1e-8
+    S[0, 0] = 0.05 ** 2  # a 5 % scale std
+    S[9, 9] = 1e-6
+    S[9, 6] = S[6, 9] = 0.995 * math.sqrt(1e-6 * 1e-8)  # accel map correlated with the camera rotation
+    weak = weak_imu_maps(S, blocks)
+    assert set(weak) == {"gyro_map imu0", "accel_map imu0"}
+
+
+def test_exports_write_the_prior_with_a_comment(tmp_path):
+    from ekalibr_torch.io.calib_files import read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain
+    from ekalibr_torch.calib.result import CameraCalibration, ImuCalibration
+
+    cam = CameraCalibration(346, 260, np.array([300.0, 300, 173, 130]), np.zeros(5))
+    res = CalibrationResult("imu0", {"imu0": Extrinsic(), "cam0": Extrinsic(np.eye(3), [1.5, 0.2, -0.3], 0.02)},
+                            {"cam0": cam}, {"imu0": ImuCalibration()}, gravity_w=np.array([0.0, 0.0, -9.81]))
+    res.diagnostics["unobservable"] = [{"parameter": "p_br_cj cam0", "kind": "lever_arm", "reason": "1-sigma 1.3 m",
+                                        "fix": "rotate the rig", "prior": [0.0, 0.0, 0.0]}]
+    out, lines = exportable(res)
+    assert np.allclose(out.extrinsics["cam0"].p_br_s, 0) and np.allclose(res.extrinsics["cam0"].p_br_s, [1.5, 0.2, -0.3])
+    assert out.extrinsics["cam0"].dt_s_to_br == pytest.approx(0.02)  # determined parameters stay
+    f = write_ekalibr_param(res, tmp_path / "ekalibr_param.yaml")
+    text = f.read_text()
+    assert "# UNOBSERVABLE" in text and "p_br_cj cam0" in text and "rotate the rig" in text
+    back = read_ekalibr_param(f, reference="imu0")
+    assert np.allclose(back.extrinsics["cam0"].p_br_s, 0)
+    assert yaml.safe_load(text)["Unobservable"][0]["parameter"] == "p_br_cj cam0"
+    chain = write_kalibr_camchain(res, tmp_path / "camchain.yaml").read_text()
+    assert "# UNOBSERVABLE" in chain
+    T = np.array(yaml.safe_load(chain)["cam0"]["T_cam_imu"])
+    assert np.allclose(T[:3, 3], 0)
+
+
+# ------------------------------------------------------------------------------------ degenerate motions
+class _VehicleDesign:
+    """Planar vehicle motion: yaw about the gravity axis and translation in the horizontal plane, the rig
+    tilted by 7 deg (a car on a slope), no roll or pitch rate."""
+
+    def __init__(self, sc, rng):
+        from ekalibr_torch.sim._trajectory import TrajectoryDesign, _look_at
+
+        self._base = TrajectoryDesign(sc, rng)
+        self.tr, self.t_rec0, self.duration = self._base.tr, self._base.t_rec0, self._base.duration
+        c = self._base.center
+        self.p0 = c + np.array([0.0, 0.0, -float(sc.trajectory.distance_m)])
+        R0 = _look_at(self.p0[None], c[None])[0]
+        tilt = math.radians(7.0)
+        Rx = np.array([[1, 0, 0], [0, math.cos(tilt), -math.sin(tilt)], [0, math.sin(tilt), math.cos(tilt)]])
+        self.R0 = R0 @ Rx
+        g = np.asarray(sc.gravity_w, dtype=np.float64)
+        self.up = g / np.linalg.norm(g)
+        h1 = np.cross(self.up, [0.0, 0.0, 1.0])
+        self.h1 = h1 / np.linalg.norm(h1)
+        self.h2 = np.cross(self.up, self.h1)
+
+    def pose(self, t):
+        from ekalibr_torch.sim._geometry import rotvec_to_matrix_np
+
+        t = np.asarray(t, dtype=np.float64)
+        yaw = 0.08 * np.sin(2 * np.pi * 0.5 * t) + 0.05 * np.sin(2 * np.pi * 0.9 * t + 1.0)
+        R = rotvec_to_matrix_np(yaw[:, None] * self.up[None]) @ self.R0
+        p = (self.p0 + 0.12 * np.sin(2 * np.pi * 0.4 * t)[:, None] * self.h1
+             + 0.08 * np.sin(2 * np.pi * 0.7 * t + 0.5)[:, None] * self.h2)
+        return R, p
+
+    def stats(self):
+        return {}
+
+
+# motion -> parameters that must be UNOBSERVABLE (a subset of what is flagged) and must not be flagged
+_EXPECT = {
+    "near_static": ({"p_br_bi imu_right", "p_br_cj cam_left", "dt_bi_to_br imu_right", "gravity"}, set()),
+    "constant_velocity": ({"R_br_bi imu_right", "p_br_bi imu_right", "dt_bi_to_br imu_right"}, set()),
+    "single_axis": ({"p_br_bi imu_right"}, set()),
+    "pure_rotation": (set(), {"R_br_bi imu_right", "R_br_cj cam_left"}),
+    "vehicle": ({"p_br_bi imu_right"}, set()),
+}
+
+
+def _scenario(motion: str, duration: float):
+    from ekalibr_torch.sim import load_scenario
+
+    name = "single_axis" if motion == "vehicle" else motion
+    sc = load_scenario(ROOT / "configs" / "sim" / f"degenerate_{name}.yaml")
+    sc.duration_s = duration
+    sc.cameras = sc.cameras[:1]
+    sc.detection_noise_px = 0.2
+    sc.min_visible_fraction = 0.0
+    return sc
+
+
+def _truth_init(sim, knot_dt_s: float):
+    """The batch's starting point from the ground truth (the initialiser refuses degenerate motion): the true
+    parameters and a rotation spline whose knots are the true R_w_br at their basis peaks t0 + (i - 1) dt."""
+    from ekalibr_torch.calib.camera_imu import InitialState
+    from ekalibr_torch.pipeline.data_sources import truth_to_result
+    from ekalibr_torch.spline import SO3Spline
+    from ekalibr_torch.spline.rn import n_knots_for_range
+
+    tr = sim.truth
+    dt_ns = int(knot_dt_s * 1e9)
+    t0, t1 = tr.t_begin_ns - 150_000_000, tr.t_end_ns + 150_000_000
+    n = n_knots_for_range(t0, t1, dt_ns, 4)
+    t_knots = t0 + (np.arange(n) - 1) * dt_ns
+    R = tr.pose_w_br(np.clip(t_knots, 0, None).astype(np.int64))[0]
+    return InitialState(truth_to_result(tr), SimpleNamespace(spline=SO3Spline(torch.as_tensor(R), t0, dt_ns), poses={}))
+
+
+@pytest.mark.parametrize("motion", list(_EXPECT))
+def test_batch_verdicts_on_degenerate_motion(motion, monkeypatch):
+    from ekalibr_torch.calib.camera_imu import CameraImuConfig, batch_optimize
+    from ekalibr_torch.sim import simulate
+
+    if motion == "vehicle":
+        monkeypatch.setattr("ekalibr_torch.sim._simulate.TrajectoryDesign", _VehicleDesign)
+    torch.manual_seed(0)
+    sc = _scenario(motion, 3.0)
+    sim = simulate(sc, seed=1, render=False)
+    cams = {n: c.model for n, c in sim.truth.cameras.items()}
+    cfg = CameraImuConfig(knot_dt_s=0.1, camera_sigma_px=0.2, max_iterations=10, noise_reestimation_rounds=0)
+    logs = []
+    out = batch_optimize(sim.rig, cams, _truth_init(sim, 0.1), cfg, progress=logs.append)
+    flagged = {v["parameter"] for v in out.result.diagnostics.get("unobservable", [])}
+    must, must_not = _EXPECT[motion]
+    assert must <= flagged, (motion, flagged)
+    assert not (must_not & flagged), (motion, flagged)
+    for p in must:
+        assert any(line.startswith(f"batch: UNOBSERVABLE {p}:") for line in logs), logs
