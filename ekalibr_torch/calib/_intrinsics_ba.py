@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ekalibr_torch.lie import hat, so3_exp, so3_log
+from ekalibr_torch.optim._sandwich import bartlett_meat as bartlett_meat  # noqa: F401 (shared HAC kernel)
 from ekalibr_torch.sensors.camera import _radtan_with_jacobian, project_kb4, project_radtan
 
 Tensor = torch.Tensor
@@ -251,22 +252,6 @@ def view_scores(prob: BAProblem, st: BAState, huber: float | None) -> Tensor:
     b_p = torch.einsum("vpki,vpk->vi", wj, r)
     b_t = torch.einsum("vpki,vpk->vi", w[..., None, None] * j_th, r)
     return b_t - (H_pt.transpose(-1, -2) @ _spd_solve(H_pp, b_p)[..., None])[..., 0]
-
-
-def bartlett_meat(scores: Tensor, t_s: Tensor, bandwidth_s: float) -> Tensor:
-    """Omega = sum_ij k(|t_i - t_j| / bandwidth) g_i g_j^T with the Bartlett (triangle) kernel k(x) = max(0, 1 - x).
-
-    The Newey-West heteroscedasticity-and-autocorrelation-consistent estimate of Cov(sum_v g_v) when the scores
-    of views closer than ``bandwidth_s`` in time are correlated. The triangle is a positive-definite function
-    (its Fourier transform is a squared sinc), so Omega is positive semi-definite for any, also irregular,
-    stamps; bandwidth 0 leaves sum_v g_v g_v^T (cluster-robust with one cluster per view).
-    """
-    g = scores
-    if bandwidth_s <= 0:
-        return g.T @ g
-    dt = (t_s[:, None] - t_s[None, :]).abs() / bandwidth_s
-    K = (1.0 - dt).clamp_min(0.0).to(g.dtype)
-    return g.T @ K @ g
 
 
 def _retract(st: BAState, d_pose: Tensor, d_theta: Tensor | None) -> BAState:

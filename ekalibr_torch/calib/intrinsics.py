@@ -34,6 +34,7 @@ from ekalibr_torch.calib._intrinsics_init import best_of_n_initial_guess, max_no
 from ekalibr_torch.calib.result import CameraCalibration
 from ekalibr_torch.data import GridDetections
 from ekalibr_torch.errors import ConfigError, ConvergenceError, UnobservableError
+from ekalibr_torch.optim._sandwich import andrews_bandwidth_lags
 from ekalibr_torch.sensors.camera import CameraModel, KannalaBrandt4, PinholeRadtan
 
 Tensor = torch.Tensor
@@ -180,19 +181,6 @@ def _check_model(model: str, fixed: CameraModel | None, det: GridDetections) -> 
             raise ConfigError(f"calibrate_intrinsics: fixed camera is {fixed.width}x{fixed.height} but the "
                               f"detections of {det.name!r} are {det.width}x{det.height}")
     return cls
-
-
-def andrews_bandwidth_lags(scores: Tensor) -> float:
-    """Bartlett-kernel bandwidth [lags] by Andrews' (1991) AR(1) plug-in rule, 1.1447 (alpha V)^(1/3), from the
-    (V, n) per-view scores in time order: each component's lag-1 autocorrelation rho_a (clamped to +-0.97),
-    alpha = sum 4 rho^2 / ((1 - rho)^6 (1 + rho)^2) / sum 1 / (1 - rho)^4 (components weighted scale-free)."""
-    V = int(scores.shape[0])
-    if V < 3:
-        return 0.0
-    x = scores - scores.mean(0)
-    rho = ((x[1:] * x[:-1]).sum(0) / (x[:-1] * x[:-1]).sum(0).clamp_min(1e-300)).clamp(-0.97, 0.97)
-    alpha = (4.0 * rho**2 / ((1.0 - rho) ** 6 * (1.0 + rho) ** 2)).sum() / (1.0 / (1.0 - rho) ** 4).sum()
-    return float(1.1447 * (float(alpha) * V) ** (1.0 / 3.0))
 
 
 def _hac_covariance(prob: BAProblem, st: BAState, cfg: IntrinsicsConfig, S_inv: Tensor,

@@ -197,7 +197,7 @@ def _floored_sandwich(S_inv: np.ndarray, omega: np.ndarray) -> np.ndarray:
 
 @torch.no_grad()
 def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
-                     bandwidth_s: float | None = None) -> BatchCovariance:
+                     bandwidth_s: float | None = None, floor: bool = True) -> BatchCovariance:
     """Covariance of every free border (calibration) variable at a batch solution.
 
     Args:
@@ -206,6 +206,7 @@ def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
         bin_s: width of the time bins the residual scores are summed over [s] (> 0).
         bandwidth_s: Bartlett kernel width [s]; None: Andrews' AR(1) rule on the bin scores, times ``bin_s``,
             never below 2 bins.
+        floor: floor the sandwich at S^-1 (Loewner order); False returns the plain Newey-West sandwich.
     Returns:
         :class:`BatchCovariance` (``reported`` is the sandwich for "hac", S^-1 for "hessian").
     Raises:
@@ -237,7 +238,8 @@ def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
         bw = float(bandwidth_s)
     V = g.shape[0]
     omega = bartlett_meat(torch.as_tensor(g), torch.as_tensor(t_c), bw).numpy() * (V / max(V - 1, 1)) + info
-    cov = _floored_sandwich(s_inv.cpu().numpy(), omega)
+    S = s_inv.cpu().numpy()
+    cov = _floored_sandwich(S, omega) if floor else S @ omega @ S
     cov = torch.as_tensor(0.5 * (cov + cov.T), dtype=s_inv.dtype, device=s_inv.device)
     rep = Covariance(cov, variables, offsets)
     sh = torch.sqrt(torch.diagonal(s_inv).clamp_min(1e-300)).cpu().numpy()

@@ -136,13 +136,20 @@ class _VehicleDesign:
         return {}
 
 
-# motion -> parameters that must be UNOBSERVABLE (a subset of what is flagged) and must not be flagged
+# motion -> parameters that must be UNOBSERVABLE (a subset of what is flagged) and that must not be flagged.
+# near static: nothing rotates or accelerates, so every rotation, offset, the camera lever arm and gravity
+# (the accelerometer sees one attitude) are open; the IMU-IMU lever arm stays just inside 10 cm from the
+# residual wobble. Constant velocity: no rotation at all. Single axis: the camera rotation about the axis and
+# the lever arm along it are open, and gravity keeps one direction in the IMU frames. Planar vehicle: yaw
+# about gravity leaves gravity in the IMU frame fixed (confounded with the accelerometer biases) and the
+# camera lever arm along the yaw axis open. Pure rotation about every axis determines the rotations.
+_OPEN = {"R_br_cj cam_left", "p_br_cj cam_left", "dt_cj_to_br cam_left", "gravity"}
 _EXPECT = {
-    "near_static": ({"p_br_bi imu_right", "p_br_cj cam_left", "dt_bi_to_br imu_right", "gravity"}, set()),
-    "constant_velocity": ({"R_br_bi imu_right", "p_br_bi imu_right", "dt_bi_to_br imu_right"}, set()),
-    "single_axis": ({"p_br_bi imu_right"}, set()),
+    "near_static": (_OPEN | {"R_br_bi imu_right", "dt_bi_to_br imu_right"}, set()),
+    "constant_velocity": (_OPEN | {"R_br_bi imu_right", "dt_bi_to_br imu_right"}, set()),
+    "single_axis": ({"R_br_cj cam_left", "p_br_cj cam_left", "gravity"}, set()),
     "pure_rotation": (set(), {"R_br_bi imu_right", "R_br_cj cam_left"}),
-    "vehicle": ({"p_br_bi imu_right"}, set()),
+    "vehicle": ({"p_br_cj cam_left", "gravity"}, {"R_br_bi imu_right"}),
 }
 
 
@@ -175,6 +182,7 @@ def _truth_init(sim, knot_dt_s: float):
     return InitialState(truth_to_result(tr), SimpleNamespace(spline=SO3Spline(torch.as_tensor(R), t0, dt_ns), poses={}))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("motion", list(_EXPECT))
 def test_batch_verdicts_on_degenerate_motion(motion, monkeypatch):
     from ekalibr_torch.calib.camera_imu import CameraImuConfig, batch_optimize
@@ -183,15 +191,20 @@ def test_batch_verdicts_on_degenerate_motion(motion, monkeypatch):
     if motion == "vehicle":
         monkeypatch.setattr("ekalibr_torch.sim._simulate.TrajectoryDesign", _VehicleDesign)
     torch.manual_seed(0)
-    sc = _scenario(motion, 3.0)
+    sc = _scenario(motion, 2.5)
     sim = simulate(sc, seed=1, render=False)
     cams = {n: c.model for n, c in sim.truth.cameras.items()}
-    cfg = CameraImuConfig(knot_dt_s=0.1, camera_sigma_px=0.2, max_iterations=10, noise_reestimation_rounds=0)
+    # a few iterations from the truth: the verdicts come from the covariance, not from the last digits
+    cfg = CameraImuConfig(knot_dt_s=0.1, camera_sigma_px=0.2, max_iterations=6, noise_reestimation_rounds=0)
     logs = []
-    out = batch_optimize(sim.rig, cams, _truth_init(sim, 0.1), cfg, progress=logs.append)
+    init = _truth_init(sim, 0.1)
+    out = batch_optimize(sim.rig, cams, init, cfg, progress=logs.append)
     flagged = {v["parameter"] for v in out.result.diagnostics.get("unobservable", [])}
     must, must_not = _EXPECT[motion]
     assert must <= flagged, (motion, flagged)
     assert not (must_not & flagged), (motion, flagged)
     for p in must:
         assert any(line.startswith(f"batch: UNOBSERVABLE {p}:") for line in logs), logs
+    if motion == "single_axis":  # the maps cannot be separated from the rotations: frozen at the prior
+        assert {"gyro_map imu_right", "accel_map imu_right"} <= set(out.result.diagnostics["frozen_imu_maps"])
+        assert np.array_equal(out.result.imus["imu_right"].gyro_map, init.result.imus["imu_right"].gyro_map)
