@@ -26,7 +26,10 @@ class ObservabilityBounds:
 
     lever_arm_m: largest per-axis std of a translation [m]. rotation_deg: of a rotation tangent [deg].
     time_offset_ms: of a time offset [ms]. gravity_deg: of the gravity direction [deg]. correlation: largest
-    canonical correlation with another block. imu_map: largest std of an IMU scale/misalignment coefficient
+    canonical correlation with a block of another kind; it makes a verdict only when the parameter's std is also
+    above ``correlation_min_fraction`` of its bound (the marginal std already includes what the correlation
+    costs: on EuRoC imu_april the camera lever arm is 0.991 correlated with the gyro scale map at a 1 mm
+    std, which is a determined lever arm). imu_map: largest std of an IMU scale/misalignment coefficient
     (dimensionless); beyond it, or past ``correlation`` with a rotation or gravity, the map is frozen at its
     prior (identity) instead of absorbing rotation.
     """
@@ -36,10 +39,11 @@ class ObservabilityBounds:
     time_offset_ms: float = 5.0
     gravity_deg: float = 1.0
     correlation: float = 0.99
+    correlation_min_fraction: float = 0.1
     imu_map: float = 0.02
 
     def __post_init__(self) -> None:
-        for k in ("lever_arm_m", "rotation_deg", "time_offset_ms", "gravity_deg", "imu_map"):
+        for k in ("lever_arm_m", "rotation_deg", "time_offset_ms", "gravity_deg", "imu_map", "correlation_min_fraction"):
             v = float(getattr(self, k))
             if not (v > 0 and np.isfinite(v)):
                 raise ConfigError(f"stages.batch.observability.{k}: expected a bound > 0, got {getattr(self, k)!r}")
@@ -163,7 +167,7 @@ def observability_verdicts(matrix, blocks: dict, bounds: ObservabilityBounds | N
         reasons = []
         if float(std.max()) > bound:
             reasons.append(f"1-sigma {float(std.max()):.3g} {unit} exceeds the bound {bound:g} {unit}")
-        if rho > bounds.correlation:
+        if rho > bounds.correlation and float(std.max()) > bounds.correlation_min_fraction * bound:
             reasons.append(f"{rho:.4f} correlated with {best} (> {bounds.correlation:g}): the data determine only "
                            "a combination of the two")
         if reasons:

@@ -48,13 +48,18 @@ def test_bounds_and_correlations_give_verdicts():
     S = np.eye(n) * 1e-8
     S[0, 0] = 0.2 ** 2  # lever arm x: 20 cm 1-sigma
     S[3, 3] = 0.004 ** 2  # time offset 4 ms: inside 5 ms
-    # gravity x and accel bias x 0.999 correlated, both small
-    S[4, 4], S[6, 6] = 1e-8, 1e-6
-    S[4, 6] = S[6, 4] = 0.999 * math.sqrt(1e-8 * 1e-6)
+    # gravity x (0.2 deg, inside the 1 deg bound) and accel bias x 0.999 correlated
+    S[4, 4], S[6, 6] = math.radians(0.2) ** 2, 1e-6
+    S[4, 6] = S[6, 4] = 0.999 * math.sqrt(S[4, 4] * 1e-6)
     # the two cameras' lever arms co-vary (shared reference): not a verdict
     S[9, 12] = S[12, 9] = 0.9999e-8
     v = {x.parameter: x for x in observability_verdicts(S, blocks)}
     assert set(v) == {"p_br_bi imu1", "gravity"}
+    # a 1 mm lever arm 0.995 correlated with another kind is determined (its std includes the correlation)
+    S[9, 9], S[6, 6] = 1e-6, 1e-6
+    S[9, 6] = S[6, 9] = 0.995e-6
+    S[4, 6] = S[6, 4] = 0.0
+    assert "p_br_cj cam0" not in {x.parameter for x in observability_verdicts(S, blocks)}
     assert v["p_br_bi imu1"].kind == "lever_arm" and "exceeds the bound 0.1 m" in v["p_br_bi imu1"].reason
     assert v["gravity"].correlated_with == "accel_bias imu0" and v["gravity"].correlation > 0.99
     assert "tilt" in v["gravity"].fix
