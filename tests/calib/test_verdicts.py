@@ -213,3 +213,18 @@ def test_batch_verdicts_on_degenerate_motion(motion, monkeypatch):
     if motion == "single_axis":  # the maps cannot be separated from the rotations: frozen at the prior
         assert {"gyro_map imu_right", "accel_map imu_right"} <= set(out.result.diagnostics["frozen_imu_maps"])
         assert np.array_equal(out.result.imus["imu_right"].gyro_map, init.result.imus["imu_right"].gyro_map)
+
+
+def test_report_names_unobservable_parameters_and_both_std_devs():
+    from ekalibr_torch.calib.report import format_report
+
+    res = CalibrationResult("imu0", {"imu0": Extrinsic(), "imu1": Extrinsic(np.eye(3), [1.5, 0.0, 0.0])})
+    res.diagnostics["unobservable"] = [{"parameter": "p_br_bi imu1", "kind": "lever_arm",
+                                        "reason": "1-sigma 1.3 m exceeds the bound 0.1 m", "fix": "rotate the rig",
+                                        "prior": [0.0, 0.0, 0.0]}]
+    res.diagnostics["covariance"] = {"method": "hac", "bin_s": 0.1, "bandwidth_s": 3.8, "n_bins": 370,
+                                     "std_ratio_to_hessian": {"p_br_bi imu1": [8.6, 7.0, 5.0], "gravity": [1.2, 1.1]}}
+    text = format_report(res)
+    assert "UNOBSERVABLE p_br_bi imu1: 1-sigma 1.3 m exceeds the bound 0.1 m; exported as its prior" in text
+    assert "p_br_bi imu1" in text.split("inverse-Hessian std, where more than 2x")[1].splitlines()[1]
+    assert "gravity" not in text.split("inverse-Hessian std, where more than 2x")[1].splitlines()[1:2][0]
