@@ -47,6 +47,7 @@ def _calibrate(data: Path, overrides: list):
         ccfg.camera_sigma_px = float(sigma)
     init = camera_imu.initialize(loaded.rig, loaded.cameras, ccfg)
     out = camera_imu.batch_optimize(loaded.rig, loaded.cameras, init, ccfg)
+    out.result.extras = out.extras  # the solution, for --bandwidths
     return out.result
 
 
@@ -55,6 +56,8 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data" / "euroc-imu-april")
     ap.add_argument("--halves", action="store_true", help="also calibrate each half and report the differences")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--bandwidths", default="", help="with --halves: comma-separated Bartlett widths [s] to "
+                    "recompute the halves' z-scores with (e.g. 0.5,1,2,4)")
     ap.add_argument("--docs", type=Path, nargs="?", const=ROOT / "docs" / "accuracy.md", default=None,
                     help="rewrite the EuRoC block of docs/accuracy.md (or the given file) with the figures")
     ap.add_argument("overrides", nargs="*")
@@ -100,9 +103,33 @@ def main() -> None:
         out["half_p_std_mm"] = [np.round(a.std_p_mm, 3).tolist(), np.round(b.std_p_mm, 3).tolist()]
         out["half_dt_std_ms"] = [round(a.std_dt_ms, 4), round(b.std_dt_ms, 4)]
         out["half_rot_std_deg"] = [np.round(a.std_rot_deg, 4).tolist(), np.round(b.std_rot_deg, 4).tolist()]
+        if args.bandwidths:
+            out["z_max_by_bandwidth_s"] = bandwidth_sweep(ra, rb, [float(x) for x in args.bandwidths.split(",")])
     print(json.dumps(out))
     if args.docs is not None:
         update_docs(args.docs, out, " ".join(args.overrides))
+
+
+def bandwidth_sweep(ra, rb, bandwidths: list) -> dict:
+    """{bandwidth [s]: largest per-axis |z| of the halves} with the HAC std devs recomputed at each Bartlett width."""
+    from ekalibr_torch.optim import batch_covariance
+
+    out = {}
+    for bw in bandwidths:
+        std = []
+        for r in (ra, rb):
+            cov = batch_covariance(r.extras["solution"], "hac", 0.1, bw).reported
+            by = {v.name: v for v in cov.variables}
+            std.append({"rot": cov.stddev(by["R_br_cj cam0"]).numpy() * 180 / np.pi,
+                        "p": cov.stddev(by["p_br_cj cam0"]).numpy() * 1e3,
+                        "dt": cov.stddev(by["dt_cj_to_br cam0"]).numpy() * 1e3})
+        z = half_z_scores(ra, rb, "cam0")
+        zr = {k: z[k] * np.sqrt(np.asarray(ra.extrinsics["cam0"].__dict__[f]) ** 2 + np.asarray(
+            rb.extrinsics["cam0"].__dict__[f]) ** 2) / np.sqrt(std[0][k] ** 2 + std[1][k] ** 2)
+            for k, f in (("rot", "std_rot_deg"), ("p", "std_p_mm"), ("dt", "std_dt_ms"))}
+        out[str(bw)] = round(float(max(np.max(np.abs(v)) for v in zr.values())), 2)
+        print(f"Bartlett width {bw} s: largest |z| {out[str(bw)]}")
+    return out
 
 
 def _hessian_std(res, key: str, std):
