@@ -60,7 +60,9 @@ def run_seed(seed: int, duration: float, stages: int, noise_px: float) -> dict:
             std.setdefault("ratio", []).extend(r.tolist())
     err = parameter_errors(out.result, truth)
     sensors = [k for k in err if isinstance(err[k], dict) and "rot_deg" in err[k]]
-    return {"seed": seed, "inside": inside, "inside_hessian": inside_h, "std": std, "rot": max(err[k]["rot_deg"] for k in sensors),
+    diag = out.result.diagnostics
+    return {"seed": seed, "inside": inside, "inside_hessian": inside_h, "std": std,
+            "flags": len(diag.get("unobservable", [])) + len(diag.get("frozen_imu_maps", {})), "rot": max(err[k]["rot_deg"] for k in sensors),
             "p": max(err[k]["p_mm"] for k in sensors), "dt": max(err[k]["dt_ms"] for k in sensors),
             "g": err.get("gravity_deg")}
 
@@ -103,6 +105,7 @@ def main() -> None:
            "fraction_within_3sigma_hessian": float(np.mean(sum(inside_h.values(), []))),
            "mean_std": {"rot_deg": round(float(np.mean(stds["rot"])), 5), "p_mm": round(float(np.mean(stds["p"])), 4),
                         "dt_ms": round(float(np.mean(stds["dt"])), 5)},
+           "seeds_with_verdicts_or_frozen_maps": int(sum(r["flags"] > 0 for r in rows)),
            "std_ratio_to_hessian_mean": round(float(np.mean(sum((r["std"].get("ratio", [1.0]) for r in rows), []))), 3),
            "std_ratio_to_hessian_max": round(float(np.max(sum((r["std"].get("ratio", [1.0]) for r in rows), []))), 3), "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(res))

@@ -109,6 +109,19 @@ def _opt_float(v) -> float | None:
     return None if v is None else float(v)
 
 
+def _check_covariance(cfg: CameraImuConfig) -> None:
+    """Refuse a bad covariance setting before the solve, not after it."""
+    from ekalibr_torch.optim._sandwich import COVARIANCE_METHODS
+
+    if cfg.covariance not in COVARIANCE_METHODS:
+        raise ConfigError(f"stages.batch.covariance: expected one of {COVARIANCE_METHODS}, got {cfg.covariance!r}")
+    if not float(cfg.covariance_bin_s) > 0:
+        raise ConfigError(f"stages.batch.covariance_bin_s: expected seconds > 0, got {cfg.covariance_bin_s!r}")
+    if cfg.covariance_bandwidth_s is not None and not float(cfg.covariance_bandwidth_s) >= 0:
+        raise ConfigError(f"stages.batch.covariance_bandwidth_s: expected seconds >= 0 or null, "
+                          f"got {cfg.covariance_bandwidth_s!r}")
+
+
 def _bounds(mapping):
     from ekalibr_torch.calib.verdicts import ObservabilityBounds
 
@@ -428,6 +441,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     from ekalibr_torch.spline import RnSpline
 
     cfg = cfg or CameraImuConfig()
+    _check_covariance(cfg)
     say = progress or (lambda m: None)
     est, res0 = init.estimate, init.result
     if est is None or getattr(est, "spline", None) is None:

@@ -22,8 +22,10 @@ def sim():
 def _run(sim, sigma_px, rounds):
     res, cams, radius = sim
     torch.manual_seed(0)
+    # the inverse-Hessian std devs scale with the configured sigmas (the HAC default does not: tests/optim/
+    # test_sandwich.py); they show what the re-estimation does to the weighting
     cfg = CameraImuConfig(batch_stages=1, camera_sigma_px=sigma_px, circle_radius_m=radius,
-                          noise_reestimation_rounds=rounds)
+                          noise_reestimation_rounds=rounds, covariance="hessian")
     return batch_optimize(res.rig, cams, initialize(res.rig, cams, cfg), cfg)
 
 

@@ -228,3 +228,14 @@ def test_report_names_unobservable_parameters_and_both_std_devs():
     assert "UNOBSERVABLE p_br_bi imu1: 1-sigma 1.3 m exceeds the bound 0.1 m; exported as its prior" in text
     assert "p_br_bi imu1" in text.split("inverse-Hessian std, where more than 2x")[1].splitlines()[1]
     assert "gravity" not in text.split("inverse-Hessian std, where more than 2x")[1].splitlines()[1:2][0]
+
+
+def test_bad_covariance_settings_are_refused_before_the_solve():
+    from ekalibr_torch.calib.camera_imu import CameraImuConfig, batch_optimize
+
+    with pytest.raises(ConfigError, match="stages.batch.covariance"):
+        batch_optimize(None, {}, None, CameraImuConfig(covariance="bootstrap"))
+    with pytest.raises(ConfigError, match="covariance_bin_s"):
+        batch_optimize(None, {}, None, CameraImuConfig(covariance_bin_s=0.0))
+    with pytest.raises(ConfigError, match="observability"):
+        CameraImuConfig.from_mapping({"batch": {"observability": {"rotation_deg": 0}}})
