@@ -1,4 +1,6 @@
-"""AEDAT4 (iniVation DV) reader: our own decoder of the container, vectorised with numpy.
+"""AEDAT4 (iniVation DV) reader: the ``aedat`` package (Rust) decodes the packets when installed (measured faster,
+scripts/bench_io.py); our own numpy decoder of the container reports the byte offset of a truncated or corrupted
+packet (the package names none) and is the fallback without the package.
 
 File layout:
     ``#!AER-DAT4.0\\r\\n``, u32 n, n bytes IOHeader flatbuffer ("IOHE": compression i32 (0 none, 1/2 LZ4, 3/4 ZSTD),
@@ -23,11 +25,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ekalibr_torch.data import Frames, RigData
+from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
-from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors, keep_strictly_increasing
+from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors
 from ekalibr_torch.io._ros_decode import _gather
-from ekalibr_torch.io.rosbag import make_event_stream, make_imu_samples
+from ekalibr_torch.io.rosbag import finish_rig, make_event_stream, make_frames, make_imu_samples
 
 MAGIC = b"#!AER-DAT4.0\r\n"
 EVENT_DTYPE = np.dtype({"names": ["t", "x", "y", "on"], "formats": ["<i8", "<i2", "<i2", "u1"],
@@ -235,8 +237,8 @@ def _parse_description(xml: str, where: str) -> dict[int, Aedat4Stream]:
     return streams
 
 
-def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
-    """Parse the header and split the packets (decompressed) per stream. ``data`` is the whole file."""
+def parse_aedat4_header(data: bytes, where: str) -> tuple[int, int, dict[int, Aedat4Stream], int]:
+    """(compression, file data table position, streams of the XML description, byte offset of the first packet)."""
     if not data.startswith(MAGIC):
         raise DataFormatError(f"{where}: not an AEDAT4 file (magic {bytes(data[:14])!r}, expected {MAGIC!r})")
     p = len(MAGIC)
@@ -251,7 +253,12 @@ def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
     compression = fb.scalar(root, 0, "<i", 0)
     data_table = fb.scalar(root, 1, "<q", -1)
     streams = _parse_description(fb.string(root, 2), where)
-    p += hlen
+    return compression, data_table, streams, p + hlen
+
+
+def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
+    """Parse the header and split the packets (decompressed) per stream. ``data`` is the whole file."""
+    compression, data_table, streams, p = parse_aedat4_header(data, where)
     k = 0
     end = len(data)
     while p < end:
@@ -282,7 +289,7 @@ def scan_aedat4(data: bytes, where: str) -> dict[int, Aedat4Stream]:
 
 
 def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SENSOR_IMU_DEG_G",
-                max_drop_fraction: float = 0.05) -> RigData:
+                max_drop_fraction: float = 0.05, decoder: str = "auto") -> RigData:
     """Read every event, frame and IMU stream of an AEDAT4 file into a RigData.
 
     Args:
@@ -290,6 +297,10 @@ def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SE
         gravity_norm: m/s^2 per g for the accelerometer.
         imu_type: eKalibr unit convention of the stored IMU values; DV writes g and deg/s (SENSOR_IMU_DEG_G).
         max_drop_fraction: see ``read_rosbag``.
+        decoder: 'package' decodes the packets with the ``aedat`` package (Rust, measured 2.5-5x faster than our
+            numpy decoder on the shared DAVIS346 / DVXplorer files, scripts/bench_io.py), 'ours' with the
+            decoder of this module, 'auto' the package when installed. When the package fails on a file, our
+            decoder runs on it to report the error with its byte offset (the package names none).
 
     Returns:
         RigData; sensor names are DV's output names ("events", "frames", "imu"; ``stream<id>`` if missing,
@@ -302,7 +313,58 @@ def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SE
     p = existing_file(path, "AEDAT4 file")
     data = p.read_bytes()
     where = str(p)
-    streams = scan_aedat4(data, where)
+    if decoder not in ("auto", "package", "ours"):
+        raise DataFormatError(f"{where}: decoder must be 'auto', 'package' or 'ours', got {decoder!r}")
+    if decoder != "ours":
+        try:
+            import aedat
+        except ImportError:
+            if decoder == "package":
+                raise DataFormatError(f"{where}: decoder='package' needs the aedat package (pip install aedat)")
+            aedat = None
+        if aedat is not None:
+            return _read_with_package(aedat, p, data, gravity_norm, imu_type, max_drop_fraction)
+    return _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)
+
+
+def _read_with_package(aedat, p, data: bytes, gravity_norm, imu_type, max_drop_fraction) -> RigData:
+    """The packets decoded by the aedat package; names, units and checks as ``_read_ours``."""
+    where = str(p)
+    _, table, streams, _ = parse_aedat4_header(data, where)  # our header parse: stream names, sizes, typed errors
+    ev, imu, fr = {}, {}, {}
+    try:
+        for pk in aedat.Decoder(str(p)):
+            sid = pk["stream_id"]
+            if "events" in pk:
+                ev.setdefault(sid, []).append(pk["events"])
+            elif "imus" in pk:
+                imu.setdefault(sid, []).append(pk["imus"])
+            elif "frame" in pk:
+                fr.setdefault(sid, []).append(pk["frame"])
+    except Exception as err:  # noqa: BLE001 - the package raises RuntimeError / OSError without an offset
+        _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)  # raises with the byte offset
+        raise DataFormatError(f"{where}: the aedat package cannot decode the file ({type(err).__name__}: {err}); "
+                              f"it is truncated or corrupted") from None
+    if 0 <= table and len(data) < table:
+        _read_ours(data, where, gravity_norm, imu_type, max_drop_fraction)  # raises: truncated before the table
+    decoded = {}
+    for s in streams.values():
+        if s.type == "EVTS" and s.id in ev:
+            e = np.concatenate(ev[s.id])
+            decoded[s.id] = (e["x"].astype(np.int16), e["y"].astype(np.int16), e["t"].astype(np.int64), e["on"])
+        elif s.type == "IMUS" and s.id in imu:
+            v = np.concatenate(imu[s.id])
+            cols = lambda k: np.stack([v[f"{k}_{a}"] for a in "xyz"], 1).astype(np.float64)  # noqa: E731
+            decoded[s.id] = (v["t"].astype(np.int64), cols("gyroscope"), cols("accelerometer"))
+        elif s.type == "FRME" and s.id in fr:
+            decoded[s.id] = [(f["t"], f["exposure_end_t"] - f["exposure_begin_t"],
+                              _bgr(f["pixels"], str(f.get("format", "")))) for f in fr[s.id]]
+    return _assemble(streams, decoded, where, gravity_norm, imu_type, max_drop_fraction)
+
+
+def _assemble(streams, decoded, where, gravity_norm, imu_type, max_drop_fraction) -> RigData:
+    """RigData from per-stream decoded arrays: events (x, y, t_us, on), IMU (t_us, gyro deg/s, accel g),
+    frames [(t_us, exposure_us, image)]; streams without data are left out."""
     gf, af = imu_factors(imu_type, gravity_norm)
     events, imus, frames, log = {}, {}, {}, {}
     names = [s.name for s in streams.values()]
@@ -310,41 +372,53 @@ def read_aedat4(path, *, gravity_norm: float = GRAVITY_NORM, imu_type: str = "SE
         name = s.name if names.count(s.name) == 1 else f"{s.name}_{s.id}"
         sw = f"{where}, stream {s.id} ({name}, {s.type})"
         dc = DropCounts()
+        dec = decoded.get(s.id)
         if s.type == "EVTS":
-            spans = [decode_event_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
-            payload = b"".join(memoryview(b)[o:o + 16 * n] for b, (o, n) in zip(s.packets, spans))
-            ev = np.frombuffer(payload, dtype=EVENT_DTYPE)
             if s.width <= 0 or s.height <= 0:
                 raise DataFormatError(f"{sw}: the description gives no sizeX/sizeY for the event stream")
-            events[name] = make_event_stream(ev["x"], ev["y"], ev["t"].astype(np.int64) * 1000, ev["on"] != 0,
-                                             s.width, s.height, name, sw, dc, max_drop_fraction)
-        elif s.type == "IMUS":
-            parts = [decode_imu_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
-            v = np.concatenate(parts) if parts else np.zeros((0, 11))
-            if len(v) == 0:
-                continue
-            imus[name] = make_imu_samples(v[:, 0].astype(np.int64) * 1000, v[:, 5:8] * gf, v[:, 2:5] * af, name,
-                                          sw, dc, max_drop_fraction)
-        elif s.type == "FRME":
-            dec = [decode_frame_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
-            if not dec:
-                continue
-            shapes = {d[3].shape for d in dec}
-            if len(shapes) > 1:
-                raise DataFormatError(f"{sw}: frames of different sizes {sorted(shapes)}")
+            x, y, t, on = dec if dec is not None else (np.zeros(0, np.int16),) * 2 + (np.zeros(0, np.int64),
+                                                                                        np.zeros(0, bool))
+            events[name] = make_event_stream(x, y, t * 1000, on, s.width, s.height, name, sw, dc, max_drop_fraction)
+        elif s.type == "IMUS" and dec is not None and len(dec[0]):
+            imus[name] = make_imu_samples(dec[0] * 1000, dec[1] * gf, dec[2] * af, name, sw, dc, max_drop_fraction)
+        elif s.type == "FRME" and dec:
             t = np.array([d[0] for d in dec], np.int64) * 1000
-            expo = np.array([d[2] - d[1] for d in dec], np.int64) * 1000
-            dc.total = len(t)
-            keep = keep_strictly_increasing(t)
-            dc.non_increasing = int((~keep).sum())
-            idx = np.nonzero(keep)[0]
-            frames[name] = Frames(t[idx], np.stack([dec[i][3] for i in idx]), name, expo[idx])
+            expo = np.array([d[1] for d in dec], np.int64) * 1000
+            frames[name] = make_frames(t, [d[2] for d in dec], name, sw, dc, 1.0, expo)
         else:
             continue  # triggers and unknown streams are not calibration inputs
         log[name] = dc
     if not (events or imus or frames):
         raise DataFormatError(f"{where}: no event, frame or IMU data in the file")
-    rig = RigData(imus=imus, events=events, frames=frames)
-    rig.load_log = log
-    rig.source = where
-    return rig
+    return finish_rig(where, log, imus=imus, events=events, frames=frames)
+
+
+def _bgr(px: np.ndarray, fmt: str) -> np.ndarray:
+    """The package's frame pixels as our Frames hold them: 8-bit mono or BGR (DV stores BGR; RGB is flipped)."""
+    if px.dtype != np.uint8:
+        px = (px >> 8).astype(np.uint8)
+    if px.ndim == 3:
+        px = px[:, :, 2::-1] if fmt.upper().startswith("RGB") else px[:, :, :3]
+        if px.shape[2] == 1:
+            px = px[:, :, 0]
+    return np.ascontiguousarray(px)
+
+
+def _read_ours(data: bytes, where: str, gravity_norm, imu_type, max_drop_fraction) -> RigData:
+    streams = scan_aedat4(data, where)
+    decoded = {}
+    for s in streams.values():
+        sw = f"{where}, stream {s.id} ({s.name}, {s.type})"
+        if s.type == "EVTS":
+            spans = [decode_event_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
+            payload = b"".join(memoryview(b)[o:o + 16 * n] for b, (o, n) in zip(s.packets, spans))
+            ev = np.frombuffer(payload, dtype=EVENT_DTYPE)
+            decoded[s.id] = (ev["x"], ev["y"], ev["t"].astype(np.int64), ev["on"] != 0)
+        elif s.type == "IMUS":
+            parts = [decode_imu_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
+            v = np.concatenate(parts) if parts else np.zeros((0, 11))
+            decoded[s.id] = (v[:, 0].astype(np.int64), v[:, 5:8], v[:, 2:5])
+        elif s.type == "FRME":
+            dec = [decode_frame_packet(b, f"{sw}, packet {i}") for i, b in enumerate(s.packets)]
+            decoded[s.id] = [(d[0], d[2] - d[1], d[3]) for d in dec]
+    return _assemble(streams, decoded, where, gravity_norm, imu_type, max_drop_fraction)
