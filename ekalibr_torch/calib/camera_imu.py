@@ -16,10 +16,10 @@ import torch
 
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
-from ekalibr_torch.calib.verdicts import batch_verdicts, format_verdicts, weak_imu_maps
+from ekalibr_torch.calib.unobservable import batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.sensors import PinholeRadtan
+from ekalibr_torch.sensors.models import model_name
 
 
 @dataclass
@@ -52,6 +52,7 @@ class CameraImuConfig:
     IMU densities are routinely several times too small for a moving rig (EuRoC imu_april: gyro 7.7, accel 6.5
     sigma, reprojection 0.5 sigma at 0.8 px); left uncorrected, the misweighting biases the lever arm by mm and
     makes the reported std devs too small. 0: keep the configured noise (eKalibr).
+    gravity_norm: |g| in m/s^2 at the recording site (eKalibr's GravityNorm); the batch keeps it (S2 gravity).
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
@@ -59,8 +60,14 @@ class CameraImuConfig:
     (``optim.batch_covariance``; holds with time-correlated residuals and model error); "hessian": the plain
     inverse Gauss-Newton Hessian (eKalibr/Ceres). Both are computed; where they differ by more than 2x it is
     logged and reported. covariance_bandwidth_s: the Bartlett width [s], None: Andrews' rule.
-    observability: :class:`ekalibr_torch.calib.verdicts.ObservabilityBounds` (the std dev and correlation
+    observability: :class:`ekalibr_torch.calib.unobservable.ObservabilityBounds` (the std dev and correlation
     limits beyond which a parameter is reported UNOBSERVABLE).
+    correspondences: "window" (one per circle at the observation time) or "async" (event cameras: the
+    time-varying centre sampled every async_step_s across its events, each sample at its own time, weighted for
+    their correlation; ``calib.correspondences``).
+    segment_max_gap_s, segment_min_length_s: board-tracking gaps at least this long split the batch into segments
+    (eKalibr 0.5 s, 1.0 s; ``calib.segments``): observations and IMU factors only inside segments longer than the
+    minimum. A recording with one segment is unchanged. 0 turns it off (one trajectory, IMU factors everywhere).
     """
 
     knot_dt_s: float | str = 0.05
@@ -82,12 +89,22 @@ class CameraImuConfig:
     covariance_bin_s: float = 0.1
     covariance_bandwidth_s: float | None = None
     observability: object = None
+    correspondences: str = "window"
+    async_step_s: float = 0.005
+    segment_max_gap_s: float = 0.5
+    segment_min_length_s: float = 1.0
+    gravity_norm: float = 9.81
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
         """From the Hydra ``stages`` group (init / batch sub-sections)."""
+        from ekalibr_torch.calib.correspondences import MODES
+
         init = stages.get("init", {}) or {}
         batch = stages.get("batch", {}) or {}
+        if str(batch.get("correspondences", cls.correspondences)) not in MODES:
+            raise ConfigError(f"stages.batch.correspondences: expected one of {list(MODES)}, got "
+                              f"{batch.get('correspondences')!r}")
         return cls(knot_dt_s=_knot_dt(batch.get("knot_dt_s", init.get("knot_dt_s", 0.05))),
                    quadrature=str(init.get("quadrature", "cubic")),
                    batch_stages=int(batch.get("stages", 3)), max_iterations=int(batch.get("max_iterations", 50)),
@@ -99,6 +116,10 @@ class CameraImuConfig:
                    estimate_gyro_rotation=bool(batch.get("estimate_gyro_rotation", cls.estimate_gyro_rotation)),
                    circle_radius_m=batch.get("circle_radius_m"),
                    noise_reestimation_rounds=int(batch.get("noise_reestimation_rounds", cls.noise_reestimation_rounds)),
+                   correspondences=str(batch.get("correspondences", cls.correspondences)),
+                   async_step_s=float(batch.get("async_step_s", cls.async_step_s)),
+                   segment_max_gap_s=float(batch.get("segment_max_gap_s", cls.segment_max_gap_s)),
+                   segment_min_length_s=float(batch.get("segment_min_length_s", cls.segment_min_length_s)),
                    covariance=str(batch.get("covariance", cls.covariance)),
                    covariance_bin_s=float(batch.get("covariance_bin_s", cls.covariance_bin_s)),
                    covariance_bandwidth_s=_opt_float(batch.get("covariance_bandwidth_s")),
@@ -123,7 +144,7 @@ def _check_covariance(cfg: CameraImuConfig) -> None:
 
 
 def _bounds(mapping):
-    from ekalibr_torch.calib.verdicts import ObservabilityBounds
+    from ekalibr_torch.calib.unobservable import ObservabilityBounds
 
     return ObservabilityBounds.from_mapping(mapping)
 
@@ -200,7 +221,7 @@ def _np(x) -> np.ndarray:
 
 
 def camera_calibration(model) -> CameraCalibration:
-    kind = "pinhole-radtan" if isinstance(model, PinholeRadtan) else "pinhole-equi"
+    kind = model_name(model)
     return CameraCalibration(int(model.width), int(model.height), _np(model.intrinsics), _np(model.distortion), kind)
 
 
@@ -259,16 +280,24 @@ def debias_rig(rig: RigData, cameras: dict, radius_m: float, poses: dict | None 
 
 def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, device=None,
                dtype=torch.float64) -> InitialState:
-    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections."""
-    from ekalibr_torch.align import InitConfig, initialize as align_initialize
+    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections.
 
+    ``device`` is checked (a ConfigError for CUDA without a GPU) but the initialiser itself runs on the CPU:
+    it is a chain of small sequential solves (3x3 to ~100x100 systems, OpenCV PnP per frame) whose kernel
+    launches and host syncs would cost more than they compute on a GPU; its result is numbers (and a spline
+    that :func:`batch_optimize` moves to its device).
+    """
+    from ekalibr_torch.align import InitConfig, initialize as align_initialize
+    from ekalibr_torch._device import resolve_device
+
+    resolve_device(device, "initialize: device")
     cfg = cfg or CameraImuConfig()
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
-                      time_padding_s=cfg.time_offset_padding_s)
+                      time_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
     est = align_initialize(rig, None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
@@ -290,11 +319,9 @@ class BatchOutput:
 
 def _projector(model):
     """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
-    from ekalibr_torch.sensors import project_kb4, project_radtan
+    from ekalibr_torch.sensors.models import projector
 
-    intr, dist = model.intrinsics.detach(), model.distortion.detach()
-    fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
-    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+    return projector(model)
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):
@@ -304,15 +331,17 @@ def _camera_position_samples(est_poses, R_br_c, p_br_c):
     return t, p
 
 
-def _stats_dict(stats, sigmas=None, noise_scale=None) -> dict:
+def _stats_dict(stats, sigmas=None, noise_scale=None, counts=None) -> dict:
     """Per group: count, rms (physical units: rad/s, m/s^2, px, where the group's sigma is known), normalised_rms
     (in units of the *configured* sigma), noise_factor (re-estimation factor, 1 when none), chi2 per dof and the
-    largest residual norm (both in units of the final sigma)."""
-    sigmas, noise_scale = sigmas or {}, noise_scale or {}
+    largest residual norm (both in units of the final sigma). ``counts``: independent observations of groups
+    whose residuals are down-weighted for their correlation (asynchronous samples): their rms is per observation."""
+    sigmas, noise_scale, counts = sigmas or {}, noise_scale or {}, counts or {}
     out = {}
     for n, s in stats.items():
         f = noise_scale.get(n, 1.0)
-        out[n] = {"count": s.count, "rms": s.rms * sigmas[n] if n in sigmas else s.rms, "normalised_rms": s.rms * f,
+        c = (s.count / counts[n]) ** 0.5 if counts.get(n) else 1.0
+        out[n] = {"count": s.count, "rms": c * (s.rms * sigmas[n] if n in sigmas else s.rms), "normalised_rms": c * s.rms * f,
                   "noise_factor": f, "chi2_per_dof": s.chi2_per_dof, "max_norm": s.max_norm}
     return out
 
@@ -324,16 +353,18 @@ MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged,
 NOISE_FACTOR_TOLERANCE = 1.2  # re-estimation stops when every group's factor is within [1/1.2, 1.2]
 
 
-def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE) -> dict:
+def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, counts: dict | None = None) -> dict:
     """{group: factor} by which each noise sigma should be multiplied so that its residuals are 1 sigma RMS,
     from the robust (loss-weighted) chi^2 per degree of freedom; {} when every factor is within
-    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart)."""
+    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart).
+    ``counts``: {group: number of independent observations} where it differs from the residual count
+    (correlated asynchronous samples, ``calib.correspondences``)."""
     out = {}
     for name in sigmas:
         st = stats.get(name)
         if st is None or st.count * st.dim < 10:
             continue
-        f = (2.0 * st.cost / (st.count * st.dim)) ** 0.5
+        f = (2.0 * st.cost / ((counts or {}).get(name, st.count) * st.dim)) ** 0.5
         if np.isfinite(f) and f > 0:
             out[name] = float(np.clip(f, 1e-2, 1e2))
     if all(1.0 / tolerance <= f <= tolerance for f in out.values()):
@@ -385,7 +416,14 @@ def _weak_maps(sol, cfg: CameraImuConfig) -> tuple[dict, object]:
     return weak_imu_maps(bc.reported.matrix, covariance_blocks(bc.reported), cfg.observability), bc
 
 
-def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) -> set:
+def _imu_only_held(ref: str) -> set:
+    """What a batch without cameras holds at its initial value: gravity (the position spline absorbs any common
+    acceleration) and the reference IMU's biases and scale maps (absorbed by the splines); the other IMUs' biases
+    and maps are then estimated relative to the reference's."""
+    return {"gravity"} | {(k, ref) for k in ("bg", "ba", "mg", "ma", "Rga")}
+
+
+def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype, device=None) -> set:
     """Priors relative to the reference IMU set the first sensor's parameter and fix it; returns the keys."""
     from ekalibr_torch.calib.priors import check_priors
 
@@ -394,7 +432,7 @@ def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype) ->
     for p in priors:
         if p.second == ref:
             key = (_PRIOR_KEY[p.kind], p.first)
-            cur[key] = torch.as_tensor(p.value, dtype=dtype)
+            cur[key] = torch.as_tensor(p.value, dtype=dtype, device=device)
             fixed.add(key)
     return fixed
 
@@ -408,19 +446,20 @@ def _prior_costs(priors, V: dict, ref: str) -> list:
 
     out = []
     w = pri.PRIOR_WEIGHT
+    dev = next(iter(V.values())).init.device if V else None
     for p in priors:
         if p.second == ref:
             continue
         a, b = p.first, p.second
         name = f"prior {p.kind} {a}->{b}"
         if p.kind == "rotation":
-            fn = partial(pri.rotation_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64), w=w)
+            fn = partial(pri.rotation_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
             out.append(AutoDiffCost(fn, [V[("R", a)], V[("R", b)]], name=name))
         elif p.kind == "position":
-            fn = partial(pri.position_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64), w=w)
+            fn = partial(pri.position_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
             out.append(AutoDiffCost(fn, [V[("R", b)], V[("p", a)], V[("p", b)]], name=name))
         else:
-            fn = partial(pri.time_prior_residual, prior=torch.tensor(float(p.value), dtype=torch.float64), w=w)
+            fn = partial(pri.time_prior_residual, prior=torch.tensor(float(p.value), dtype=torch.float64, device=dev), w=w)
             out.append(AutoDiffCost(fn, [V[("dt", a)], V[("dt", b)]], name=name))
     return out
 
@@ -430,8 +469,14 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     """eKalibr's continuous-time batch optimisation (pipeline §5.9, §6): position-spline initialisation, then
     ``cfg.batch_stages`` cumulative stages over splines, gravity and every extrinsic / offset / IMU intrinsic.
 
-    Uses one spline pair over the reference IMU's span (eKalibr's segmentation only matters for recordings
-    with long gaps in the board observations; here knot regularisation keeps unobserved knots determined).
+    Uses one spline pair over the reference IMU's span. Gaps in board tracking longer than
+    ``cfg.segment_max_gap_s`` split it into segments (``calib.segments``): disjoint knot ranges with their own
+    observations and IMU factors, the knots in the gaps tied by a weak knot-difference chain.
+
+    ``device`` (default: CPU) is where the problem lives: every measurement, variable, residual, Jacobian
+    block and the normal equations are built and evaluated there; the banded Cholesky of the knot block runs
+    in scipy/LAPACK on the host (torch has no banded factorisation). The returned CalibrationResult holds
+    numpy arrays, the extras' splines live on ``device``.
     """
     from ekalibr_torch.align import board_poses
     from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
@@ -455,12 +500,22 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     ref = rig.reference_imu
     imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
     cam_names = sorted(rig.detections)
-    so3_spline = est.spline
+    from ekalibr_torch._device import resolve_device
+
+    dev = resolve_device(device, "batch_optimize: device")
+
+    def on(x):  # numpy / CPU values onto the problem's device and dtype
+        return torch.as_tensor(x, dtype=dtype, device=dev)
+
+    # no camera (calib.multi_imu): gravity and the reference IMU's biases/maps are gauge freedoms of the splines
+    held = _imu_only_held(ref) if not cam_names else set()
+    so3_spline = est.spline.to(dev)
     t0_ns, dt_ns = so3_spline.t0_ns, so3_spline.dt_ns
     # position spline initialisation (§5.9): camera-derived positions + reference accelerometer
     so3_fixed = SO3Knots.from_spline(so3_spline, fixed=True)
-    pos0 = RnKnots(torch.zeros(so3_spline.num_knots, 3, dtype=dtype), t0_ns, dt_ns, so3_spline.order, name="pos_knots")
-    g0 = torch.as_tensor(res0.gravity_w, dtype=dtype)
+    pos0 = RnKnots(torch.zeros(so3_spline.num_knots, 3, dtype=dtype, device=dev), t0_ns, dt_ns, so3_spline.order,
+                   name="pos_knots")
+    g0 = on(res0.gravity_w)
     pos_costs = []
     sig = {}
     for c in cam_names:
@@ -468,8 +523,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         poses = est.poses.get(c) if est.poses else None
         if poses is None:
             poses = board_poses(rig.detections[c], cameras[c])
-        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s), torch.as_tensor(ex.p_br_s))
-        pos_costs.append(PositionCost(t_c + int(round(ex.dt_s_to_br * 1e9)), p_c, pos0, weight=10.0,
+        pdev = poses.p_w_c.device  # the board poses come from OpenCV (CPU): combine there, then move
+        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s, device=pdev),
+                                            torch.as_tensor(ex.p_br_s, device=pdev))
+        pos_costs.append(PositionCost(torch.as_tensor(t_c).to(dev) + int(round(ex.dt_s_to_br * 1e9)), on(p_c), pos0, weight=10.0,
                                       name=f"position {c}"))
     imu = {n: rig.imus[n] for n in imu_names}
     step = {n: max(1, int(imu[n].rate_hz // cfg.imu_rate_hz)) for n in imu_names}
@@ -477,11 +534,24 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     for n in imu_names:
         t, g, a = imu[n].to_torch(dtype)
         sl = slice(None, None, step[n])
-        data[n] = (t[sl], g[sl], a[sl])
+        data[n] = (t[sl].to(dev), g[sl].to(dev), a[sl].to(dev))
         sig[f"gyro {n}"] = imu[n].gyro_noise_density * imu[n].rate_hz ** 0.5
         sig[f"accel {n}"] = imu[n].accel_noise_density * imu[n].rate_hz ** 0.5
+    from ekalibr_torch.calib.correspondences import visual_correspondences
+    from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
+
+    obs = {c: visual_correspondences(rig.detections[c], cfg.correspondences, cfg.async_step_s, dtype)
+           for c in cam_names}
+    # board-tracking gaps (eKalibr §5.7): observations and IMU factors only inside the segments
+    timeline, seg_t = segment_batch_inputs(rig.detections, res0.extrinsics, data, obs, cfg.segment_max_gap_s,
+                                           cfg.segment_min_length_s)
+    eff_counts = {f"reprojection {c}": o.effective_count for c, o in obs.items() if o.samples_per_circle != 1.0}
+    if seg_t is not None:
+        say(f"batch: {len(timeline.segments)} segments of board tracking, gaps "
+            + ", ".join(f"{n:.2f} s at {a:.2f} s" for a, n in timeline.gaps) + "; IMU factors inside the segments only")
+        pos_costs += gap_bridges([pos0], seg_t)
     t_r, _, a_r = data[ref]
-    ab_ref = torch.as_tensor(res0.imus[ref].accel_bias, dtype=dtype)
+    ab_ref = on(res0.imus[ref].accel_bias)
     pos_costs.append(AccelCost(t_r, a_r - ab_ref, so3_fixed, pos0, g0, weight=1.0 / sig[f"accel {ref}"], name="accel init"))
     pos_costs.append(KnotRegularization(pos0, 1e-3))
     # a linear least-squares problem (rotation fixed): Levenberg-Marquardt with (almost) no damping takes the
@@ -511,27 +581,23 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     cur = {"so3": so3_spline.knot_quaternions().detach().to(dtype), "pos": pos_knots.detach(), "g": g0}
     for n in imu_names:
         e, ic = res0.extrinsics[n], res0.imus[n]
-        cur[("R", n)] = torch.as_tensor(e.R_br_s, dtype=dtype)
-        cur[("p", n)] = torch.as_tensor(e.p_br_s, dtype=dtype)
-        cur[("dt", n)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
+        cur[("R", n)] = on(e.R_br_s)
+        cur[("p", n)] = on(e.p_br_s)
+        cur[("dt", n)] = on(float(e.dt_s_to_br))
         nk = bias_w[n].shape[1] if n in bias_w else 1
-        cur[("bg", n)] = torch.as_tensor(ic.gyro_bias, dtype=dtype).repeat(nk)
-        cur[("ba", n)] = torch.as_tensor(ic.accel_bias, dtype=dtype).repeat(nk)
-        cur[("mg", n)] = torch.as_tensor(ic.gyro_map, dtype=dtype)
-        cur[("ma", n)] = torch.as_tensor(ic.accel_map, dtype=dtype)
-        cur[("Rga", n)] = torch.as_tensor(ic.R_g_a, dtype=dtype)
+        cur[("bg", n)] = on(ic.gyro_bias).repeat(nk)
+        cur[("ba", n)] = on(ic.accel_bias).repeat(nk)
+        cur[("mg", n)] = on(ic.gyro_map)
+        cur[("ma", n)] = on(ic.accel_map)
+        cur[("Rga", n)] = on(ic.R_g_a)
     for c in cam_names:
         e = res0.extrinsics[c]
-        cur[("R", c)] = torch.as_tensor(e.R_br_s, dtype=dtype)
-        cur[("p", c)] = torch.as_tensor(e.p_br_s, dtype=dtype)
-        cur[("dt", c)] = torch.tensor(float(e.dt_s_to_br), dtype=dtype)
-    fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype)
+        cur[("R", c)] = on(e.R_br_s)
+        cur[("p", c)] = on(e.p_br_s)
+        cur[("dt", c)] = on(float(e.dt_s_to_br))
+    fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype, dev)
     if fixed_by_prior:
         say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")
-    obs = {}
-    for c in cam_names:
-        _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
-        obs[c] = (t_obs, uv, pts)
     pad = cfg.time_offset_padding_s
     for c in cam_names:
         sig[f"reprojection {c}"] = cfg.camera_sigma_px
@@ -550,7 +616,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         map_free = stage >= 2
         so3 = SO3Knots(cur["so3"], t0_ns, dt_ns, so3_spline.order, name="so3_knots")
         pos = RnKnots(cur["pos"], t0_ns, dt_ns, so3_spline.order, name="pos_knots")
-        grav = S2Var(cur["g"], name="gravity")
+        grav = S2Var(cur["g"], fixed="gravity" in held, name="gravity")
         V = {}
         for n in imu_names:
             is_ref = n == ref
@@ -571,7 +637,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
             V[("p", c)] = VectorVar(cur[("p", c)], name=f"p_br_cj {c}")
             V[("dt", c)] = TimeOffsetVar(cur[("dt", c)], fixed=not cfg.optimize_time_offsets, padding=pad,
                                          name=f"dt_cj_to_br {c}")
-        for key in fixed_by_prior:
+        for key in fixed_by_prior | (held - {"gravity"}):
             V[key].fixed = True
         costs = []
         for n in imu_names:
@@ -586,13 +652,17 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 costs.append(BiasRandomWalk(V[("bg", n)], r.gyro_random_walk, bias_dt[n], name=f"gyro bias walk {n}"))
                 costs.append(BiasRandomWalk(V[("ba", n)], r.accel_random_walk, bias_dt[n], name=f"accel bias walk {n}"))
         for c in cam_names:
-            t_obs, uv, pts = obs[c]
-            costs.append(VisualProjectionCost(t_obs, uv, pts, so3, pos, _projector(cameras[c]), V[("R", c)],
-                                              V[("p", c)], V[("dt", c)], weight=1.0 / sig[f"reprojection {c}"],
+            o = obs[c]
+            wsc = o.weight_scale.to(dev) if torch.is_tensor(o.weight_scale) else o.weight_scale
+            costs.append(VisualProjectionCost(o.t_ns.to(dev), o.uv.to(dev), o.points_w.to(dev), so3, pos,
+                                              _projector(cameras[c]), V[("R", c)],
+                                              V[("p", c)], V[("dt", c)], weight=wsc / sig[f"reprojection {c}"],
                                               loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}"))
         costs += _prior_costs(cfg.priors, V, ref)
         costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
         costs.append(KnotRegularization(pos, cfg.knot_regularization, name="pos regularisation"))
+        if seg_t is not None:
+            costs += gap_bridges([so3, pos], seg_t)
         problem = Problem(costs)
         t_stage = time.perf_counter()
 
@@ -607,7 +677,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         for key, var in V.items():
             cur[key] = sol[var]
         if i_sched == len(schedule) and rounds < cfg.noise_reestimation_rounds:
-            factors = noise_factors(residual_statistics(sol), sig)
+            factors = noise_factors(residual_statistics(sol), sig, counts=eff_counts)
             if factors:
                 rounds += 1
                 for k, f in factors.items():
@@ -627,8 +697,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 frozen_maps.update(weak)
                 for k in weak:
                     kind, n = k.split(" ", 1)
-                    cur[("mg" if kind == "gyro_map" else "ma", n)] = torch.as_tensor(
-                        getattr(res0.imus[n], kind), dtype=dtype)
+                    cur[("mg" if kind == "gyro_map" else "ma", n)] = on(getattr(res0.imus[n], kind))
                 schedule.append(stage)
                 say("batch: IMU maps frozen at their prior (weakly observed; rotate and accelerate the rig "
                     "about all axes to calibrate them): " + ", ".join(f"{k} ({r})" for k, r in weak.items())
@@ -690,12 +759,14 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
             diag["unobservable"] = verdicts
     if frozen_maps:
         diag["frozen_imu_maps"] = frozen_maps
+    if timeline is not None:
+        diag["timeline"] = timeline.as_dict()
     diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel) for n in imu_names}
     if bias_w:
         diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
                                   "gyro_bias": _np(cur[("bg", n)]).reshape(-1, 3).round(7).tolist(),
                                   "accel_bias": _np(cur[("ba", n)]).reshape(-1, 3).round(6).tolist()} for n in bias_w}
-    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale), diag)
+    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale, eff_counts), diag)
     # residuals for plots, in physical units
     residuals = {}
     with torch.no_grad():

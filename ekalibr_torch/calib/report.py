@@ -9,7 +9,7 @@ import torch
 
 from ekalibr_torch.calib.observability import format_limits
 from ekalibr_torch.calib.result import CalibrationResult
-from ekalibr_torch.calib.verdicts import format_verdicts
+from ekalibr_torch.calib.unobservable import format_verdicts
 from ekalibr_torch.lie import so3_log
 
 
@@ -70,7 +70,8 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
     if result.gravity_w is not None:
         g = result.gravity_w
         sg = (result.diagnostics or {}).get("gravity_std_deg")
-        lines.append(f"gravity in w [m/s^2]: {_fmt3(g, 1.0, 4)} (|g| = {np.linalg.norm(g):.4f})"
+        prior = " (prior, not estimated)" if "gravity" in ((result.diagnostics or {}).get("not_estimated") or {}) else ""
+        lines.append(f"gravity in w [m/s^2]{prior}: {_fmt3(g, 1.0, 4)} (|g| = {np.linalg.norm(g):.4f})"
                      + (f", direction 1 sigma {float(np.linalg.norm(sg)):.4f} deg" if sg is not None else "")
                      + (f", direction error vs truth {errs['gravity_deg']:.4f} deg" if "gravity_deg" in errs else ""))
     for name, cam in result.cameras.items():
@@ -80,9 +81,13 @@ def format_parameter_table(result: CalibrationResult, truth: CalibrationResult |
             err = f"; error vs truth: f {errs[name]['f_pct']:.3f} %, c {errs[name]['c_px']:.3f} px"
         lines.append(f"camera {name} ({cam.model}, {cam.width}x{cam.height}): fx, fy, cx, cy = "
                      f"{_fmt3(cam.intrinsics, 1.0, 3)}{std}, dist = {_fmt3(cam.distortion, 1.0, 5)}{err}")
+    not_est = (result.diagnostics or {}).get("not_estimated", {})
     for name, imu in result.imus.items():
-        lines.append(f"imu {name}: gyro bias {_fmt3(imu.gyro_bias, 1.0, 5)} rad/s, accel bias "
-                     f"{_fmt3(imu.accel_bias, 1.0, 4)} m/s^2")
+        ne = not_est.get(name, {})
+        gb = "not estimated" if "gyro_bias" in ne else f"{_fmt3(imu.gyro_bias, 1.0, 5)} rad/s"
+        ab = "not estimated" if "accel_bias" in ne else f"{_fmt3(imu.accel_bias, 1.0, 4)} m/s^2"
+        why = f" ({'; '.join(sorted(set(ne.values())))})" if ne else ""
+        lines.append(f"imu {name}: gyro bias {gb}, accel bias {ab}{why}")
     return "\n".join(lines)
 
 
@@ -106,12 +111,14 @@ def format_covariance(cov: dict, factor: float = 2.0) -> list[str]:
 
 def format_report(result: CalibrationResult, truth: CalibrationResult | None = None) -> str:
     parts = ["ekalibr_torch calibration report", "=" * 32, ""]
-    warnings = (result.diagnostics or {}).get("warnings", [])
-    if warnings:
-        parts += [f"WARNING: {w}" for w in warnings] + [""]
-    verdicts = (result.diagnostics or {}).get("unobservable") or []
-    if verdicts:
-        parts += format_verdicts(verdicts) + [""]
+    from ekalibr_torch.calib.verdicts import verdicts
+
+    unobs = (result.diagnostics or {}).get("unobservable") or []
+    if unobs:
+        parts += format_verdicts(unobs) + [""]
+    vs = verdicts(result)
+    if vs:  # OK / WARNING with the reason and what to do (batch health warnings included)
+        parts += ["verdicts"] + [f"  {v}" for v in vs] + [""]
     parts += [format_parameter_table(result, truth), ""]
     cov = (result.diagnostics or {}).get("covariance")
     if cov:
@@ -129,11 +136,56 @@ def format_report(result: CalibrationResult, truth: CalibrationResult | None = N
     diag.pop("unobservable", None), diag.pop("covariance", None)
     if limits or excitation:
         parts += format_limits(limits or [], excitation) + [""]
+    diag.pop("warnings", None)  # shown as verdicts
     if diag:
         parts.append("diagnostics")
-        for k, v in diag.items():
-            parts.append(f"  {k}: {v}")
+        parts += format_diagnostics(diag, indent="  ")
     return "\n".join(parts) + "\n"
+
+
+def _value(v) -> str:
+    """A diagnostic value as text: numbers to 4-5 significant digits, numpy scalars as plain numbers."""
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v)).lower()
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        return f"{float(v):.5g}"
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        if len(v) > 8 and all(isinstance(x, (int, float, np.number)) for x in v):
+            return "[" + ", ".join(_value(x) for x in v[:8]) + f", ... ({len(v)} values)]"
+        return "[" + ", ".join(_value(x) for x in v) + "]"
+    return str(v)
+
+
+def format_diagnostics(diag: dict, indent: str = "") -> list[str]:
+    """Diagnostics as readable lines: nested mappings as indented key: value blocks, lists of records (same
+    keys) as small tables, numbers rounded (no numpy reprs)."""
+    lines = []
+    for k, v in diag.items():
+        if isinstance(v, dict) and v:
+            if all(isinstance(x, dict) for x in v.values()) and len({tuple(x) for x in v.values()}) == 1:
+                cols = list(next(iter(v.values())))
+                lines += _records_table(k, [{"": name, **x} for name, x in v.items()], [""] + cols, indent)
+            else:
+                lines.append(f"{indent}{k}:")
+                lines += format_diagnostics(v, indent + "  ")
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v) and len({tuple(x) for x in v}) == 1:
+            lines += _records_table(k, v, list(v[0]), indent)
+        else:
+            lines.append(f"{indent}{k}: {_value(v)}")
+    return lines
+
+
+def _records_table(title: str, records: list[dict], cols: list[str], indent: str) -> list[str]:
+    cells = [[_value(r.get(c, "")) for c in cols] for r in records]
+    widths = [max(len(str(c)), *(len(row[i]) for row in cells)) for i, c in enumerate(cols)]
+    fmt = lambda row: indent + "  " + "  ".join(str(x).ljust(w) for x, w in zip(row, widths)).rstrip()  # noqa: E731
+    return [f"{indent}{title}:", fmt(cols), fmt(["-" * w for w in widths])] + [fmt(r) for r in cells]
 
 
 def write_report(result: CalibrationResult, path, truth: CalibrationResult | None = None,

@@ -1,270 +1,106 @@
-"""Observability verdicts: which calibrated parameters the recording could not determine, and what would fix it.
+"""Verdict lines for the report: OK, or WARNING with the reason and what to do about it.
 
-After the batch, a parameter is UNOBSERVABLE when its reported (1-sigma) std dev exceeds a physical bound
-(:class:`ObservabilityBounds`: lever arm 10 cm, rotation 1 deg, time offset 5 ms, gravity direction 1 deg) or
-when its largest canonical correlation with another parameter block exceeds 0.99 (the data determine only a
-combination of the two). Such a parameter is flagged in the log, the report and the parameter file, and the
-exporters write its prior in its place (:func:`exportable`), with a comment naming the reason: a number with
-a 1.3 m std dev is not a lever arm.
-
-Priors (what an exporter writes instead): the user's spatiotemporal prior when one was given; otherwise the
-neutral value: zero lever arm, zero time offset, the initial (gyro hand-eye) rotation, the initial gravity.
+Each check reads numbers the calibration already produced (normalised residual RMS, excitation, what limits
+each estimate, the batch's health warnings, and the detections' coverage of each image) and states a plain
+next step: more rotation about an axis, a longer recording, a noise model that is far off, too few views in a
+part of an image. Thresholds are rules of thumb and are named here once.
 """
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import numpy as np
 
-from ekalibr_torch.errors import ConfigError
-
-
-@dataclass
-class ObservabilityBounds:
-    """1-sigma limits beyond which a parameter is UNOBSERVABLE (``stages.batch.observability``).
-
-    lever_arm_m: largest per-axis std of a translation [m]. rotation_deg: of a rotation tangent [deg].
-    time_offset_ms: of a time offset [ms]. gravity_deg: of the gravity direction [deg]. correlation: largest
-    canonical correlation with a block of another kind; it makes a verdict only when the parameter's std is also
-    above ``correlation_min_fraction`` of its bound (the marginal std already includes what the correlation
-    costs: on EuRoC imu_april the camera lever arm is 0.991 correlated with the gyro scale map at a 1 mm
-    std, which is a determined lever arm). imu_map: largest std of an IMU scale/misalignment coefficient
-    (dimensionless); beyond it, or past ``correlation`` with a rotation or gravity, the map is frozen at its
-    prior (identity) instead of absorbing rotation.
-    """
-
-    lever_arm_m: float = 0.10
-    rotation_deg: float = 1.0
-    time_offset_ms: float = 5.0
-    gravity_deg: float = 1.0
-    correlation: float = 0.99
-    correlation_min_fraction: float = 0.1
-    imu_map: float = 0.02
-
-    def __post_init__(self) -> None:
-        for k in ("lever_arm_m", "rotation_deg", "time_offset_ms", "gravity_deg", "imu_map", "correlation_min_fraction"):
-            v = float(getattr(self, k))
-            if not (v > 0 and np.isfinite(v)):
-                raise ConfigError(f"stages.batch.observability.{k}: expected a bound > 0, got {getattr(self, k)!r}")
-            setattr(self, k, v)
-        if not (0 < float(self.correlation) <= 1):
-            raise ConfigError(f"stages.batch.observability.correlation: expected (0, 1], got {self.correlation!r}")
-
-    @classmethod
-    def from_mapping(cls, mapping) -> "ObservabilityBounds":
-        mapping = dict(mapping or {})
-        unknown = set(mapping) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ConfigError(f"stages.batch.observability: unknown keys {sorted(unknown)}; expected "
-                              f"{sorted(cls.__dataclass_fields__)}")
-        return cls(**{k: float(v) for k, v in mapping.items()})
-
-
-# block name prefix -> (kind, unit, factor from tangent units)
-_KINDS = (("R_g_a", "imu_rotation", "deg", 180.0 / np.pi), ("R_", "rotation", "deg", 180.0 / np.pi),
-          ("p_", "lever_arm", "m", 1.0), ("dt_", "time_offset", "ms", 1e3), ("gravity", "gravity", "deg", 180.0 / np.pi))
-
-_FIX = {
-    "lever_arm": "rotate the rig faster and about all three axes (a lever arm is seen only through the angular "
-                 "velocity and acceleration it multiplies), or give it as a prior (stages.batch.priors_path, "
-                 "e.g. measured from the CAD model)",
-    "rotation": "rotate the rig about at least two non-parallel axes, or give the rotation as a prior",
-    "time_offset": "move with a changing angular velocity (start and stop, reverse direction) rather than at a "
-                   "constant rate, or give the offset as a prior (hardware-synchronised sensors: 0)",
-    "gravity": "tilt the rig through tens of degrees while recording, so that gravity separates from the "
-               "accelerometer biases, or keep the biases from an IMU calibration",
-}
-
-
-def _kind(name: str):
-    for prefix, kind, unit, scale in _KINDS:
-        if name.startswith(prefix):
-            return kind, unit, scale
-    return None
+NOISE_RATIO_RANGE = (0.5, 2.0)   # normalised residual RMS outside this: the configured noise is far off
+MIN_AXIS_RATE_RAD_S = 0.2       # angular-rate RMS per axis below this: rotate more about that axis
+MIN_TILT_DEG = 5.0               # gravity-direction spread below this: accelerometer biases vs gravity weak
+MIN_DURATION_S = 20.0            # shorter recordings: calibrate with a longer one
+MAX_CORRELATION = 0.99           # a canonical correlation above this: the estimate is nearly unobservable alone
+COVERAGE_GRID = 3                # image split into COVERAGE_GRID^2 cells for the coverage check
+MIN_CELL_FRACTION = 0.02         # a cell holding less than this fraction of the points is "too few views"
 
 
 @dataclass
 class Verdict:
-    """One UNOBSERVABLE parameter: block name ("p_br_bi imu1", "gravity", ...), kind ("lever_arm", "rotation",
-    "time_offset", "gravity"), its std (per axis, ``unit``), the bound, the most correlated other block and the
-    canonical correlation, the reason and what would fix it."""
+    """level: "OK" or "WARNING"; topic: what it is about; text: the finding and, for a warning, what to do."""
 
-    parameter: str
-    kind: str
-    unit: str
-    std: list
-    bound: float
-    correlated_with: str | None
-    correlation: float
-    reason: str
-    fix: str
+    level: str
+    topic: str
+    text: str
 
-    def message(self) -> str:
-        return f"UNOBSERVABLE {self.parameter}: {self.reason}; to determine it: {self.fix}"
-
-    def as_dict(self) -> dict:
-        return {"parameter": self.parameter, "kind": self.kind, "unit": self.unit,
-                "std": [round(float(x), 6) for x in self.std], "bound": self.bound,
-                "correlated_with": self.correlated_with, "correlation": round(float(self.correlation), 4),
-                "reason": self.reason, "fix": self.fix}
+    def __str__(self) -> str:
+        return f"{self.level:<7} {self.topic}: {self.text}"
 
 
-def canonical_correlation(S: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
-    """Largest canonical correlation in [0, 1] between the blocks ``a`` and ``b`` (index arrays) of covariance S."""
-    S_aa, S_bb, S_ab = S[np.ix_(a, a)], S[np.ix_(b, b)], S[np.ix_(a, b)]
-
-    def inv_sqrt(M):
-        w, V = np.linalg.eigh(0.5 * (M + M.T))
-        keep = w > w.max() * 1e-12 if w.size and w.max() > 0 else np.zeros_like(w, dtype=bool)
-        return V[:, keep] / np.sqrt(w[keep])
-
-    X = inv_sqrt(S_aa).T @ S_ab @ inv_sqrt(S_bb)
-    if X.size == 0:
-        return 0.0
-    return float(np.clip(np.linalg.svd(X, compute_uv=False).max(), 0.0, 1.0))
+def coverage_cells(pixels: np.ndarray, width: int, height: int, n: int = COVERAGE_GRID) -> np.ndarray:
+    """(n, n) fraction of the points in each image cell (row = v, column = u). pixels: (M, 2) u, v."""
+    p = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    counts = np.zeros((n, n))
+    if len(p):
+        iu = np.clip((p[:, 0] / width * n).astype(int), 0, n - 1)
+        iv = np.clip((p[:, 1] / height * n).astype(int), 0, n - 1)
+        np.add.at(counts, (iv, iu), 1)
+        counts /= len(p)
+    return counts
 
 
-def _family(name: str) -> str:
-    """The parameter kind of a block name without its sensor ("R_br_cj cam0" -> "R_br_cj")."""
-    return name.split(" ", 1)[0]
+def _cell_name(i: int, j: int, n: int) -> str:
+    rows = {0: "top", n - 1: "bottom"}
+    cols = {0: "left", n - 1: "right"}
+    r, c = rows.get(i, "middle"), cols.get(j, "centre")
+    return "centre" if (r, c) == ("middle", "centre") else f"{r}-{c}"
 
 
-def _bound(kind: str, b: ObservabilityBounds) -> float:
-    return {"lever_arm": b.lever_arm_m, "rotation": b.rotation_deg, "time_offset": b.time_offset_ms,
-            "gravity": b.gravity_deg, "imu_rotation": b.rotation_deg}[kind]
-
-
-def observability_verdicts(matrix, blocks: dict, bounds: ObservabilityBounds | None = None) -> list[Verdict]:
-    """The UNOBSERVABLE calibration parameters (rotations, lever arms, time offsets, gravity) of a covariance.
-
-    Args:
-        matrix: (n, n) covariance of the free border variables (tangent units: rad, m, s).
-        blocks: {name: (offset, dof)} of every variable in ``matrix`` (``observability.covariance_blocks``).
-        bounds: the limits (default :class:`ObservabilityBounds`).
-    Returns:
-        One :class:`Verdict` per parameter past a bound, in the order of ``blocks``.
-    """
-    bounds = bounds or ObservabilityBounds()
-    S = np.asarray(matrix.detach().cpu().numpy() if hasattr(matrix, "detach") else matrix, dtype=np.float64)
-    idx = {k: np.arange(o, o + d) for k, (o, d) in blocks.items()}
-    out = []
-    for name, a in idx.items():
-        k = _kind(name)
-        if k is None or k[0] == "imu_rotation":
+def verdicts(result, coverage: dict | None = None) -> list[Verdict]:
+    """All verdicts of a CalibrationResult. coverage: camera -> (n, n) fractions from :func:`coverage_cells`."""
+    out: list[Verdict] = []
+    diag = result.diagnostics or {}
+    for w in diag.get("warnings", []):
+        out.append(Verdict("WARNING", "batch", str(w)))
+    lo, hi = NOISE_RATIO_RANGE
+    for group, st in (result.residual_stats or {}).items():
+        if "regularisation" in group:
             continue
-        kind, unit, scale = k
-        std = np.sqrt(np.clip(np.diag(S)[a], 0.0, None)) * scale
-        bound = _bound(kind, bounds)
-        best, rho = None, 0.0
-        for other, b in idx.items():
-            # the same kind of parameter of another sensor shares the reference: two cameras' poses co-vary
-            # through the IMU while their difference is determined; that is not a degeneracy of either
-            if other != name and _family(other) != _family(name):
-                r = canonical_correlation(S, a, b)
-                if r > rho:
-                    best, rho = other, r
-        reasons = []
-        if float(std.max()) > bound:
-            reasons.append(f"1-sigma {float(std.max()):.3g} {unit} exceeds the bound {bound:g} {unit}")
-        if rho > bounds.correlation and float(std.max()) > bounds.correlation_min_fraction * bound:
-            reasons.append(f"{rho:.4f} correlated with {best} (> {bounds.correlation:g}): the data determine only "
-                           "a combination of the two")
-        if reasons:
-            out.append(Verdict(name, kind, unit, std.tolist(), bound, best, rho, "; ".join(reasons), _FIX[kind]))
-    return out
-
-
-def weak_imu_maps(matrix, blocks: dict, bounds: ObservabilityBounds | None = None) -> dict:
-    """{map block name: reason} of the IMU scale/misalignment maps ("gyro_map <imu>", "accel_map <imu>") the
-    data do not determine: a coefficient std above ``bounds.imu_map``, or a canonical correlation above
-    ``bounds.correlation`` with a rotation (extrinsic or R_g_a) or the gravity direction."""
-    bounds = bounds or ObservabilityBounds()
-    S = np.asarray(matrix.detach().cpu().numpy() if hasattr(matrix, "detach") else matrix, dtype=np.float64)
-    idx = {k: np.arange(o, o + d) for k, (o, d) in blocks.items()}
-    out = {}
-    for name, a in idx.items():
-        if not (name.startswith("gyro_map") or name.startswith("accel_map")):
+        r = float(st.get("normalised_rms", float("nan")))
+        ratio = r  # normalised_rms is in units of the configured noise sigma
+        if not np.isfinite(ratio):
             continue
-        std = float(np.sqrt(np.clip(np.diag(S)[a], 0.0, None)).max())
-        if std > bounds.imu_map:
-            out[name] = f"coefficient 1-sigma {std:.3g} > {bounds.imu_map:g}"
-            continue
-        for other, b in idx.items():
-            if other.startswith("R_") or other == "gravity":
-                r = canonical_correlation(S, a, b)
-                if r > bounds.correlation:
-                    out[name] = f"{r:.4f} correlated with {other}"
-                    break
+        if lo <= ratio <= hi:
+            out.append(Verdict("OK", group, f"residual RMS {ratio:.2f} sigma of the configured noise"))
+        else:
+            what = ("the IMU noise density" if group.split()[0] in ("gyro", "accel")
+                    else "stages.batch.camera_sigma_px")
+            out.append(Verdict("WARNING", group, f"residual RMS is {ratio:.2f} x the configured noise: the noise "
+                               f"model is far off; set {what} about {ratio:.2g} x its value (or check the data)"))
+    for name, e in (diag.get("excitation") or {}).items():
+        rate = np.asarray(e["angular_rate_rms_rad_s"], dtype=float)
+        weak = [ax for ax, v in zip("xyz", rate) if v < MIN_AXIS_RATE_RAD_S]
+        if weak:
+            out.append(Verdict("WARNING", f"excitation {name}", f"angular rate RMS {np.round(rate, 2).tolist()} rad/s: "
+                               f"rotate more about the {'/'.join(weak)} axis (> {MIN_AXIS_RATE_RAD_S} rad/s RMS)"))
+        else:
+            out.append(Verdict("OK", f"excitation {name}", f"angular rate RMS {np.round(rate, 2).tolist()} rad/s"))
+        if float(e["tilt_rms_deg"]) < MIN_TILT_DEG:
+            out.append(Verdict("WARNING", f"excitation {name}", f"tilt RMS {float(e['tilt_rms_deg']):.1f} deg: tilt "
+                               "the rig more (accelerometer biases and gravity are hard to separate)"))
+        if float(e["duration_s"]) < MIN_DURATION_S:
+            out.append(Verdict("WARNING", f"duration {name}", f"{float(e['duration_s']):.0f} s of data: record a "
+                               f"longer sequence (>= {MIN_DURATION_S:.0f} s) for tighter estimates"))
+    for d in diag.get("limits") or []:
+        # the same kind of parameter of two cameras (p_br_cj of both) moves together through the shared board
+        # trajectory: their relative value is still determined, so that correlation is no verdict
+        same_kind = str(d.get("limited_by") or "").split(" ")[0] == str(d["parameter"]).split(" ")[0]
+        if d.get("limited_by") and not same_kind and float(d.get("correlation", 0.0)) > MAX_CORRELATION:
+            out.append(Verdict("WARNING", str(d["parameter"]), f"{float(d['correlation']):.3f} correlated with "
+                               f"{d['limited_by']}: nearly unobservable on its own; excite the motion that separates "
+                               "them or fix one with a prior"))
+    for cam, cells in (coverage or {}).items():
+        n = cells.shape[0]
+        empty = [_cell_name(i, j, n) for i in range(n) for j in range(n) if cells[i, j] < MIN_CELL_FRACTION]
+        if empty:
+            out.append(Verdict("WARNING", f"coverage {cam}", f"too few views in the {', '.join(empty)} part(s) of "
+                               "the image: move the board there (distortion is poorly constrained where no point is)"))
+        else:
+            out.append(Verdict("OK", f"coverage {cam}", f"every {n}x{n} image cell holds >= "
+                               f"{100 * MIN_CELL_FRACTION:.0f} % of the points"))
     return out
-
-
-def sensor_of(parameter: str) -> str | None:
-    """The sensor name of a block name ("p_br_bi imu1" -> "imu1"; "gravity" -> None)."""
-    parts = parameter.split(" ", 1)
-    return parts[1] if len(parts) == 2 else None
-
-
-def unobservable(result) -> list[dict]:
-    """The verdicts (dicts of :meth:`Verdict.as_dict` plus "prior") stored in ``result.diagnostics``."""
-    return list((result.diagnostics or {}).get("unobservable") or [])
-
-
-def exportable(result) -> tuple[object, list[str]]:
-    """(a copy of ``result`` with every UNOBSERVABLE parameter replaced by its prior, comment lines naming
-    them and why) for the exporters. A result without verdicts comes back unchanged with no comments."""
-    verdicts = unobservable(result)
-    if not verdicts:
-        return result, []
-    out = copy.deepcopy(result)
-    lines = ["UNOBSERVABLE parameters: the recording did not determine them; written as their prior, not as "
-             "an estimate:"]
-    for v in verdicts:
-        s = sensor_of(v["parameter"])
-        prior = v.get("prior")
-        if prior is not None:
-            if v["kind"] == "gravity" and out.gravity_w is not None:
-                out.gravity_w = np.asarray(prior, dtype=np.float64)
-            elif s in out.extrinsics:
-                e = out.extrinsics[s]
-                if v["kind"] == "lever_arm":
-                    e.p_br_s, e.std_p_mm = np.asarray(prior, dtype=np.float64), None
-                elif v["kind"] == "rotation":
-                    e.R_br_s, e.std_rot_deg = np.asarray(prior, dtype=np.float64).reshape(3, 3), None
-                elif v["kind"] == "time_offset":
-                    e.dt_s_to_br, e.std_dt_ms = float(prior), None
-        lines.append(f"  {v['parameter']}: {v['reason']}; fix: {v['fix']}")
-    return out, lines
-
-
-
-def neutral_prior(kind: str, sensor: str | None, initial) -> object:
-    """The value an exporter writes for an UNOBSERVABLE parameter: zero lever arm / time offset, the initial
-    (hand-eye) rotation, the initial gravity (``initial``: the CalibrationResult the batch started from)."""
-    if kind == "lever_arm":
-        return [0.0, 0.0, 0.0]
-    if kind == "time_offset":
-        return 0.0
-    if kind == "rotation" and initial is not None and sensor in initial.extrinsics:
-        return np.asarray(initial.extrinsics[sensor].R_br_s).tolist()
-    if kind == "gravity" and initial is not None and initial.gravity_w is not None:
-        return np.asarray(initial.gravity_w).tolist()
-    return None
-
-
-def batch_verdicts(cov, initial=None, bounds: ObservabilityBounds | None = None) -> list[dict]:
-    """Verdicts (with "prior") of a batch :class:`ekalibr_torch.optim.Covariance` for the result's diagnostics."""
-    from ekalibr_torch.calib.observability import covariance_blocks
-
-    out = []
-    for v in observability_verdicts(cov.matrix, covariance_blocks(cov), bounds):
-        d = v.as_dict()
-        d["prior"] = neutral_prior(v.kind, sensor_of(v.parameter), initial)
-        out.append(d)
-    return out
-
-
-def format_verdicts(verdicts: list[dict]) -> list[str]:
-    """Report / log lines of stored verdicts (empty when every parameter is determined)."""
-    return [f"UNOBSERVABLE {v['parameter']}: {v['reason']}; exported as its prior. To determine it: {v['fix']}"
-            for v in verdicts]

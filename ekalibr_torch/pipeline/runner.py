@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.data.board import BoardType
@@ -58,13 +59,19 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.seed))
-    device = torch.device(cfg.device)
+    device = resolve_device(cfg.device, "device")
     dtype = getattr(torch, cfg.dtype)
     t_start = time.perf_counter()
+    from ekalibr_torch.pipeline.progress import set_quiet
+
+    set_quiet(bool(cfg.get("quiet", False)))
+    _say(f"data: loading ({cfg.data.source}: {'simulating' if cfg.data.source == 'sim' else cfg.data.get('path')}) ...")
     data = load_data(cfg.data, int(cfg.seed))
     r = data.rig
     cams = sorted(set(r.detections) | set(r.events) | set(r.frames))
     _say(f"data: {data.description}; IMUs {sorted(r.imus)}, cameras {cams} ({time.perf_counter() - t_start:.1f} s)")
+    for m in data.extra.get("messages", []):
+        _say(m)
     timings = {"load_s": time.perf_counter() - t_start}
     board = getattr(data, "board", None)
     if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
@@ -89,33 +96,41 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         estimated = []
         board = getattr(data, "board", None)
         icfg = None
-        if (board is not None and board.type != BoardType.CHESSBOARD
+        if (board is not None and board.is_circle_grid
                 and (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)):
             # imaged-ellipse centres -> circle centres after the BA: removes the fx/fy/k1 bias (docs/intrinsics.md)
             icfg = IntrinsicsConfig(circle_radius_m=float(board.spacing) / float(board.radius_rate))
+        from ekalibr_torch.sensors.models import models_per_camera
+
+        models = models_per_camera(cfg.data.get("camera_models"), list(data.rig.detections))
+        from ekalibr_torch.pipeline.progress import bar
+
+        ibar = bar("intrinsics", len(data.rig.detections), "camera")
         for name, det in data.rig.detections.items():
-            res = calibrate_intrinsics(det, config=icfg)
+            ibar.set_postfix_str(name)
+            res = calibrate_intrinsics(det, model=models[name], config=icfg)
+            ibar.update(1)
             cameras[name] = res.camera
             estimated.append(name)
             intr_std[name] = (np.asarray(res.std_intrinsics, dtype=float), np.asarray(res.std_distortion, dtype=float))
-            _say(f"intrinsics {name}: fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
+            _say(f"intrinsics {name} ({models[name]}): fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
                  f"(1 sigma {np.round(intr_std[name][0], 3).tolist()}), RMS {res.rms_px:.3f} px")
+        ibar.close()
         timings["intrinsics_s"] = time.perf_counter() - t0
         _write_intrinsics(out_dir, {n: cameras[n] for n in estimated})
     missing = [n for n, c in cameras.items() if c is None]
     if missing:
         prev = _load_stage(cfg.resume_from, "intrinsics")
-        from ekalibr_torch.sensors import PinholeRadtan
+        from ekalibr_torch.sensors.models import from_calibration
 
-        for n in missing:
-            c = prev.cameras[n]
-            cameras[n] = PinholeRadtan(c.width, c.height, *c.intrinsics, dist=tuple(c.distortion))
+        for n in missing:  # each camera keeps the model it was calibrated with
+            cameras[n] = from_calibration(prev.cameras[n])
 
     sigma = cfg.stages.batch.get("camera_sigma_px") if cfg.stages.get("batch") else None
     if sigma is None and cfg.data.get("detection_noise_px"):
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
-        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
+        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings, intr_std)
     if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
         from ekalibr_torch.calib.camera_imu import camera_calibration
 
@@ -125,11 +140,23 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
         _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
         return _finish(cfg, out_dir, final, data, {}, timings, None)
+    imu_only = not data.rig.detections  # two or more IMUs and no camera: calib.multi_imu
+    if imu_only:
+        from ekalibr_torch.calib import multi_imu
+
+        multi_imu.check_imu_only_rig(data.rig)
+        _say(f"no camera: IMU-only calibration of {sorted(data.rig.imus)} (reference {data.rig.reference_imu!r}); "
+             f"{multi_imu.GRAVITY_NOTE}")
+        if data.truth is not None:  # the truth's gravity is in the board frame, the estimate's in br at t0
+            import dataclasses
+
+            data.truth = dataclasses.replace(data.truth, gravity_w=None)
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
+    ccfg.gravity_norm = _gravity_norm(cfg.data, data)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
-    if correct and board is not None and board.type != BoardType.CHESSBOARD:
+    if correct and board is not None and board.is_circle_grid and not imu_only:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
         _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
     priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None
@@ -139,10 +166,16 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         ccfg.priors = tuple(read_spat_temp_priori(priors_path))
         check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
         _say(f"priors: {len(ccfg.priors)} spatiotemporal priors from {priors_path}")
+    if data.extra.get("priors"):  # data.kalibr.camchain_priors
+        from ekalibr_torch.calib.priors import check_priors
+
+        ccfg.priors = tuple(ccfg.priors or ()) + tuple(data.extra["priors"])
+        check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
     # -------------------------------------------------------------------------------------- init
     if "init" in run:
         t0 = time.perf_counter()
-        init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype)
+        init = (multi_imu.initialize_multi_imu(data.rig, ccfg) if imu_only else
+                camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype))
         timings["init_s"] = time.perf_counter() - t0
         write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml")
         camera_imu.save_initial_state(init, out_dir / "stages" / "init")
@@ -158,8 +191,15 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # ------------------------------------------------------------------------------------- batch
     if "batch" in run:
         t0 = time.perf_counter()
-        out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                        progress=_say)
+        from ekalibr_torch.pipeline.progress import BatchProgress
+
+        bprog = BatchProgress(_say)
+        try:
+            out = (multi_imu.batch_multi_imu(data.rig, init, ccfg, progress=bprog) if imu_only else
+                   camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
+                                             progress=bprog))
+        finally:
+            bprog.close()
         timings["batch_s"] = time.perf_counter() - t0
         final = out.result
         extras = out.extras
@@ -171,17 +211,32 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
 
 
+def _gravity_norm(dcfg, data) -> float:
+    """``data.gravity_norm`` (m/s^2; null: the simulated scenario's |g|, else 9.81)."""
+    g = dcfg.get("gravity_norm")
+    if g is None:
+        g = data.extra.get("gravity_norm", 9.81)
+    g = float(g)
+    if not (9.7 < g < 9.9):
+        raise ConfigError(f"data.gravity_norm: {g} m/s^2 is not a gravity magnitude on Earth (9.78..9.83)")
+    return g
+
+
 def _frontend_config(cfg, keep_images: bool):
     """FrontEndConfig from ``stages.frontend`` (any FrontEndConfig field; unknown keys are refused)."""
     import dataclasses
 
     from ekalibr_torch.events import FrontEndConfig
 
-    given = dict(cfg.stages.get("frontend") or {})
+    from ekalibr_torch.pipeline.frontend_modes import split_frontend_config
+
+    _, given, _ = split_frontend_config(cfg.stages.get("frontend") or {})
     fields = {f.name for f in dataclasses.fields(FrontEndConfig)}
     unknown = sorted(set(given) - fields)
     if unknown:
         raise ConfigError(f"stages.frontend: unknown key(s) {unknown}; FrontEndConfig fields are {sorted(fields)}")
+    if given.get("device") is None and cfg.get("device") not in (None, "cpu"):
+        given["device"] = str(resolve_device(cfg.device, "device"))  # the run's device, unless the stage sets its own
     if keep_images and "keep_images" not in given:
         given["keep_images"] = True
         if "keep_images_every" in fields and "keep_images_every" not in given:
@@ -228,21 +283,26 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
         for n in todo:
             tic = time.perf_counter()
             if n in rig.events:
-                from ekalibr_torch.events import extract_grids
+                from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
 
-                det, diag = extract_grids(rig.events[n], board, fcfg)
-                if diag.images:
-                    images[n] = diag.images
-                rate = diag.num_complete / max(1, diag.num_windows)
-                summary[n] = {"kind": "events", "events": int(diag.num_events), "windows": int(diag.num_windows),
-                              "complete": int(diag.num_complete), "tracked_incomplete": int(diag.num_tracked),
-                              "dropped_incomplete": int(diag.num_dropped), "messages": list(diag.messages),
-                              "edge_offset_px": diag.edge_offset_px,
-                              "timings_s": {k: round(float(v), 3) for k, v in diag.timings_s.items()}}
-                _say(f"frontend {n}: {diag.num_events} events, {diag.num_windows} windows -> {diag.num_complete} "
-                     f"complete grids ({100 * rate:.0f} %) + {diag.num_tracked} tracked incomplete "
-                     f"({time.perf_counter() - tic:.1f} s)")
-                for m in diag.messages:
+                from ekalibr_torch.pipeline.progress import WindowProgress
+
+                mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
+                bar = WindowProgress(n) if mode == "circles" else None
+                try:
+                    det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg,
+                                                                     progress=bar)
+                finally:
+                    if bar is not None:
+                        bar.close()
+                if imgs and mode == "circles":
+                    images[n] = imgs
+                elif imgs:
+                    from ekalibr_torch.pipeline.frontend_modes import write_view_images
+
+                    write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summary[n].get("found"))
+                _say(f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)")
+                for m in msgs[1:]:
                     _say(f"frontend {n}: {m}")
             else:
                 from ekalibr_torch.frames import detect_grids
@@ -305,10 +365,33 @@ def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, ti
     summary = {"out_dir": str(out_dir), "timings": timings}
     if truth is not None:
         summary["errors"] = parameter_errors(final, truth)
+    _write_run_summary(out_dir, summary)
     return summary
 
 
-def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict) -> dict:
+def _write_run_summary(out_dir: Path, summary: dict) -> None:
+    """run_summary.json: stage timings [s] and (simulations) errors against the truth, for fleet summaries
+    (scripts/summarise_runs.py) that compare many run directories."""
+    import json
+
+    from ekalibr_torch.io.atomic import atomic_write_text
+
+    def plain(x):
+        if isinstance(x, dict):
+            return {str(k): plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        if isinstance(x, (np.floating, np.integer)):
+            return x.item()
+        return x
+
+    atomic_write_text(out_dir / "run_summary.json",
+                      json.dumps(plain({k: v for k, v in summary.items() if k != "out_dir"}), indent=1),
+                      overwrite=True)
+
+
+def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict,
+                     intr_std: dict | None = None) -> dict:
     """No IMU: intrinsics only (one camera) or the multi-camera calibration (>= 2 cameras, eKalibr-Stereo)."""
     from ekalibr_torch.calib.camera_imu import camera_calibration
     from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
@@ -319,6 +402,8 @@ def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, 
     if len(names) == 1:
         _say(f"no IMU and one camera ({names[0]!r}): intrinsics only")
         final = CalibrationResult(names[0], cameras={names[0]: camera_calibration(cameras[names[0]])})
+        if intr_std and names[0] in intr_std:  # the intrinsics stage's std devs reach the outputs
+            final.cameras[names[0]].std_intrinsics, final.cameras[names[0]].std_distortion = intr_std[names[0]]
         truth = relative_to(data.truth, names[0]) if data.truth is not None else None
         return _finish(cfg, out_dir, final, data, {}, timings, truth)
     mcfg = MultiCameraConfig.from_mapping(cfg.stages)
@@ -370,13 +455,25 @@ def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
 def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict, truth=None) -> None:
     o = cfg.output
     if o.ekalibr_param:
-        write_ekalibr_param(result, out_dir / "ekalibr_param.yaml")
+        fmt = str(o.get("format", "yaml")).lower()
+        write_ekalibr_param(result, out_dir / f"ekalibr_param.{'json' if fmt == 'json' else 'yaml'}", fmt=fmt)
     if o.kalibr and result.cameras:
         write_kalibr_camchain(result, out_dir / ("camchain-imucam.yaml" if result.imus else "camchain.yaml"))
     if o.kalibr and result.imus:
         write_kalibr_imu(result, out_dir / "imu.yaml")
     if o.report:
         write_report(result, out_dir / "report.txt", truth)
+    if o.get("report_html", True) or o.get("report_pdf", True):
+        from ekalibr_torch.viz.report_doc import write_report_html, write_report_pdf
+
+        if o.get("report_html", True):
+            write_report_html(out_dir / "report.html", result, truth, extras, data.rig.detections)
+        if o.get("report_pdf", True):
+            write_report_pdf(out_dir / "report.pdf", result, truth, extras, data.rig.detections)
+    for to in o.get("exports") or []:  # VIO configs (io.export) into export/<consumer>/
+        from ekalibr_torch.io.export import export
+
+        export(result, out_dir / "export" / str(to), str(to))
     residuals = extras.get("residuals") or {}
     if o.plots and residuals:
         from ekalibr_torch.viz import plot_residuals

@@ -358,6 +358,8 @@ def validate_scenario(sc: Scenario) -> None:
     """
     if not isinstance(sc.board, CalibrationBoard):
         raise ConfigError(f"board: expected a CalibrationBoard, got {type(sc.board).__name__}")
+    if sc.board.partial_views:
+        raise ConfigError(f"board: the simulator renders circle grids and chessboards, not {sc.board.type.value!r}")
     _finite("duration_s", sc.duration_s, lo=0, lo_strict=True)
     _finite("start_s", sc.start_s, lo=0, lo_strict=True)
     _finite("board_margin_m", sc.board_margin_m, lo=0, lo_strict=True)
@@ -594,6 +596,10 @@ def load_scenario(path) -> Scenario:
 
     with open(path, "r", encoding="utf-8") as fh:
         d = yaml.safe_load(fh)
+    if isinstance(d, dict) and d.get("kind") == "blinking":
+        raise ConfigError(f"{path}: a blinking-board scenario (sim._blinking), not a rig scenario: run it with "
+                          f"`ekalibr-torch data.scenario={path} stages.frontend.mode=blinking` or "
+                          f"`python scripts/bench_blinking.py --sim {path}`")
     if isinstance(d, dict) and "scenario" in d and len(d) == 1:
         d = d["scenario"]
     return scenario_from_dict(d)

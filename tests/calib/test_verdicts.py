@@ -13,7 +13,7 @@ import torch
 import yaml
 
 from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
-from ekalibr_torch.calib.verdicts import (ObservabilityBounds, canonical_correlation, exportable,
+from ekalibr_torch.calib.unobservable import (ObservabilityBounds, canonical_correlation, exportable,
                                           observability_verdicts, weak_imu_maps)
 from ekalibr_torch.errors import ConfigError
 
