@@ -28,6 +28,11 @@ batch:
   segment_max_gap_s: 0.5     # board-tracking gaps this long split the batch into segments (0: off)
   segment_min_length_s: 1.0  # shorter segments are dropped
   priors_path: null          # eKalibr spat-temp-priori.yaml (fixed relative to the reference IMU, 1e4 soft otherwise)
+  covariance: hac            # hac: sandwich over 0.1 s time bins, Newey-West (holds on real data); hessian: inverse Hessian
+  covariance_bin_s: 0.1
+  covariance_bandwidth_s: null  # Bartlett kernel width [s]; null: Andrews' rule
+  observability: {}          # UNOBSERVABLE bounds (1 sigma), e.g. {lever_arm_m: 0.1, rotation_deg: 1.0,
+                             #   time_offset_ms: 5.0, gravity_deg: 1.0, correlation: 0.99, imu_map: 0.02}
 multi_camera:              # rigs without an IMU and >= 2 cameras (eKalibr-Stereo); unset keys fall back to batch.*
   reference_camera: null   # null: the camera whose continuous segments cover the longest time
   segment_max_gap_s: 0.1   # detections further apart than this split a continuous segment [s]

@@ -16,6 +16,7 @@ import torch
 
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.calib.unobservable import batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.sensors.models import model_name
@@ -60,6 +61,12 @@ class CameraImuConfig:
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
+    covariance: "hac" (default): sandwich covariance with Newey-West over time bins of ``covariance_bin_s``
+    (``optim.batch_covariance``; holds with time-correlated residuals and model error); "hessian": the plain
+    inverse Gauss-Newton Hessian (eKalibr/Ceres). Both are computed; where they differ by more than 2x it is
+    logged and reported. covariance_bandwidth_s: the Bartlett width [s], None: Andrews' rule.
+    observability: :class:`ekalibr_torch.calib.unobservable.ObservabilityBounds` (the std dev and correlation
+    limits beyond which a parameter is reported UNOBSERVABLE).
     correspondences: "window" (one per circle at the observation time) or "async" (event cameras: the
     time-varying centre sampled every async_step_s across its events, each sample at its own time, weighted for
     their correlation; ``calib.correspondences``).
@@ -84,6 +91,10 @@ class CameraImuConfig:
     circle_radius_m: float | None = None
     noise_reestimation_rounds: int = 2
     noise_reestimation_lower: bool = False
+    covariance: str = "hac"
+    covariance_bin_s: float = 0.1
+    covariance_bandwidth_s: float | None = None
+    observability: object = None
     correspondences: str = "window"
     async_step_s: float = 0.005
     segment_max_gap_s: float = 0.5
@@ -115,7 +126,34 @@ class CameraImuConfig:
                    correspondences=str(batch.get("correspondences", cls.correspondences)),
                    async_step_s=float(batch.get("async_step_s", cls.async_step_s)),
                    segment_max_gap_s=float(batch.get("segment_max_gap_s", cls.segment_max_gap_s)),
-                   segment_min_length_s=float(batch.get("segment_min_length_s", cls.segment_min_length_s)))
+                   segment_min_length_s=float(batch.get("segment_min_length_s", cls.segment_min_length_s)),
+                   covariance=str(batch.get("covariance", cls.covariance)),
+                   covariance_bin_s=float(batch.get("covariance_bin_s", cls.covariance_bin_s)),
+                   covariance_bandwidth_s=_opt_float(batch.get("covariance_bandwidth_s")),
+                   observability=_bounds(batch.get("observability")))
+
+
+def _opt_float(v) -> float | None:
+    return None if v is None else float(v)
+
+
+def _check_covariance(cfg: CameraImuConfig) -> None:
+    """Refuse a bad covariance setting before the solve, not after it."""
+    from ekalibr_torch.optim._sandwich import COVARIANCE_METHODS
+
+    if cfg.covariance not in COVARIANCE_METHODS:
+        raise ConfigError(f"stages.batch.covariance: expected one of {COVARIANCE_METHODS}, got {cfg.covariance!r}")
+    if not float(cfg.covariance_bin_s) > 0:
+        raise ConfigError(f"stages.batch.covariance_bin_s: expected seconds > 0, got {cfg.covariance_bin_s!r}")
+    if cfg.covariance_bandwidth_s is not None and not float(cfg.covariance_bandwidth_s) >= 0:
+        raise ConfigError(f"stages.batch.covariance_bandwidth_s: expected seconds >= 0 or null, "
+                          f"got {cfg.covariance_bandwidth_s!r}")
+
+
+def _bounds(mapping):
+    from ekalibr_torch.calib.unobservable import ObservabilityBounds
+
+    return ObservabilityBounds.from_mapping(mapping)
 
 
 def _knot_dt(value) -> float | str:
@@ -278,7 +316,8 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
 @dataclass
 class BatchOutput:
     """Result of :func:`batch_optimize`: the CalibrationResult (with std devs and residual statistics) and
-    extras for outputs: splines (R_w_br, p_w_br), residuals per group (t_ns, values) for plots, sigmas."""
+    extras for outputs: splines (R_w_br, p_w_br), residuals per group (t_ns, values) for plots, sigmas, the last
+    stage's ``solution`` (optim.Solution) and its ``covariance`` (optim.BatchCovariance, both std devs)."""
 
     result: CalibrationResult
     extras: dict = field(default_factory=dict)
@@ -379,6 +418,19 @@ def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) ->
     return out
 
 
+def _weak_maps(sol, cfg: CameraImuConfig) -> tuple[dict, object]:
+    """({"gyro_map <imu>" / "accel_map <imu>": reason} of the free IMU maps the solution does not determine,
+    the BatchCovariance it was judged by, or None when the Hessian is singular)."""
+    from ekalibr_torch.calib.observability import covariance_blocks
+    from ekalibr_torch.optim import batch_covariance
+
+    try:
+        bc = batch_covariance(sol, cfg.covariance, cfg.covariance_bin_s, cfg.covariance_bandwidth_s)
+    except Exception:  # noqa: BLE001 - a singular Hessian: reported by the final covariance, not here
+        return {}, None
+    return weak_imu_maps(bc.reported.matrix, covariance_blocks(bc.reported), cfg.observability), bc
+
+
 def _imu_only_held(ref: str) -> set:
     """What a batch without cameras holds at its initial value: gravity (the position spline absorbs any common
     acceleration) and the reference IMU's biases and scale maps (absorbed by the splines); the other IMUs' biases
@@ -444,11 +496,12 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     from ekalibr_torch.align import board_poses
     from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
                                      Problem, RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar, VectorVar,
-                                     VisualProjectionCost, bias_interpolation, bias_knot_count, estimate_covariance,
+                                     VisualProjectionCost, batch_covariance, bias_interpolation, bias_knot_count,
                                      residual_statistics, solve)
     from ekalibr_torch.spline import RnSpline
 
     cfg = cfg or CameraImuConfig()
+    _check_covariance(cfg)
     say = progress or (lambda m: None)
     est, res0 = init.estimate, init.result
     if est is None or getattr(est, "spline", None) is None:
@@ -570,6 +623,7 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     schedule = list(range(n_stages))
     rounds = 0
     i_sched = 0
+    frozen_maps, maps_checked, bcov_checked = {}, False, None
     while i_sched < len(schedule):
         stage = schedule[i_sched]
         i_sched += 1
@@ -587,8 +641,10 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                                          padding=pad, name=f"dt_bi_to_br {n}")
             V[("bg", n)] = VectorVar(cur[("bg", n)], fixed=not imu_free, name=f"gyro_bias {n}")
             V[("ba", n)] = VectorVar(cur[("ba", n)], fixed=not imu_free, name=f"accel_bias {n}")
-            V[("mg", n)] = VectorVar(cur[("mg", n)], fixed=not map_free, name=f"gyro_map {n}")
-            V[("ma", n)] = VectorVar(cur[("ma", n)], fixed=not map_free, name=f"accel_map {n}")
+            V[("mg", n)] = VectorVar(cur[("mg", n)], fixed=not map_free or f"gyro_map {n}" in frozen_maps,
+                                     name=f"gyro_map {n}")
+            V[("ma", n)] = VectorVar(cur[("ma", n)], fixed=not map_free or f"accel_map {n}" in frozen_maps,
+                                     name=f"accel_map {n}")
             V[("Rga", n)] = SO3Var(cur[("Rga", n)], fixed=not (map_free and cfg.estimate_gyro_rotation),
                                    name=f"R_g_a {n}")
         for c in cam_names:
@@ -648,10 +704,26 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 schedule.append(stage)
                 say(f"batch: noise re-estimated from the residuals (round {rounds}): "
                     + ", ".join(f"{k} x{f:.3g}" for k, f in factors.items()) + f"; stage {stage} again")
+        if i_sched == len(schedule) and map_free and not maps_checked:
+            # weakly observed IMU scale/misalignment maps absorb rotation: freeze them at their prior
+            maps_checked = True
+            weak, bcov_checked = _weak_maps(sol, cfg)
+            if weak:
+                bcov_checked = None
+                frozen_maps.update(weak)
+                for k in weak:
+                    kind, n = k.split(" ", 1)
+                    cur[("mg" if kind == "gyro_map" else "ma", n)] = on(getattr(res0.imus[n], kind))
+                schedule.append(stage)
+                say("batch: IMU maps frozen at their prior (weakly observed; rotate and accelerate the rig "
+                    "about all axes to calibrate them): " + ", ".join(f"{k} ({r})" for k, r in weak.items())
+                    + f"; stage {stage} again")
     # uncertainty and statistics of the last stage
-    cov = None
+    cov, bcov = None, None
     try:
-        cov = estimate_covariance(sol)
+        bcov = bcov_checked or batch_covariance(sol, cfg.covariance, cfg.covariance_bin_s, cfg.covariance_bandwidth_s)
+        cov = bcov.reported
+        say("batch: " + bcov.summary())
     except Exception as exc:  # reported, not fatal: the estimate itself is still valid
         say(f"batch: covariance not available ({exc})")
     stats = residual_statistics(sol)
@@ -692,8 +764,17 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     if cov is not None and grav in cov.offsets:
         # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
         diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
+    if bcov is not None:
+        diag["covariance"] = bcov.as_dict()
     if cov is not None:
         diag["limits"] = [lim.as_dict() for lim in parameter_limits(cov.matrix, covariance_blocks(cov))]
+        verdicts = batch_verdicts(cov, res0, cfg.observability)
+        for line in format_verdicts(verdicts):
+            say(f"batch: {line}")
+        if verdicts:
+            diag["unobservable"] = verdicts
+    if frozen_maps:
+        diag["frozen_imu_maps"] = frozen_maps
     if timeline is not None:
         diag["timeline"] = timeline.as_dict()
     diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel) for n in imu_names}
@@ -711,5 +792,6 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
                 residuals[cst.name] = (cst.t.cpu().numpy(), r.cpu().numpy())
     extras = {"so3_spline": SO3Knots.to_spline(so3, cur["so3"]), "pos_spline": RnSpline(cur["pos"], t0_ns, dt_ns,
                                                                                       so3_spline.order),
-              "residuals": residuals, "sigmas": {k: v for k, v in sig.items() if k in residuals}}
+              "residuals": residuals, "sigmas": {k: v for k, v in sig.items() if k in residuals},
+              "solution": sol, "covariance": bcov}
     return BatchOutput(result, extras, summaries)

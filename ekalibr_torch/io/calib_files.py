@@ -104,17 +104,40 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
     return {"CalibParam": tree}
 
 
+def _with_verdicts(result: CalibrationResult, tree_fn) -> str:
+    """YAML text of ``tree_fn(result)`` with UNOBSERVABLE parameters written as their prior and a comment header
+    naming them and why (``calib.unobservable.exportable``)."""
+    from ekalibr_torch.calib.unobservable import exportable
+
+    out, notes = exportable(result)
+    head = "".join(f"# {line}\n" for line in notes)
+    return head + yaml.safe_dump(tree_fn(out), sort_keys=False)
+
+
 def write_ekalibr_param(result: CalibrationResult, path, overwrite: bool = False, fmt: str | None = None) -> Path:
     """Write eKalibr's ekalibr_param file (same field names and conventions as eKalibr): YAML, or JSON when
-    ``fmt="json"`` or the path ends in .json (eKalibr's cereal writes both; ``read_ekalibr_param`` reads both)."""
+    ``fmt="json"`` or the path ends in .json (eKalibr's cereal writes both; ``read_ekalibr_param`` reads both).
+    Parameters the data did not determine (``diagnostics["unobservable"]``) are written as their prior and
+    listed under a top-level ``Unobservable`` key (outside eKalibr's ``CalibParam``), in YAML also in a comment
+    header."""
+    from ekalibr_torch.calib.unobservable import exportable, unobservable
+
+    def tree(r):
+        d = ekalibr_param_dict(r)
+        v = unobservable(result)
+        if v:
+            d["Unobservable"] = [{"parameter": x["parameter"], "reason": x["reason"], "fix": x.get("fix", ""),
+                                  "written_as": "prior"} for x in v]
+        return d
+
     fmt = (fmt or ("json" if str(path).endswith(".json") else "yaml")).lower()
     if fmt == "json":
         import json
 
-        return atomic_write_text(path, json.dumps(ekalibr_param_dict(result), indent=4) + "\n", overwrite)
+        return atomic_write_text(path, json.dumps(tree(exportable(result)[0]), indent=4) + "\n", overwrite)
     if fmt != "yaml":
         raise ConfigError(f"output.format: expected 'yaml' or 'json', got {fmt!r}")
-    return atomic_write_text(path, yaml.safe_dump(ekalibr_param_dict(result), sort_keys=False), overwrite)
+    return atomic_write_text(path, _with_verdicts(result, tree), overwrite)
 
 
 def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
@@ -223,11 +246,11 @@ def kalibr_imu_dict(result: CalibrationResult) -> dict:
 
 
 def write_kalibr_camchain(result: CalibrationResult, path, overwrite: bool = False) -> Path:
-    return atomic_write_text(path, yaml.safe_dump(kalibr_camchain_dict(result), sort_keys=False), overwrite)
+    return atomic_write_text(path, _with_verdicts(result, kalibr_camchain_dict), overwrite)
 
 
 def write_kalibr_imu(result: CalibrationResult, path, overwrite: bool = False) -> Path:
-    return atomic_write_text(path, yaml.safe_dump(kalibr_imu_dict(result), sort_keys=False), overwrite)
+    return atomic_write_text(path, _with_verdicts(result, kalibr_imu_dict), overwrite)
 
 
 def read_kalibr_camchain(path, reference: str = "imu0") -> CalibrationResult:
