@@ -11,3 +11,5 @@ gyro_noise_density: 1.6968e-04
 accel_noise_density: 2.0e-03
 begin_s: 0.0               # time window relative to the first stamp of any stream (e.g. half a recording)
 duration_s: 0.0            # 0 = to the end
+max_drop_fraction: 0.05    # the run stops when a reader dropped more than this fraction of a sensor's samples
+imu_units: SENSOR_IMU       # units of the IMU CSV (eKalibr types): SENSOR_IMU (rad/s, m/s^2), SENSOR_IMU_G, SENSOR_IMU_DEG, SENSOR_IMU_DEG_G, ...

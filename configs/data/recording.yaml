@@ -9,6 +9,8 @@ path: null
 topics: null               # bags only: {topic: eKalibr type} (DVS_EVENT, PROPHESEE_EVENT, SENSOR_IMU[_G|_DEG...], SENSOR_IMAGE...)
 begin_s: 0.0               # time window relative to the first stamp of any stream (eKalibr's BagBeginTime)
 duration_s: 0.0            # 0 = to the end (eKalibr's BagDuration)
+max_drop_fraction: 0.05    # the run stops when a reader dropped more than this fraction of a sensor's samples
+imu_units: null            # non-bag recordings whose IMU is not in rad/s, m/s^2: SENSOR_IMU_G, SENSOR_IMU_DEG, ... (bags: the type in data.topics)
 cameras: null              # null: every camera of the recording; or a list of sensor names (topics for bags)
 imus: null                 # null: every IMU; or a list
 reference_imu: null        # null: the first IMU in alphabetical order (eKalibr)

@@ -10,7 +10,7 @@ from ekalibr_torch.io._common import existing_file
 
 def detect_format(path) -> str:
     """'rosbag1', 'rosbag2', 'aedat4', 'ecd', 'euroc' or 'npz' from the file's magic bytes / folder layout."""
-    p = existing_file(path, "input")
+    p = existing_file(path, "input", allow_dir=True)
     if p.is_dir():
         if (p / "metadata.yaml").exists():
             return "rosbag2"

@@ -102,11 +102,13 @@ def check_drop_fraction(dropped: int, total: int, max_fraction: float, what: str
         )
 
 
-def existing_file(path, what: str = "file") -> Path:
-    """Path of an existing, non-empty regular file (DataFormatError otherwise)."""
+def existing_file(path, what: str = "file", allow_dir: bool = False) -> Path:
+    """Path of an existing, non-empty regular file (or a folder when ``allow_dir``; DataFormatError otherwise)."""
     p = Path(path)
     if not p.exists():
         raise DataFormatError(f"{p}: {what} does not exist")
+    if p.is_dir() and not allow_dir:
+        raise DataFormatError(f"{p}: expected a {what}, found a directory")
     if p.is_file() and p.stat().st_size == 0:
         raise DataFormatError(f"{p}: {what} is empty (0 bytes)")
     return p

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ekalibr_torch.data import EventStream, Frames, ImuSamples, RigData
-from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.errors import ConfigError, DataFormatError
 from ekalibr_torch.io import _ros_decode as rd
 from ekalibr_torch.io._common import (
     EVENT_TYPES,
@@ -42,7 +42,7 @@ _NS = 1_000_000_000
 
 def bag_kind(path) -> str:
     """'ros1' for a ``#ROSBAG V2.0`` file, 'ros2' for a rosbag2 folder / .db3 / .mcap; DataFormatError otherwise."""
-    p = existing_file(path, "bag")
+    p = existing_file(path, "bag", allow_dir=True)
     if p.is_dir():
         if (p / "metadata.yaml").exists():
             return "ros2"
@@ -259,7 +259,7 @@ def read_rosbag(path, topics: dict[str, str], begin: float = 0.0, duration: floa
         DataFormatError: missing / truncated / corrupted bag, unknown topic (the message lists the topics that
             exist with their types), a topic of the wrong message type, an empty topic, a corrupted message.
     """
-    p = existing_file(path, "bag")
+    p = existing_file(path, "bag", allow_dir=True)
     kind = bag_kind(p)
     if not topics:
         raise DataFormatError(f"{p}: no topics requested; the bag has: {list_topics(p)}")
@@ -308,9 +308,9 @@ def _read(reader, p, kind, types, begin, duration, resolution, gravity_norm, imu
         t_first = reader.start_time
     start = t_first + int(round(begin * _NS)) if begin > 0 else None
     stop = (t_first + int(round(max(begin, 0.0) * _NS)) + int(round(duration * _NS))) if duration > 0 else None
-    if start is not None and start > reader.end_time:
-        warnings.warn(f"{p}: begin={begin} s is past the end of the bag; reading everything", stacklevel=3)
-        start = stop = None
+    if start is not None and start > reader.end_time:  # the same window is refused for every other format
+        raise ConfigError(f"{p}: time window begin={begin:g} s is past the end of the bag, which spans "
+                          f"{(reader.end_time - t_first) / _NS:.3f} s from its first message (data.begin_s)")
     raws: dict[str, list] = {t: [] for t in types}
     topic_of = {c.id: c.topic for c in conns}
     if kind == "ros1" and hasattr(reader, "chunks") and isinstance(idx, dict):

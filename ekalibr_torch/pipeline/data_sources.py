@@ -63,7 +63,10 @@ def _no_render_kwargs() -> dict:
 def load_sim(cfg, seed: int) -> LoadedData:
     from ekalibr_torch.sim import default_scenario, load_scenario, simulate
 
-    scen = default_scenario(float(cfg.duration_s)) if cfg.scenario in (None, "default") else load_scenario(cfg.scenario)
+    from ekalibr_torch.pipeline.validate_config import resolve_scenario
+
+    scenario = resolve_scenario(cfg.scenario)  # relative to the working directory, configs/sim/ or the checkout
+    scen = default_scenario(float(cfg.duration_s)) if scenario in (None, "default") else load_scenario(scenario)
     if cfg.scenario not in (None, "default"):
         scen.duration_s = float(cfg.duration_s)
     scen.detection_noise_px = float(cfg.detection_noise_px)
@@ -115,19 +118,24 @@ def load_detections(cfg) -> LoadedData:
         w, h = (model.width, model.height) if model is not None else (0, 0)
         dets[cam] = read_detections_csv(det_path, board, cam, w, h)
         cams[cam] = model if cfg.intrinsics == "file" else None
-    imus = {}
+    imus, log = {}, {}
+    from ekalibr_torch.io._common import DropCounts
+
     for imu in cfg.imus:
         p = root / f"{imu}.csv"
         if not p.exists():
             raise ConfigError(f"data.imus: no {imu}.csv in {root}")
-        imus[imu] = read_imu_csv(p, imu, noise=(float(cfg.gyro_noise_density), float(cfg.accel_noise_density)))
+        log[imu] = DropCounts()
+        imus[imu] = read_imu_csv(p, imu, noise=(float(cfg.gyro_noise_density), float(cfg.accel_noise_density)),
+                                 imu_type=cfg.get("imu_units") or "SENSOR_IMU", dc=log[imu],
+                                 max_drop_fraction=float(cfg.get("max_drop_fraction", 0.05)))
     rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu)
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     if begin > 0 or dur > 0:  # e.g. calibrating parts of one recording to check repeatability
         rig = rig.window(begin, dur)
     rig = rig.rebased()
     where = f"detections folder {root}" + (f", window {begin:g} s + {dur:g} s" if begin > 0 or dur > 0 else "")
-    return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, where)
+    return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, where, extra={"load_log": log})
 
 
 def board_from_config(b, where: str = "data.board"):
@@ -213,8 +221,21 @@ def load_recording(cfg) -> LoadedData:
         raise ConfigError(f"data.topics: only bags have topics; {path} is {fmt}")
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     is_bag = fmt in ("rosbag1", "rosbag2")
+    if fmt != "npz":  # npz holds validated containers: nothing is dropped while reading it
+        kwargs["max_drop_fraction"] = float(cfg.get("max_drop_fraction", 0.05))
+    units = cfg.get("imu_units")
+    if units and fmt == "aedat4":
+        kwargs["imu_type"] = units
     rig = read_any(path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0,
                    **kwargs)
+    load_log = dict(getattr(rig, "load_log", None) or {})
+    if units and fmt not in ("aedat4", "rosbag1", "rosbag2"):  # bags: the type in data.topics
+        from ekalibr_torch.io._common import imu_factors
+
+        gf, af = imu_factors(units)
+        rig = RigData(imus={n: replace(s, gyro=s.gyro * gf, accel=s.accel * af) for n, s in rig.imus.items()},
+                      events=rig.events, frames=rig.frames, detections=rig.detections,
+                      reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
     if not is_bag and (begin > 0 or dur > 0):  # bags are cut while reading; everything else here
         rig = rig.window(begin, dur).rebased()
     imus = dict(rig.imus)
@@ -262,7 +283,7 @@ def load_recording(cfg) -> LoadedData:
             cams[c] = None
     truth = read_truth_yaml(cfg.truth, list(imus) + cameras) if cfg.get("truth") else None
     return LoadedData(rig, cams, mode == "file", truth, None, f"recording {path} ({fmt})",
-                      board=board_from_config(cfg.get("board")))
+                      board=board_from_config(cfg.get("board")), extra={"load_log": load_log})
 
 
 def load_data(cfg, seed: int) -> LoadedData:

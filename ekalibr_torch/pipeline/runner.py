@@ -51,10 +51,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     """Run the configured stages and write every output into ``out_dir``. Returns a summary dict."""
     from ekalibr_torch.calib import camera_imu
 
+    from ekalibr_torch.pipeline.validate_config import check_config
+
+    check_config(cfg)  # unknown keys, types, ranges, paths: before any work
     run = list(cfg.stages.run)
-    unknown = [s for s in run if s not in STAGES]
-    if unknown:
-        raise ConfigError(f"stages.run: unknown stage(s) {unknown}; known stages are {list(STAGES)}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.seed))
@@ -66,6 +66,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     cams = sorted(set(r.detections) | set(r.events) | set(r.frames))
     _say(f"data: {data.description}; IMUs {sorted(r.imus)}, cameras {cams} ({time.perf_counter() - t_start:.1f} s)")
     timings = {"load_s": time.perf_counter() - t_start}
+    from ekalibr_torch.pipeline.input_checks import check_loaded
+
+    data.extra["input_check"] = check_loaded(data, cfg.data.source, dict(cfg.data.get("topics") or {}),
+                                             float(cfg.data.get("max_drop_fraction") or 0.05), _say)
     board = getattr(data, "board", None)
     if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
         raise ConfigError(
@@ -298,6 +302,8 @@ def _write_frontend_outputs(stage_dir: Path, name: str, det) -> None:
 
 def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, timings: dict, truth) -> dict:
     final.diagnostics.setdefault("timings_s", {k: round(v, 3) for k, v in timings.items()})
+    if data.extra.get("input_check"):
+        final.diagnostics.setdefault("input", data.extra["input_check"])  # validation table + dropped counts
     _write_outputs(cfg, out_dir, final, data, extras, truth)
     if cfg.print_table:
         _say("\n" + format_parameter_table(final, truth))
