@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
+
 from ekalibr_torch.errors import DataFormatError
 
 #: what the validator's messages recommend -> the eKalibr IMU type in them
@@ -82,3 +84,69 @@ def check_loaded(data, source: str, topics: dict | None, max_drop_fraction: floa
                                  **({"accel_rest_norm": round(s.accel_rest_norm, 4)} if s.accel_rest_norm else {})}
                         for s in rep.sensors},
             "warnings": [str(i) for i in rep.issues]}
+
+
+#: a gyroscope whose rate reads this many times the camera's (or 1 / it) is in deg/s (or declared deg/s wrongly)
+_DEG = 180.0 / 3.141592653589793
+
+
+def _unit_fix(source: str, topics: dict | None, imu: str, typ: str) -> str:
+    if source == "recording" and topics and imu in topics:
+        return f"set the topic's type: data.topics={{{imu}: {typ}}}"
+    return f"set data.imu_units={typ}"
+
+
+def check_scales(rig, cameras: dict, board, source: str, topics: dict | None, board_where: str, say,
+                 tolerance: float = 0.05) -> dict:
+    """Gyroscope units of every IMU and the board scale against the reference IMU, from one camera's PnP poses
+    (``calib.scale_check``); raise DataFormatError naming the fix. Returns {imu: ScaleCheck dict}."""
+    from ekalibr_torch.align import board_poses
+    from ekalibr_torch.calib.scale_check import check_imu_camera_scales
+    from ekalibr_torch.errors import EkalibrError
+
+    cams = [c for c in sorted(rig.detections, key=lambda c: -len(rig.detections[c])) if cameras.get(c) is not None]
+    if not cams or not rig.imus:
+        return {}
+    cam = cams[0]
+    try:
+        poses = board_poses(rig.detections[cam], cameras[cam])
+    except EkalibrError as exc:  # too few poses: the init stage reports it with its own wording
+        say(f"scale check: skipped ({exc})")
+        return {}
+    out = {}
+    for name in sorted(rig.imus, key=lambda n: n != rig.reference_imu):
+        imu = rig.imus[name]
+        chk = check_imu_camera_scales(imu.t_ns, imu.gyro, imu.accel, poses)
+        out[name] = chk.as_dict()
+        r = chk.gyro_ratio
+        if 0.7 * _DEG < r < 1.4 * _DEG:
+            raise DataFormatError(f"{name}: the gyroscope reads {r:.1f} x the rotation rate of camera {cam}'s board "
+                                  f"poses: it is in deg/s, not rad/s -> {_unit_fix(source, topics, name, 'SENSOR_IMU_DEG')}"
+                                  f" (SENSOR_IMU_DEG_G if the accelerometer is in g)")
+        if 0.7 / _DEG < r < 1.4 / _DEG:
+            raise DataFormatError(f"{name}: the gyroscope reads 1/{1 / r:.1f} of the rotation rate of camera {cam}'s "
+                                  f"board poses: it is in rad/s but was converted from deg/s -> "
+                                  f"{_unit_fix(source, topics, name, 'SENSOR_IMU')}")
+        if name != rig.reference_imu or not np.isfinite(chk.board_scale):
+            continue
+        s, sd = chk.board_scale, chk.board_scale_std
+        say(f"scale check ({name} vs {cam}): gyro / camera rate {r:.3f}; board scale {s:.3f} ± {sd:.3f} "
+            f"(1 expected; {chk.n_triplets} pose triplets)")
+        if abs(np.log(s)) > np.log1p(tolerance) and abs(s - 1.0) > 3.0 * sd:
+            raise DataFormatError(
+                f"{board_where}: the board's PnP positions of camera {cam} accelerate {1 / s:.3g} x as much as the "
+                f"accelerometer of {name} says (board scale {s:.3f} ± {sd:.3f}, more than {100 * tolerance:.0f} % "
+                f"off 1): the board size is wrong; the board points would have to be scaled by {s:.3g}")
+        if sd > tolerance:
+            say(f"scale check: board scale known to ± {100 * sd:.0f} % only (little acceleration); not refused")
+    return out
+
+
+def board_key(data_cfg, board) -> str:
+    """Where the board size of this data source is set (named by the board-scale refusal)."""
+    src = data_cfg.get("source")
+    if src == "detections":
+        return f"{data_cfg.get('path')}/board_points.csv (the board points, metres)"
+    if board is not None and src == "recording":
+        return f"data.board.spacing (= {board.spacing:g} m)"
+    return "the board size"

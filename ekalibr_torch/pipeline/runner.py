@@ -120,6 +120,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
         return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
+    if not data.rig.detections:  # IMUs only: the camera-IMU stages need a camera
+        raise ConfigError(f"data.cameras: the rig has IMUs {sorted(data.rig.imus)} but no camera; the camera-IMU "
+                          "calibration needs at least one camera with board observations")
     if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
         from ekalibr_torch.calib.camera_imu import camera_calibration
 
@@ -129,6 +132,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
         _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
         return _finish(cfg, out_dir, final, data, {}, timings, None)
+    from ekalibr_torch.pipeline.input_checks import board_key, check_scales
+
+    data.extra.setdefault("input_check", {})["scale_check"] = check_scales(
+        data.rig, cameras, board, cfg.data.source, dict(cfg.data.get("topics") or {}), board_key(cfg.data, board), _say)
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
