@@ -17,7 +17,7 @@ import torch
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
-from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
 from ekalibr_torch.sensors import PinholeRadtan
 
 
@@ -139,8 +139,14 @@ class InitialState:
         f = Path(folder) / "so3_spline.npz" if folder is not None else None
         if f is None or not f.exists():
             raise ConfigError(f"resume_from: {f} is missing (the rotation spline of the init stage)")
-        z = np.load(f)
-        spline = SO3Spline(torch.as_tensor(z["q_wxyz"]), int(z["t0_ns"]), int(z["dt_ns"]), int(z["order"]))
+        try:
+            z = np.load(f, allow_pickle=False)
+            spline = SO3Spline(torch.as_tensor(z["q_wxyz"]), int(z["t0_ns"]), int(z["dt_ns"]), int(z["order"]))
+        except EkalibrError:
+            raise
+        except Exception as exc:  # truncated / damaged / foreign npz (zipfile, pickle, key and shape errors)
+            raise DataFormatError(f"resume_from: {f} is damaged or not an init-stage rotation spline "
+                                  f"({type(exc).__name__}: {exc})") from None
         return cls(result, SimpleNamespace(spline=spline, poses={}))
 
 

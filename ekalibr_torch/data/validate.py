@@ -21,7 +21,7 @@ from ekalibr_torch.errors import DataFormatError
 
 _G = 9.81
 _MAX_ACCEL = 2000.0  # m/s^2: about 200 g, the largest range of high-g MEMS accelerometers
-_MAX_GYRO = 100.0  # rad/s: about 5700 deg/s, beyond any MEMS gyroscope range
+_MAX_GYRO = 2500.0  # beyond any MEMS gyroscope range in rad/s and in deg/s (+-2000 deg/s)
 
 
 @dataclass
@@ -144,13 +144,15 @@ def _imu_unit_issues(name: str, accel: np.ndarray, gyro: np.ndarray, g: float, t
             out.append(Issue("error", name, f"|a| at rest = {m:.3f} m/s^2 is far from g={g}: wrong unit "
                                             f"convention or the IMU never rests"))
     if len(gyro):
-        # values no MEMS IMU can output (> 200 g, > 100 rad/s) in a few samples: corrupted rows, not units
+        # values no MEMS IMU can output (> 200 g, > 2500 rad/s or deg/s): corrupted rows, not a unit convention
         wild = (np.linalg.norm(accel, axis=1) > _MAX_ACCEL) | (np.linalg.norm(gyro, axis=1) > _MAX_GYRO)
-        if wild.any() and wild.mean() < 0.5:
+        if wild.any():
             k = int(np.argmax(wild))
             out.append(Issue("error", name, f"{int(wild.sum())} of {len(wild)} samples exceed any IMU's range "
                                             f"(|a| > {_MAX_ACCEL:g} m/s^2 or |gyro| > {_MAX_GYRO:g} rad/s), first at "
                                             f"sample {k}: corrupted values; fix or drop these rows"))
+            if wild.mean() > 0.5:
+                return m
         p99 = float(np.percentile(np.linalg.norm(gyro, axis=1), 99))
         if p99 > np.deg2rad(2000.0):
             out.append(Issue("error", name, f"|gyro| reaches {p99:.1f} rad/s (beyond +-2000 deg/s): looks like "

@@ -16,6 +16,12 @@ def atomic_write_text(path: str | os.PathLike, text: str, overwrite: bool = Fals
     return atomic_write_bytes(path, text.encode("utf-8"), overwrite)
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes, overwrite: bool = False) -> Path:
     path = Path(path)
     if path.exists() and not overwrite:
@@ -27,6 +33,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, overwrite: bool = F
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600: give the file the mode of any other new file
         if not overwrite and path.exists():
             raise ConfigError(f"refusing to overwrite existing output file {path}")
         os.replace(tmp, path)

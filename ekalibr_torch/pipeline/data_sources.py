@@ -14,7 +14,7 @@ import yaml
 
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
-from ekalibr_torch.errors import ConfigError, DataFormatError
+from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
 from ekalibr_torch.sensors import PinholeRadtan
 
 
@@ -96,7 +96,11 @@ def _camera_from_sensor_yaml(path: Path) -> PinholeRadtan:
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: expected a EuRoC sensor.yaml with resolution, intrinsics and "
                               f"distortion_coefficients ({type(exc).__name__}: {exc})") from None
-    return PinholeRadtan(w, h, fx, fy, cx, cy, dist[:5])
+    try:
+        return PinholeRadtan(w, h, fx, fy, cx, cy, dist[:5])
+    except (EkalibrError, ValueError, TypeError) as exc:  # e.g. a negative focal length, a zero resolution
+        msg = str(exc).split(": ", 1)[-1]
+        raise DataFormatError(f"{path} (camera {path.stem.removesuffix('_sensor')}): {msg}") from None
 
 
 def load_detections(cfg) -> LoadedData:

@@ -150,3 +150,55 @@ def board_key(data_cfg, board) -> str:
     if board is not None and src == "recording":
         return f"data.board.spacing (= {board.spacing:g} m)"
     return "the board size"
+
+
+def check_knot_spacing(rig, knot_dt, key: str = "stages.batch.knot_dt_s", factor: float = 3.0) -> dict | None:
+    """A fixed knot spacing that cannot follow the motion (its gyro-only spline misfits the reference gyro more
+    than ``factor`` x the finer grids do) is refused naming ``key``; returns the evidence, None for 'auto'."""
+    from ekalibr_torch.calib.knot_spacing import DEFAULT_CANDIDATES_S, select_knot_spacing
+    from ekalibr_torch.errors import ConfigError, EkalibrError
+
+    if knot_dt in (None, "auto") or not rig.imus:
+        return None
+    dt = float(knot_dt)
+    imu = rig.imus[rig.reference_imu]
+    cands = (dt,) + tuple(c for c in DEFAULT_CANDIDATES_S if c < dt and c >= 0.0125)
+    try:
+        ch = select_knot_spacing(imu.t_ns, imu.gyro, candidates_s=cands)
+    except EkalibrError:  # too short for these grids: the init stage says so in its own words
+        return None
+    if dt not in ch.candidates_s or len(ch.candidates_s) < 2:
+        return None
+    mine = ch.sigma_rad_s[ch.candidates_s.index(dt)]
+    best = min(ch.sigma_rad_s)
+    if mine > factor * best:
+        raise ConfigError(f"{key}={knot_dt:g}: a spline with {dt:g} s knots cannot follow this recording's motion: "
+                          f"its fit misses the gyroscope of {rig.reference_imu} by {mine:.3g} rad/s RMS, "
+                          f"{mine / best:.0f} x the {ch.dt_s:g} s grid's {best:.3g} rad/s; use {key}=auto "
+                          f"(or <= {ch.dt_s:g})")
+    return ch.as_dict()
+
+
+def check_before_init(cfg, data, cameras: dict, board, say) -> dict:
+    """The checks between the camera stages and the init: units and board scale, fixed knot spacing."""
+    topics = dict(cfg.data.get("topics") or {})
+    out = {"scale_check": check_scales(data.rig, cameras, board, cfg.data.source, topics, board_key(cfg.data, board),
+                                       say)}
+    batch = cfg.stages.get("batch") or {}
+    out["knot_spacing_check"] = check_knot_spacing(data.rig, batch.get("knot_dt_s", "auto"))
+    return out
+
+
+_INTERNAL = re.compile(r"^[a-z_][a-z0-9_]*(\[[^\]]*\])?: ")
+
+
+def stage_error(exc, stage: str, rig):
+    """The same typed error with the stage and sensors as context instead of the library function's name
+    (``xcorr_time_offset: ...`` -> ``init stage (reference IMU imu0, cameras ['cam0']): ...``)."""
+    from ekalibr_torch.errors import UnobservableError
+
+    msg = _INTERNAL.sub("", str(exc), count=1)
+    where = f"{stage} stage (reference IMU {rig.reference_imu}, cameras {sorted(rig.detections)})"
+    new = (UnobservableError(f"{where}: {msg}", getattr(exc, "diagnostics", None)) if isinstance(exc, UnobservableError)
+           else type(exc)(f"{where}: {msg}"))
+    return new

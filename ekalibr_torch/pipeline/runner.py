@@ -23,7 +23,7 @@ import torch
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.data.board import BoardType
-from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.errors import ConfigError, EkalibrError
 from ekalibr_torch.io.atomic import file_stem
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
@@ -132,10 +132,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
         _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
         return _finish(cfg, out_dir, final, data, {}, timings, None)
-    from ekalibr_torch.pipeline.input_checks import board_key, check_scales
+    if "init" in run:  # units, board scale, knot spacing: refused here rather than as a wrong result
+        from ekalibr_torch.pipeline.input_checks import check_before_init
 
-    data.extra.setdefault("input_check", {})["scale_check"] = check_scales(
-        data.rig, cameras, board, cfg.data.source, dict(cfg.data.get("topics") or {}), board_key(cfg.data, board), _say)
+        data.extra.setdefault("input_check", {}).update(check_before_init(cfg, data, cameras, board, _say))
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
@@ -153,7 +153,12 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # -------------------------------------------------------------------------------------- init
     if "init" in run:
         t0 = time.perf_counter()
-        init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype)
+        try:
+            init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype)
+        except EkalibrError as exc:  # name the stage and sensors, not the library function
+            from ekalibr_torch.pipeline.input_checks import stage_error
+
+            raise stage_error(exc, "init", data.rig) from None
         timings["init_s"] = time.perf_counter() - t0
         write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml")
         camera_imu.save_initial_state(init, out_dir / "stages" / "init")
