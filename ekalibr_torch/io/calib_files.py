@@ -134,11 +134,14 @@ def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
                                         np.array(d["focal_length"] + d["principal_point"], dtype=np.float64),
                                         _veta_to_radtan(d["disto_param"]))
         gravity = _from_col(root["GRAVITY"], 3)
-    except (KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, OSError, yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: not an eKalibr parameter file ({type(exc).__name__}: {exc})") from None
     if reference is None:
         zero = [k for k, e in ex.items() if np.allclose(e.R_br_s, np.eye(3)) and not e.p_br_s.any() and k in imus]
-        reference = zero[0] if zero else (sorted(imus) or sorted(cams))[0]
+        names = zero or sorted(imus) or sorted(cams) or sorted(ex)
+        if not names:
+            raise DataFormatError(f"{path}: an eKalibr parameter file without any sensor")
+        reference = names[0]
     return CalibrationResult(reference, ex, cams, imus, gravity)
 
 
