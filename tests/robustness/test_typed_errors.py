@@ -42,12 +42,13 @@ def test_knot_spacing_that_cannot_follow_the_motion_names_the_key(sim_folder, tm
 
 
 def test_damaged_resume_from_npz_is_a_typed_error(sim_folder, tmp_path):
-    from ekalibr_torch.calib.result import CalibrationResult, Extrinsic, ImuCalibration
+    from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
     from ekalibr_torch.io.calib_files import write_ekalibr_param
 
     prev = tmp_path / "prev"
     ex = {n: Extrinsic(np.eye(3), np.zeros(3), 0.0) for n in ("imu0", "cam0")}
-    write_ekalibr_param(CalibrationResult("imu0", ex, imus={"imu0": ImuCalibration()}, gravity_w=np.array([0, 0, -9.81])),
+    write_ekalibr_param(CalibrationResult("imu0", ex, imus={"imu0": ImuCalibration()}, cameras={
+        "cam0": CameraCalibration(346, 260, np.array([300.0, 300, 173, 130]), np.zeros(5), "pinhole-radtan")}, gravity_w=np.array([0, 0, -9.81])),
                         prev / "stages" / "init" / "ekalibr_param.yaml")
     (prev / "stages" / "init" / "so3_spline.npz").write_bytes(b"PK\x03\x04 this is not a zip")
     with pytest.raises(DataFormatError, match=r"resume_from: .*so3_spline\.npz is damaged"):
