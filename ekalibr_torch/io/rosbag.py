@@ -268,7 +268,7 @@ def read_rosbag(path, topics: dict[str, str], begin: float = 0.0, duration: floa
     try:
         return _read(reader, p, kind, types, begin, duration, resolution or {}, gravity_norm, imu_noise or {},
                      reference_imu, max_drop_fraction)
-    except DataFormatError:
+    except (DataFormatError, ConfigError):
         raise
     except Exception as err:  # noqa: BLE001 - anything rosbags / numpy raise on corrupt data
         raise DataFormatError(f"{p}: failed while reading topics {sorted(types)} "

@@ -28,8 +28,7 @@ from ekalibr_torch.io.atomic import file_stem
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
 from ekalibr_torch.pipeline.data_sources import load_data
-
-STAGES = ("frontend", "intrinsics", "init", "batch")
+from ekalibr_torch.pipeline.validate_config import STAGES  # (frontend, intrinsics, init, batch)
 
 
 def _say(msg: str) -> None:

@@ -24,6 +24,8 @@ from ekalibr_torch.errors import ConfigError
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 #: groups of the root config's defaults list whose files describe the same node (union of their keys)
 _GROUPS = ("data", "stages", "output")
+#: the pipeline's stages, in order (pipeline.runner)
+STAGES = ("frontend", "intrinsics", "init", "batch")
 #: dtypes the calibration maths runs in
 DTYPES = ("float32", "float64")
 
@@ -181,8 +183,6 @@ def resolve_scenario(value, cwd: Path | None = None) -> str:
 
 def check_values(cfg: dict) -> None:
     """Types and ranges of the keys the pipeline reads (a plain resolved dict of the whole config)."""
-    from ekalibr_torch.io._common import IMU_CONVENTIONS
-
     data = cfg.get("data") or {}
     source = data.get("source")
     if source not in data_sources():
@@ -190,7 +190,7 @@ def check_values(cfg: dict) -> None:
     _num(cfg, "seed", integer=True)
     _choice(cfg, "dtype", DTYPES)
     dev = cfg.get("device")
-    if dev not in (None, "auto"):
+    if dev not in (None, "auto", "cpu"):  # (torch is imported only to check another device)
         import torch
 
         try:
@@ -218,7 +218,10 @@ def check_values(cfg: dict) -> None:
     for k in ("gyro_noise_density", "accel_noise_density"):
         _num(cfg, f"data.{k}", gt=0, none_ok=True)
     _num(cfg, "data.max_drop_fraction", ge=0, none_ok=True)
-    _choice(cfg, "data.imu_units", tuple(IMU_CONVENTIONS), none_ok=True)
+    if data.get("imu_units") not in (None, "SENSOR_IMU"):  # (the io package imports torch: only when needed)
+        from ekalibr_torch.io._common import IMU_CONVENTIONS
+
+        _choice(cfg, "data.imu_units", tuple(IMU_CONVENTIONS), none_ok=True)
     for k in ("cameras", "imus"):
         v = data.get(k)
         if v is not None and not isinstance(v, bool) and not (isinstance(v, list) and all(isinstance(x, str) for x in v)):
@@ -240,8 +243,6 @@ def check_values(cfg: dict) -> None:
     run = (cfg.get("stages") or {}).get("run")
     if not isinstance(run, list):
         raise ConfigError(f"stages.run: expected a list of stages, e.g. [frontend, intrinsics, init, batch], got {run!r}")
-    from ekalibr_torch.pipeline.runner import STAGES
-
     bad = [s for s in run if s not in STAGES]
     if bad:
         raise ConfigError(f"stages.run: unknown stage(s) {bad}; known stages are {list(STAGES)}")

@@ -78,11 +78,11 @@ def test_result_files_get_the_mode_of_other_new_files(tmp_path):
 
 
 def test_internal_error_is_one_line_with_the_log_holding_the_traceback(tmp_path):
-    code = ("import sys, ekalibr_torch.pipeline.runner as r\n"
+    code = ("import sys, ekalibr_torch.pipeline.app as a\n"
             "def boom(cfg, out):\n    raise ZeroDivisionError('deep inside')\n"
-            "r.run_pipeline = boom\n"
+            "a.run = boom\n"
             f"sys.argv = ['ekalibr-torch', 'hydra.run.dir={tmp_path / 'run'}']\n"
-            "from ekalibr_torch.pipeline.app import main\nmain()\n")
+            "a.main()\n")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=_env(),
                           cwd=tmp_path)
     assert proc.returncode == 3
@@ -94,11 +94,11 @@ def test_internal_error_is_one_line_with_the_log_holding_the_traceback(tmp_path)
 
 
 def test_ctrl_c_ends_with_one_line(tmp_path):
-    code = ("import sys, time, ekalibr_torch.pipeline.runner as r\n"
+    code = ("import sys, time, ekalibr_torch.pipeline.app as a\n"
             "def slow(cfg, out):\n    print('started', flush=True)\n    time.sleep(60)\n"
-            "r.run_pipeline = slow\n"
+            "a.run = slow\n"
             f"sys.argv = ['ekalibr-torch', 'hydra.run.dir={tmp_path / 'run'}']\n"
-            "from ekalibr_torch.pipeline.app import main\nmain()\n")
+            "a.main()\n")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=_env(), cwd=tmp_path)
     assert proc.stdout.readline().strip() == "started"

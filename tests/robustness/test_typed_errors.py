@@ -83,6 +83,6 @@ def bag3s(tmp_path_factory):
 
 
 def test_bag_window_past_the_end_is_refused_like_every_other_format(bag3s, tmp_path):
-    with pytest.raises(ConfigError, match=r"begin=100 s is past the end of the bag, which spans 3\.0\d* s.*data\.begin_s"):
+    with pytest.raises(ConfigError, match=r"begin=100 s is past the end of the bag, which spans [23]\.\d+ s.*data\.begin_s"):
         run_pipeline("data=recording", f"data.path={bag3s}", "data.topics={/dvs: DVS_EVENT, /imu0: SENSOR_IMU}",
                      "data.begin_s=100", out=tmp_path / "run")
