@@ -226,8 +226,9 @@ def debias_rig(rig: RigData, cameras: dict, radius_m: float, poses: dict | None 
 
 
 def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, device=None,
-               dtype=torch.float64) -> InitialState:
-    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections."""
+               dtype=torch.float64, poses: dict | None = None) -> InitialState:
+    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections; ``poses``: PnP board
+    poses (align.CameraPoses) already computed for some cameras, used instead of their detections."""
     from ekalibr_torch.align import InitConfig, initialize as align_initialize
 
     cfg = cfg or CameraImuConfig()
@@ -237,7 +238,7 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
                       time_padding_s=cfg.time_offset_padding_s)
-    est = align_initialize(rig, None, icfg, cameras)
+    est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
         result.diagnostics = {"knot_spacing": choice, **(result.diagnostics or {})}

@@ -95,7 +95,7 @@ def _slerp(t_q: np.ndarray, t: np.ndarray, R: torch.Tensor) -> np.ndarray:
 
 def check_imu_camera_scales(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, poses,
                             max_gap_s: float = 0.1, half_width_s: float = 0.2, max_lag_s: float = 0.2,
-                            pair_dt_s: float = 0.1, max_triplets: int = 300) -> ScaleCheck:
+                            pair_dt_s: float = 0.1, max_triplets: int = 300, n_blocks: int = 8) -> ScaleCheck:
     """Gyroscope units and board scale of one IMU against one camera's board poses (module docstring).
 
     Args:
@@ -106,6 +106,7 @@ def check_imu_camera_scales(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.nd
         max_lag_s: searched range of the camera-IMU time offset.
         pair_dt_s: baseline of the pose pairs whose relative rotation gives the camera's angular velocity.
         max_triplets: at most this many triplets (evenly spread) enter the board-scale fit.
+        n_blocks: contiguous blocks of triplets of the jackknife that gives ``board_scale_std``.
     Returns:
         ScaleCheck; ``board_scale`` is nan when fewer than 10 triplets exist.
     """
@@ -177,13 +178,19 @@ def check_imu_camera_scales(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.nd
     J[:, :, 4:7] = np.eye(3)
     Jf, Af = J.reshape(-1, 7), A_p.reshape(-1)
     x, *_ = np.linalg.lstsq(Jf, Af, rcond=None)
-    r = Af - Jf @ x
-    # overlapping triplets share samples: count independent ones as span / (2 half widths)
-    n_eff = max(2.0, min(n, (tc[-1] - tc[0]) / (2 * half_width_s)))
-    sigma2 = float(r @ r) / max(1, Jf.shape[0] - 7) * (n / n_eff)
-    cov = sigma2 * np.linalg.pinv(Jf.T @ Jf)
     u = float(x[0])
     s = 1.0 / u if u != 0 else float("inf")
-    s_std = float(np.sqrt(max(cov[0, 0], 0.0))) * s * s  # delta method
+    # 1 sigma of s by a delete-one-block jackknife over contiguous blocks of triplets: honest about the residuals'
+    # time correlation (motion the kernels do not share, interpolated rotations) as well as the PnP noise
+    blocks = np.array_split(np.arange(n), n_blocks)
+    us = []
+    for b in blocks:
+        keep = np.ones(n, bool)
+        keep[b] = False
+        xb, *_ = np.linalg.lstsq(J[keep].reshape(-1, 7), A_p[keep].reshape(-1), rcond=None)
+        us.append(float(xb[0]))
+    us = np.asarray(us)
+    u_std = float(np.sqrt((len(us) - 1) / len(us) * np.sum((us - us.mean()) ** 2)))
+    s_std = u_std * s * s  # delta method
     excitation = float(np.sqrt(np.mean(np.sum((A_p - A_p.mean(0)) ** 2, axis=1))))
     return ScaleCheck(ratio, s, s_std, float(np.linalg.norm(x[4:7]) * abs(s)), dt, int(ok.sum()), n, excitation)

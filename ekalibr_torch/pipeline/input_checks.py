@@ -97,9 +97,10 @@ def _unit_fix(source: str, topics: dict | None, imu: str, typ: str) -> str:
 
 
 def check_scales(rig, cameras: dict, board, source: str, topics: dict | None, board_where: str, say,
-                 tolerance: float = 0.05) -> dict:
+                 tolerance: float = 0.05, poses_out: dict | None = None) -> dict:
     """Gyroscope units of every IMU and the board scale against the reference IMU, from one camera's PnP poses
-    (``calib.scale_check``); raise DataFormatError naming the fix. Returns {imu: ScaleCheck dict}."""
+    (``calib.scale_check``); raise DataFormatError naming the fix. Returns {imu: ScaleCheck dict}; the poses
+    go to ``poses_out[camera]`` (the init stage reuses them)."""
     from ekalibr_torch.align import board_poses
     from ekalibr_torch.calib.scale_check import check_imu_camera_scales
     from ekalibr_torch.errors import EkalibrError
@@ -113,6 +114,8 @@ def check_scales(rig, cameras: dict, board, source: str, topics: dict | None, bo
     except EkalibrError as exc:  # too few poses: the init stage reports it with its own wording
         say(f"scale check: skipped ({exc})")
         return {}
+    if poses_out is not None:
+        poses_out[cam] = poses
     out = {}
     for name in sorted(rig.imus, key=lambda n: n != rig.reference_imu):
         imu = rig.imus[name]
@@ -182,8 +185,9 @@ def check_knot_spacing(rig, knot_dt, key: str = "stages.batch.knot_dt_s", factor
 def check_before_init(cfg, data, cameras: dict, board, say) -> dict:
     """The checks between the camera stages and the init: units and board scale, fixed knot spacing."""
     topics = dict(cfg.data.get("topics") or {})
+    poses = data.extra.setdefault("pnp_poses", {})
     out = {"scale_check": check_scales(data.rig, cameras, board, cfg.data.source, topics, board_key(cfg.data, board),
-                                       say)}
+                                       say, poses_out=poses)}
     batch = cfg.stages.get("batch") or {}
     out["knot_spacing_check"] = check_knot_spacing(data.rig, batch.get("knot_dt_s", "auto"))
     return out

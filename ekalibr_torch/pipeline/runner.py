@@ -153,7 +153,8 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     if "init" in run:
         t0 = time.perf_counter()
         try:
-            init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype)
+            init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype,
+                                         poses=data.extra.get("pnp_poses"))  # (the scale check's PnP)
         except EkalibrError as exc:  # name the stage and sensors, not the library function
             from ekalibr_torch.pipeline.input_checks import stage_error
 
