@@ -174,8 +174,13 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # ------------------------------------------------------------------------------------- batch
     if "batch" in run:
         t0 = time.perf_counter()
-        out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                        progress=_say)
+        try:
+            out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
+                                            progress=_say)
+        except EkalibrError as exc:  # name the stage and sensors, not the library function
+            from ekalibr_torch.pipeline.input_checks import stage_error
+
+            raise stage_error(exc, "batch", data.rig) from None
         timings["batch_s"] = time.perf_counter() - t0
         final = out.result
         extras = out.extras
