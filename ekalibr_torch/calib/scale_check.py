@@ -34,7 +34,7 @@ class ScaleCheck:
 
     gyro_ratio: |gyro| / |camera angular velocity| (1 expected). board_scale, board_scale_std: s and its 1 sigma
     (1 expected). gravity_norm: |g_w| of the fit [m/s^2] (the accelerometer's g). dt_s: time offset used, t_imu =
-    t_cam + dt. n_pairs, n_triplets: samples behind the two numbers. accel_excitation: RMS of the dynamic part of
+    t_cam + dt; rate_correlation: correlation of the angular speeds at that offset. n_pairs, n_triplets: samples behind the two numbers. accel_excitation: RMS of the dynamic part of
     the camera acceleration [m/s^2, at the configured board scale].
     """
 
@@ -43,6 +43,7 @@ class ScaleCheck:
     board_scale_std: float
     gravity_norm: float
     dt_s: float
+    rate_correlation: float
     n_pairs: int
     n_triplets: int
     accel_excitation: float
@@ -67,7 +68,7 @@ def _interval_means(t_imu: np.ndarray, x: np.ndarray, ta: np.ndarray, tb: np.nda
 
 def _best_lag(t_mid: np.ndarray, w_cam: np.ndarray, t_imu: np.ndarray, gyro: np.ndarray, ta, tb, max_lag_s: float,
               step_s: float = 0.002) -> float:
-    """Time offset (t_imu = t_cam + dt) maximising the correlation of the angular speeds."""
+    """(time offset t_imu = t_cam + dt maximising the correlation of the angular speeds, that correlation)."""
     best, best_c = 0.0, -np.inf
     a = np.linalg.norm(w_cam, axis=1)
     a = a - a.mean()
@@ -81,7 +82,7 @@ def _best_lag(t_mid: np.ndarray, w_cam: np.ndarray, t_imu: np.ndarray, gyro: np.
         c = float(aa @ b / (np.linalg.norm(aa) * np.linalg.norm(b) + 1e-300))
         if c > best_c:
             best, best_c = float(dt), c
-    return best
+    return best, best_c
 
 
 def _slerp(t_q: np.ndarray, t: np.ndarray, R: torch.Tensor) -> np.ndarray:
@@ -94,7 +95,7 @@ def _slerp(t_q: np.ndarray, t: np.ndarray, R: torch.Tensor) -> np.ndarray:
 
 
 def check_imu_camera_scales(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, poses,
-                            max_gap_s: float = 0.1, half_width_s: float = 0.2, max_lag_s: float = 0.2,
+                            max_gap_s: float = 0.1, half_width_s: float = 0.2, max_lag_s: float = 0.3,
                             pair_dt_s: float = 0.1, max_triplets: int = 300, n_blocks: int = 8) -> ScaleCheck:
     """Gyroscope units and board scale of one IMU against one camera's board poses (module docstring).
 
@@ -125,7 +126,7 @@ def check_imu_camera_scales(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.nd
     ia, ib = np.nonzero(keep)[0], jb[keep]
     ta, tb = tc[ia], tc[ib]
     w_c = so3_log(R_w_c[ia].transpose(-1, -2) @ R_w_c[ib]).numpy() / (tb - ta)[:, None]
-    dt = _best_lag(0.5 * (ta + tb), w_c, t_imu, gyro, ta, tb, max_lag_s)
+    dt, corr = _best_lag(0.5 * (ta + tb), w_c, t_imu, gyro, ta, tb, max_lag_s)
     ok = (ta + dt >= t_imu[0]) & (tb + dt <= t_imu[-1])
     w_i = _interval_means(t_imu, gyro, ta[ok] + dt, tb[ok] + dt)
     w_c = w_c[ok]
@@ -167,7 +168,7 @@ def check_imu_camera_scales(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.nd
         rows_l.append(d2(*Rk))
     n = len(rows_y)
     if n < 10:
-        return ScaleCheck(ratio, float("nan"), float("nan"), float("nan"), dt, int(ok.sum()), n, float("nan"))
+        return ScaleCheck(ratio, float("nan"), float("nan"), float("nan"), dt, corr, int(ok.sum()), n, float("nan"))
     A_p = np.stack(rows_a)  # (n, 3) PnP accelerations (noisy: PnP's lateral position noise is large)
     Y = np.stack(rows_y)  # (n, 3) accelerometer side (precise)
     L = np.stack(rows_l)  # (n, 3, 3)
@@ -193,4 +194,4 @@ def check_imu_camera_scales(imu_t_ns: np.ndarray, gyro: np.ndarray, accel: np.nd
     u_std = float(np.sqrt((len(us) - 1) / len(us) * np.sum((us - us.mean()) ** 2)))
     s_std = u_std * s * s  # delta method
     excitation = float(np.sqrt(np.mean(np.sum((A_p - A_p.mean(0)) ** 2, axis=1))))
-    return ScaleCheck(ratio, s, s_std, float(np.linalg.norm(x[4:7]) * abs(s)), dt, int(ok.sum()), n, excitation)
+    return ScaleCheck(ratio, s, s_std, float(np.linalg.norm(x[4:7]) * abs(s)), dt, corr, int(ok.sum()), n, excitation)

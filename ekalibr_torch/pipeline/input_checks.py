@@ -132,6 +132,10 @@ def check_scales(rig, cameras: dict, board, source: str, topics: dict | None, bo
                                   f"{_unit_fix(source, topics, name, 'SENSOR_IMU')}")
         if name != rig.reference_imu or not np.isfinite(chk.board_scale):
             continue
+        if chk.rate_correlation < 0.5 or abs(chk.dt_s) > 0.29:  # camera and IMU rates not aligned: no verdict
+            say(f"scale check ({name} vs {cam}): board scale not checked (the angular speeds correlate "
+                f"{chk.rate_correlation:.2f} at a time offset of {chk.dt_s:+.3f} s)")
+            continue
         s, sd = chk.board_scale, chk.board_scale_std
         say(f"scale check ({name} vs {cam}): gyro / camera rate {r:.3f}; board scale {s:.3f} ± {sd:.3f} "
             f"(1 expected; {chk.n_triplets} pose triplets)")
