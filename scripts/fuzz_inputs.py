@@ -241,7 +241,8 @@ def make_case(rng: random.Random, inputs: dict, work: Path) -> tuple[str, list] 
         f = write_detections_folder(work / "rig", **kw)
         return f"imu:{how}", detections_args(f.path)
     if kind == "board":
-        s = rng.choice([rng.uniform(3, 20), 1 / rng.uniform(3, 20), -1.0, 0.0])
+        # (not -1: negating a planar board's points is a 180 deg rotation of the board, a valid board)
+        s = rng.choice([rng.uniform(3, 20), 1 / rng.uniform(3, 20), 0.0])
         f = write_detections_folder(work / "rig", board_scale=s)
         return f"board:scale={s:.3g}", detections_args(f.path)
     if kind == "yaml":
