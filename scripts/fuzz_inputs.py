@@ -121,6 +121,20 @@ def _random_block(data: bytes, rng: random.Random) -> bytes:
     return data[:a] + junk.replace(b",", b";") + b"\xff\xfe" + data[a + m:]
 
 
+def _ros1_layout(data: bytes) -> tuple[int, int]:
+    """(end of the bag header's fields, index_pos) of a ROS1 bag: the header record after '#ROSBAG V2.0\\n'."""
+    import struct
+
+    n = struct.unpack("<I", data[13:17])[0]
+    h, i, fields = data[17:17 + n], 0, {}
+    while i < len(h):
+        m = struct.unpack("<I", h[i:i + 4])[0]
+        k, _, v = h[i + 4:i + 4 + m].partition(b"=")
+        fields[k] = v
+        i += 4 + m
+    return 17 + n, struct.unpack("<Q", fields[b"index_pos"])[0]
+
+
 def _yaml_edit(text: str, rng: random.Random) -> str:
     edits = [("intrinsics: [", "intrinsics: [-"), ("resolution: [346, 260]", "resolution: [0, 260]"),
              ("resolution: [346, 260]", "resolution: [-346, 260]"), ("intrinsics: [", "intrinsics: [nan, "),
@@ -267,9 +281,12 @@ def make_case(rng: random.Random, inputs: dict, work: Path) -> tuple[str, list] 
         if how == "truncate":
             p.write_bytes(data[: int(rng.uniform(0.05, 0.95) * len(data))])
         elif how == "bytes":
-            # random bytes inside the record headers / index region (the first and the last 5 %)
-            a = rng.choice([rng.randrange(0, len(data) // 20), rng.randrange(len(data) * 19 // 20, len(data) - 64)])
-            p.write_bytes(data[:a] + bytes(rng.randrange(256) for _ in range(64)) + data[a + 64:])
+            # random bytes in the bag's structure: the bag header's fields or the index (connection and chunk-info
+            # records). Bytes inside message payloads are left alone: they decode to valid-looking event / IMU
+            # values that no reader can tell from real ones.
+            head_end, index_pos = _ros1_layout(data)
+            a = rng.choice([rng.randrange(17, head_end - 8), rng.randrange(index_pos, len(data) - 16)])
+            p.write_bytes(data[:a] + bytes(rng.randrange(256) for _ in range(16)) + data[a + 16:])
         else:
             p.write_bytes(b"#ROSBAG V2.0\n" + bytes(rng.randrange(256) for _ in range(rng.randrange(10, 4000))))
         return f"bag:{how}", bag_args(p)
