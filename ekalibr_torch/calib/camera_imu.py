@@ -18,7 +18,7 @@ from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation,
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
-from ekalibr_torch.sensors import PinholeRadtan
+from ekalibr_torch.sensors.models import model_name
 
 
 @dataclass
@@ -51,6 +51,7 @@ class CameraImuConfig:
     IMU densities are routinely several times too small for a moving rig (EuRoC imu_april: gyro 7.7, accel 6.5
     sigma, reprojection 0.5 sigma at 0.8 px); left uncorrected, the misweighting biases the lever arm by mm and
     makes the reported std devs too small. 0: keep the configured noise (eKalibr).
+    gravity_norm: |g| in m/s^2 at the recording site (eKalibr's GravityNorm); the batch keeps it (S2 gravity).
     circle_radius_m: radius of the board's circles; when given, the batch corrects every detection from the
     imaged-ellipse centre to the projected circle centre (``calib.circle_bias``). None
     (chessboards, AprilGrids, unknown boards) leaves the detections as they are.
@@ -71,6 +72,7 @@ class CameraImuConfig:
     priors: tuple = ()
     circle_radius_m: float | None = None
     noise_reestimation_rounds: int = 2
+    gravity_norm: float = 9.81
 
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
@@ -168,7 +170,7 @@ def _np(x) -> np.ndarray:
 
 
 def camera_calibration(model) -> CameraCalibration:
-    kind = "pinhole-radtan" if isinstance(model, PinholeRadtan) else "pinhole-equi"
+    kind = model_name(model)
     return CameraCalibration(int(model.width), int(model.height), _np(model.intrinsics), _np(model.distortion), kind)
 
 
@@ -237,7 +239,7 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
-                      time_padding_s=cfg.time_offset_padding_s)
+                      time_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
     est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
@@ -258,11 +260,9 @@ class BatchOutput:
 
 def _projector(model):
     """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
-    from ekalibr_torch.sensors import project_kb4, project_radtan
+    from ekalibr_torch.sensors.models import projector
 
-    intr, dist = model.intrinsics.detach(), model.distortion.detach()
-    fn = project_radtan if isinstance(model, PinholeRadtan) else project_kb4
-    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+    return projector(model)
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):

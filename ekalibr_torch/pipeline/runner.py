@@ -60,10 +60,16 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     device = torch.device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
     t_start = time.perf_counter()
+    from ekalibr_torch.pipeline.progress import set_quiet
+
+    set_quiet(bool(cfg.get("quiet", False)))
+    _say(f"data: loading ({cfg.data.source}: {'simulating' if cfg.data.source == 'sim' else cfg.data.get('path')}) ...")
     data = load_data(cfg.data, int(cfg.seed))
     r = data.rig
     cams = sorted(set(r.detections) | set(r.events) | set(r.frames))
     _say(f"data: {data.description}; IMUs {sorted(r.imus)}, cameras {cams} ({time.perf_counter() - t_start:.1f} s)")
+    for m in data.extra.get("messages", []):
+        _say(m)
     timings = {"load_s": time.perf_counter() - t_start}
     from ekalibr_torch.pipeline.input_checks import check_loaded
 
@@ -92,27 +98,35 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         estimated = []
         board = getattr(data, "board", None)
         icfg = None
-        if (board is not None and board.type != BoardType.CHESSBOARD
+        if (board is not None and board.is_circle_grid
                 and (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)):
             # imaged-ellipse centres -> circle centres after the BA: removes the fx/fy/k1 bias (docs/intrinsics.md)
             icfg = IntrinsicsConfig(circle_radius_m=float(board.spacing) / float(board.radius_rate))
+        from ekalibr_torch.sensors.models import models_per_camera
+
+        models = models_per_camera(cfg.data.get("camera_models"), list(data.rig.detections))
+        from ekalibr_torch.pipeline.progress import bar
+
+        ibar = bar("intrinsics", len(data.rig.detections), "camera")
         for name, det in data.rig.detections.items():
-            res = calibrate_intrinsics(det, config=icfg)
+            ibar.set_postfix_str(name)
+            res = calibrate_intrinsics(det, model=models[name], config=icfg)
+            ibar.update(1)
             cameras[name] = res.camera
             estimated.append(name)
             intr_std[name] = (np.asarray(res.std_intrinsics, dtype=float), np.asarray(res.std_distortion, dtype=float))
-            _say(f"intrinsics {name}: fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
+            _say(f"intrinsics {name} ({models[name]}): fx fy cx cy = {np.round(res.camera.intrinsics.detach().numpy(), 3).tolist()} "
                  f"(1 sigma {np.round(intr_std[name][0], 3).tolist()}), RMS {res.rms_px:.3f} px")
+        ibar.close()
         timings["intrinsics_s"] = time.perf_counter() - t0
         _write_intrinsics(out_dir, {n: cameras[n] for n in estimated})
     missing = [n for n, c in cameras.items() if c is None]
     if missing:
         prev = _load_stage(cfg.resume_from, "intrinsics")
-        from ekalibr_torch.sensors import PinholeRadtan
+        from ekalibr_torch.sensors.models import from_calibration
 
-        for n in missing:
-            c = prev.cameras[n]
-            cameras[n] = PinholeRadtan(c.width, c.height, *c.intrinsics, dist=tuple(c.distortion))
+        for n in missing:  # each camera keeps the model it was calibrated with
+            cameras[n] = from_calibration(prev.cameras[n])
 
     sigma = cfg.stages.batch.get("camera_sigma_px") if cfg.stages.get("batch") else None
     if sigma is None and cfg.data.get("detection_noise_px"):
@@ -136,10 +150,11 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
 
         data.extra.setdefault("input_check", {}).update(check_before_init(cfg, data, cameras, board, _say))
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
+    ccfg.gravity_norm = _gravity_norm(cfg.data, data)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
-    if correct and board is not None and board.type != BoardType.CHESSBOARD:
+    if correct and board is not None and board.is_circle_grid:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
         _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
     priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None
@@ -149,6 +164,11 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         ccfg.priors = tuple(read_spat_temp_priori(priors_path))
         check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
         _say(f"priors: {len(ccfg.priors)} spatiotemporal priors from {priors_path}")
+    if data.extra.get("priors"):  # data.kalibr.camchain_priors
+        from ekalibr_torch.calib.priors import check_priors
+
+        ccfg.priors = tuple(ccfg.priors or ()) + tuple(data.extra["priors"])
+        check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
     # -------------------------------------------------------------------------------------- init
     if "init" in run:
         t0 = time.perf_counter()
@@ -174,13 +194,18 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # ------------------------------------------------------------------------------------- batch
     if "batch" in run:
         t0 = time.perf_counter()
+        from ekalibr_torch.pipeline.progress import BatchProgress
+
+        bprog = BatchProgress(_say)
         try:
             out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                            progress=_say)
+                                            progress=bprog)
         except EkalibrError as exc:  # name the stage and sensors, not the library function
             from ekalibr_torch.pipeline.input_checks import stage_error
 
             raise stage_error(exc, "batch", data.rig) from None
+        finally:
+            bprog.close()
         timings["batch_s"] = time.perf_counter() - t0
         final = out.result
         extras = out.extras
@@ -190,6 +215,17 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         if n in final.cameras:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
     return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
+
+
+def _gravity_norm(dcfg, data) -> float:
+    """``data.gravity_norm`` (m/s^2; null: the simulated scenario's |g|, else 9.81)."""
+    g = dcfg.get("gravity_norm")
+    if g is None:
+        g = data.extra.get("gravity_norm", 9.81)
+    g = float(g)
+    if not (9.7 < g < 9.9):
+        raise ConfigError(f"data.gravity_norm: {g} m/s^2 is not a gravity magnitude on Earth (9.78..9.83)")
+    return g
 
 
 def _frontend_config(cfg, keep_images: bool):
@@ -251,7 +287,13 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
             if n in rig.events:
                 from ekalibr_torch.events import extract_grids
 
-                det, diag = extract_grids(rig.events[n], board, fcfg)
+                from ekalibr_torch.pipeline.progress import WindowProgress
+
+                bar = WindowProgress(n)
+                try:
+                    det, diag = extract_grids(rig.events[n], board, fcfg, progress=bar)
+                finally:
+                    bar.close()
                 if diag.images:
                     images[n] = diag.images
                 rate = diag.num_complete / max(1, diag.num_windows)
@@ -393,13 +435,25 @@ def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
 def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: dict, truth=None) -> None:
     o = cfg.output
     if o.ekalibr_param:
-        write_ekalibr_param(result, out_dir / "ekalibr_param.yaml")
+        fmt = str(o.get("format", "yaml")).lower()
+        write_ekalibr_param(result, out_dir / f"ekalibr_param.{'json' if fmt == 'json' else 'yaml'}", fmt=fmt)
     if o.kalibr and result.cameras:
         write_kalibr_camchain(result, out_dir / ("camchain-imucam.yaml" if result.imus else "camchain.yaml"))
     if o.kalibr and result.imus:
         write_kalibr_imu(result, out_dir / "imu.yaml")
     if o.report:
         write_report(result, out_dir / "report.txt", truth)
+    if o.get("report_html", True) or o.get("report_pdf", True):
+        from ekalibr_torch.viz.report_doc import write_report_html, write_report_pdf
+
+        if o.get("report_html", True):
+            write_report_html(out_dir / "report.html", result, truth, extras, data.rig.detections)
+        if o.get("report_pdf", True):
+            write_report_pdf(out_dir / "report.pdf", result, truth, extras, data.rig.detections)
+    for to in o.get("exports") or []:  # VIO configs (io.export) into export/<consumer>/
+        from ekalibr_torch.io.export import export
+
+        export(result, out_dir / "export" / str(to), str(to))
     residuals = extras.get("residuals") or {}
     if o.plots and residuals:
         from ekalibr_torch.viz import plot_residuals

@@ -21,7 +21,13 @@ from pathlib import Path
 
 from ekalibr_torch.errors import ConfigError
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+def _config_dir() -> Path:
+    from ekalibr_torch.pipeline.app import config_dir
+
+    return config_dir() or Path(__file__).resolve().parents[2] / "configs"
+
+
+CONFIG_DIR = _config_dir()
 #: groups of the root config's defaults list whose files describe the same node (union of their keys)
 _GROUPS = ("data", "stages", "output")
 #: the pipeline's stages, in order (pipeline.runner)
@@ -60,7 +66,9 @@ def _group_file(group_dir: Path, name: str, seen: tuple = ()) -> dict:
 def config_schema(source: str | None = None, config_dir: Path = CONFIG_DIR) -> dict:
     """The valid config tree (plain dict of defaults) for data source ``source`` (None: every source)."""
     root = _load_yaml(config_dir / "config.yaml")
-    root.pop("defaults", None)
+    for item in root.pop("defaults", None) or []:  # other groups (sim=NAME: a scenario) are open mappings
+        if isinstance(item, dict):
+            root.update({str(k).split("@")[0]: None for k in item if str(k).split("@")[0] not in _GROUPS})
     root.pop("hydra", None)
     for group in _GROUPS:
         gdir = config_dir / group
@@ -201,7 +209,8 @@ def check_values(cfg: dict) -> None:
             raise ConfigError(f"device={dev}: no CUDA device is available here; use device=cpu")
     # data
     if source == "sim":
-        resolve_scenario(data.get("scenario"))
+        if not isinstance(data.get("scenario"), dict):  # (a mapping: the sim=NAME group, already composed)
+            resolve_scenario(data.get("scenario"))
         _num(cfg, "data.duration_s", gt=0)
         _num(cfg, "data.detection_noise_px", ge=0)
         _choice(cfg, "data.detections", ("events", "truth"))
