@@ -7,6 +7,7 @@ detections: events         # events: run the event front end on the simulated ev
 detection_noise_px: 0.2    # pixel noise of data.detections=truth (and the reprojection sigma)
 intrinsics: estimate       # estimate: run the intrinsics stage (default); truth: start from and keep the true intrinsics
 imus: true                 # false: simulate the cameras only (no IMU: the multi-camera calibration runs)
+cameras: true              # false: simulate the IMUs only (no camera: the IMU-only multi-IMU calibration runs)
 camera_models: null        # camera model: null (pinhole-radtan), one name for all, or {camera: model}; pinhole-radtan | pinhole-equi (kb4)
 gravity_norm: null         # |g| at the recording site [m/s^2] (eKalibr GravityNorm); null: the scenario's
 kalibr:                    # Kalibr files as inputs (any data source)

@@ -133,9 +133,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
         return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
-    if not data.rig.detections:  # IMUs only: the camera-IMU stages need a camera
-        raise ConfigError(f"data.cameras: the rig has IMUs {sorted(data.rig.imus)} but no camera; the camera-IMU "
-                          "calibration needs at least one camera with board observations")
+    if not data.rig.detections and "init" not in run and "batch" not in run:  # (no camera stage to stop after)
+        raise ConfigError(f"stages.run={run}: the rig has IMUs {sorted(data.rig.imus)} and no camera; an IMU-only rig "
+                          "is calibrated by the init and batch stages")
     if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
         from ekalibr_torch.calib.camera_imu import camera_calibration
 
@@ -145,6 +145,17 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
         _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
         return _finish(cfg, out_dir, final, data, {}, timings, None)
+    imu_only = not data.rig.detections  # two or more IMUs and no camera: calib.multi_imu
+    if imu_only:
+        from ekalibr_torch.calib import multi_imu
+
+        multi_imu.check_imu_only_rig(data.rig)
+        _say(f"no camera: IMU-only calibration of {sorted(data.rig.imus)} (reference {data.rig.reference_imu!r}); "
+             f"{multi_imu.GRAVITY_NOTE}")
+        if data.truth is not None:  # the truth's gravity is in the board frame, the estimate's in br at t0
+            import dataclasses
+
+            data.truth = dataclasses.replace(data.truth, gravity_w=None)
     if "init" in run:  # units, board scale, knot spacing: refused here rather than as a wrong result
         from ekalibr_torch.pipeline.input_checks import check_before_init
 
@@ -154,7 +165,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
     correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
-    if correct and board is not None and board.is_circle_grid:
+    if correct and board is not None and board.is_circle_grid and not imu_only:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
         _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
     priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None
@@ -173,8 +184,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     if "init" in run:
         t0 = time.perf_counter()
         try:
-            init = camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype,
-                                         poses=data.extra.get("pnp_poses"))  # (the scale check's PnP)
+            init = (multi_imu.initialize_multi_imu(data.rig, ccfg) if imu_only else
+                    camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype,
+                                          poses=data.extra.get("pnp_poses")))  # (the scale check's PnP)
         except EkalibrError as exc:  # name the stage and sensors, not the library function
             from ekalibr_torch.pipeline.input_checks import stage_error
 
@@ -198,8 +210,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
 
         bprog = BatchProgress(_say)
         try:
-            out = camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                            progress=bprog)
+            out = (multi_imu.batch_multi_imu(data.rig, init, ccfg, progress=bprog) if imu_only else
+                   camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
+                                             progress=bprog))
         except EkalibrError as exc:  # name the stage and sensors, not the library function
             from ekalibr_torch.pipeline.input_checks import stage_error
 

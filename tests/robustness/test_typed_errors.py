@@ -28,12 +28,15 @@ def test_bad_sensor_yaml_names_the_file_and_the_camera(folder_copy, tmp_path, ed
 
 
 @pytest.mark.parametrize("stages", ["full", "init_only"])
-def test_imu_only_rig_from_detections_is_refused_before_any_stage(sim_folder, tmp_path, stages):
-    """data.cameras=[]: no TypeError after writing stages/init, no zero biases reported as a result."""
-    with pytest.raises(ConfigError, match=r"data\.cameras: the rig has IMUs \['imu0'\] but no camera"):
+def test_imu_only_rig_from_detections_is_a_typed_error_before_any_stage(sim_folder, tmp_path, stages):
+    """data.cameras=[] with one IMU: no TypeError after writing stages/init, no zero biases reported as a result
+    (two or more IMUs and no camera take the IMU-only calibration, calib.multi_imu)."""
+    with pytest.raises(ConfigError, match=r"IMU-only calibration needs two or more IMUs \(got \['imu0'\]\)"):
         run_pipeline(*sim_folder.args("data.cameras=[]", f"stages={stages}", "output.rerun=false"), out=tmp_path / "r")
     assert not (tmp_path / "r" / "stages" / "init").exists()
     assert not (tmp_path / "r" / "ekalibr_param.yaml").exists()
+    with pytest.raises(ConfigError, match=r"stages\.run=\['intrinsics'\]: the rig has IMUs \['imu0'\] and no camera"):
+        run_pipeline(*sim_folder.args("data.cameras=[]", "stages.run=[intrinsics]"), out=tmp_path / "r2")
 
 
 def test_knot_spacing_that_cannot_follow_the_motion_names_the_key(sim_folder, tmp_path):
