@@ -26,7 +26,8 @@ _MAX_GYRO = 2500.0  # beyond any MEMS gyroscope range in rad/s and in deg/s (+-2
 
 @dataclass
 class Issue:
-    """One finding: ``level`` is "error" or "warning"; ``sensor`` is None for rig-wide findings."""
+    """One finding: ``level`` is "error", "warning" or "note" (expected on good data, e.g. an accelerometer
+    bias the calibration estimates); ``sensor`` is None for rig-wide findings."""
 
     level: str
     sensor: str | None
@@ -132,7 +133,7 @@ def _imu_unit_issues(name: str, accel: np.ndarray, gyro: np.ndarray, g: float, t
         r = m / g
         if abs(r - 1.0) <= tol:
             if abs(r - 1.0) > 0.02:
-                out.append(Issue("warning", name, f"|a| at rest = {m:.3f} m/s^2 is {100 * (r - 1):+.1f}% off g="
+                out.append(Issue("note", name, f"|a| at rest = {m:.3f} m/s^2 is {100 * (r - 1):+.1f}% off g="
                                                   f"{g}: accelerometer bias/scale error (estimated later)"))
         elif abs(m - 1.0) <= tol:
             out.append(Issue("error", name, f"|a| at rest = {m:.3f} (expected {g} m/s^2): looks like g units: "
