@@ -154,8 +154,10 @@ def board_key(data_cfg, board) -> str:
     src = data_cfg.get("source")
     if src == "detections":
         return f"{data_cfg.get('path')}/board_points.csv (the board points, metres)"
-    if board is not None and src == "recording":
+    if board is not None and src == "recording" and isinstance(getattr(board, "spacing", None), (int, float)):
         return f"data.board.spacing (= {board.spacing:g} m)"
+    if board is not None and src == "recording":
+        return "data.board (its size)"
     return "the board size"
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.data.board import BoardType
@@ -57,7 +58,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.seed))
-    device = torch.device(cfg.device)
+    device = resolve_device(cfg.device, "device")
     dtype = getattr(torch, cfg.dtype)
     t_start = time.perf_counter()
     from ekalibr_torch.pipeline.progress import set_quiet
@@ -132,7 +133,7 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     if sigma is None and cfg.data.get("detection_noise_px"):
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
-        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings)
+        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings, intr_std)
     if not data.rig.detections and "init" not in run and "batch" not in run:  # (no camera stage to stop after)
         raise ConfigError(f"stages.run={run}: the rig has IMUs {sorted(data.rig.imus)} and no camera; an IMU-only rig "
                           "is calibrated by the init and batch stages")
@@ -247,11 +248,15 @@ def _frontend_config(cfg, keep_images: bool):
 
     from ekalibr_torch.events import FrontEndConfig
 
-    given = dict(cfg.stages.get("frontend") or {})
+    from ekalibr_torch.pipeline.frontend_modes import split_frontend_config
+
+    _, given, _ = split_frontend_config(cfg.stages.get("frontend") or {})
     fields = {f.name for f in dataclasses.fields(FrontEndConfig)}
     unknown = sorted(set(given) - fields)
     if unknown:
         raise ConfigError(f"stages.frontend: unknown key(s) {unknown}; FrontEndConfig fields are {sorted(fields)}")
+    if given.get("device") is None and cfg.get("device") not in (None, "cpu"):
+        given["device"] = str(resolve_device(cfg.device, "device"))  # the run's device, unless the stage sets its own
     if keep_images and "keep_images" not in given:
         given["keep_images"] = True
         if "keep_images_every" in fields and "keep_images_every" not in given:
@@ -298,27 +303,26 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
         for n in todo:
             tic = time.perf_counter()
             if n in rig.events:
-                from ekalibr_torch.events import extract_grids
+                from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
 
                 from ekalibr_torch.pipeline.progress import WindowProgress
 
-                bar = WindowProgress(n)
+                mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
+                bar = WindowProgress(n) if mode == "circles" else None
                 try:
-                    det, diag = extract_grids(rig.events[n], board, fcfg, progress=bar)
+                    det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg,
+                                                                     progress=bar)
                 finally:
-                    bar.close()
-                if diag.images:
-                    images[n] = diag.images
-                rate = diag.num_complete / max(1, diag.num_windows)
-                summary[n] = {"kind": "events", "events": int(diag.num_events), "windows": int(diag.num_windows),
-                              "complete": int(diag.num_complete), "tracked_incomplete": int(diag.num_tracked),
-                              "dropped_incomplete": int(diag.num_dropped), "messages": list(diag.messages),
-                              "edge_offset_px": diag.edge_offset_px,
-                              "timings_s": {k: round(float(v), 3) for k, v in diag.timings_s.items()}}
-                _say(f"frontend {n}: {diag.num_events} events, {diag.num_windows} windows -> {diag.num_complete} "
-                     f"complete grids ({100 * rate:.0f} %) + {diag.num_tracked} tracked incomplete "
-                     f"({time.perf_counter() - tic:.1f} s)")
-                for m in diag.messages:
+                    if bar is not None:
+                        bar.close()
+                if imgs and mode == "circles":
+                    images[n] = imgs
+                elif imgs:
+                    from ekalibr_torch.pipeline.frontend_modes import write_view_images
+
+                    write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summary[n].get("found"))
+                _say(f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)")
+                for m in msgs[1:]:
                     _say(f"frontend {n}: {m}")
             else:
                 from ekalibr_torch.frames import detect_grids
@@ -383,10 +387,33 @@ def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, ti
     summary = {"out_dir": str(out_dir), "timings": timings}
     if truth is not None:
         summary["errors"] = parameter_errors(final, truth)
+    _write_run_summary(out_dir, summary)
     return summary
 
 
-def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict) -> dict:
+def _write_run_summary(out_dir: Path, summary: dict) -> None:
+    """run_summary.json: stage timings [s] and (simulations) errors against the truth, for fleet summaries
+    (scripts/summarise_runs.py) that compare many run directories."""
+    import json
+
+    from ekalibr_torch.io.atomic import atomic_write_text
+
+    def plain(x):
+        if isinstance(x, dict):
+            return {str(k): plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        if isinstance(x, (np.floating, np.integer)):
+            return x.item()
+        return x
+
+    atomic_write_text(out_dir / "run_summary.json",
+                      json.dumps(plain({k: v for k, v in summary.items() if k != "out_dir"}), indent=1),
+                      overwrite=True)
+
+
+def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict,
+                     intr_std: dict | None = None) -> dict:
     """No IMU: intrinsics only (one camera) or the multi-camera calibration (>= 2 cameras, eKalibr-Stereo)."""
     from ekalibr_torch.calib.camera_imu import camera_calibration
     from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
@@ -397,6 +424,8 @@ def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, 
     if len(names) == 1:
         _say(f"no IMU and one camera ({names[0]!r}): intrinsics only")
         final = CalibrationResult(names[0], cameras={names[0]: camera_calibration(cameras[names[0]])})
+        if intr_std and names[0] in intr_std:  # the intrinsics stage's std devs reach the outputs
+            final.cameras[names[0]].std_intrinsics, final.cameras[names[0]].std_distortion = intr_std[names[0]]
         truth = relative_to(data.truth, names[0]) if data.truth is not None else None
         return _finish(cfg, out_dir, final, data, {}, timings, truth)
     mcfg = MultiCameraConfig.from_mapping(cfg.stages)

@@ -11,14 +11,15 @@ from dataclasses import dataclass
 
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.sensors.camera import (CameraModel, KannalaBrandt4, PinholeRadtan, project_kb4, project_radtan,
-                                          undistort_kb4, undistort_radtan)
+                                          project_radtan_with_jacobian, undistort_kb4, undistort_radtan)
 
 
 @dataclass(frozen=True)
 class ModelInfo:
     """name: canonical (Kalibr CLI) spelling; cls: library class; num_dist: distortion coefficients and their
     order; aliases: other accepted spellings (case-insensitive); project / undistort: the functional cores
-    ``f(x, intrinsics, dist)`` of ``sensors.camera``."""
+    ``f(x, intrinsics, dist)`` of ``sensors.camera``; project_with_jacobian: the same as ``project`` with the
+    analytic d uv / d x (..., 2, 3) as a third output, None where the model has none (the costs use AD)."""
 
     name: str
     cls: type
@@ -27,12 +28,13 @@ class ModelInfo:
     aliases: tuple[str, ...]
     project: object = None
     undistort: object = None
+    project_with_jacobian: object = None
 
 
 MODELS: dict[str, ModelInfo] = {
     "pinhole-radtan": ModelInfo("pinhole-radtan", PinholeRadtan, 5, "k1, k2, p1, p2, k3 (OpenCV)",
                                 ("pinhole_radtan", "radtan", "pinhole", "plumb_bob", "brown", "pinhole_brown_t2"),
-                                project_radtan, undistort_radtan),
+                                project_radtan, undistort_radtan, project_radtan_with_jacobian),
     "pinhole-equi": ModelInfo("pinhole-equi", KannalaBrandt4, 4, "k1, k2, k3, k4 (OpenCV fisheye)",
                               ("kb4", "kannala-brandt4", "kannala_brandt4", "kannala-brandt", "kannala_brandt",
                                "equidistant", "pinhole-equidistant", "fisheye", "pinhole_fisheye"),
@@ -62,12 +64,30 @@ def model_name(camera: CameraModel) -> str:
     raise ConfigError(f"camera model {type(camera).__name__} is not in the registry {sorted(MODELS)}")
 
 
-def projector(camera: CameraModel):
-    """A detached functional projection p_c (M, 3) -> (uv (M, 2), valid (M,)) with the camera's fixed intrinsics
-    (for costs that hold the intrinsics constant)."""
-    fn = MODELS[model_name(camera)].project
-    intr, dist = camera.intrinsics.detach(), camera.distortion.detach()
-    return lambda x: fn(x, intr.to(x.dtype), dist.to(x.dtype))
+class FixedProjector:
+    """A detached functional projection p_c (M, 3) -> (uv (M, 2), valid (M,)) with a camera's fixed intrinsics,
+    on the device and dtype of its input; ``with_jacobian(p_c)`` -> (uv, valid, d uv / d p_c (M, 2, 3)) where
+    the model has an analytic Jacobian (else None, and the costs use forward-mode AD)."""
+
+    def __init__(self, info: ModelInfo, intrinsics, distortion):
+        self.fn, self.jac_fn = info.project, info.project_with_jacobian
+        self.intr, self.dist = intrinsics.detach(), distortion.detach()
+        if self.jac_fn is None:
+            self.with_jacobian = None
+
+    def _params(self, x):
+        return self.intr.to(device=x.device, dtype=x.dtype), self.dist.to(device=x.device, dtype=x.dtype)
+
+    def __call__(self, x):
+        return self.fn(x, *self._params(x))
+
+    def with_jacobian(self, x):
+        return self.jac_fn(x, *self._params(x))
+
+
+def projector(camera: CameraModel) -> FixedProjector:
+    """A :class:`FixedProjector` of the camera (for costs that hold the intrinsics constant)."""
+    return FixedProjector(MODELS[model_name(camera)], camera.intrinsics, camera.distortion)
 
 
 def make_camera(name: str, width: int, height: int, intrinsics, distortion, where: str = "camera model"):
