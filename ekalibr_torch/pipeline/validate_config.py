@@ -289,12 +289,18 @@ def check_config(cfg) -> None:
     source = (cfg.get("data") or {}).get("source")
     schema = config_schema(source if source in data_sources() else None)
     valid = _paths(schema)
+    fe_defaults = {}
+    if isinstance(schema.get("stages"), dict) and "frontend" in schema["stages"]:
+        fe_defaults = schema["stages"]["frontend"] or {}
+        schema["stages"]["frontend"] = None  # open here: its keys are the front end's fields (checked below)
     _walk(cfg, schema, "", valid)
     check_values(cfg)
     fe = (cfg.get("stages") or {}).get("frontend")
-    if isinstance(fe, dict) and fe:
+    if isinstance(fe, dict) and set(fe) - set(fe_defaults):  # keys beyond the yaml's (imports torch: only then)
         import dataclasses
 
         from ekalibr_torch.events import FrontEndConfig
+        from ekalibr_torch.pipeline.frontend_modes import split_frontend_config
 
-        check_frontend_keys(fe, [f.name for f in dataclasses.fields(FrontEndConfig)])
+        _, given, _ = split_frontend_config(fe)  # (mode and the blinking front end's keys are checked there)
+        check_frontend_keys(given, [f.name for f in dataclasses.fields(FrontEndConfig)])
