@@ -11,6 +11,8 @@ gyro_noise_density: 1.6968e-04  # rad/s/sqrt(Hz) (continuous time, Kalibr conven
 accel_noise_density: 2.0e-03  # m/s^2/sqrt(Hz) for every IMU
 begin_s: 0.0               # time window relative to the first stamp of any stream (e.g. half a recording)
 duration_s: 0.0            # 0 = to the end
+max_drop_fraction: 0.05    # the run stops when a reader dropped more than this fraction of a sensor's samples
+imu_units: SENSOR_IMU       # units of the IMU CSV (eKalibr types): SENSOR_IMU (rad/s, m/s^2), SENSOR_IMU_G, SENSOR_IMU_DEG, SENSOR_IMU_DEG_G, ...
 camera_models: null        # camera model: null (pinhole-radtan), one name for all, or {camera: model}; pinhole-radtan | pinhole-equi (kb4)
 gravity_norm: 9.81         # |g| at the recording site [m/s^2] (eKalibr GravityNorm)
 kalibr:                    # Kalibr files as inputs (any data source)

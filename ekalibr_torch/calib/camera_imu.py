@@ -18,7 +18,7 @@ from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation,
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.calib.unobservable import batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
-from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
 from ekalibr_torch.sensors.models import model_name
 
 
@@ -205,8 +205,14 @@ class InitialState:
         f = Path(folder) / "so3_spline.npz" if folder is not None else None
         if f is None or not f.exists():
             raise ConfigError(f"resume_from: {f} is missing (the rotation spline of the init stage)")
-        z = np.load(f)
-        spline = SO3Spline(torch.as_tensor(z["q_wxyz"]), int(z["t0_ns"]), int(z["dt_ns"]), int(z["order"]))
+        try:
+            z = np.load(f, allow_pickle=False)
+            spline = SO3Spline(torch.as_tensor(z["q_wxyz"]), int(z["t0_ns"]), int(z["dt_ns"]), int(z["order"]))
+        except EkalibrError:
+            raise
+        except Exception as exc:  # truncated / damaged / foreign npz (zipfile, pickle, key and shape errors)
+            raise DataFormatError(f"resume_from: {f} is damaged or not an init-stage rotation spline "
+                                  f"({type(exc).__name__}: {exc})") from None
         return cls(result, SimpleNamespace(spline=spline, poses={}))
 
 
@@ -286,8 +292,9 @@ def debias_rig(rig: RigData, cameras: dict, radius_m: float, poses: dict | None 
 
 
 def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, device=None,
-               dtype=torch.float64) -> InitialState:
-    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections.
+               dtype=torch.float64, poses: dict | None = None) -> InitialState:
+    """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections; ``poses``: PnP board
+    poses (align.CameraPoses) already computed for some cameras, used instead of their detections.
 
     ``device`` is checked (a ConfigError for CUDA without a GPU) but the initialiser itself runs on the CPU:
     it is a chain of small sequential solves (3x3 to ~100x100 systems, OpenCV PnP per frame) whose kernel
@@ -305,7 +312,7 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
                       time_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
-    est = align_initialize(rig, None, icfg, cameras)
+    est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
         result.diagnostics = {"knot_spacing": choice, **(result.diagnostics or {})}

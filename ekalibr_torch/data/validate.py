@@ -20,11 +20,14 @@ import numpy as np
 from ekalibr_torch.errors import DataFormatError
 
 _G = 9.81
+_MAX_ACCEL = 2000.0  # m/s^2: about 200 g, the largest range of high-g MEMS accelerometers
+_MAX_GYRO = 2500.0  # beyond any MEMS gyroscope range in rad/s and in deg/s (+-2000 deg/s)
 
 
 @dataclass
 class Issue:
-    """One finding: ``level`` is "error" or "warning"; ``sensor`` is None for rig-wide findings."""
+    """One finding: ``level`` is "error", "warning" or "note" (expected on good data, e.g. an accelerometer
+    bias the calibration estimates); ``sensor`` is None for rig-wide findings."""
 
     level: str
     sensor: str | None
@@ -130,7 +133,7 @@ def _imu_unit_issues(name: str, accel: np.ndarray, gyro: np.ndarray, g: float, t
         r = m / g
         if abs(r - 1.0) <= tol:
             if abs(r - 1.0) > 0.02:
-                out.append(Issue("warning", name, f"|a| at rest = {m:.3f} m/s^2 is {100 * (r - 1):+.1f}% off g="
+                out.append(Issue("note", name, f"|a| at rest = {m:.3f} m/s^2 is {100 * (r - 1):+.1f}% off g="
                                                   f"{g}: accelerometer bias/scale error (estimated later)"))
         elif abs(m - 1.0) <= tol:
             out.append(Issue("error", name, f"|a| at rest = {m:.3f} (expected {g} m/s^2): looks like g units: "
@@ -142,6 +145,15 @@ def _imu_unit_issues(name: str, accel: np.ndarray, gyro: np.ndarray, g: float, t
             out.append(Issue("error", name, f"|a| at rest = {m:.3f} m/s^2 is far from g={g}: wrong unit "
                                             f"convention or the IMU never rests"))
     if len(gyro):
+        # values no MEMS IMU can output (> 200 g, > 2500 rad/s or deg/s): corrupted rows, not a unit convention
+        wild = (np.linalg.norm(accel, axis=1) > _MAX_ACCEL) | (np.linalg.norm(gyro, axis=1) > _MAX_GYRO)
+        if wild.any():
+            k = int(np.argmax(wild))
+            out.append(Issue("error", name, f"{int(wild.sum())} of {len(wild)} samples exceed any IMU's range "
+                                            f"(|a| > {_MAX_ACCEL:g} m/s^2 or |gyro| > {_MAX_GYRO:g} rad/s), first at "
+                                            f"sample {k}: corrupted values; fix or drop these rows"))
+            if wild.mean() > 0.5:
+                return m
         p99 = float(np.percentile(np.linalg.norm(gyro, axis=1), 99))
         if p99 > np.deg2rad(2000.0):
             out.append(Issue("error", name, f"|gyro| reaches {p99:.1f} rad/s (beyond +-2000 deg/s): looks like "

@@ -11,7 +11,7 @@ from ekalibr_torch.io._common import existing_file
 def detect_format(path) -> str:
     """The input's format from its magic bytes / folder layout: 'rosbag1', 'rosbag2', 'aedat2', 'aedat3',
     'aedat4', 'prophesee_raw', 'hdf5', 'image_folder', 'ecd', 'euroc' or 'npz'."""
-    p = existing_file(path, "input")
+    p = existing_file(path, "input", allow_dir=True)
     if p.is_dir():
         if (p / "metadata.yaml").exists():
             return "rosbag2"

@@ -152,7 +152,7 @@ def read_image_folder(folder, *, time_unit: str = "auto", imu_time_unit: str | N
     """
     from ekalibr_torch.io.text import _frames_from_list
 
-    root = existing_file(folder, "image folder")
+    root = existing_file(folder, "image folder", allow_dir=True)
     if not root.is_dir():
         raise DataFormatError(f"{root}: expected a folder of <camera>/<time stamp>.png images")
     cams = image_dirs(root)

@@ -14,7 +14,7 @@ import yaml
 
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
-from ekalibr_torch.errors import ConfigError, DataFormatError
+from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
 from ekalibr_torch.sensors import PinholeRadtan
 from ekalibr_torch.sensors.models import canonical_name, make_camera, model_name
 
@@ -110,16 +110,10 @@ def resolve_scenario(scenario, duration_s: float):
     if hasattr(scenario, "keys"):
         scen = scenario_from_dict(scenario)
     else:
-        path = Path(str(scenario))
-        if not path.exists():
-            from ekalibr_torch.pipeline.app import config_dir
+        from ekalibr_torch.pipeline.validate_config import resolve_scenario as find_scenario
 
-            root = config_dir()
-            named = root / "sim" / f"{scenario}.yaml" if root is not None else None
-            if named is None or not named.exists():
-                known = sorted(p.stem for p in (root / "sim").glob("*.yaml")) if root is not None else []
-                raise ConfigError(f"data.scenario: {scenario!r} is neither a file nor a scenario name {known}")
-            path = named
+        # relative to the working directory, a name of configs/sim/, or relative to the checkout (ConfigError else)
+        path = Path(find_scenario(scenario))
         scen = load_scenario(path)
     scen.duration_s = float(duration_s)
     return scen
@@ -163,9 +157,13 @@ def _camera_from_sensor_yaml(path: Path) -> PinholeRadtan:
     except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: expected a EuRoC sensor.yaml with resolution, intrinsics and "
                               f"distortion_coefficients ({type(exc).__name__}: {exc})") from None
-    if equi:
-        return make_camera("pinhole-equi", w, h, (fx, fy, cx, cy), dist, f"{path}")
-    return PinholeRadtan(w, h, fx, fy, cx, cy, (dist + [0.0])[:5])
+    try:
+        if equi:
+            return make_camera("pinhole-equi", w, h, (fx, fy, cx, cy), dist, f"{path}")
+        return PinholeRadtan(w, h, fx, fy, cx, cy, (dist + [0.0])[:5])
+    except (EkalibrError, ValueError, TypeError) as exc:  # e.g. a negative focal length, a zero resolution
+        msg = str(exc).split(": ", 1)[-1]
+        raise DataFormatError(f"{path} (camera {path.stem.removesuffix('_sensor')}): {msg}") from None
 
 
 def _imu_list(v, where: str) -> list:
@@ -196,19 +194,24 @@ def load_detections(cfg) -> LoadedData:
         w, h = (model.width, model.height) if model is not None else (0, 0)
         dets[cam] = read_detections_csv(det_path, board, cam, w, h)
         cams[cam] = model if cfg.intrinsics == "file" else None
-    imus = {}
+    imus, log = {}, {}
+    from ekalibr_torch.io._common import DropCounts
+
     for imu in _imu_list(cfg.get("imus"), "data.imus"):
         p = root / f"{imu}.csv"
         if not p.exists():
             raise ConfigError(f"data.imus: no {imu}.csv in {root}")
-        imus[imu] = read_imu_csv(p, imu, noise=(float(cfg.gyro_noise_density), float(cfg.accel_noise_density)))
+        log[imu] = DropCounts()
+        imus[imu] = read_imu_csv(p, imu, noise=(float(cfg.gyro_noise_density), float(cfg.accel_noise_density)),
+                                 imu_type=cfg.get("imu_units") or "SENSOR_IMU", dc=log[imu],
+                                 max_drop_fraction=float(cfg.get("max_drop_fraction", 0.05)))
     rig = RigData(imus=imus, detections=dets, reference_imu=cfg.reference_imu if imus else None)
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     if begin > 0 or dur > 0:  # e.g. calibrating parts of one recording to check repeatability
         rig = rig.window(begin, dur)
     rig = rig.rebased()
     where = f"detections folder {root}" + (f", window {begin:g} s + {dur:g} s" if begin > 0 or dur > 0 else "")
-    return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, where)
+    return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, where, extra={"load_log": log})
 
 
 def board_from_config(b, where: str = "data.board"):
@@ -359,8 +362,22 @@ def load_recording(cfg) -> LoadedData:
         kwargs.update(width=int(res[0]), height=int(res[1]))
     begin, dur = float(cfg.get("begin_s") or 0), float(cfg.get("duration_s") or 0)
     is_bag = fmt in ("rosbag1", "rosbag2")
+    if fmt != "npz":  # npz holds validated containers: nothing is dropped while reading it
+        kwargs["max_drop_fraction"] = float(cfg.get("max_drop_fraction", 0.05))
+    units = cfg.get("imu_units")
+    typed = ("aedat4", "aedat3", "image_folder")  # readers that take the unit convention themselves
+    if units and fmt in typed:
+        kwargs["imu_type"] = units
     rig = concat_event_files(files) if files else read_any(
         path, topics=topics or None, begin=begin if is_bag else 0.0, duration=dur if is_bag else 0.0, **kwargs)
+    load_log = dict(getattr(rig, "load_log", None) or {})
+    if units and fmt not in typed + ("rosbag1", "rosbag2"):  # bags: the type in data.topics
+        from ekalibr_torch.io._common import imu_factors
+
+        gf, af = imu_factors(units)
+        rig = RigData(imus={n: replace(s, gyro=s.gyro * gf, accel=s.accel * af) for n, s in rig.imus.items()},
+                      events=rig.events, frames=rig.frames, detections=rig.detections,
+                      reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
     if not is_bag and (begin > 0 or dur > 0):  # bags are cut while reading; everything else here
         rig = rig.window(begin, dur).rebased()
     imus = dict(rig.imus)
@@ -412,7 +429,7 @@ def load_recording(cfg) -> LoadedData:
             cams[c] = None
     truth = read_truth_yaml(cfg.truth, list(imus) + cameras) if cfg.get("truth") else None
     return LoadedData(rig, cams, mode == "file", truth, None, f"recording {path} ({fmt})",
-                      board=board_from_config(cfg.get("board")))
+                      board=board_from_config(cfg.get("board")), extra={"load_log": load_log})
 
 
 def load_data(cfg, seed: int) -> LoadedData:

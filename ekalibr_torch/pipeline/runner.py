@@ -24,13 +24,12 @@ from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.data.board import BoardType
-from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.errors import ConfigError, EkalibrError
 from ekalibr_torch.io.atomic import file_stem
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
 from ekalibr_torch.pipeline.data_sources import load_data
-
-STAGES = ("frontend", "intrinsics", "init", "batch")
+from ekalibr_torch.pipeline.validate_config import STAGES  # (frontend, intrinsics, init, batch)
 
 
 def _say(msg: str) -> None:
@@ -52,10 +51,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     """Run the configured stages and write every output into ``out_dir``. Returns a summary dict."""
     from ekalibr_torch.calib import camera_imu
 
+    from ekalibr_torch.pipeline.validate_config import check_config
+
+    check_config(cfg)  # unknown keys, types, ranges, paths: before any work
     run = list(cfg.stages.run)
-    unknown = [s for s in run if s not in STAGES]
-    if unknown:
-        raise ConfigError(f"stages.run: unknown stage(s) {unknown}; known stages are {list(STAGES)}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(cfg.seed))
@@ -73,6 +72,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     for m in data.extra.get("messages", []):
         _say(m)
     timings = {"load_s": time.perf_counter() - t_start}
+    from ekalibr_torch.pipeline.input_checks import check_loaded
+
+    data.extra["input_check"] = check_loaded(data, cfg.data.source, dict(cfg.data.get("topics") or {}),
+                                             float(cfg.data.get("max_drop_fraction") or 0.05), _say)
     board = getattr(data, "board", None)
     if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
         raise ConfigError(
@@ -131,6 +134,9 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
         sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
     if not data.rig.imus:
         return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings, intr_std)
+    if not data.rig.detections and "init" not in run and "batch" not in run:  # (no camera stage to stop after)
+        raise ConfigError(f"stages.run={run}: the rig has IMUs {sorted(data.rig.imus)} and no camera; an IMU-only rig "
+                          "is calibrated by the init and batch stages")
     if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
         from ekalibr_torch.calib.camera_imu import camera_calibration
 
@@ -151,6 +157,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             import dataclasses
 
             data.truth = dataclasses.replace(data.truth, gravity_w=None)
+    if "init" in run:  # units, board scale, knot spacing: refused here rather than as a wrong result
+        from ekalibr_torch.pipeline.input_checks import check_before_init
+
+        data.extra.setdefault("input_check", {}).update(check_before_init(cfg, data, cameras, board, _say))
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     ccfg.gravity_norm = _gravity_norm(cfg.data, data)
     if sigma is not None:
@@ -174,8 +184,14 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     # -------------------------------------------------------------------------------------- init
     if "init" in run:
         t0 = time.perf_counter()
-        init = (multi_imu.initialize_multi_imu(data.rig, ccfg) if imu_only else
-                camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype))
+        try:
+            init = (multi_imu.initialize_multi_imu(data.rig, ccfg) if imu_only else
+                    camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype,
+                                          poses=data.extra.get("pnp_poses")))  # (the scale check's PnP)
+        except EkalibrError as exc:  # name the stage and sensors, not the library function
+            from ekalibr_torch.pipeline.input_checks import stage_error
+
+            raise stage_error(exc, "init", data.rig) from None
         timings["init_s"] = time.perf_counter() - t0
         write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml")
         camera_imu.save_initial_state(init, out_dir / "stages" / "init")
@@ -198,6 +214,10 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
             out = (multi_imu.batch_multi_imu(data.rig, init, ccfg, progress=bprog) if imu_only else
                    camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
                                              progress=bprog))
+        except EkalibrError as exc:  # name the stage and sensors, not the library function
+            from ekalibr_torch.pipeline.input_checks import stage_error
+
+            raise stage_error(exc, "batch", data.rig) from None
         finally:
             bprog.close()
         timings["batch_s"] = time.perf_counter() - t0
@@ -358,6 +378,8 @@ def _write_frontend_outputs(stage_dir: Path, name: str, det) -> None:
 
 def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, timings: dict, truth) -> dict:
     final.diagnostics.setdefault("timings_s", {k: round(v, 3) for k, v in timings.items()})
+    if data.extra.get("input_check"):
+        final.diagnostics.setdefault("input", data.extra["input_check"])  # validation table + dropped counts
     _write_outputs(cfg, out_dir, final, data, extras, truth)
     if cfg.print_table:
         _say("\n" + format_parameter_table(final, truth))
