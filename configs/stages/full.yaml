@@ -29,7 +29,7 @@ batch:
   segment_min_length_s: 1.0  # shorter segments are dropped
   priors_path: null          # eKalibr spat-temp-priori.yaml (fixed relative to the reference IMU, 1e4 soft otherwise)
   covariance: hac            # hac: sandwich over 0.1 s time bins, Newey-West (holds on real data); hessian: inverse Hessian
-  covariance_bin_s: 0.1
+  covariance_bin_s: 0.1          # time-bin width [s] over which the sandwich sums residual scores
   covariance_bandwidth_s: null  # Bartlett kernel width [s]; null: Andrews' rule
   observability: {}          # UNOBSERVABLE bounds (1 sigma), e.g. {lever_arm_m: 0.1, rotation_deg: 1.0,
                              #   time_offset_ms: 5.0, gravity_deg: 1.0, correlation: 0.99, imu_map: 0.02}
