@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -103,6 +104,17 @@ def test_exports_write_the_prior_with_a_comment(tmp_path):
     assert "# UNOBSERVABLE" in chain
     T = np.array(yaml.safe_load(chain)["cam0"]["T_cam_imu"])
     assert np.allclose(T[:3, 3], 0)
+    # the downstream exporters hand on the prior too, and say why
+    from ekalibr_torch.io.export import ExportWarning, export
+
+    with pytest.warns(ExportWarning, match="p_br_cj cam0"):
+        files = export(res, tmp_path / "openvins", "openvins")
+    imucam = next(f for f in files if f.name == "kalibr_imucam_chain.yaml")
+    fs = cv2.FileStorage(str(imucam), cv2.FILE_STORAGE_READ)
+    rows = fs.getNode("cam0").getNode("T_imu_cam")
+    T_imu_cam = np.array([[rows.at(i).at(k).real() for k in range(4)] for i in range(4)])
+    fs.release()
+    assert np.allclose(T_imu_cam[:3, 3], 0) and np.isclose(T_imu_cam[3, 3], 1)
 
 
 # ------------------------------------------------------------------------------------ degenerate motions

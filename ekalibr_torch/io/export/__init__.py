@@ -14,7 +14,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.io.export._common import ExportWarning, RigView, read_run, rig_view
+from ekalibr_torch.io.export._common import ExportWarning, RigView, read_run, rig_view, warn
 from ekalibr_torch.io.export.basalt import write_basalt
 from ekalibr_torch.io.export.camera_info import write_camera_info
 from ekalibr_torch.io.export.okvis import write_okvis
@@ -30,6 +30,13 @@ def export(result, out_dir, to: str, imu: str | None = None, overwrite: bool = F
     """Write the files of consumer ``to`` (a key of EXPORTERS) into ``out_dir``."""
     if to not in EXPORTERS:
         raise ConfigError(f"export: unknown consumer {to!r}; expected one of {sorted(EXPORTERS)}")
+    # an UNOBSERVABLE parameter is handed on as its prior, never as an estimate (docs/accuracy.md); function-local
+    # import: calib sits above io
+    from ekalibr_torch.calib.unobservable import exportable
+
+    result, notes = exportable(result)
+    if notes:
+        warn(f"{to}: " + " ".join(n.strip() for n in notes))
     return EXPORTERS[to](result, Path(out_dir), imu=imu, overwrite=overwrite)
 
 
