@@ -232,12 +232,14 @@ def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
         # nuisance blocks would need their own elimination in the scores: plain covariance then
         return BatchCovariance(hess, hess, "hessian")
     g, t_c, info = _reduced_scores(problem, solution.values, fac, bin_s)
+    # the binned scores are host numpy arrays (the factorisation is scipy's): the HAC meat is computed on the host
+    g_t, t_t = torch.as_tensor(g, device="cpu"), torch.as_tensor(t_c, device="cpu")
     if bandwidth_s is None:
-        bw = max(2.0, andrews_bandwidth_lags(torch.as_tensor(g))) * bin_s
+        bw = max(2.0, andrews_bandwidth_lags(g_t)) * bin_s
     else:
         bw = float(bandwidth_s)
     V = g.shape[0]
-    omega = bartlett_meat(torch.as_tensor(g), torch.as_tensor(t_c), bw).numpy() * (V / max(V - 1, 1)) + info
+    omega = bartlett_meat(g_t, t_t, bw).numpy() * (V / max(V - 1, 1)) + info
     S = s_inv.cpu().numpy()
     cov = _floored_sandwich(S, omega) if floor else S @ omega @ S
     cov = torch.as_tensor(0.5 * (cov + cov.T), dtype=s_inv.dtype, device=s_inv.device)
