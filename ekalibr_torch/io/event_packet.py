@@ -71,24 +71,30 @@ def decode_event_packets(msgs: list, where: str) -> DecodedPackets:
     payloads = [np.asarray(m.events, dtype=np.uint8).ravel() for m in msgs]
     stamps = np.array([int(m.header.stamp.sec) * 1_000_000_000 + int(m.header.stamp.nanosec) for m in msgs],
                       np.int64)
+    if width <= 0 or height <= 0:
+        raise DataFormatError(f"{where}: the EventPacket messages carry no width/height")
     if enc == "evt3":
+        _whole_words(payloads, 2, "EVT 3.0", "16-bit words", where)
         return _evt3(payloads, stamps, width, height, where)
+    time_base = np.array([int(m.time_base) for m in msgs], np.uint64).astype(np.int64)
     if enc == "libcaer_cmp":
-        return _libcaer_cmp(payloads, np.array([int(m.time_base) for m in msgs], np.uint64).astype(np.int64),
-                            width, height, where)
-    return _libcaer(payloads, np.array([int(m.time_base) for m in msgs], np.uint64).astype(np.int64), width,
-                    height, where)
+        _whole_words(payloads, 2, "libcaer_cmp", "16-bit words", where)
+        return _libcaer_cmp(payloads, time_base, width, height, where)
+    _whole_words(payloads, 8, "libcaer", "8-byte polarity events", where)
+    return _libcaer(payloads, time_base, width, height, where)
+
+
+def _whole_words(payloads, size: int, encoding: str, unit: str, where: str) -> None:
+    """Refuse the first payload whose length is not a multiple of ``size`` bytes, naming the message."""
+    for i, pl in enumerate(payloads):
+        if len(pl) % size:
+            raise DataFormatError(f"{where}, message {i}: {encoding} payload of {len(pl)} bytes is not a whole "
+                                  f"number of {unit}")
 
 
 def _evt3(payloads, stamps, width, height, where) -> DecodedPackets:
     from ekalibr_torch.io.prophesee import decode_evt3, evt3_time_state
 
-    for i, pl in enumerate(payloads):
-        if len(pl) % 2:
-            raise DataFormatError(f"{where}, message {i}: EVT 3.0 payload of {len(pl)} bytes is not a whole "
-                                  f"number of 16-bit words")
-    if width <= 0 or height <= 0:
-        raise DataFormatError(f"{where}: the EventPacket messages carry no width/height")
     stream = np.concatenate(payloads) if len(payloads) > 1 else payloads[0]
     x, y, t_us, pol, trig = decode_evt3(stream.tobytes(), width, height, where)
     # bag-clock offset: the first packet's stamp against the first valid sensor time of the stream
@@ -106,10 +112,6 @@ def _evt3(payloads, stamps, width, height, where) -> DecodedPackets:
 
 def _libcaer(payloads, time_base, width, height, where) -> DecodedPackets:
     sizes = np.array([len(p) for p in payloads], np.int64)
-    bad = np.nonzero(sizes % 8)[0]
-    if len(bad):
-        raise DataFormatError(f"{where}, message {int(bad[0])}: libcaer payload of {int(sizes[bad[0]])} bytes is "
-                              f"not a whole number of 8-byte polarity events")
     raw = np.concatenate(payloads) if payloads else np.zeros(0, np.uint8)
     rec = raw.view(np.dtype([("d", "<u4"), ("t", "<i4")]))
     counts = sizes // 8
@@ -127,8 +129,6 @@ def _libcaer(payloads, time_base, width, height, where) -> DecodedPackets:
     valid = (d & 1) != 0
     x = ((d >> 17) & 0x7FFF).astype(np.int32)[valid]
     y = ((d >> 2) & 0x7FFF).astype(np.int32)[valid]
-    if width <= 0 or height <= 0:
-        raise DataFormatError(f"{where}: the EventPacket messages carry no width/height")
     e = np.zeros(0, np.int64)
     return DecodedPackets(x, y, t_ns[valid], ((d >> 1) & 1)[valid] != 0, width, height, e, np.zeros(0, bool),
                           np.zeros(0, np.int16))
@@ -140,12 +140,6 @@ def _last_index(mask: np.ndarray) -> np.ndarray:
 
 
 def _libcaer_cmp(payloads, time_base, width, height, where) -> DecodedPackets:
-    for i, pl in enumerate(payloads):
-        if len(pl) % 2:
-            raise DataFormatError(f"{where}, message {i}: libcaer_cmp payload of {len(pl)} bytes is not a whole "
-                                  f"number of 16-bit words")
-    if width <= 0 or height <= 0:
-        raise DataFormatError(f"{where}: the EventPacket messages carry no width/height")
     sizes = np.array([len(p) // 2 for p in payloads], np.int64)
     w = (np.concatenate(payloads) if len(payloads) > 1 else payloads[0]).view("<u2")
     n = len(w)
