@@ -104,19 +104,27 @@ class EventGenerator:
             r0 = ref[fire].astype(np.float64)
             dt = ts[k] - ts[k - 1]
             nmax = int(cnt.max())
+            # the i-th crossing of every pixel that crosses at least i levels; the arrays shrink with i (most
+            # pixels cross one level per step), and events are appended in (i, pixel) order
+            j, pl, r, st, a, b = fire, pol, r0, step, l0, dl
             for i in range(1, nmax + 1):
-                sel = np.nonzero(cnt >= i)[0]
-                level = r0[sel] + i * step[sel]
-                frac = np.clip((level - l0[sel]) / dl[sel], 0.0, 1.0)
+                if i > 1:
+                    keep = np.flatnonzero(cnt_i >= i)
+                    j, pl, r, st, a, b, cnt_i = j[keep], pl[keep], r[keep], st[keep], a[keep], b[keep], cnt_i[keep]
+                else:
+                    cnt_i = cnt
+                level = r + i * st
+                frac = np.minimum(np.maximum((level - a) / b, 0.0), 1.0)
                 te = ts[k - 1] + frac * dt
-                j = fire[sel]
                 if refr > 0:
                     ok = te - last[j] >= refr
-                    sel, te, j = sel[ok], te[ok], j[ok]
-                last[j] = te
-                self._idx.append(pix[j])
+                    jj, te, pp = j[ok], te[ok], pl[ok]
+                else:
+                    jj, pp = j, pl
+                last[jj] = te
+                self._idx.append(pix[jj])
                 self._t.append(te)
-                self._p.append(pol[sel])
+                self._p.append(pp)
             ref[fire] = (r0 + cnt * step).astype(np.float32)
         self.ref[pix] = ref
         self.last_t[pix] = last

@@ -57,28 +57,38 @@ def homography_inv(R_w_c: np.ndarray, p_w_c: np.ndarray) -> np.ndarray:
     return np.linalg.inv(H)
 
 
+def _plane_row(a: torch.Tensor, i: int, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(K, N) row i of ``A [x, y, 1]``: ``a_i0 x + a_i1 y + a_i2``, rounded like the batched matmul it replaced
+    (products, then left-to-right sums; no fused multiply-add), without its (K, N, 3) intermediate."""
+    r = a[:, i, 0:1] * x[None]
+    r.add_(a[:, i, 1:2] * y[None])
+    return r.add_(a[:, i, 2:3])
+
+
 def _board_coords(rays_xy: torch.Tensor, ray_ok: torch.Tensor, A: np.ndarray, fx: float, fy: float,
                   pixel_area: torch.Tensor | None = None):
     """(X, Y, inv_fp, front), each (K, N): board coordinates of the pixel rays, pixels per metre, hit mask.
-    ``pixel_area``: (N,) area of each pixel in undistorted normalised coordinates (None: 1 / (fx fy))."""
+    ``pixel_area``: (N,) area of each pixel in undistorted normalised coordinates (None: 1 / (fx fy)).
+
+    Every (K, N) operation is in place: this is the renderer's inner loop (hundreds of millions of pixel
+    renders for the default recording)."""
     dtype = rays_xy.dtype
     At = torch.as_tensor(A, dtype=torch.float64)
     detA = torch.linalg.det(At).abs().clamp_min(1e-30)
-    At = At.to(dtype)
-    ones = torch.ones_like(rays_xy[:, :1])
-    P = torch.matmul(torch.cat([rays_xy, ones], 1)[None], At.transpose(1, 2))  # (K, N, 3)
-    w = P[..., 2]
+    a = At.to(dtype)
+    x, y = rays_xy[:, 0], rays_xy[:, 1]
+    w = _plane_row(a, 2, x, y)
     front = (w > 1e-9) & ray_ok[None]
-    w = torch.where(front, w, torch.ones_like(w))
-    iw = 1.0 / w
-    X = P[..., 0] * iw
-    Y = P[..., 1] * iw
+    w.masked_fill_(~front, 1.0)
+    iw = torch.reciprocal(w)
+    X = _plane_row(a, 0, x, y).mul_(iw)
+    Y = _plane_row(a, 1, x, y).mul_(iw)
     # 1 / footprint = sqrt(|w|^3 / (|det A| pixel_area)), pixel_area = 1 / (fx fy) for a pinhole
     if pixel_area is None:
         scale = torch.sqrt(float(fx * fy) / detA).to(dtype)[:, None]
     else:
         scale = torch.rsqrt(detA[:, None] * torch.as_tensor(pixel_area, dtype=torch.float64)[None]).to(dtype)
-    inv_fp = w * torch.sqrt(w) * scale
+    inv_fp = torch.sqrt(w).mul_(w).mul_(scale)
     return X, Y, inv_fp, front
 
 
@@ -100,29 +110,31 @@ def render_intensity(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Ten
     X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A, fx, fy, pixel_area)
     b = scene.board
     s = float(b.spacing)
-    paper = _paper_cov(scene, X, Y, inv_fp) * front
+    paper = _paper_cov(scene, X, Y, inv_fp).masked_fill_(~front, 0.0)
     if b.type == BoardType.CHESSBOARD:
         dark = _chess_dark(scene, X, Y, inv_fp, s)
     else:
         cx, cy, ok = _nearest_circle(b, X, Y)
-        dark = _disc_cov(b, X, Y, cx, cy, inv_fp) * ok
+        dark = _disc_cov(b, X, Y, cx, cy, inv_fp).masked_fill_(~ok, 0.0)
     return _combine(scene, paper, dark)
 
 
 def _combine(scene: BoardScene, paper, dark):
+    """``background + paper ((white - background) - dark (white - black))``, computed in ``dark``'s storage."""
     bg = float(scene.background)
     wh = float(scene.white)
     bl = float(scene.black)
-    return bg + paper * ((wh - bg) - dark * (wh - bl))
+    return dark.mul_(wh - bl).neg_().add_(wh - bg).mul_(paper).add_(bg)
 
 
 def _paper_sd(scene: BoardScene, X, Y):
-    return torch.maximum((X - float(scene.paper_c[0])).abs() - float(scene.paper_h[0]),
-                         (Y - float(scene.paper_c[1])).abs() - float(scene.paper_h[1]))
+    dx = (X - float(scene.paper_c[0])).abs_().sub_(float(scene.paper_h[0]))
+    dy = (Y - float(scene.paper_c[1])).abs_().sub_(float(scene.paper_h[1]))
+    return torch.maximum(dx, dy, out=dx)
 
 
 def _paper_cov(scene: BoardScene, X, Y, inv_fp):
-    return (0.5 - _paper_sd(scene, X, Y) * inv_fp).clamp_(0.0, 1.0)
+    return _paper_sd(scene, X, Y).mul_(inv_fp).neg_().add_(0.5).clamp_(0.0, 1.0)
 
 
 def _nearest_circle(b: CalibrationBoard, X, Y):
@@ -148,10 +160,12 @@ def _nearest_circle(b: CalibrationBoard, X, Y):
 
 
 def _disc_cov(b: CalibrationBoard, X, Y, cx, cy, inv_fp):
+    """Coverage ``clip(0.5 - (|(X, Y) - (cx, cy)| - radius) inv_fp, 0, 1)`` of the disc around (cx, cy)."""
     dx = X - cx
+    dx.mul_(dx)
     dy = Y - cy
-    dist = torch.sqrt(dx * dx + dy * dy)
-    return (0.5 - (dist - b.radius) * inv_fp).clamp_(0.0, 1.0)
+    dx.add_(dy.mul_(dy))
+    return dx.sqrt_().sub_(b.radius).mul_(inv_fp).neg_().add_(0.5).clamp_(0.0, 1.0)
 
 
 def _chess_dark(scene: BoardScene, X, Y, inv_fp, s: float):
@@ -216,6 +230,6 @@ def render_band(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Tensor, 
     if band.cx is None:
         return render_intensity(scene, rays_xy, ray_ok, A, fx, fy, pixel_area)
     X, Y, inv_fp, front = _board_coords(rays_xy, ray_ok, A, fx, fy, pixel_area)
-    paper = _paper_cov(scene, X, Y, inv_fp) * front
-    dark = _disc_cov(scene.board, X, Y, band.cx[None], band.cy[None], inv_fp) * band.has_circle[None]
+    paper = _paper_cov(scene, X, Y, inv_fp).masked_fill_(~front, 0.0)
+    dark = _disc_cov(scene.board, X, Y, band.cx[None], band.cy[None], inv_fp).masked_fill_(~band.has_circle[None], 0.0)
     return _combine(scene, paper, dark)
