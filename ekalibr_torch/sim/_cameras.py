@@ -188,7 +188,7 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
                 bi = torch.as_tensor(band.index)
                 I = render_band(cam.scene, xy[bi], ok[bi], homography_inv(R_all[i:j], p_all[i:j]), cam.spec.fx,
                                 cam.spec.fy, band, area[bi])
-                L = torch.log(I + eps).numpy()
+                L = I.add_(eps).log_().numpy()
                 gen.feed(tk, pix[band.index], L)
                 n_rendered += L.size
             else:

@@ -71,7 +71,7 @@ class EventGenerator:
         cn = self.cn[pix]
         hi = np.maximum(L.max(axis=0), prev)
         lo = np.minimum(L.min(axis=0), prev)
-        cand = np.nonzero((hi - ref >= cp) | (ref - lo >= cn))[0]
+        cand = ((hi - ref >= cp) | (ref - lo >= cn)).nonzero()[0]
         if cand.size:
             self._run(t_s, pix[cand], np.concatenate([prev[cand][None], L[:, cand]], axis=0),
                       ref[cand], cp[cand], cn[cand])
@@ -91,7 +91,7 @@ class EventGenerator:
         for k in range(1, Lc.shape[0]):
             d = Lc[k] - ref
             pos = d >= cp
-            fire = np.flatnonzero(pos | (d <= -cn))
+            fire = (pos | (d <= -cn)).nonzero()[0]
             if fire.size == 0:
                 continue
             pol = pos[fire]
@@ -109,7 +109,7 @@ class EventGenerator:
             j, pl, r, st, a, b = fire, pol, r0, step, l0, dl
             for i in range(1, nmax + 1):
                 if i > 1:
-                    keep = np.flatnonzero(cnt_i >= i)
+                    keep = (cnt_i >= i).nonzero()[0]
                     j, pl, r, st, a, b, cnt_i = j[keep], pl[keep], r[keep], st[keep], a[keep], b[keep], cnt_i[keep]
                 else:
                     cnt_i = cnt
