@@ -62,7 +62,6 @@ def _install_cache(cache_dir: Path | None, stats: dict) -> None:
                 stats["simulate_s"] = time.perf_counter() - t0
                 stats["simulate_cached"] = True
                 return res
-        kw.setdefault("workers", 2)
         res = original(scenario, seed=seed, **kw)
         stats["simulate_s"] = time.perf_counter() - t0
         stats["simulate_cached"] = False

@@ -6,6 +6,7 @@ the starting camera models, and, for the simulator, the ground truth as a Calibr
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -134,7 +135,9 @@ def load_sim(cfg, seed: int) -> LoadedData:
     if cfg.detections not in ("events", "truth"):
         raise ConfigError(f"data.detections: expected 'events' or 'truth', got {cfg.detections!r}")
     use_events = cfg.detections == "events"
-    res = simulate(scen, seed=seed, **({} if use_events else _no_render_kwargs()))
+    # one process per camera (the output does not depend on it): rendering the events is most of the run
+    workers = max(1, min(len(scen.cameras), os.cpu_count() or 1)) if use_events else 1
+    res = simulate(scen, seed=seed, workers=workers, **({} if use_events else _no_render_kwargs()))
     rig = res.rig
     if use_events:  # the frontend stage extracts the grids from the simulated events
         rig = RigData(imus=rig.imus, events=rig.events, frames=rig.frames, detections={},
