@@ -5,7 +5,7 @@ Source of events (``--source``):
              DAVIS346-like event camera, DVS threshold model, radtan distortion, hand-held trajectory; truth = the
              simulator's true imaged-ellipse centres (50 Hz, with velocities), cubic-Hermite interpolated to the
              observation times;
-  synthetic  the front end's own analytic generator (ekalibr_torch.events._synthetic): exact disc centres;
+  synthetic  the analytic generator of ekalibr_torch.sim (generate_sequence): exact disc centres;
   auto       sim when ekalibr_torch.sim exposes simulate/default_scenario, else synthetic (default).
 
 Prints events/s and CPU per 20 ms window, then one JSON line:
@@ -97,7 +97,7 @@ def _sim_source(duration: float, seed: int, angular_rate: float | None, cache: P
 
 
 def _synthetic_source(duration: float, seed: int, angular_rate: float | None = None, cache=None):
-    from ekalibr_torch.events._synthetic import generate_sequence
+    from ekalibr_torch.sim import generate_sequence
 
     seq = generate_sequence(duration_s=duration, seed=seed)
     w, h = seq.events.width, seq.events.height

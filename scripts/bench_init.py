@@ -12,7 +12,7 @@ import time
 import torch
 
 from ekalibr_torch.align import initialize
-from ekalibr_torch.align._testing import make_synthetic_rig
+from ekalibr_torch.sim import make_synthetic_rig
 from ekalibr_torch.lie import so3_log
 
 

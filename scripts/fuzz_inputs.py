@@ -44,7 +44,7 @@ def make_inputs(base: Path) -> dict:
     sys.path.insert(0, str(ROOT))
     from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
     from ekalibr_torch.data import ImuSamples, RigData
-    from ekalibr_torch.events._synthetic import generate_sequence
+    from ekalibr_torch.sim import generate_sequence
     from ekalibr_torch.io import write_npz, write_rosbag1
     from ekalibr_torch.io.calib_files import write_ekalibr_param
     from ekalibr_torch.testing.inputs import simulated_rig, write_detections_folder

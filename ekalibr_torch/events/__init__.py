@@ -1,8 +1,8 @@
 """Event-camera front end: raw events -> circle-grid observations (eKalibr, pipeline.md §2).
 
 Public entry point: ``extract_grids(events, board, config) -> (GridDetections, FrontEndDiagnostics)``.
-The stage functions are exported too, for tests, visualisation and experiments. A small analytic event
-generator with exact disc centres lives in ``ekalibr_torch.events._synthetic`` (tests and benchmarks).
+The stage functions are exported too, for tests, visualisation and experiments. The analytic event
+generator with exact disc centres (tests and benchmarks) is ``ekalibr_torch.sim.generate_sequence``.
 """
 from ekalibr_torch.events._blinking import BlinkingConfig as BlinkingConfig
 from ekalibr_torch.events._blinking import BlinkingDiagnostics as BlinkingDiagnostics

@@ -6,7 +6,15 @@
     res.truth        # GroundTruth: splines R_w_br / p_w_br, extrinsics, offsets, intrinsics, biases, gravity
 
 See docs/simulator.md for the models and conventions, configs/sim/ for YAML scenarios.
+
+Two lighter generators for tests and benchmarks live here too: :func:`make_synthetic_rig` (IMU samples and
+pinhole detections straight from B-spline poses, no rendering; the alignment tests) and
+:func:`generate_sequence` (events of a circle grid under a closed-form homography, exact disc centres; the
+event front-end tests).
 """
+from ekalibr_torch.sim._analytic_events import SyntheticMotion as SyntheticMotion
+from ekalibr_torch.sim._analytic_events import SyntheticSequence as SyntheticSequence
+from ekalibr_torch.sim._analytic_events import generate_sequence as generate_sequence
 from ekalibr_torch.sim._config import CameraSpec as CameraSpec
 from ekalibr_torch.sim._config import EventSpec as EventSpec
 from ekalibr_torch.sim._config import FrameSpec as FrameSpec
@@ -22,6 +30,8 @@ from ekalibr_torch.sim._config import validate_scenario as validate_scenario
 from ekalibr_torch.sim._events import EventGenerator as EventGenerator
 from ekalibr_torch.sim._imu import ImuTruth as ImuTruth
 from ekalibr_torch.sim._imu import synthesize_imu as synthesize_imu
+from ekalibr_torch.sim._pose_rig import SyntheticRig as SyntheticRig
+from ekalibr_torch.sim._pose_rig import make_synthetic_rig as make_synthetic_rig
 from ekalibr_torch.sim._simulate import CameraTruth as CameraTruth
 from ekalibr_torch.sim._simulate import GroundTruth as GroundTruth
 from ekalibr_torch.sim._simulate import SimResult as SimResult
@@ -35,7 +45,8 @@ from ekalibr_torch.sim._writers import write_truth as write_truth
 
 __all__ = [
     "CameraSpec", "CameraTruth", "EventGenerator", "EventSpec", "FrameSpec", "GroundTruth", "ImuSpec", "ImuTruth",
-    "Scenario", "SimResult", "TextureSpec", "TrajectorySpec", "default_scenario", "load_scenario", "prepare", "read_truth_splines",
-    "scenario_from_dict", "scenario_to_dict", "simulate", "synthesize_imu", "texture_scenario", "truth_to_dict", "validate_scenario",
-    "write_result", "write_truth",
+    "Scenario", "SimResult", "SyntheticMotion", "SyntheticRig", "SyntheticSequence", "TextureSpec", "TrajectorySpec",
+    "default_scenario", "generate_sequence", "load_scenario", "make_synthetic_rig", "prepare", "read_truth_splines",
+    "scenario_from_dict", "scenario_to_dict", "simulate", "synthesize_imu", "texture_scenario", "truth_to_dict",
+    "validate_scenario", "write_result", "write_truth",
 ]

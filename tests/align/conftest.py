@@ -1,10 +1,10 @@
-"""Fixtures of the alignment tests: synthetic rigs (ekalibr_torch.align._testing) and shared data paths."""
+"""Fixtures of the alignment tests: synthetic rigs (ekalibr_torch.sim.make_synthetic_rig) and shared data paths."""
 from pathlib import Path
 
 import pytest
 import torch
 
-from ekalibr_torch.align._testing import make_synthetic_rig
+from ekalibr_torch.sim import make_synthetic_rig
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
 

@@ -7,7 +7,7 @@ import torch
 from ekalibr_torch.align import (InertialAlignment, VisualInertialAlignment, fit_gyro_spline, quadrature_weights)
 from ekalibr_torch.align._integrands import ImuIntervalIntegrals
 from ekalibr_torch.align._inertial import min_blocks_eq18
-from ekalibr_torch.align._testing import make_synthetic_rig
+from ekalibr_torch.sim import make_synthetic_rig
 from ekalibr_torch.errors import UnobservableError
 from ekalibr_torch.spline import SO3Spline
 

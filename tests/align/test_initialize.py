@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from ekalibr_torch.align import CameraPoses, InitConfig, initialize
-from ekalibr_torch.align._testing import make_synthetic_rig
+from ekalibr_torch.sim import make_synthetic_rig
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import UnobservableError
 from ekalibr_torch.lie import so3_log

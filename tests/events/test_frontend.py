@@ -5,7 +5,7 @@ import pytest
 from ekalibr_torch.data import BoardType, CalibrationBoard, EventStream
 from ekalibr_torch.errors import ConfigError, InvalidValueError
 from ekalibr_torch.events import FrontEndConfig, extract_grids
-from ekalibr_torch.events._synthetic import SyntheticMotion, generate_sequence
+from ekalibr_torch.sim import SyntheticMotion, generate_sequence
 
 
 def _score(seq, det):

@@ -9,7 +9,7 @@ import pytest
 from ekalibr_torch.data import ImuSamples, RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError
 from ekalibr_torch.events import extract_grids
-from ekalibr_torch.events._synthetic import generate_sequence
+from ekalibr_torch.sim import generate_sequence
 from ekalibr_torch.io import read_detections_csv, write_rosbag1
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -73,7 +73,7 @@ def test_stage_errors_name_the_stage_and_sensors_not_library_functions():
 def bag3s(tmp_path_factory):
     """A 3 s ROS1 bag: 0.3 s of board events and a 200 Hz IMU over 3 s."""
     from ekalibr_torch.data import ImuSamples, RigData
-    from ekalibr_torch.events._synthetic import generate_sequence
+    from ekalibr_torch.sim import generate_sequence
     from ekalibr_torch.io import write_rosbag1
 
     ev = generate_sequence(duration_s=0.3, seed=2, name="/dvs").events

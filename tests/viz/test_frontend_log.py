@@ -8,7 +8,7 @@ import pytest
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic
 from ekalibr_torch.data import BoardType, CalibrationBoard, GridDetections
 from ekalibr_torch.events import FrontEndConfig, WindowImages, extract_grids
-from ekalibr_torch.events._synthetic import generate_sequence
+from ekalibr_torch.sim import generate_sequence
 from ekalibr_torch.viz import log_calibration, log_frontend
 from ekalibr_torch.viz.frontend_log import time_surface_rgb
 

@@ -1,4 +1,4 @@
-"""A small analytic event generator for tests and benchmarks of the event front end.
+"""The simulator's analytic event generator: exact disc centres, for tests and benchmarks of the event front end.
 
 A planar circle-grid board (dark discs on a white board filling the image) moves in front of the camera. The
 board-to-image map is a homography ``H(t)`` (similarity with mild anisotropy and perspective), so a pixel's
@@ -10,8 +10,9 @@ dark disc is a brightness decrease (negative event), leaving it a brightness inc
 Optional realism: timestamp jitter, a second same-polarity event shortly after each crossing (the burst the
 SAE refractory rule suppresses), and uniform background-activity noise.
 
-This is not the project simulator (``ekalibr_torch.sim``); it exists so that the front end can be tested
-against exact disc centres without depending on it.
+Unlike :func:`ekalibr_torch.sim.simulate` (a rendered rig: lens, trajectory, IMUs, ESIM thresholds), the board
+motion here is a homography chosen so that every disc centre in the image is known in closed form: what a
+front-end test needs to score centre errors without interpolating a ground truth.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Synthetic rigs for the alignment tests and benchmark (built with the library's own models).
+"""The simulator's pose-level rig for the alignment tests and benchmark (no rendering: the library's own models).
 
 The ground truth is a smooth SO3Spline / RnSpline pair (knots from sums of sinusoids, 0.02 s spacing) of
 the reference IMU ``br`` in the board frame ``w``. IMU samples come from :func:`predict_gyro` /
