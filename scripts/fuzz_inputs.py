@@ -42,7 +42,7 @@ BAG_TOPICS = "data.topics={/dvs: DVS_EVENT, /imu0: SENSOR_IMU}"
 # ------------------------------------------------------------------------------------------ clean inputs
 def make_inputs(base: Path) -> dict:
     sys.path.insert(0, str(ROOT))
-    from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+    from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
     from ekalibr_torch.data import ImuSamples, RigData
     from ekalibr_torch.events._synthetic import generate_sequence
     from ekalibr_torch.io import write_npz, write_rosbag1

@@ -109,9 +109,6 @@ class BAProblem:
     pixels: Tensor  # (V, P, 2); anything where not observed
     mask: Tensor  # (V, P) bool
 
-    @property
-    def num_views(self) -> int:
-        return int(self.pixels.shape[0])
 
 
 @dataclass

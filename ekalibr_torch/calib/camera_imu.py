@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.calib.unobservable import batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
@@ -221,7 +221,7 @@ def save_initial_state(state: InitialState, folder) -> None:
     import io
     from pathlib import Path
 
-    from ekalibr_torch.io.atomic import atomic_write_bytes
+    from ekalibr_torch._atomic import atomic_write_bytes
 
     sp = state.estimate.spline
     buf = io.BytesIO()

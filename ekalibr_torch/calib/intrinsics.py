@@ -31,18 +31,18 @@ import torch
 from ekalibr_torch.calib._intrinsics_ba import (BAProblem, BAState, BASummary, bartlett_meat, normal_equations,
                                                 reduced_information, residuals, solve_ba, view_scores)
 from ekalibr_torch.calib._intrinsics_init import best_of_n_initial_guess, max_normal_angle_deg, pnp_poses
-from ekalibr_torch.calib.result import CameraCalibration
+from ekalibr_torch.data.result import CameraCalibration
 from ekalibr_torch.data import GridDetections
 from ekalibr_torch.errors import ConfigError, ConvergenceError, UnobservableError
 from ekalibr_torch.optim._sandwich import andrews_bandwidth_lags
-from ekalibr_torch.sensors.camera import CameraModel, KannalaBrandt4, PinholeRadtan
+from ekalibr_torch.sensors.camera import CameraModel
 from ekalibr_torch.sensors.models import MODELS as _REGISTRY
 
 Tensor = torch.Tensor
 
 __all__ = ["IntrinsicsConfig", "IntrinsicsResult", "calibrate_intrinsics", "andrews_bandwidth_lags", "MODELS"]
 
-#: model name -> camera class (the names of calib.result.CameraCalibration.model)
+#: model name -> camera class (the names of data.result.CameraCalibration.model)
 MODELS: dict[str, type[CameraModel]] = {n: m.cls for n, m in _REGISTRY.items()}
 
 
@@ -161,7 +161,7 @@ class IntrinsicsResult:
     diagnostics: dict = field(default_factory=dict)
 
     def to_calibration(self, is_event_camera: bool = True) -> CameraCalibration:
-        """The estimate as a :class:`calib.result.CameraCalibration` (std_* None when the intrinsics were fixed)."""
+        """The estimate as a :class:`data.result.CameraCalibration` (std_* None when the intrinsics were fixed)."""
         intr = self.camera.intrinsics.detach().cpu().numpy().astype(np.float64)
         dist = self.camera.distortion.detach().cpu().numpy().astype(np.float64)
         std_i = None if self.intrinsics_fixed else self.std_intrinsics.cpu().numpy().copy()

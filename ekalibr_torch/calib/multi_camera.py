@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.camera_imu import camera_calibration
-from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
+from ekalibr_torch.data.result import CalibrationResult, Extrinsic
 from ekalibr_torch.data import RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError

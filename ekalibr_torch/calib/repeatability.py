@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.errors import InvalidValueError
 from ekalibr_torch.lie import matrix_to_quat, quat_to_matrix, so3_log
 

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.observability import format_limits
-from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.calib.unobservable import format_verdicts
 from ekalibr_torch.lie import so3_log
 
@@ -190,6 +190,6 @@ def _records_table(title: str, records: list[dict], cols: list[str], indent: str
 
 def write_report(result: CalibrationResult, path, truth: CalibrationResult | None = None,
                  overwrite: bool = False) -> Path:
-    from ekalibr_torch.io.atomic import atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_text
 
     return atomic_write_text(path, format_report(result, truth), overwrite)

@@ -11,7 +11,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.errors import InvalidValueError
 
 PARAM_NAMES = ("ekalibr_param.yaml", "ekalibr_param.all.yaml")

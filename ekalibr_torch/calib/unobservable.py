@@ -4,19 +4,19 @@ After the batch, a parameter is UNOBSERVABLE when its reported (1-sigma) std dev
 (:class:`ObservabilityBounds`: lever arm 10 cm, rotation 1 deg, time offset 5 ms, gravity direction 1 deg) or
 when its largest canonical correlation with another parameter block exceeds 0.99 (the data determine only a
 combination of the two). Such a parameter is flagged in the log, the report and the parameter file, and the
-exporters write its prior in its place (:func:`exportable`), with a comment naming the reason: a number with
-a 1.3 m std dev is not a lever arm.
+exporters write its prior in its place (:func:`ekalibr_torch.data.result.exportable`), with a comment
+naming the reason: a number with a 1.3 m std dev is not a lever arm.
 
 Priors (what an exporter writes instead): the user's spatiotemporal prior when one was given; otherwise the
 neutral value: zero lever arm, zero time offset, the initial (gyro hand-eye) rotation, the initial gravity.
 """
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import numpy as np
 
+from ekalibr_torch.data.result import sensor_of
 from ekalibr_torch.errors import ConfigError
 
 
@@ -197,45 +197,6 @@ def weak_imu_maps(matrix, blocks: dict, bounds: ObservabilityBounds | None = Non
                     out[name] = f"{r:.4f} correlated with {other}"
                     break
     return out
-
-
-def sensor_of(parameter: str) -> str | None:
-    """The sensor name of a block name ("p_br_bi imu1" -> "imu1"; "gravity" -> None)."""
-    parts = parameter.split(" ", 1)
-    return parts[1] if len(parts) == 2 else None
-
-
-def unobservable(result) -> list[dict]:
-    """The verdicts (dicts of :meth:`Verdict.as_dict` plus "prior") stored in ``result.diagnostics``."""
-    return list((result.diagnostics or {}).get("unobservable") or [])
-
-
-def exportable(result) -> tuple[object, list[str]]:
-    """(a copy of ``result`` with every UNOBSERVABLE parameter replaced by its prior, comment lines naming
-    them and why) for the exporters. A result without verdicts comes back unchanged with no comments."""
-    verdicts = unobservable(result)
-    if not verdicts:
-        return result, []
-    out = copy.deepcopy(result)
-    lines = ["UNOBSERVABLE parameters: the recording did not determine them; written as their prior, not as "
-             "an estimate:"]
-    for v in verdicts:
-        s = sensor_of(v["parameter"])
-        prior = v.get("prior")
-        if prior is not None:
-            if v["kind"] == "gravity" and out.gravity_w is not None:
-                out.gravity_w = np.asarray(prior, dtype=np.float64)
-            elif s in out.extrinsics:
-                e = out.extrinsics[s]
-                if v["kind"] == "lever_arm":
-                    e.p_br_s, e.std_p_mm = np.asarray(prior, dtype=np.float64), None
-                elif v["kind"] == "rotation":
-                    e.R_br_s, e.std_rot_deg = np.asarray(prior, dtype=np.float64).reshape(3, 3), None
-                elif v["kind"] == "time_offset":
-                    e.dt_s_to_br, e.std_dt_ms = float(prior), None
-        lines.append(f"  {v['parameter']}: {v['reason']}; fix: {v['fix']}")
-    return out, lines
-
 
 
 def neutral_prior(kind: str, sensor: str | None, initial) -> object:

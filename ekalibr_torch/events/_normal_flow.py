@@ -173,20 +173,6 @@ def _solve3(M: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([x0, x1, x2], 1), det
 
 
-def _plane_lstsq(x, y, t, w):
-    """Weighted LS plane t = -(A x + B y + C) per row; returns (S, 3) (A, B, C) and a solvable flag."""
-    sw = w.sum(1)
-    wx, wy = w * x, w * y
-    sx, sy = wx.sum(1), wy.sum(1)
-    sxx, syy, sxy = (wx * x).sum(1), (wy * y).sum(1), (wx * y).sum(1)
-    wt = w * t
-    st, sxt, syt = wt.sum(1), (wt * x).sum(1), (wt * y).sum(1)
-    M = np.stack([sxx, sxy, sx, sxy, syy, sy, sx, sy, sw], -1).reshape(-1, 3, 3)
-    rhs = -np.stack([sxt, syt, st], -1)
-    abc, det = _solve3(M, rhs)
-    return abc, np.abs(det) > 1e-9
-
-
 _TRIPLES: dict = {}
 
 

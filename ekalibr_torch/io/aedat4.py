@@ -50,14 +50,6 @@ def _zstd_decompress(data: bytes) -> bytes:
     return zstd.decompress(data)
 
 
-def _zstd_compress_for_tests(data: bytes) -> bytes:
-    try:
-        from compression import zstd
-    except ImportError:
-        from backports import zstd
-    return zstd.compress(data)
-
-
 def _decompress(data, compression: int, where: str) -> bytes:
     try:
         if compression == 0:

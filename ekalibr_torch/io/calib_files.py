@@ -21,9 +21,10 @@ import numpy as np
 import torch
 import yaml
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch._atomic import atomic_write_text
+from ekalibr_torch.data.result import (CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration, exportable,
+                                       unobservable)
 from ekalibr_torch.errors import ConfigError, DataFormatError
-from ekalibr_torch.io.atomic import atomic_write_text
 from ekalibr_torch.lie import matrix_to_quat, quat_to_matrix
 
 _PTR_ID = 2147483649  # cereal's first shared-pointer id
@@ -106,9 +107,7 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
 
 def _with_verdicts(result: CalibrationResult, tree_fn) -> str:
     """YAML text of ``tree_fn(result)`` with UNOBSERVABLE parameters written as their prior and a comment header
-    naming them and why (``calib.unobservable.exportable``)."""
-    from ekalibr_torch.calib.unobservable import exportable
-
+    naming them and why (``data.result.exportable``)."""
     out, notes = exportable(result)
     head = "".join(f"# {line}\n" for line in notes)
     return head + yaml.safe_dump(tree_fn(out), sort_keys=False)
@@ -120,8 +119,6 @@ def write_ekalibr_param(result: CalibrationResult, path, overwrite: bool = False
     Parameters the data did not determine (``diagnostics["unobservable"]``) are written as their prior and
     listed under a top-level ``Unobservable`` key (outside eKalibr's ``CalibParam``), in YAML also in a comment
     header."""
-    from ekalibr_torch.calib.unobservable import exportable, unobservable
-
     def tree(r):
         d = ekalibr_param_dict(r)
         v = unobservable(result)

@@ -41,9 +41,6 @@ from ekalibr_torch.optim._variables import Values as Values
 from ekalibr_torch.optim._variables import Variable as Variable
 from ekalibr_torch.optim._variables import VectorVar as VectorVar
 from ekalibr_torch.optim._variables import s2_basis as s2_basis
-from ekalibr_torch.optim.spline_jacobians import SO3LocalJacobians as SO3LocalJacobians
-from ekalibr_torch.optim.spline_jacobians import rn_local_basis as rn_local_basis
-from ekalibr_torch.optim.spline_jacobians import so3_local_jacobians as so3_local_jacobians
 
 __all__ = [
     "VisualProjectionCost",
@@ -51,6 +48,5 @@ __all__ = [
     "PriorCost", "SO3Cost", "BatchCovariance", "batch_covariance", "Covariance", "ResidualStats", "estimate_covariance", "residual_statistics",
     "Factorization", "NormalEquations", "Problem", "CauchyLoss", "HuberLoss", "irls_weights", "Solution",
     "SolverConfig", "SolveSummary", "solve", "KnotVariable", "NuisanceBlocks", "RnKnots", "S2Var", "SO3Knots",
-    "SO3Var", "TimeOffsetVar", "Values", "Variable", "VectorVar", "s2_basis", "SO3LocalJacobians",
-    "rn_local_basis", "so3_local_jacobians",
+    "SO3Var", "TimeOffsetVar", "Values", "Variable", "VectorVar", "s2_basis",
 ]

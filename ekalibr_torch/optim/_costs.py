@@ -22,14 +22,13 @@ from dataclasses import dataclass, field
 import torch
 
 from ekalibr_torch.errors import InvalidValueError, ShapeError
+from ekalibr_torch.lie import _soa as soa
 from ekalibr_torch.lie import hat, so3_log
 from ekalibr_torch.optim._variables import (KnotVariable, RnKnots, SO3Knots, SO3Var, TimeOffsetVar, Values, Variable,
                                             VectorVar, s2_basis)
-from ekalibr_torch.optim import _soa as soa
-from ekalibr_torch.optim.spline_jacobians import (gather_pairs, rn_local_basis, so3_alpha_rate_soa, so3_local_soa,
-                                                  so3_pair_table)
+from ekalibr_torch.spline import map_time, rn_local_weights
+from ekalibr_torch.spline.jacobians import gather_pairs, so3_alpha_rate_soa, so3_local_soa, so3_pair_table
 from ekalibr_torch.sensors.imu import upper_triangular
-from ekalibr_torch.optim._basis import map_time
 
 Tensor = torch.Tensor
 
@@ -114,11 +113,6 @@ def _bias_jacobian(wj: Tensor, bias_weights, n: int, like: Tensor) -> Tensor:
     k = bias_weights.shape[1]
     j = (bias_weights[:, None, :, None] * eye[None, :, None, :]).reshape(n, 3, 3 * k)
     return wj * j
-
-
-def _bmv(m: Tensor, v: Tensor) -> Tensor:
-    """Matrix (..., 3, 3) (or (3, 3)) times vectors (..., 3)."""
-    return (m * v.unsqueeze(-2)).sum(-1)
 
 
 class Cost:
@@ -419,7 +413,7 @@ class AccelCost(_SplineCost):
         pl = self._gather(values[self.pos], s, k)  # (3, k, N)
         nder = 2 if lever_on else (1 if (jacobians and to_free) else 0)
         rot, om, al, jr, jw, ja = self._so3_shared(values, cache, s, u, nder, jacobians, True)
-        b2 = rn_local_basis(u, k, self.pos.dt_s, 2).T  # (k, N)
+        b2 = rn_local_weights(u, k, self.pos.dt_s, 2).T  # (k, N)
         acc = (pl * b2).sum(1)  # (3, N)
         rt = soa.tr(rot)
         y = soa.mv(rt, acc - g[:, None])  # R^T (a - g)
@@ -463,7 +457,7 @@ class AccelCost(_SplineCost):
             hw = soa.hat(om)
             lin.border_jac[self.p_br_bi] = (wt * soa.const_mm(c, soa.hat(al) + soa.mm(hw, hw))).permute(2, 0, 1)
         if to_free:
-            b3 = rn_local_basis(u, k, self.pos.dt_s, 3).T
+            b3 = rn_local_weights(u, k, self.pos.dt_s, 3).T
             jerk = (pl * b3).sum(1)
             dfdt = -soa.cross(om, y) + soa.mv(rt, jerk)
             if lever_on:
@@ -473,7 +467,7 @@ class AccelCost(_SplineCost):
         return lin
 
     def _alpha_rate(self, ql, u):
-        """d alpha_b / d t (3, N), analytic (spline_jacobians.so3_alpha_rate_soa)."""
+        """d alpha_b / d t (3, N), analytic (spline.jacobians.so3_alpha_rate_soa)."""
         return so3_alpha_rate_soa(ql, u, self.so3.dt_s)
 
 
@@ -598,7 +592,7 @@ class PositionCost(_SplineCost):
         k = self.pos.order
         s, u = self._segments(self.pos, self.t, off, self.p_meas.dtype)
         pl = self._gather(values[self.pos], s, k)  # (d, k, N)
-        bw = rn_local_basis(u, k, self.pos.dt_s, self.derivative)  # (N, k)
+        bw = rn_local_weights(u, k, self.pos.dt_s, self.derivative)  # (N, k)
         r = w * ((pl * bw.T).sum(1).T - self.p_meas)
         lin = Linearization(r, s)
         if not jacobians:
@@ -608,6 +602,6 @@ class PositionCost(_SplineCost):
         if not self.pos.fixed:
             lin.knot_jac_soa[self.pos] = (self.weight * bw.T)[None, None] * eye[:, :, None, None]
         if self.time_offset is not None and not self.time_offset.fixed:
-            b1 = rn_local_basis(u, k, self.pos.dt_s, self.derivative + 1)
+            b1 = rn_local_weights(u, k, self.pos.dt_s, self.derivative + 1)
             lin.border_jac[self.time_offset] = (w * (pl * b1.T).sum(1).T)[..., None]
         return lin

@@ -32,9 +32,6 @@ class Variable:
         """value (+) delta (delta has ``dof`` entries)."""
         raise NotImplementedError
 
-    def ambient_norm(self, value: Tensor) -> float:
-        return float(torch.linalg.vector_norm(value))
-
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, dof={self.dof}, fixed={self.fixed})"
 

@@ -14,10 +14,10 @@ import torch
 
 from ekalibr_torch.errors import ShapeError
 from ekalibr_torch.lie import hat
-from ekalibr_torch.optim import _soa as soa
+from ekalibr_torch.lie import _soa as soa
 from ekalibr_torch.optim._costs import Linearization, _SplineCost, _weight
 from ekalibr_torch.optim._variables import RnKnots, SO3Knots, SO3Var, TimeOffsetVar, Values, VectorVar
-from ekalibr_torch.optim.spline_jacobians import rn_local_basis
+from ekalibr_torch.spline import rn_local_weights
 
 Tensor = torch.Tensor
 
@@ -108,7 +108,7 @@ class VisualProjectionCost(_SplineCost):
         pl = self._gather(values[self.pos], s, k)  # (3, k, N)
         nder = 1 if (jacobians and to_free) else 0
         rot, om, _, jr, _, _ = self._so3_shared(values, cache, s, u, nder, jacobians, True)
-        b0 = rn_local_basis(u, k, self.pos.dt_s, 0).T  # (k, N)
+        b0 = rn_local_weights(u, k, self.pos.dt_s, 0).T  # (k, N)
         p = (pl * b0).sum(1)  # (3, N)
         rt = soa.tr(rot)
         y = soa.mv(rt, self.points_w.T - p)  # (3, N) point in br
@@ -140,7 +140,7 @@ class VisualProjectionCost(_SplineCost):
         if not self.p_br_c.fixed:
             lin.border_jac[self.p_br_c] = -jy
         if to_free:
-            b1 = rn_local_basis(u, k, self.pos.dt_s, 1).T
+            b1 = rn_local_weights(u, k, self.pos.dt_s, 1).T
             vel = (pl * b1).sum(1)
             dydt = -soa.cross(om, y) - soa.mv(rt, vel)  # d/dtau of R^T (P - p)
             lin.border_jac[self.time_offset] = (jy @ dydt.T[:, :, None])

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
 from ekalibr_torch.sensors import PinholeRadtan
@@ -108,7 +108,11 @@ def resolve_scenario(scenario, duration_s: float):
     if scenario in (None, "default"):
         return default_scenario(duration_s)
     if hasattr(scenario, "keys"):
-        scen = scenario_from_dict(scenario)
+        from omegaconf import OmegaConf
+
+        # the sim takes plain containers: a DictConfig (the sim=NAME group) is converted here
+        plain = OmegaConf.to_container(scenario, resolve=True) if OmegaConf.is_config(scenario) else scenario
+        scen = scenario_from_dict(plain)
     else:
         from ekalibr_torch.pipeline.validate_config import resolve_scenario as find_scenario
 

@@ -22,10 +22,10 @@ import torch
 
 from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
-from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.data.board import BoardType
 from ekalibr_torch.errors import ConfigError, EkalibrError
-from ekalibr_torch.io.atomic import file_stem
+from ekalibr_torch._atomic import file_stem
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
 from ekalibr_torch.pipeline.data_sources import load_data
@@ -334,7 +334,7 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
             dets[n] = det
             _write_frontend_outputs(stage_dir, n, det)
         timings["frontend_s"] = time.perf_counter() - t0
-        from ekalibr_torch.io.atomic import atomic_write_text
+        from ekalibr_torch._atomic import atomic_write_text
         import yaml
 
         atomic_write_text(stage_dir / "summary.yaml", yaml.safe_dump(summary, sort_keys=False))
@@ -356,7 +356,7 @@ def _write_frontend_outputs(stage_dir: Path, name: str, det) -> None:
 
     from ekalibr_torch.data import RigData
     from ekalibr_torch.io import write_npz
-    from ekalibr_torch.io.atomic import atomic_write_bytes, atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_bytes, atomic_write_text
 
     stage_dir.mkdir(parents=True, exist_ok=True)
     stem = file_stem(name)
@@ -396,7 +396,7 @@ def _write_run_summary(out_dir: Path, summary: dict) -> None:
     (scripts/summarise_runs.py) that compare many run directories."""
     import json
 
-    from ekalibr_torch.io.atomic import atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_text
 
     def plain(x):
         if isinstance(x, dict):
@@ -458,7 +458,7 @@ def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
     if not cameras:
         return
     from ekalibr_torch.calib.camera_imu import camera_calibration
-    from ekalibr_torch.io.atomic import atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_text
 
     cams = {n: camera_calibration(m) for n, m in cameras.items()}
     write_ekalibr_param(CalibrationResult(next(iter(cams)), cameras=cams), out_dir / "stages" / "intrinsics" /

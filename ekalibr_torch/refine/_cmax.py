@@ -279,7 +279,6 @@ class ContrastMaximization(nn.Module):
         self.spline = spline
         dev = torch.device(cfg.device) if cfg.device is not None else spline.q_ref.device
         self.device_ = dev
-        dtype = cfg.dtype
         self._project, self._undistort = _camera_fns(camera)
         _check_scalar("dt_init", dt_init)
         R0 = _check_rotation(R_br_cj_init, torch.float64, dev)

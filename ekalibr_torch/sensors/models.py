@@ -102,7 +102,7 @@ def make_camera(name: str, width: int, height: int, intrinsics, distortion, wher
 
 
 def from_calibration(c) -> CameraModel:
-    """A library camera model from a ``calib.result.CameraCalibration``."""
+    """A library camera model from a ``data.result.CameraCalibration``."""
     return make_camera(c.model, c.width, c.height, c.intrinsics, c.distortion)
 
 

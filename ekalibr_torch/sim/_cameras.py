@@ -203,14 +203,6 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
                     "events": int(len(stream)), "signal_events": int(len(parts[0][0]))}
 
 
-def _union(a, b):
-    if a is None:
-        return b
-    if b is None:
-        return a
-    return min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])
-
-
 def simulate_frames(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_offset_ns: int = 0) -> Frames:
     """8-bit images at ``rate_hz``, stamped at mid-exposure, averaged over sub-exposure renders (motion blur)."""
     fs = cam.spec.frames

@@ -562,11 +562,9 @@ def _tuple(x):
 
 
 def scenario_from_dict(d: Any) -> Scenario:
-    """Build a Scenario from a nested mapping (plain dict or OmegaConf DictConfig); unknown keys are refused."""
-    if hasattr(d, "_metadata"):  # OmegaConf container, without importing omegaconf
-        from omegaconf import OmegaConf
+    """Build a Scenario from a nested plain mapping (dicts and lists); unknown keys are refused.
 
-        d = OmegaConf.to_container(d, resolve=True)
+    A Hydra/omegaconf config is converted to plain containers by the caller (pipeline/), not here."""
     if not hasattr(d, "keys"):
         raise ConfigError(f"scenario: expected a mapping, got {type(d).__name__}")
     d = dict(d)

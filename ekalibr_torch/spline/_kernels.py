@@ -12,10 +12,9 @@ import os
 import threading
 from functools import lru_cache
 
-import numpy as np
 import torch
 
-from ekalibr_torch.spline.basis import blending_matrix, cumulative_blending_matrix, derivative_matrix
+from ekalibr_torch.spline.basis import horner, poly_coeffs
 
 # Eager by default: the first torch.compile of a kernel costs tens of seconds (minutes on a busy 2-core
 # machine), which only pays off for long benchmark-style runs; opt in with set_backend("compiled"/"auto").
@@ -41,27 +40,6 @@ def get_backend() -> str:
     return _BACKEND
 
 
-def _poly_coeffs(m: np.ndarray, order: int, n: int, dt_s: float) -> list[list[float]]:
-    """coef[j][i]: weight of knot j for the n-th time derivative is sum_i coef[j][i] u^i."""
-    d = derivative_matrix(order, n) if n else np.eye(order)
-    mm = d @ m / dt_s ** n
-    return [[float(mm[i, j]) for i in range(order)] for j in range(order)]
-
-
-def _horner(c: list[float], u):
-    # drop trailing zero coefficients (derivatives lower the degree)
-    last = len(c) - 1
-    while last > 0 and c[last] == 0.0:
-        last -= 1
-    acc = c[last] + 0.0 * u if last == 0 else None
-    if acc is None:
-        acc = c[last] * u + c[last - 1]
-        for i in range(last - 2, -1, -1):
-            acc = acc * u + c[i]
-    return acc
-
-
-
 def _map_time(t, t0, offset, dt_ns: int, dtype):
     """(s int64, u float) with t + offset = t0 + (s + u) dt; t int64 ns or float s, t0 a 0-d int64 ns tensor."""
     if t.dtype == torch.int64:
@@ -81,8 +59,7 @@ def _map_time(t, t0, offset, dt_ns: int, dtype):
 # ------------------------------------------------------------------------------------------------- R^n
 @lru_cache(maxsize=None)
 def _rn_kernel(order: int, orders: tuple, dt_ns: int):
-    m = blending_matrix(order)
-    coefs = {n: _poly_coeffs(m, order, n, dt_ns * 1e-9) for n in orders if n < order}
+    coefs = {n: poly_coeffs(order, n, dt_ns * 1e-9, False) for n in orders if n < order}
 
     def kernel(knots: torch.Tensor, t: torch.Tensor, t0: torch.Tensor, offset):
         """Returns (s (N,) unclamped first knot index, tuple of the requested derivatives, each (N, d))."""
@@ -92,7 +69,7 @@ def _rn_kernel(order: int, orders: tuple, dt_ns: int):
         for j in range(order):
             pj = knots[sc + j]  # (N, d)
             for n in coefs:
-                w = _horner(coefs[n][j], u)[:, None]
+                w = horner(coefs[n][j], u)[:, None]
                 outs[n] = w * pj if outs[n] is None else outs[n] + w * pj
         return s, tuple(outs[n] if outs[n] is not None else torch.zeros_like(knots[sc]) for n in orders)
 
@@ -124,8 +101,7 @@ def _rotate_inv(w, x, y, z, vx, vy, vz):
 
 @lru_cache(maxsize=None)
 def _so3_kernel(order: int, max_deriv: int, dt_ns: int, eps: float):
-    mc = cumulative_blending_matrix(order)
-    coefs = [_poly_coeffs(mc, order, n, dt_ns * 1e-9) for n in range(max_deriv + 1)]
+    coefs = [poly_coeffs(order, n, dt_ns * 1e-9, True) for n in range(max_deriv + 1)]
 
     def kernel(q_table, d_table, t, t0, offset):
         """q_table (n, 4) knot quaternions, d_table (n-1, 3) Log(R_{i-1}^-1 R_i), t (N,), t0 0-d ns.
@@ -141,7 +117,7 @@ def _so3_kernel(order: int, max_deriv: int, dt_ns: int, eps: float):
         for j in range(1, order):
             dj = d_table[sc + (j - 1)]
             dx, dy, dz = dj[:, 0], dj[:, 1], dj[:, 2]
-            lam = _horner(coefs[0][j], u)
+            lam = horner(coefs[0][j], u)
             ew, ex, ey, ez = _qexp_parts(lam * dx, lam * dy, lam * dz, eps)
             # q <- q * e
             qw, qx, qy, qz = (qw * ew - qx * ex - qy * ey - qz * ez,
@@ -149,18 +125,18 @@ def _so3_kernel(order: int, max_deriv: int, dt_ns: int, eps: float):
                               qw * ey - qx * ez + qy * ew + qz * ex,
                               qw * ez + qx * ey - qy * ex + qz * ew)
             if max_deriv >= 1:
-                dl = _horner(coefs[1][j], u)
+                dl = horner(coefs[1][j], u)
                 vx, vy, vz = dl * dx, dl * dy, dl * dz
                 if wx is None:
                     wx, wy, wz = vx, vy, vz
                     if max_deriv >= 2:
-                        ddl = _horner(coefs[2][j], u)
+                        ddl = horner(coefs[2][j], u)
                         ax, ay, az = ddl * dx, ddl * dy, ddl * dz
                 else:
                     rx, ry, rz = _rotate_inv(ew, ex, ey, ez, wx, wy, wz)
                     wx, wy, wz = rx + vx, ry + vy, rz + vz
                     if max_deriv >= 2:
-                        ddl = _horner(coefs[2][j], u)
+                        ddl = horner(coefs[2][j], u)
                         bx, by, bz = _rotate_inv(ew, ex, ey, ez, ax, ay, az)
                         # alpha <- A^T alpha + ddl*delta + omega_new x (dl*delta)
                         ax = bx + ddl * dx + (wy * vz - wz * vy)

@@ -65,14 +65,19 @@ def check_segments(s: torch.Tensor, t: torch.Tensor, offset, t0_ns: int, dt_ns: 
     )
 
 
+def map_time(t: torch.Tensor, t0_ns: int, offset, dt_ns: int, dtype: torch.dtype):
+    """(s int64, u float) with t + offset = t0 + (s + u) dt, unchecked; t int64 ns or float seconds (the
+    mapping every spline evaluation uses; the solver's costs call it on their already-prepared queries)."""
+    from ekalibr_torch.spline._kernels import _map_time
+
+    return _map_time(t, torch.tensor(int(t0_ns), dtype=torch.int64, device=t.device), offset, int(dt_ns), dtype)
+
+
 def segment_and_u(t, offset_s, t0_ns: int, dt_ns: int, n_segments: int, dtype: torch.dtype, what: str,
                   n_knots: int, check: bool = True, device=None):
     """(s (N,) int64, u (N,) dtype) with t + offset = t0 + (s + u) dt and 0 <= u < 1."""
-    from ekalibr_torch.spline._kernels import _map_time
-
     t, off = prepare_query(t, offset_s, dtype, device, what)
-    t0 = torch.tensor(int(t0_ns), dtype=torch.int64, device=t.device)
-    s, u = _map_time(t, t0, off, int(dt_ns), dtype)
+    s, u = map_time(t, t0_ns, off, dt_ns, dtype)
     if check:
         check_segments(s, t, off, t0_ns, dt_ns, n_segments, what, n_knots)
     return s, u

@@ -41,3 +41,29 @@ def derivative_matrix(order: int, n: int) -> np.ndarray:
     for i in range(n, k):  # d^n u^i = i!/(i-n)! u^(i-n)
         d[i - n, i] = factorial(i) / factorial(i - n)
     return d
+
+
+@lru_cache(maxsize=None)
+def poly_coeffs(order: int, n: int, dt_s: float, cumulative: bool) -> tuple:
+    """coef[j][i]: the weight of local knot j for the n-th time derivative (units 1/s^n) is sum_i coef[j][i] u^i.
+
+    ``cumulative`` picks the cumulative basis (SO(3) splines) instead of the plain one (R^n splines); n >= order
+    gives all-zero coefficients. Cached: the solver asks for the same few tuples at every iteration."""
+    m = cumulative_blending_matrix(order) if cumulative else blending_matrix(order)
+    d = derivative_matrix(order, n) if n else np.eye(order)
+    mm = d @ m / dt_s ** n
+    return tuple(tuple(float(mm[i, j]) for i in range(order)) for j in range(order))
+
+
+def horner(c, u):
+    """sum_i c[i] u^i at the positions u (a tensor, any shape), skipping trailing zero coefficients (derivatives
+    lower the degree). Always returns a tensor shaped like u."""
+    last = len(c) - 1
+    while last > 0 and c[last] == 0.0:
+        last -= 1
+    if last == 0:
+        return c[0] + 0.0 * u
+    acc = c[last] * u + c[last - 1]
+    for i in range(last - 2, -1, -1):
+        acc = acc * u + c[i]
+    return acc

@@ -14,7 +14,7 @@ from ekalibr_torch.errors import EkalibrError
 
 def main(argv=None) -> int:
     from ekalibr_torch.data.board import BoardType, CalibrationBoard
-    from ekalibr_torch.io.atomic import atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_text
     from ekalibr_torch.target import board_layout, board_snippets, write_target
 
     ap = argparse.ArgumentParser(prog="ekalibr-torch-target", description=__doc__.split("\n\n")[0])

@@ -83,7 +83,7 @@ def raster(lay: Layout, px_per_m: float) -> np.ndarray:
 def write_target(lay: Layout, path, overwrite: bool = False) -> Path:
     """Write ``path`` as SVG or PDF (by its suffix), atomically."""
     from ekalibr_torch.errors import ConfigError
-    from ekalibr_torch.io.atomic import atomic_write_bytes, atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_bytes, atomic_write_text
 
     path = Path(path)
     if path.suffix.lower() == ".svg":

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ekalibr_torch._atomic import atomic_write_bytes, file_stem
 from ekalibr_torch.data import EventStream, GridDetections
-from ekalibr_torch.io.atomic import atomic_write_bytes, file_stem
 
 
 def sae_image(events: EventStream, t_ns: int, window_ns: int = 20_000_000) -> np.ndarray:

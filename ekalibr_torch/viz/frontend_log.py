@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ekalibr_torch.viz.rerun_log import _safe
+from ekalibr_torch._atomic import file_stem
 
 if TYPE_CHECKING:
     from ekalibr_torch.data import GridDetections
@@ -131,7 +131,7 @@ def log_frontend(rec, camera: str, images: list[WindowImages], detections: GridD
     """
     import rerun as rr
 
-    base = f"cams/{_safe(camera)}/frontend"
+    base = f"cams/{file_stem(camera)}/frontend"
     rec.log(f"{base}/clusters", rr.AnnotationContext([rr.AnnotationInfo(id=i, label=lab, color=col)
                                                         for i, lab, col in CLUSTER_CLASSES]), static=True)
     rows = board_rows(detections.board_points) if detections is not None else None

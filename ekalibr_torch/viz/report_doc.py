@@ -167,7 +167,7 @@ def report_html(result, truth=None, extras: dict | None = None, detections: dict
 
 
 def write_report_html(path, result, truth=None, extras=None, detections=None, overwrite: bool = False) -> Path:
-    from ekalibr_torch.io.atomic import atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_text
 
     return atomic_write_text(path, report_html(result, truth, extras, detections), overwrite)
 
@@ -180,7 +180,7 @@ def write_report_pdf(path, result, truth=None, extras=None, detections=None, ove
     import matplotlib.pyplot as plt
     from matplotlib.backends.backend_pdf import PdfPages
 
-    from ekalibr_torch.io.atomic import atomic_write_bytes
+    from ekalibr_torch._atomic import atomic_write_bytes
 
     lines = [str(v) for v in report_verdicts(result, detections)] + [""] + format_report(result, truth).splitlines()
     buf = io.BytesIO()

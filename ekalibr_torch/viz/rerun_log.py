@@ -26,18 +26,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ekalibr_torch.calib.result import CalibrationResult
-from ekalibr_torch.io.atomic import file_stem
+from ekalibr_torch._atomic import file_stem
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.lie import matrix_to_quat
 
 
 def _xyzw(r: np.ndarray) -> np.ndarray:
     q = matrix_to_quat(torch.as_tensor(r, dtype=torch.float64)).numpy()
     return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
-
-
-def _safe(name: str) -> str:
-    return file_stem(name)
 
 
 def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline=None, board_points=None,
@@ -74,7 +70,7 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
         g = np.asarray(result.gravity_w) / 9.81 * 0.1
         rec.log("world/gravity", rr.Arrows3D(origins=[[0, 0, 0]], vectors=[g], colors=[255, 200, 0]), static=True)
     for name, ex in result.extrinsics.items():
-        ent = f"world/br/{_safe(name)}"
+        ent = f"world/br/{file_stem(name)}"
         rec.log(ent, rr.Transform3D(translation=ex.p_br_s, quaternion=_xyzw(ex.R_br_s)), static=True)
         rec.log(ent, rr.TransformAxes3D(0.03) if hasattr(rr, "TransformAxes3D") else rr.Points3D([[0, 0, 0]]), static=True)
         cam = result.cameras.get(name)
@@ -94,7 +90,7 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
         rec.send_columns("world/br", indexes=[rr.TimeColumn("time", duration=ts.numpy() * 1e-9)],
                          columns=rr.Transform3D.columns(translation=p, quaternion=_xyzw(r)))
     for name, det in (detections or {}).items():
-        ent = f"cams/{_safe(name)}/detections"
+        ent = f"cams/{file_stem(name)}/detections"
         for g in range(len(det)):
             rec.set_time("time", duration=np.timedelta64(int(det.t_ns[g]), "ns"))  # exact ns
             rec.log(ent, rr.Points2D(det.pixels[g][det.valid[g]] + 0.5, radii=1.5))
@@ -106,7 +102,7 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
     rec.reset_time()
     for group, (t_ns, vals) in (residuals or {}).items():
         vals = np.asarray(vals).reshape(len(t_ns), -1)
-        rec.send_columns(f"residuals/{_safe(group)}", indexes=[rr.TimeColumn("time", duration=np.asarray(t_ns) * 1e-9)],
+        rec.send_columns(f"residuals/{file_stem(group)}", indexes=[rr.TimeColumn("time", duration=np.asarray(t_ns) * 1e-9)],
                          columns=rr.Scalars.columns(scalars=np.linalg.norm(vals, axis=1)))
     rec.flush()
     if not spawn:

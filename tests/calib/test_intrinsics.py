@@ -10,7 +10,7 @@ from scipy.optimize import least_squares
 
 from ekalibr_torch.calib._intrinsics_ba import project_with_jacobians
 from ekalibr_torch.calib.intrinsics import IntrinsicsConfig, IntrinsicsResult, calibrate_intrinsics
-from ekalibr_torch.calib.result import CameraCalibration
+from ekalibr_torch.data.result import CameraCalibration
 from ekalibr_torch.data import CalibrationBoard, GridDetections
 from ekalibr_torch.errors import ConfigError, UnobservableError
 from ekalibr_torch.lie import so3_exp, so3_log

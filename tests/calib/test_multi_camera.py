@@ -11,7 +11,7 @@ import torch
 from ekalibr_torch.calib import MultiCameraConfig, MultiCameraResult, calibrate_multi_camera
 from ekalibr_torch.calib.multi_camera import (continuous_segments, infer_board_type, merge_segments,
                                               relative_to)
-from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
+from ekalibr_torch.data.result import CalibrationResult, Extrinsic
 from ekalibr_torch.data import GridDetections, RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.repeatability import mean_rotation, repeatability
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.io.calib_files import write_ekalibr_param
 from ekalibr_torch.lie import so3_exp
 

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ekalibr_torch.calib.result import CalibrationResult, Extrinsic, ImuCalibration
 from ekalibr_torch.calib.runs import find_runs, load_run
+from ekalibr_torch.data.result import CalibrationResult, Extrinsic, ImuCalibration
 from ekalibr_torch.errors import InvalidValueError
 from ekalibr_torch.io.calib_files import write_ekalibr_param
 from ekalibr_torch.lie import so3_exp

@@ -4,7 +4,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.correspondences import visual_correspondences
-from ekalibr_torch.calib.result import Extrinsic
+from ekalibr_torch.data.result import Extrinsic
 from ekalibr_torch.calib.segments import break_timeline, gap_bridges, segment_batch_inputs
 from ekalibr_torch.data import GridDetections
 from ekalibr_torch.optim import RnKnots

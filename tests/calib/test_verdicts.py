@@ -13,9 +13,9 @@ import pytest
 import torch
 import yaml
 
-from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
-from ekalibr_torch.calib.unobservable import (ObservabilityBounds, canonical_correlation, exportable,
-                                          observability_verdicts, weak_imu_maps)
+from ekalibr_torch.calib.unobservable import (ObservabilityBounds, canonical_correlation, observability_verdicts,
+                                          weak_imu_maps)
+from ekalibr_torch.data.result import CalibrationResult, Extrinsic, exportable
 from ekalibr_torch.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -84,7 +84,7 @@ def test_weak_imu_maps():
 
 def test_exports_write_the_prior_with_a_comment(tmp_path):
     from ekalibr_torch.io.calib_files import read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain
-    from ekalibr_torch.calib.result import CameraCalibration, ImuCalibration
+    from ekalibr_torch.data.result import CameraCalibration, ImuCalibration
 
     cam = CameraCalibration(346, 260, np.array([300.0, 300, 173, 130]), np.zeros(5))
     res = CalibrationResult("imu0", {"imu0": Extrinsic(), "cam0": Extrinsic(np.eye(3), [1.5, 0.2, -0.3], 0.02)},

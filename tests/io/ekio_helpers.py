@@ -113,6 +113,15 @@ def _fb_imus(rows: np.ndarray) -> bytes:
     return struct.pack("<I", len(b)) + bytes(b)
 
 
+def _zstd_compress(data: bytes) -> bytes:
+    """zstd frame of ``data`` (the encoder the AEDAT4 reader's decoder is tested against)."""
+    try:
+        from compression import zstd  # Python >= 3.14
+    except ImportError:
+        from backports import zstd  # installed with rosbags
+    return zstd.compress(data)
+
+
 def build_aedat4(t_us, x, y, on, imu_rows, width=64, height=48, compression=0, packets=3) -> bytes:
     """A small AEDAT4 file with an event stream (id 0) and an IMU stream (id 1)."""
     import struct
@@ -123,9 +132,7 @@ def build_aedat4(t_us, x, y, on, imu_rows, width=64, height=48, compression=0, p
 
             return lz4.frame.compress(data)
         if compression in (3, 4):
-            from ekalibr_torch.io.aedat4 import _zstd_compress_for_tests
-
-            return _zstd_compress_for_tests(data)
+            return _zstd_compress(data)
         return data
 
     xml = ('<dv version="2.0"><node name="outInfo" path="/mainloop/Recorder/outInfo/">'

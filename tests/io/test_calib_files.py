@@ -4,9 +4,9 @@ import pytest
 import torch
 import yaml
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch._atomic import atomic_write_text, new_run_directory
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.errors import ConfigError, DataFormatError
-from ekalibr_torch.io.atomic import atomic_write_text, new_run_directory
 from ekalibr_torch.io.calib_files import (
     read_ekalibr_param,
     read_kalibr_camchain,

@@ -12,7 +12,7 @@ import pytest
 import torch
 import yaml
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.io.export import EXPORTERS, ExportWarning, export, read_run
 from ekalibr_torch.lie import so3_exp
 from ekalibr_torch.sensors.models import from_calibration

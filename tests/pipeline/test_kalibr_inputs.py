@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import ImuSamples, RigData
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.io.calib_files import write_kalibr_camchain, write_kalibr_imu
 from ekalibr_torch.lie import so3_exp

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from ekalibr_torch.calib.report import _rotvec_deg
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.calib.verdicts import coverage_cells, verdicts
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.io.calib_files import read_ekalibr_param
 
 

@@ -70,7 +70,7 @@ def test_run_dir_below_a_file_or_a_read_only_folder_is_refused(tmp_path):
 
 
 def test_result_files_get_the_mode_of_other_new_files(tmp_path):
-    from ekalibr_torch.io.atomic import atomic_write_text
+    from ekalibr_torch._atomic import atomic_write_text
 
     atomic_write_text(tmp_path / "result.yaml", "a: 1\n")
     (tmp_path / "plain.yaml").write_text("a: 1\n")  # what Hydra's .hydra/*.yaml get

@@ -45,7 +45,7 @@ def test_knot_spacing_that_cannot_follow_the_motion_names_the_key(sim_folder, tm
 
 
 def test_damaged_resume_from_npz_is_a_typed_error(sim_folder, tmp_path):
-    from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+    from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
     from ekalibr_torch.io.calib_files import write_ekalibr_param
 
     prev = tmp_path / "prev"

@@ -5,8 +5,8 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic
 from ekalibr_torch.data import BoardType, CalibrationBoard, GridDetections
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic
 from ekalibr_torch.events import FrontEndConfig, WindowImages, extract_grids
 from ekalibr_torch.events._synthetic import generate_sequence
 from ekalibr_torch.viz import log_calibration, log_frontend

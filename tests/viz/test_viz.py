@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.data import CalibrationBoard, GridDetections
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.lie import so3_exp
 from ekalibr_torch.spline import RnSpline, SO3Spline
 from ekalibr_torch.viz import log_calibration, plot_residuals

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ekalibr_torch.data.result import exportable
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.io.export._common import ExportWarning, RigView, read_run, rig_view, warn
 from ekalibr_torch.io.export.basalt import write_basalt
@@ -30,10 +31,7 @@ def export(result, out_dir, to: str, imu: str | None = None, overwrite: bool = F
     """Write the files of consumer ``to`` (a key of EXPORTERS) into ``out_dir``."""
     if to not in EXPORTERS:
         raise ConfigError(f"export: unknown consumer {to!r}; expected one of {sorted(EXPORTERS)}")
-    # an UNOBSERVABLE parameter is handed on as its prior, never as an estimate (docs/accuracy.md); function-local
-    # import: calib sits above io
-    from ekalibr_torch.calib.unobservable import exportable
-
+    # an UNOBSERVABLE parameter is handed on as its prior, never as an estimate (docs/accuracy.md)
     result, notes = exportable(result)
     if notes:
         warn(f"{to}: " + " ".join(n.strip() for n in notes))

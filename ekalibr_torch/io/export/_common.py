@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, ImuCalibration
+from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, ImuCalibration
 from ekalibr_torch.errors import ConfigError, DataFormatError
 
 

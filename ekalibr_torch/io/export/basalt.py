@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ekalibr_torch.calib.result import CalibrationResult
-from ekalibr_torch.io.atomic import atomic_write_text
+from ekalibr_torch._atomic import atomic_write_text
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.io.export._common import require_imu, rig_view, single_time_offset, warn
 from ekalibr_torch.lie import matrix_to_quat
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import yaml
 
-from ekalibr_torch.calib.result import CalibrationResult
-from ekalibr_torch.io.atomic import atomic_write_text, file_stem
+from ekalibr_torch._atomic import atomic_write_text, file_stem
+from ekalibr_torch.data.result import CalibrationResult
 
 
 def camera_info_dict(cam, name: str) -> dict:

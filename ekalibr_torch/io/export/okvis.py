@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ekalibr_torch.calib.result import CalibrationResult
-from ekalibr_torch.io.atomic import atomic_write_text
+from ekalibr_torch._atomic import atomic_write_text
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.io.export._common import (cv_header, cv_list, cv_num, radtan4, require_imu, rig_view,
                                              single_time_offset)
 import numpy as np

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ekalibr_torch.calib.result import CalibrationResult
-from ekalibr_torch.io.atomic import atomic_write_text
+from ekalibr_torch._atomic import atomic_write_text
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.io.export._common import cv_header, cv_list, cv_str, radtan4, require_imu, rig_view
 
 

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ekalibr_torch.calib.result import CalibrationResult
-from ekalibr_torch.io.atomic import atomic_write_text, file_stem
+from ekalibr_torch._atomic import atomic_write_text, file_stem
+from ekalibr_torch.data.result import CalibrationResult
 from ekalibr_torch.io.export._common import cv_header, cv_matrix, cv_num, require_imu, rig_view, warn
 
 _TYPE = {"pinhole-radtan": "PinHole", "pinhole-equi": "KannalaBrandt8"}

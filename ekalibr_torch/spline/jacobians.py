@@ -16,8 +16,8 @@ The sensitivities of omega/alpha to d_m start at step m and are propagated throu
 queries in structure-of-arrays layout (no Python loop over queries); the values equal
 :func:`ekalibr_torch.spline.so3_local_evaluate` (tested against it and against ``torch.func.jacfwd``).
 
-This module would naturally live in ``ekalibr_torch.spline``; it is kept inside ``optim`` so the spline
-package stays untouched (see docs/solver.md).
+The solver's analytic costs (``ekalibr_torch.optim``) are built on these; the R^n counterpart is
+:func:`ekalibr_torch.spline.rn_local_weights`.
 """
 from __future__ import annotations
 
@@ -25,8 +25,8 @@ from typing import NamedTuple
 
 import torch
 
-from ekalibr_torch.optim import _soa as soa
-from ekalibr_torch.optim._basis import horner, poly_coeffs
+from ekalibr_torch.lie import _soa as soa
+from ekalibr_torch.spline.basis import horner, poly_coeffs
 
 Tensor = torch.Tensor
 
@@ -103,7 +103,7 @@ def so3_local_soa(q: Tensor, u: Tensor, dt_s: float, derivatives: int = 1, jacob
     Returns: (R (3, 3, N), omega (3, N) | None, alpha (3, N) | None, J_R, J_omega, J_alpha), each J
     (3, 3, k, N) (row: output component, column: knot tangent component) or None.
     """
-    k, n = q.shape[1], q.shape[2]
+    k = q.shape[1]
     coefs = [poly_coeffs(k, d, float(dt_s), True) for d in range(max(derivatives, 0) + 1)]
     if pairs is None:
         dq = soa.qmul(soa.qconj(q[:, :-1]), q[:, 1:])  # (4, k-1, N)
@@ -214,11 +214,3 @@ def so3_local_jacobians(q_local: Tensor, u: Tensor, dt_s: float, derivatives: in
 
     return SO3LocalJacobians(rot.permute(2, 0, 1), None if w is None else w.T, None if a is None else a.T,
                              jm(jr), jm(jw), jm(ja))
-
-
-def rn_local_basis(u: Tensor, order: int, dt_s: float, derivative: int = 0) -> Tensor:
-    """(N, k) weights of the k active R^n knots for the given time derivative (units 1/s^derivative)."""
-    if derivative >= order:
-        return torch.zeros(u.shape + (order,), dtype=u.dtype, device=u.device)
-    coefs = poly_coeffs(order, derivative, float(dt_s), False)
-    return torch.stack([horner(coefs[j], u) for j in range(order)], dim=-1)

@@ -4,8 +4,7 @@ import torch
 from torch.func import jacfwd, vmap
 
 from ekalibr_torch.lie import quat_exp, quat_multiply, so3_log
-from ekalibr_torch.optim import rn_local_basis, so3_local_jacobians
-from ekalibr_torch.spline import SO3Spline, rn_local_weights, so3_local_evaluate
+from ekalibr_torch.spline import SO3Spline, rn_local_weights, so3_local_evaluate, so3_local_jacobians
 
 
 def _autodiff_blocks(q, u, dt):
@@ -57,11 +56,15 @@ def test_local_evaluation_matches_spline_module(gen):
     assert loc.J_R is None
 
 
-def test_rn_basis_matches_spline(gen):
-    u = torch.rand(20, generator=gen, dtype=torch.float64)
-    for d in range(4):
-        torch.testing.assert_close(rn_local_basis(u, 4, 0.05, d), rn_local_weights(u, 4, 0.05, d))
-    assert rn_local_basis(u, 4, 0.05, 4).abs().max() == 0
+def test_rn_weights_derivatives_are_the_time_derivatives_of_the_weights(gen):
+    """Partition of unity, each derivative the central difference (in t = u dt) of the one below, zero at order."""
+    dt, h = 0.05, 1e-5
+    u = 0.1 + 0.8 * torch.rand(20, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(rn_local_weights(u, 4, dt, 0).sum(-1), torch.ones_like(u), atol=1e-14, rtol=0)
+    for d in range(1, 4):
+        fd = (rn_local_weights(u + h, 4, dt, d - 1) - rn_local_weights(u - h, 4, dt, d - 1)) / (2 * h * dt)
+        torch.testing.assert_close(rn_local_weights(u, 4, dt, d), fd, atol=1e-6 * dt ** -d, rtol=1e-6)
+    assert rn_local_weights(u, 4, dt, 4).abs().max() == 0
 
 
 @pytest.mark.parametrize("order", [4, 6])
@@ -69,7 +72,7 @@ def test_alpha_rate_matches_forward_mode_and_central_differences(order, gen):
     """d alpha_b / dt of the analytic recursion vs jvp in u and vs central differences of alpha_b(t)."""
     from torch.func import jvp
 
-    from ekalibr_torch.optim.spline_jacobians import so3_alpha_rate_soa, so3_local_soa
+    from ekalibr_torch.spline.jacobians import so3_alpha_rate_soa, so3_local_soa
 
     n, dt = 40, 0.05
     q = quat_exp(torch.randn(n, order, 3, generator=gen, dtype=torch.float64) * 0.6).permute(2, 1, 0).contiguous()

@@ -6,6 +6,7 @@ dt_s_to_br (t_br = t_s + dt_s_to_br). The reference sensor has identity / zero.
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -131,3 +132,43 @@ class CalibrationResult:
     def T_s1_s2(self, s1: str, s2: str) -> np.ndarray:
         """4x4 transform mapping points of sensor s2 into sensor s1."""
         return np.linalg.inv(self.extrinsics[s1].T_br_s()) @ self.extrinsics[s2].T_br_s()
+
+
+# The export view of a result: what the batch stored as UNOBSERVABLE (calib.unobservable decides it) and the
+# copy the writers in io/ export. It reads the record only, so it lives with the record, below io.
+def sensor_of(parameter: str) -> str | None:
+    """The sensor name of a block name ("p_br_bi imu1" -> "imu1"; "gravity" -> None)."""
+    parts = parameter.split(" ", 1)
+    return parts[1] if len(parts) == 2 else None
+
+
+def unobservable(result) -> list[dict]:
+    """The verdicts (dicts of :meth:`Verdict.as_dict` plus "prior") stored in ``result.diagnostics``."""
+    return list((result.diagnostics or {}).get("unobservable") or [])
+
+
+def exportable(result) -> tuple[object, list[str]]:
+    """(a copy of ``result`` with every UNOBSERVABLE parameter replaced by its prior, comment lines naming
+    them and why) for the exporters. A result without verdicts comes back unchanged with no comments."""
+    verdicts = unobservable(result)
+    if not verdicts:
+        return result, []
+    out = copy.deepcopy(result)
+    lines = ["UNOBSERVABLE parameters: the recording did not determine them; written as their prior, not as "
+             "an estimate:"]
+    for v in verdicts:
+        s = sensor_of(v["parameter"])
+        prior = v.get("prior")
+        if prior is not None:
+            if v["kind"] == "gravity" and out.gravity_w is not None:
+                out.gravity_w = np.asarray(prior, dtype=np.float64)
+            elif s in out.extrinsics:
+                e = out.extrinsics[s]
+                if v["kind"] == "lever_arm":
+                    e.p_br_s, e.std_p_mm = np.asarray(prior, dtype=np.float64), None
+                elif v["kind"] == "rotation":
+                    e.R_br_s, e.std_rot_deg = np.asarray(prior, dtype=np.float64).reshape(3, 3), None
+                elif v["kind"] == "time_offset":
+                    e.dt_s_to_br, e.std_dt_ms = float(prior), None
+        lines.append(f"  {v['parameter']}: {v['reason']}; fix: {v['fix']}")
+    return out, lines

@@ -56,12 +56,6 @@ def cross(a: Tensor, b: Tensor) -> Tensor:
     return torch.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def _k2(v: Tensor, th2: Tensor) -> Tensor:
-    """hat(v)^2 = v v^T - |v|^2 I."""
-    k2 = v[:, None] * v[None, :]
-    return k2 - eye_like(v) * th2
-
-
 def _sym_plus_skew(diag: Tensor, skew: Tensor, sym: Tensor, v: Tensor) -> Tensor:
     """diag I + skew hat(v) + sym v v^T, built entry by entry (one stack; no 3x3 temporaries)."""
     x, y, z = v[0], v[1], v[2]
