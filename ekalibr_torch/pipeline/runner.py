@@ -14,22 +14,41 @@ reference camera, and the simulator's truth is re-expressed relative to it for t
 """
 from __future__ import annotations
 
+import dataclasses
+import gzip
+import io as _io
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
+from ekalibr_torch._atomic import atomic_write_bytes, atomic_write_text, file_stem
 from ekalibr_torch._device import resolve_device
+from ekalibr_torch.calib import camera_imu, multi_imu
+from ekalibr_torch.calib.intrinsics import IntrinsicsConfig, calibrate_intrinsics
+from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
+from ekalibr_torch.calib.priors import check_priors, read_spat_temp_priori
 from ekalibr_torch.calib.report import format_parameter_table, parameter_errors, write_report
-from ekalibr_torch.data.result import CalibrationResult
+from ekalibr_torch.data import RigData
 from ekalibr_torch.data.board import BoardType
-from ekalibr_torch.errors import ConfigError, EkalibrError
-from ekalibr_torch._atomic import file_stem
+from ekalibr_torch.data.result import CalibrationResult
+from ekalibr_torch.errors import ConfigError, EkalibrError, UnobservableError
+from ekalibr_torch.events import FrontEndConfig
+from ekalibr_torch.frames import detect_grids
+from ekalibr_torch.io import read_npz, write_npz
 from ekalibr_torch.io.calib_files import (read_ekalibr_param, write_ekalibr_param, write_kalibr_camchain,
                                           write_kalibr_imu)
-from ekalibr_torch.pipeline.data_sources import load_data
+from ekalibr_torch.io.export import export
+from ekalibr_torch.pipeline.data_sources import LoadedData, load_data
+from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config, write_view_images
+from ekalibr_torch.pipeline.input_checks import check_before_init, check_loaded, stage_error
+from ekalibr_torch.pipeline.progress import BatchProgress, WindowProgress, bar, set_quiet
 from ekalibr_torch.pipeline.validate_config import STAGES  # (frontend, intrinsics, init, batch)
+from ekalibr_torch.pipeline.validate_config import check_config
+from ekalibr_torch.sensors.models import from_calibration, models_per_camera
 
 
 def _say(msg: str) -> None:
@@ -48,11 +67,12 @@ def _load_stage(resume_from, stage: str) -> CalibrationResult:
 
 
 def run_pipeline(cfg, out_dir: Path) -> dict:
-    """Run the configured stages and write every output into ``out_dir``. Returns a summary dict."""
-    from ekalibr_torch.calib import camera_imu
+    """Run the configured stages and write every output into ``out_dir``. Returns a summary dict.
 
-    from ekalibr_torch.pipeline.validate_config import check_config
-
+    The stages, each a function below: :func:`_load_data_stage`, :func:`_frontend_stage`,
+    :func:`_intrinsics_stage`, then without an IMU :func:`_run_without_imu`, else :func:`_camera_imu_config`,
+    :func:`_init_stage`, :func:`_batch_stage` and :func:`_finish` (outputs, tables, run summary).
+    """
     check_config(cfg)  # unknown keys, types, ranges, paths: before any work
     run = list(cfg.stages.run)
     out_dir = Path(out_dir)
@@ -60,10 +80,48 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     torch.manual_seed(int(cfg.seed))
     device = resolve_device(cfg.device, "device")
     dtype = getattr(torch, cfg.dtype)
-    t_start = time.perf_counter()
-    from ekalibr_torch.pipeline.progress import set_quiet
-
     set_quiet(bool(cfg.get("quiet", False)))
+    timings: dict = {}
+    data = _load_data_stage(cfg, timings)
+    _frontend_stage(cfg, out_dir, data, run, timings)
+    if set(run) <= {"frontend"}:
+        _say(f"stages.run={run}: stopping after the front end; its detections are in {out_dir / 'stages' / 'frontend'}")
+        return {"out_dir": str(out_dir), "timings": timings}
+    cameras, intr_std = _intrinsics_stage(cfg, out_dir, data, run, timings)
+    sigma = _camera_sigma(cfg)
+    if not data.rig.imus:
+        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings, intr_std)
+    if not data.rig.detections and "init" not in run and "batch" not in run:  # (no camera stage to stop after)
+        raise ConfigError(f"stages.run={run}: the rig has IMUs {sorted(data.rig.imus)} and no camera; an IMU-only rig "
+                          "is calibrated by the init and batch stages")
+    if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
+        names = sorted(data.rig.detections)
+        final = CalibrationResult(names[0], cameras={n: camera_imu.camera_calibration(cameras[n]) for n in names})
+        _attach_intrinsics_std(final, intr_std)
+        _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
+        return _finish(cfg, out_dir, final, data, {}, timings, None)
+    imu_only = not data.rig.detections  # two or more IMUs and no camera: calib.multi_imu
+    if imu_only:
+        multi_imu.check_imu_only_rig(data.rig)
+        _say(f"no camera: IMU-only calibration of {sorted(data.rig.imus)} (reference {data.rig.reference_imu!r}); "
+             f"{multi_imu.GRAVITY_NOTE}")
+        if data.truth is not None:  # the truth's gravity is in the board frame, the estimate's in br at t0
+            data.truth = dataclasses.replace(data.truth, gravity_w=None)
+    if "init" in run:  # units, board scale, knot spacing: refused here rather than as a wrong result
+        data.extra.setdefault("input_check", {}).update(check_before_init(cfg, data, cameras, data.board, _say))
+    ccfg = _camera_imu_config(cfg, data, sigma, imu_only)
+    init = _init_stage(cfg, out_dir, data, cameras, ccfg, run, imu_only, device, dtype, timings)
+    final, extras = init.result, {}
+    if "batch" in run:
+        final, extras = _batch_stage(out_dir, data, cameras, init, ccfg, imu_only, device, dtype, timings)
+    _attach_intrinsics_std(final, intr_std)  # the intrinsics stage's std devs travel to the final outputs
+    return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
+
+
+def _load_data_stage(cfg, timings: dict) -> LoadedData:
+    """Load (or simulate) the recording, print what it holds, check it (``check_loaded``) and refuse a board
+    that cannot serve a camera-IMU calibration. Sets ``timings["load_s"]``."""
+    t_start = time.perf_counter()
     _say(f"data: loading ({cfg.data.source}: {'simulating' if cfg.data.source == 'sim' else cfg.data.get('path')}) ...")
     data = load_data(cfg.data, int(cfg.seed))
     r = data.rig
@@ -71,43 +129,49 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     _say(f"data: {data.description}; IMUs {sorted(r.imus)}, cameras {cams} ({time.perf_counter() - t_start:.1f} s)")
     for m in data.extra.get("messages", []):
         _say(m)
-    timings = {"load_s": time.perf_counter() - t_start}
-    from ekalibr_torch.pipeline.input_checks import check_loaded
-
+    timings["load_s"] = time.perf_counter() - t_start
     data.extra["input_check"] = check_loaded(data, cfg.data.source, dict(cfg.data.get("topics") or {}),
                                              float(cfg.data.get("max_drop_fraction") or 0.05), _say)
-    board = getattr(data, "board", None)
+    board = data.board
     if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
         raise ConfigError(
             "data.board: a symmetric circle grid cannot be used for a camera-IMU calibration: its point order is "
             "ambiguous under a 180 deg rotation of the board, so the board frame can flip between observations "
             "(eKalibr refuses it too); record with an asymmetric circle grid (intrinsics alone: drop the IMUs)")
-    _frontend_stage(cfg, out_dir, data, run, timings)
-    if set(run) <= {"frontend"}:
-        _say(f"stages.run={run}: stopping after the front end; its detections are in {out_dir / 'stages' / 'frontend'}")
-        return {"out_dir": str(out_dir), "timings": timings}
+    return data
 
-    # ---------------------------------------------------------------------------------- intrinsics
+
+def _circle_centre_correction(cfg) -> bool:
+    """``stages.batch.circle_centre_correction`` (default true; also when the batch stage has no config)."""
+    return cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True
+
+
+def _camera_sigma(cfg):
+    """Reprojection sigma [px]: ``stages.batch.camera_sigma_px``, else the simulator's ``data.detection_noise_px``
+    (it knows its detection noise), else None (the library default)."""
+    sigma = cfg.stages.batch.get("camera_sigma_px") if cfg.stages.get("batch") else None
+    if sigma is None and cfg.data.get("detection_noise_px"):
+        sigma = float(cfg.data.detection_noise_px)
+    return sigma
+
+
+def _intrinsics_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> tuple[dict, dict]:
+    """Camera models: estimated from each camera's detections (``intrinsics`` in stages.run, unless
+    the data fixes them), or loaded from ``resume_from`` for the cameras still without one.
+
+    Returns (cameras {name: camera model}, intr_std {name: (std of fx fy cx cy, std of the distortion)}).
+    Writes stages/intrinsics/ and intrinsics/<camera>_sensor.yaml; sets ``timings["intrinsics_s"]``."""
     cameras = dict(data.cameras)
     intr_std: dict = {}
     if "intrinsics" in run and not data.fixed_intrinsics:
-        from ekalibr_torch.calib.intrinsics import calibrate_intrinsics
-
-        from ekalibr_torch.calib.intrinsics import IntrinsicsConfig
-
         t0 = time.perf_counter()
         estimated = []
-        board = getattr(data, "board", None)
+        board = data.board
         icfg = None
-        if (board is not None and board.is_circle_grid
-                and (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)):
+        if board is not None and board.is_circle_grid and _circle_centre_correction(cfg):
             # imaged-ellipse centres -> circle centres after the BA: removes the fx/fy/k1 bias (docs/intrinsics.md)
             icfg = IntrinsicsConfig(circle_radius_m=float(board.spacing) / float(board.radius_rate))
-        from ekalibr_torch.sensors.models import models_per_camera
-
         models = models_per_camera(cfg.data.get("camera_models"), list(data.rig.detections))
-        from ekalibr_torch.pipeline.progress import bar
-
         ibar = bar("intrinsics", len(data.rig.detections), "camera")
         for name, det in data.rig.detections.items():
             ibar.set_postfix_str(name)
@@ -124,111 +188,83 @@ def run_pipeline(cfg, out_dir: Path) -> dict:
     missing = [n for n, c in cameras.items() if c is None]
     if missing:
         prev = _load_stage(cfg.resume_from, "intrinsics")
-        from ekalibr_torch.sensors.models import from_calibration
-
         for n in missing:  # each camera keeps the model it was calibrated with
             cameras[n] = from_calibration(prev.cameras[n])
+    return cameras, intr_std
 
-    sigma = cfg.stages.batch.get("camera_sigma_px") if cfg.stages.get("batch") else None
-    if sigma is None and cfg.data.get("detection_noise_px"):
-        sigma = float(cfg.data.detection_noise_px)  # the simulator knows its detection noise
-    if not data.rig.imus:
-        return _run_without_imu(cfg, out_dir, data, cameras, run, sigma, timings, intr_std)
-    if not data.rig.detections and "init" not in run and "batch" not in run:  # (no camera stage to stop after)
-        raise ConfigError(f"stages.run={run}: the rig has IMUs {sorted(data.rig.imus)} and no camera; an IMU-only rig "
-                          "is calibrated by the init and batch stages")
-    if "init" not in run and "batch" not in run:  # front end and/or intrinsics only
-        from ekalibr_torch.calib.camera_imu import camera_calibration
 
-        names = sorted(data.rig.detections)
-        final = CalibrationResult(names[0], cameras={n: camera_calibration(cameras[n]) for n in names})
-        for n, (si, sd) in intr_std.items():
+def _attach_intrinsics_std(final: CalibrationResult, intr_std: dict) -> None:
+    """The intrinsics stage's std devs onto the cameras of ``final`` (the later stages do not estimate them)."""
+    for n, (si, sd) in intr_std.items():
+        if n in final.cameras:
             final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
-        _say(f"stages.run={run}: no init/batch stage, so no extrinsics; stopping after the camera stages")
-        return _finish(cfg, out_dir, final, data, {}, timings, None)
-    imu_only = not data.rig.detections  # two or more IMUs and no camera: calib.multi_imu
-    if imu_only:
-        from ekalibr_torch.calib import multi_imu
 
-        multi_imu.check_imu_only_rig(data.rig)
-        _say(f"no camera: IMU-only calibration of {sorted(data.rig.imus)} (reference {data.rig.reference_imu!r}); "
-             f"{multi_imu.GRAVITY_NOTE}")
-        if data.truth is not None:  # the truth's gravity is in the board frame, the estimate's in br at t0
-            import dataclasses
 
-            data.truth = dataclasses.replace(data.truth, gravity_w=None)
-    if "init" in run:  # units, board scale, knot spacing: refused here rather than as a wrong result
-        from ekalibr_torch.pipeline.input_checks import check_before_init
-
-        data.extra.setdefault("input_check", {}).update(check_before_init(cfg, data, cameras, board, _say))
+def _camera_imu_config(cfg, data, sigma, imu_only: bool) -> camera_imu.CameraImuConfig:
+    """CameraImuConfig of the init and batch stages: ``stages.*``, gravity norm, reprojection sigma, the
+    circle-centre correction and the spatiotemporal priors (``stages.batch.priors_path``, Kalibr camchain)."""
     ccfg = camera_imu.CameraImuConfig.from_mapping(cfg.stages)
     ccfg.gravity_norm = _gravity_norm(cfg.data, data)
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
-    correct = (cfg.stages.batch.get("circle_centre_correction", True) if cfg.stages.get("batch") else True)
-    if correct and board is not None and board.is_circle_grid and not imu_only:
+    board = data.board
+    if _circle_centre_correction(cfg) and board is not None and board.is_circle_grid and not imu_only:
         ccfg.circle_radius_m = float(board.spacing) / float(board.radius_rate)
         _say(f"detections: imaged-ellipse centres corrected to circle centres (radius {ccfg.circle_radius_m * 1e3:.1f} mm)")
+    sensors = list(data.rig.imus) + list(data.rig.detections)
     priors_path = cfg.stages.batch.get("priors_path") if cfg.stages.get("batch") else None
     if priors_path:
-        from ekalibr_torch.calib.priors import check_priors, read_spat_temp_priori
-
         ccfg.priors = tuple(read_spat_temp_priori(priors_path))
-        check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
+        check_priors(ccfg.priors, sensors, data.rig.reference_imu)
         _say(f"priors: {len(ccfg.priors)} spatiotemporal priors from {priors_path}")
     if data.extra.get("priors"):  # data.kalibr.camchain_priors
-        from ekalibr_torch.calib.priors import check_priors
-
         ccfg.priors = tuple(ccfg.priors or ()) + tuple(data.extra["priors"])
-        check_priors(ccfg.priors, list(data.rig.imus) + list(data.rig.detections), data.rig.reference_imu)
-    # -------------------------------------------------------------------------------------- init
-    if "init" in run:
-        t0 = time.perf_counter()
-        try:
-            init = (multi_imu.initialize_multi_imu(data.rig, ccfg) if imu_only else
-                    camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype,
-                                          poses=data.extra.get("pnp_poses")))  # (the scale check's PnP)
-        except EkalibrError as exc:  # name the stage and sensors, not the library function
-            from ekalibr_torch.pipeline.input_checks import stage_error
+        check_priors(ccfg.priors, sensors, data.rig.reference_imu)
+    return ccfg
 
-            raise stage_error(exc, "init", data.rig) from None
-        timings["init_s"] = time.perf_counter() - t0
-        write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml")
-        camera_imu.save_initial_state(init, out_dir / "stages" / "init")
-        _say(f"init: done in {timings['init_s']:.2f} s")
-        if data.truth is not None:
-            _say(format_parameter_table(init.result, data.truth))
-    else:
-        init = camera_imu.InitialState.from_result(_load_stage(cfg.resume_from, "init"), data.rig, cameras, ccfg,
+
+def _init_stage(cfg, out_dir: Path, data, cameras: dict, ccfg, run: list, imu_only: bool, device, dtype,
+                timings: dict):
+    """The initial state (gyro spline, rotation extrinsics, time offsets, inertial and visual-inertial
+    alignment; calib.multi_imu for an IMU-only rig), or a previous run's (``resume_from``) when ``init`` is not
+    in stages.run. Writes stages/init/; sets ``timings["init_s"]``."""
+    if "init" not in run:
+        return camera_imu.InitialState.from_result(_load_stage(cfg.resume_from, "init"), data.rig, cameras, ccfg,
                                                    Path(cfg.resume_from) / "stages" / "init")
+    t0 = time.perf_counter()
+    try:
+        init = (multi_imu.initialize_multi_imu(data.rig, ccfg) if imu_only else
+                camera_imu.initialize(data.rig, cameras, ccfg, device=device, dtype=dtype,
+                                      poses=data.extra.get("pnp_poses")))  # (the scale check's PnP)
+    except EkalibrError as exc:  # name the stage and sensors, not the library function
+        raise stage_error(exc, "init", data.rig) from None
+    timings["init_s"] = time.perf_counter() - t0
+    write_ekalibr_param(init.result, out_dir / "stages" / "init" / "ekalibr_param.yaml")
+    camera_imu.save_initial_state(init, out_dir / "stages" / "init")
+    _say(f"init: done in {timings['init_s']:.2f} s")
+    if data.truth is not None:
+        _say(format_parameter_table(init.result, data.truth))
+    return init
 
-    final = init.result
-    extras: dict = {}
-    # ------------------------------------------------------------------------------------- batch
-    if "batch" in run:
-        t0 = time.perf_counter()
-        from ekalibr_torch.pipeline.progress import BatchProgress
 
-        bprog = BatchProgress(_say)
-        try:
-            out = (multi_imu.batch_multi_imu(data.rig, init, ccfg, progress=bprog) if imu_only else
-                   camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
-                                             progress=bprog))
-        except EkalibrError as exc:  # name the stage and sensors, not the library function
-            from ekalibr_torch.pipeline.input_checks import stage_error
-
-            raise stage_error(exc, "batch", data.rig) from None
-        finally:
-            bprog.close()
-        timings["batch_s"] = time.perf_counter() - t0
-        final = out.result
-        extras = out.extras
-        write_ekalibr_param(final, out_dir / "stages" / "batch" / "ekalibr_param.yaml")
-
-    for n, (si, sd) in intr_std.items():  # the intrinsics stage's std devs travel to the final outputs
-        if n in final.cameras:
-            final.cameras[n].std_intrinsics, final.cameras[n].std_distortion = si, sd
-    return _finish(cfg, out_dir, final, data, extras, timings, data.truth)
+def _batch_stage(out_dir: Path, data, cameras: dict, init, ccfg, imu_only: bool, device, dtype,
+                 timings: dict) -> tuple[CalibrationResult, dict]:
+    """The continuous-time batch optimisation from ``init`` (calib.multi_imu for an IMU-only rig).
+    Returns (result, extras: residuals, sigmas, splines for the outputs). Writes stages/batch/; sets
+    ``timings["batch_s"]``."""
+    t0 = time.perf_counter()
+    bprog = BatchProgress(_say)
+    try:
+        out = (multi_imu.batch_multi_imu(data.rig, init, ccfg, progress=bprog) if imu_only else
+               camera_imu.batch_optimize(data.rig, cameras, init, ccfg, device=device, dtype=dtype,
+                                         progress=bprog))
+    except EkalibrError as exc:  # name the stage and sensors, not the library function
+        raise stage_error(exc, "batch", data.rig) from None
+    finally:
+        bprog.close()
+    timings["batch_s"] = time.perf_counter() - t0
+    write_ekalibr_param(out.result, out_dir / "stages" / "batch" / "ekalibr_param.yaml")
+    return out.result, out.extras
 
 
 def _gravity_norm(dcfg, data) -> float:
@@ -244,12 +280,6 @@ def _gravity_norm(dcfg, data) -> float:
 
 def _frontend_config(cfg, keep_images: bool):
     """FrontEndConfig from ``stages.frontend`` (any FrontEndConfig field; unknown keys are refused)."""
-    import dataclasses
-
-    from ekalibr_torch.events import FrontEndConfig
-
-    from ekalibr_torch.pipeline.frontend_modes import split_frontend_config
-
     _, given, _ = split_frontend_config(cfg.stages.get("frontend") or {})
     fields = {f.name for f in dataclasses.fields(FrontEndConfig)}
     unknown = sorted(set(given) - fields)
@@ -270,8 +300,6 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
     ``stages/frontend/<camera>_detections.npz`` (lossless, the cache) and ``.csv.gz`` (t_ns,point_id,u,v) plus
     ``board_points.csv`` and ``summary.yaml``. Replaces ``data.rig``; the front end's intermediate images (for the
     rerun recording) go to ``data.extra["frontend_images"]`` = {camera: [WindowImages]}."""
-    from ekalibr_torch.data import RigData
-
     rig = data.rig
     todo = [n for n in sorted(set(rig.events) | set(rig.frames)) if n not in rig.detections]
     if not todo:
@@ -280,8 +308,6 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
     dets, images, summary = dict(rig.detections), {}, {}
     stage_dir = out_dir / "stages" / "frontend"
     if "frontend" not in run:
-        from ekalibr_torch.io import read_npz
-
         if not cfg.resume_from:
             raise ConfigError(f"cameras {todo} have raw events/frames but no detections: add 'frontend' to "
                               "stages.run, or set resume_from to a run directory holding stages/frontend/")
@@ -303,10 +329,6 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
         for n in todo:
             tic = time.perf_counter()
             if n in rig.events:
-                from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
-
-                from ekalibr_torch.pipeline.progress import WindowProgress
-
                 mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
                 bar = WindowProgress(n) if mode == "circles" else None
                 try:
@@ -318,15 +340,11 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
                 if imgs and mode == "circles":
                     images[n] = imgs
                 elif imgs:
-                    from ekalibr_torch.pipeline.frontend_modes import write_view_images
-
                     write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summary[n].get("found"))
                 _say(f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)")
                 for m in msgs[1:]:
                     _say(f"frontend {n}: {m}")
             else:
-                from ekalibr_torch.frames import detect_grids
-
                 det = detect_grids(rig.frames[n], board)
                 summary[n] = {"kind": "frames", "frames": int(len(rig.frames[n].t_ns)), "complete": int(len(det))}
                 _say(f"frontend {n}: board found in {len(det)} of {len(rig.frames[n].t_ns)} frames "
@@ -334,15 +352,10 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
             dets[n] = det
             _write_frontend_outputs(stage_dir, n, det)
         timings["frontend_s"] = time.perf_counter() - t0
-        from ekalibr_torch._atomic import atomic_write_text
-        import yaml
-
         atomic_write_text(stage_dir / "summary.yaml", yaml.safe_dump(summary, sort_keys=False))
     empty = [n for n in todo if len(dets[n]) == 0]
     if empty:
         why = "; ".join(m for n in empty for m in summary.get(n, {}).get("messages", []))
-        from ekalibr_torch.errors import UnobservableError
-
         raise UnobservableError(f"the front end found no board observation for camera(s) {empty}"
                                 + (f": {why}" if why else "") + f" (board: {board})")
     data.rig = RigData(imus=rig.imus, events=rig.events, frames=rig.frames, detections=dets,
@@ -351,13 +364,6 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
 
 
 def _write_frontend_outputs(stage_dir: Path, name: str, det) -> None:
-    import gzip
-    import io as _io
-
-    from ekalibr_torch.data import RigData
-    from ekalibr_torch.io import write_npz
-    from ekalibr_torch._atomic import atomic_write_bytes, atomic_write_text
-
     stage_dir.mkdir(parents=True, exist_ok=True)
     stem = file_stem(name)
     tmp = stage_dir / f".{stem}_detections.npz.part"
@@ -394,10 +400,6 @@ def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, ti
 def _write_run_summary(out_dir: Path, summary: dict) -> None:
     """run_summary.json: stage timings [s] and (simulations) errors against the truth, for fleet summaries
     (scripts/summarise_runs.py) that compare many run directories."""
-    import json
-
-    from ekalibr_torch._atomic import atomic_write_text
-
     def plain(x):
         if isinstance(x, dict):
             return {str(k): plain(v) for k, v in x.items()}
@@ -415,15 +417,12 @@ def _write_run_summary(out_dir: Path, summary: dict) -> None:
 def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, timings: dict,
                      intr_std: dict | None = None) -> dict:
     """No IMU: intrinsics only (one camera) or the multi-camera calibration (>= 2 cameras, eKalibr-Stereo)."""
-    from ekalibr_torch.calib.camera_imu import camera_calibration
-    from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
-
     names = sorted(data.rig.detections)
     if not names:
         raise ConfigError("the recording has neither an IMU nor camera detections: nothing to calibrate")
     if len(names) == 1:
         _say(f"no IMU and one camera ({names[0]!r}): intrinsics only")
-        final = CalibrationResult(names[0], cameras={names[0]: camera_calibration(cameras[names[0]])})
+        final = CalibrationResult(names[0], cameras={names[0]: camera_imu.camera_calibration(cameras[names[0]])})
         if intr_std and names[0] in intr_std:  # the intrinsics stage's std devs reach the outputs
             final.cameras[names[0]].std_intrinsics, final.cameras[names[0]].std_distortion = intr_std[names[0]]
         truth = relative_to(data.truth, names[0]) if data.truth is not None else None
@@ -434,7 +433,7 @@ def _run_without_imu(cfg, out_dir: Path, data, cameras: dict, run: list, sigma, 
     initial = None
     if "init" not in run:
         if "batch" not in run:  # intrinsics only
-            final = CalibrationResult(names[0], cameras={n: camera_calibration(cameras[n]) for n in names})
+            final = CalibrationResult(names[0], cameras={n: camera_imu.camera_calibration(cameras[n]) for n in names})
             return _finish(cfg, out_dir, final, data, {}, timings, None)
         initial = _load_stage(cfg.resume_from, "init")
     mcfg.bundle_adjustment = "batch" in run
@@ -457,10 +456,7 @@ def _write_intrinsics(out_dir: Path, cameras: dict) -> None:
     <camera>_sensor.yaml per camera in the EuRoC sensor.yaml layout (readable by data.intrinsics=file)."""
     if not cameras:
         return
-    from ekalibr_torch.calib.camera_imu import camera_calibration
-    from ekalibr_torch._atomic import atomic_write_text
-
-    cams = {n: camera_calibration(m) for n, m in cameras.items()}
+    cams = {n: camera_imu.camera_calibration(m) for n, m in cameras.items()}
     write_ekalibr_param(CalibrationResult(next(iter(cams)), cameras=cams), out_dir / "stages" / "intrinsics" /
                         "ekalibr_param.yaml")
     def fmt(v) -> str:
@@ -485,6 +481,7 @@ def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: 
         write_kalibr_imu(result, out_dir / "imu.yaml")
     if o.report:
         write_report(result, out_dir / "report.txt", truth)
+    # viz (matplotlib, rerun) is imported only for the outputs that are asked for: seconds of start-up otherwise
     if o.get("report_html", True) or o.get("report_pdf", True):
         from ekalibr_torch.viz.report_doc import write_report_html, write_report_pdf
 
@@ -493,8 +490,6 @@ def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: 
         if o.get("report_pdf", True):
             write_report_pdf(out_dir / "report.pdf", result, truth, extras, data.rig.detections)
     for to in o.get("exports") or []:  # VIO configs (io.export) into export/<consumer>/
-        from ekalibr_torch.io.export import export
-
         export(result, out_dir / "export" / str(to), str(to))
     residuals = extras.get("residuals") or {}
     if o.plots and residuals:
