@@ -386,7 +386,9 @@ def _finish(cfg, out_dir: Path, final: CalibrationResult, data, extras: dict, ti
     final.diagnostics.setdefault("timings_s", {k: round(v, 3) for k, v in timings.items()})
     if data.extra.get("input_check"):
         final.diagnostics.setdefault("input", data.extra["input_check"])  # validation table + dropped counts
+    t0 = time.perf_counter()
     _write_outputs(cfg, out_dir, final, data, extras, truth)
+    timings["outputs_s"] = time.perf_counter() - t0
     if cfg.print_table:
         _say("\n" + format_parameter_table(final, truth))
     _say(f"outputs written to {out_dir}")
