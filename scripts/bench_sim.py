@@ -3,7 +3,7 @@
     python scripts/bench_sim.py [--duration S] [--seed N] [--threads T] [--workers W] [--out DIR]
 
 Prints per-camera figures (render steps, events, events per second of recording) and ends with one JSON
-line: {"seconds", "events_total", "events_per_second_generated", "imu_samples_total", ...}, where
+line: {"seconds", "cpu_s", "events_total", "events_per_second_generated", "imu_samples_total", ...}, where
 events_per_second_generated is events_total / wall-clock seconds (generation throughput).
 """
 from __future__ import annotations
@@ -13,6 +13,15 @@ import json
 import os
 import sys
 import time
+
+
+def _cpu_with_workers() -> float:
+    """User + system CPU seconds of this process and of its finished children (the simulator's workers): the
+    figure to compare on a shared machine, where wall time depends on the other processes."""
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def main() -> int:
@@ -27,9 +36,10 @@ def main() -> int:
     from ekalibr_torch.sim import default_scenario, simulate, write_result
 
     sc = default_scenario(args.duration)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _cpu_with_workers()
     res = simulate(sc, seed=args.seed, num_threads=args.threads, workers=args.workers)
     seconds = time.perf_counter() - t0
+    cpu_s = _cpu_with_workers() - c0
     st = res.stats
     for name, c in st["cameras"].items():
         print(f"{name}: {c.get('render_steps', 0)} render steps, {c.get('events', 0)} events "
@@ -50,6 +60,7 @@ def main() -> int:
         "events_per_second_of_recording": round(st["events_total"] / args.duration, 1),
         "workers": args.workers,
         "cpu_seconds_main_process": round(time.process_time(), 1),
+        "cpu_s": round(cpu_s, 1),  # user + system CPU of simulate, its worker processes included
         "load_average_1min": round(os.getloadavg()[0], 2),
     }
     print(json.dumps(out))
