@@ -1,4 +1,4 @@
-"""Shared fixtures: where the recorded data live, deterministic RNG."""
+"""Shared fixtures: where the recorded data live, deterministic RNG, one torch thread."""
 from pathlib import Path
 
 import pytest
@@ -24,3 +24,15 @@ def bench_dir() -> Path:
 @pytest.fixture
 def gen() -> torch.Generator:
     return torch.Generator().manual_seed(1234)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_thread():
+    """One torch intra-op thread for the whole run (module and session fixtures included).
+
+    The tests are many small batched ops on a shared 2-core machine, where torch's thread pool costs more than
+    it gains (1 thread was several times faster than 2 in the simulator, the front end and the small BAs)."""
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

@@ -2,20 +2,10 @@
 from pathlib import Path
 
 import pytest
-import torch
 
 from ekalibr_torch.align._testing import make_synthetic_rig
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """The 2-core CI box is shared: one intra-op thread is several times faster than two here."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="session")

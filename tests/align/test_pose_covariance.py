@@ -1,14 +1,12 @@
 """PnP camera-centre covariances (CameraPoses.p_cov) are honest: the simulator's true position errors have
 a Mahalanobis distance consistent with a 3-D Gaussian of that covariance."""
 import numpy as np
-import torch
 
 from ekalibr_torch.align import board_poses
 from ekalibr_torch.sim import default_scenario, simulate
 
 
 def test_pnp_position_covariance_matches_true_errors():
-    torch.set_num_threads(1)
     sc = default_scenario(4.0)
     sc.detection_noise_px = 0.3
     sim = simulate(sc, seed=3, render=False)

@@ -20,7 +20,6 @@ def test_conic_centre_of_an_exact_ellipse():
 
 
 def test_debiasing_removes_the_pnp_depth_bias():
-    torch.set_num_threads(1)
     sc = default_scenario(3.0)
     sc.detection_noise_px = 0.0
     sim = simulate(sc, seed=0, render=False)

@@ -38,7 +38,6 @@ def _moved_explicitly(path: str, line: int) -> bool:
 
 def test_batch_creates_no_tensor_off_the_problem_device(small):
     rig, cams, cfg, init = small
-    torch.set_num_threads(1)
     with UndevicedFactories(_SOLVER_MODULES) as rec:
         out = batch_optimize(rig, cams, init, cfg, device="cpu")
     stray = sorted({c for c in rec.calls if not _moved_explicitly(c[0], c[1])})

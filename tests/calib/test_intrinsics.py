@@ -388,15 +388,6 @@ def smooth_track(camera, n_key: int, steps: int, seed: int):
     return uv.numpy()[ok], det.board_points
 
 
-@pytest.fixture
-def one_thread():
-    """One torch thread (12 small BAs per test: intra-op threads cost 4-5x CPU on a shared 2-core machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _z_over_noise_draws(rho: float, draws: int, seed: int):
     """z = (estimate - truth) / std for the reported (HAC) and the white-noise std, over noise draws on one
     smooth track; the pixel noise of every point is AR(1) over the views (correlation rho per 20 ms)."""
@@ -425,7 +416,7 @@ def _z_over_noise_draws(rho: float, draws: int, seed: int):
     return rms(z), rms(z_white), float(np.median(bw)), G
 
 
-def test_std_matches_monte_carlo_iid_noise(one_thread):
+def test_std_matches_monte_carlo_iid_noise():
     """I.i.d. Gaussian pixel noise: over 12 noise draws on 215 views, RMS of (error / reported std) over the 9
     parameters is ~1 for both the reported (HAC) std and the white-noise std (observed 1.00 / 0.97), and
     Andrews' rule picks a bandwidth of about 2 views (0.04 s; there is no correlation to cover)."""
@@ -435,7 +426,7 @@ def test_std_matches_monte_carlo_iid_noise(one_thread):
     assert bw < 0.08, bw
 
 
-def test_std_matches_monte_carlo_correlated_noise(one_thread):
+def test_std_matches_monte_carlo_correlated_noise():
     """Noise correlated over consecutive views (AR(1), rho = 0.6 per 20 ms: the variance of a sum of many views
     x4, as the event windows' centre errors): the white-noise std is too small (observed RMS z 1.71), the
     reported HAC std is consistent (1.13, bandwidth 0.22 s; the Bartlett kernel with Andrews' bandwidth keeps
@@ -446,7 +437,7 @@ def test_std_matches_monte_carlo_correlated_noise(one_thread):
     assert 0.1 < bw < 0.5, bw
 
 
-def test_bartlett_meat_and_covariance_options(one_thread):
+def test_bartlett_meat_and_covariance_options():
     from ekalibr_torch.calib._intrinsics_ba import bartlett_meat
 
     gen = torch.Generator().manual_seed(0)
@@ -473,7 +464,7 @@ def test_bartlett_meat_and_covariance_options(one_thread):
     assert float((ratio - 1).abs().max()) < 0.35, ratio
 
 
-def test_circle_centre_correction_removes_ellipse_bias(one_thread):
+def test_circle_centre_correction_removes_ellipse_bias():
     """Detections at the imaged-ellipse centres (the perspective offset of 20 mm circles, no noise) bias the
     intrinsics; ``circle_radius_m`` corrects them to the projected circle centres and recovers the truth."""
     from ekalibr_torch.calib.circle_bias import ellipse_centre_offsets

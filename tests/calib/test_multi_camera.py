@@ -16,8 +16,8 @@ from ekalibr_torch.data import GridDetections, RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError
 from ekalibr_torch.lie import so3_log
+from ekalibr_torch.testing import central_difference
 
-torch.set_num_threads(1)
 NOISE_PX = 0.2
 
 
@@ -135,14 +135,12 @@ def test_gap_bridge_jacobian_matches_finite_differences():
         cost = _GapBridge(var, torch.tensor([1, 2, 5]), 2.0, "bridge")
         vals = Values({var: var.init})
         jac = cost.linearize(vals).knot_jac[var]  # (N, m, 2, p)
+        num = central_difference(lambda d: cost.residual(Values({var: var.retract(var.init, d)})),
+                                 torch.zeros(24, dtype=torch.float64))  # (N, m, 8 knots * 3)
         for n, i in enumerate(cost.first.tolist()):
             for w in range(2):
-                for p in range(3):
-                    d = torch.zeros(8, 3, dtype=torch.float64)
-                    d[i + w, p] = 1e-6
-                    rp = cost.residual(Values({var: var.retract(var.init, d.reshape(-1))}))[n]
-                    rm = cost.residual(Values({var: var.retract(var.init, -d.reshape(-1))}))[n]
-                    np.testing.assert_allclose(((rp - rm) / 2e-6).numpy(), jac[n, :, w, p].numpy(), atol=1e-7)
+                np.testing.assert_allclose(num[n, :, 3 * (i + w):3 * (i + w + 1)].numpy(), jac[n, :, w].numpy(),
+                                           atol=1e-7)
 
 
 # ------------------------------------------------------------------------------------------------ refusals

@@ -63,7 +63,6 @@ def test_bad_priors(tmp_path):
 def short_sim():
     from ekalibr_torch.sim import default_scenario, simulate
 
-    torch.set_num_threads(1)
     sc = default_scenario(6.0)
     sc.detection_noise_px = 0.2
     return simulate(sc, seed=1, render=False)

@@ -18,27 +18,9 @@ import batched_alignment as ba  # noqa: E402
 import refine_end_to_end as e2e  # noqa: E402
 import train_imu_correction as tic  # noqa: E402
 
+from ekalibr_torch.testing import central_difference  # noqa: E402
+
 F64 = torch.float64
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread (the 2-core box is shared), module-wide so the module fixtures get it too."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _central_gradient(fn, x: torch.Tensor, h: float) -> torch.Tensor:
-    """d fn / d x (x flat (n,), fn -> 0-d) by central differences."""
-    g = torch.zeros_like(x)
-    for i in range(x.numel()):
-        e = torch.zeros_like(x)
-        e[i] = h
-        with torch.no_grad():
-            g[i] = (fn(x + e) - fn(x - e)) / (2 * h)
-    return g
 
 
 def _assert_gradient_close(an: torch.Tensor, fd: torch.Tensor, rtol: float = 1e-4):
@@ -93,7 +75,9 @@ def test_training_gradient_matches_central_differences():
     for x in (x0, torch.zeros_like(x0)):
         grads = torch.autograd.grad(loss_at(x), list(corr.parameters()))
         an = torch.cat([g.reshape(-1) for g in grads])
-        _assert_gradient_close(an, _central_gradient(loss_at, x, 1e-5))
+        with torch.no_grad():
+            fd = central_difference(loss_at, x, 1e-5)
+        _assert_gradient_close(an, fd)
 
 
 # ----------------------------------------------------------------------------------------- refine_end_to_end
@@ -134,7 +118,8 @@ def test_end_to_end_gradient_matches_central_differences():
 
     x = x0.clone().requires_grad_(True)
     loss_at(x).backward()
-    fd = _central_gradient(loss_at, x0, 1e-2)  # 1e-4 rad / 1e-4 m
+    with torch.no_grad():
+        fd = central_difference(loss_at, x0, 1e-2)  # 1e-4 rad / 1e-4 m
     _assert_gradient_close(x.grad, fd)
 
 
@@ -191,7 +176,8 @@ def test_batched_alignment_gradient_matches_central_differences(small_batch):
     f_vmap = lambda sub: loss(*ba.batched_rotation_and_offset(batch, full_gyro(sub)))  # noqa: E731
     f_layer = lambda sub: loss(*ba.looped_rotation_and_offset(rigs, list(full_gyro(sub))))  # noqa: E731
     for f in (f_vmap, f_layer):
-        fd = _central_gradient(f, sub0, 1e-6)
+        with torch.no_grad():
+            fd = central_difference(f, sub0, 1e-6)
         x = sub0.clone().requires_grad_(True)
         (g,) = torch.autograd.grad(f(x), x)
         _assert_gradient_close(g, fd)

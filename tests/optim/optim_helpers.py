@@ -2,6 +2,7 @@
 import torch
 
 from ekalibr_torch.lie import quat_exp
+from ekalibr_torch.testing import central_difference
 
 DT_NS = 100_000_000  # 0.1 s knots
 
@@ -20,12 +21,8 @@ def sample_times(n_knots, n, gen, margin=0.0):
 def central_jacobian(problem, values, h=1e-6):
     """Central differences of all whitened residuals along every tangent direction (independent of the
     analytic blocks: only ``residual`` and ``retract`` are used)."""
-    n = problem.num_parameters
-    cols = []
-    for i in range(n):
-        e = torch.zeros(n, dtype=torch.float64)
-        e[i] = h
-        rp = torch.cat([c.residual(problem.retract(values, e)).reshape(-1) for c in problem.costs])
-        rm = torch.cat([c.residual(problem.retract(values, -e)).reshape(-1) for c in problem.costs])
-        cols.append((rp - rm) / (2 * h))
-    return torch.stack(cols, dim=-1)
+    def residuals(d):
+        v = problem.retract(values, d)
+        return torch.cat([c.residual(v).reshape(-1) for c in problem.costs])
+
+    return central_difference(residuals, torch.zeros(problem.num_parameters, dtype=torch.float64), h)

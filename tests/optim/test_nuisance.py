@@ -9,6 +9,8 @@ from ekalibr_torch.lie import quat_exp, quat_rotate
 
 from optim_helpers import central_jacobian
 
+from ekalibr_torch.testing import central_difference
+
 
 def _problem(gen, obs=None):
     m, per = 5, 8
@@ -74,12 +76,9 @@ def test_nuisance_implicit_gradient(gen):
         return (sol[sv] * c).sum() + sol[fr][:, 1:].sum()
 
     solve_with(y, diff=True).backward()
-    for i in torch.randperm(y.numel(), generator=g2)[:3].tolist():
-        h = 1e-4
-        yp, ym = obs.clone().reshape(-1), obs.clone().reshape(-1)
-        yp[i] += h
-        ym[i] -= h
-        with torch.no_grad():
-            fd = float(solve_with(yp.reshape(obs.shape)) - solve_with(ym.reshape(obs.shape))) / (2 * h)
+    picks = torch.randperm(y.numel(), generator=g2)[:3].tolist()
+    with torch.no_grad():
+        fds = central_difference(solve_with, obs, 1e-4, indices=picks)
+    for i, fd in zip(picks, fds.tolist()):
         an = float(y.grad.reshape(-1)[i])
         assert abs(an - fd) <= 1e-4 * max(abs(fd), 1e-3), (i, an, fd)

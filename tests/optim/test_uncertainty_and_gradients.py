@@ -5,6 +5,7 @@ import torch
 from ekalibr_torch import optim
 from ekalibr_torch.errors import UnobservableError
 from ekalibr_torch.lie import so3_exp
+from ekalibr_torch.testing import central_difference
 
 from optim_helpers import DT_NS, central_jacobian, random_knots, sample_times
 
@@ -67,20 +68,15 @@ def _fd_check(build, inputs, loss_of, cfg, n_entries, gen, hessian, rel_step=1e-
     leaves = [x.clone().requires_grad_(True) for x in inputs]
     sol = optim.solve(build(*leaves), config=cfg, differentiable=True, implicit_hessian=hessian)
     loss_of(sol).backward()
-    for x, leaf in zip(inputs, leaves):
-        flat = x.reshape(-1)
-        picks = torch.randperm(flat.numel(), generator=gen)[:n_entries]
-        for i in picks.tolist():
-            h = rel_step * max(1.0, abs(float(flat[i])))
-            xp, xm = flat.clone(), flat.clone()
-            xp[i] += h
-            xm[i] -= h
-            args_p = [xp.reshape(x.shape) if y is x else y for y in inputs]
-            args_m = [xm.reshape(x.shape) if y is x else y for y in inputs]
-            with torch.no_grad():
-                lp = loss_of(optim.solve(build(*args_p), config=cfg))
-                lm = loss_of(optim.solve(build(*args_m), config=cfg))
-            fd = float(lp - lm) / (2 * h)
+    for k, (x, leaf) in enumerate(zip(inputs, leaves)):
+        picks = torch.randperm(x.numel(), generator=gen)[:n_entries].tolist()
+
+        def loss_at(xk, k=k):
+            return loss_of(optim.solve(build(*inputs[:k], xk, *inputs[k + 1:]), config=cfg))
+
+        with torch.no_grad():
+            fds = central_difference(loss_at, x, rel_step * x.abs().clamp(min=1.0), indices=picks)
+        for i, fd in zip(picks, fds.tolist()):
             an = float(leaf.grad.reshape(-1)[i])
             assert abs(an - fd) <= rtol * max(abs(fd), 1e-4), f"entry {i}: implicit {an} vs fd {fd}"
 

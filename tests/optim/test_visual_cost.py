@@ -9,6 +9,7 @@ from ekalibr_torch.optim import Problem, RnKnots, SO3Knots, SO3Var, TimeOffsetVa
 from ekalibr_torch.optim._visual import VisualProjectionCost
 from ekalibr_torch.sensors import PinholeRadtan, project_radtan
 from ekalibr_torch.spline import RnSpline, SO3Spline
+from ekalibr_torch.testing import central_difference
 
 DT_NS = 50_000_000
 
@@ -63,13 +64,6 @@ def test_jacobian_blocks_match_central_differences(setup):
     prob = Problem([cost])
     vals = Values({v: v.init for v in vars_})
     _, jac = prob.dense_jacobian(vals)
-    n = prob.num_parameters
-    num = torch.zeros_like(jac)
-    h = 1e-6
-    for i in range(n):
-        dx = torch.zeros(n, dtype=torch.float64)
-        dx[i] = h
-        rp = prob.dense_jacobian(prob.retract(vals, dx))[0]
-        rm = prob.dense_jacobian(prob.retract(vals, -dx))[0]
-        num[:, i] = (rp - rm) / (2 * h)
+    num = central_difference(lambda d: prob.dense_jacobian(prob.retract(vals, d))[0],
+                             torch.zeros(prob.num_parameters, dtype=torch.float64))
     np.testing.assert_allclose(jac.numpy(), num.numpy(), atol=2e-5 * float(num.abs().max()))

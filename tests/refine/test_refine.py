@@ -14,6 +14,7 @@ from ekalibr_torch.refine import ContrastMaximization, RefineConfig, contrast_cu
 from ekalibr_torch.sensors.camera import PinholeRadtan
 from ekalibr_torch.sim import simulate, texture_scenario
 from ekalibr_torch.spline import SO3Spline
+from ekalibr_torch.testing import central_difference
 
 W, H = 48, 36
 
@@ -70,7 +71,6 @@ def tiny():
 
 @pytest.mark.parametrize("loss", ["variance", "sos", "gradient"])
 def test_gradients_match_finite_differences(tiny, loss):
-    torch.set_num_threads(1)
     sp, cam, C, ev = tiny
     cm = ContrastMaximization(ev, sp, cam, C, 0.004, _cfg(loss=loss))
     assert 20 < cm.n_events < 200
@@ -86,12 +86,8 @@ def test_gradients_match_finite_differences(tiny, loss):
     f(x0).backward()
     g = x0.grad.clone()
     h = torch.tensor([1e-6, 1e-6, 1e-6, 1e-7, 1e-5], dtype=torch.float64)
-    fd = torch.zeros(5, dtype=torch.float64)
     with torch.no_grad():
-        for i in range(5):
-            e = torch.zeros(5, dtype=torch.float64)
-            e[i] = h[i]
-            fd[i] = (f(x0 + e) - f(x0 - e)) / (2 * h[i])
+        fd = central_difference(f, x0, h)
     assert torch.allclose(g, fd, rtol=2e-3, atol=1e-4 * float(fd.abs().max())), (g, fd)
 
 
@@ -110,7 +106,6 @@ def test_true_warp_is_sharper(tiny):
 # ----------------------------------------------------------------------------------------- simulated case
 @pytest.fixture(scope="module")
 def textured():
-    torch.set_num_threads(1)
     res = simulate(texture_scenario(duration_s=1.2, width=160, height=120, fx=135.0), seed=3)
     imu = res.rig.imus["imu0"]
     sp, _ = fit_gyro_spline(torch.as_tensor(imu.t_ns), torch.as_tensor(imu.gyro), dt_ns=20_000_000)

@@ -20,6 +20,7 @@ from ekalibr_torch.sensors.camera import (
     undistort_kb4,
     undistort_radtan,
 )
+from ekalibr_torch.testing import central_difference
 
 F64 = torch.float64
 RADTAN = (-0.28, 0.07, 1.2e-3, -2.1e-3, -0.012)  # k1, k2, p1, p2, k3 (strong barrel, like a wide DAVIS lens)
@@ -185,15 +186,6 @@ def test_gradcheck_undistort(fn, dist):
     assert torch.autograd.gradcheck(lambda a, b, c: fn(a, b, c)[0], (uv, intr, d))
 
 
-def _central_diff(f, x, h=1e-6):
-    cols = []
-    for i in range(x.shape[-1]):
-        e = torch.zeros_like(x)
-        e[..., i] = h
-        cols.append((f(x + e) - f(x - e)) / (2 * h))
-    return torch.stack(cols, dim=-1)
-
-
 @pytest.mark.parametrize("fn,dist", [(project_radtan, RADTAN), (project_kb4, KB4)])
 def test_vmap_jacrev_matches_central_differences(fn, dist):
     p = _points_in_cone(8, 0.6, seed=8)
@@ -208,9 +200,12 @@ def test_vmap_jacrev_matches_central_differences(fn, dist):
     j_k, _ = vmap(jacrev(uv_of, argnums=1, has_aux=True), in_dims=(0, None, None))(p, intr, d)
     j_d, _ = vmap(jacrev(uv_of, argnums=2, has_aux=True), in_dims=(0, None, None))(p, intr, d)
     assert valid.shape == (8,) and valid.all()
-    torch.testing.assert_close(j_p, _central_diff(lambda x: fn(x, intr, d)[0], p), rtol=1e-6, atol=1e-5)
-    torch.testing.assert_close(j_k, _central_diff(lambda x: fn(p, x, d)[0], intr.expand(8, 4)), rtol=1e-6, atol=1e-5)
-    torch.testing.assert_close(j_d, _central_diff(lambda x: fn(p, intr, x)[0], d.expand(8, len(dist))), rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(j_p, central_difference(lambda x: fn(x, intr, d)[0], p, rowwise=True),
+                               rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(j_k, central_difference(lambda x: fn(p, x, d)[0], intr.expand(8, 4), rowwise=True),
+                               rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(j_d, central_difference(lambda x: fn(p, intr, x)[0], d.expand(8, len(dist)),
+                                                       rowwise=True), rtol=1e-6, atol=1e-5)
 
 
 @pytest.mark.parametrize("make,undistort", [(_radtan_cam, undistort_radtan), (_kb_cam, undistort_kb4)])
@@ -229,8 +224,8 @@ def test_vmap_undistort_and_module_functional_call(make, undistort):
 
     jac = vmap(jacrev(uv_of), in_dims=(None, 0))(params, pts)
     assert jac["intrinsic_params"].shape == (5, 2, 4) and jac["distortion_params"].shape == (5, 2, cam.NUM_DIST)
-    ref = _central_diff(lambda d: cam._project_fn(pts, params["intrinsic_params"], d)[0],
-                        params["distortion_params"].expand(5, cam.NUM_DIST))
+    ref = central_difference(lambda d: cam._project_fn(pts, params["intrinsic_params"], d)[0],
+                             params["distortion_params"].expand(5, cam.NUM_DIST), rowwise=True)
     torch.testing.assert_close(jac["distortion_params"], ref, rtol=1e-6, atol=1e-5)
 
 

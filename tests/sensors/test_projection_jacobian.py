@@ -3,6 +3,7 @@ import torch
 from torch.func import jacfwd, vmap
 
 from ekalibr_torch.sensors.camera import project_radtan, project_radtan_with_jacobian
+from ekalibr_torch.testing import central_difference
 
 F64 = torch.float64
 
@@ -20,9 +21,5 @@ def test_radtan_jacobian_matches_autodiff_and_central_differences():
     j_ad = vmap(jacfwd(lambda q: project_radtan(q, intr, dist)[0]))(p)
     torch.testing.assert_close(jac[valid], j_ad[valid], atol=1e-9, rtol=1e-10)
     assert float(jac[~valid].abs().max()) == 0.0
-    h = 1e-6
-    for k in range(3):
-        e = torch.zeros(3, dtype=F64)
-        e[k] = h
-        fd = (project_radtan(p + e, intr, dist)[0] - project_radtan(p - e, intr, dist)[0]) / (2 * h)
-        torch.testing.assert_close(jac[valid][:, :, k], fd[valid], atol=1e-5, rtol=1e-6)
+    fd = central_difference(lambda q: project_radtan(q, intr, dist)[0], p, 1e-6, rowwise=True)
+    torch.testing.assert_close(jac[valid], fd[valid], atol=1e-5, rtol=1e-6)

@@ -4,7 +4,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from ekalibr_torch.data.board import BoardType
 from ekalibr_torch.errors import ConfigError
@@ -12,14 +11,6 @@ from ekalibr_torch.sim import (CameraSpec, ImuSpec, Scenario, default_scenario, 
                                scenario_from_dict, scenario_to_dict, simulate)
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs" / "sim"
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def test_default_scenario_is_a_davis346_stereo_rig():

@@ -3,22 +3,12 @@ refractory period, adaptive render step."""
 import math
 
 import numpy as np
-import pytest
-import torch
 
 from ekalibr_torch.sim import CameraSpec, EventGenerator, EventSpec, ImuSpec, Scenario, TrajectorySpec, simulate
 from ekalibr_torch.sim._cameras import render_steps
 from ekalibr_torch.sim._simulate import prepare
 
 BRIGHT, DARK, EPS = 0.8, 0.1, 1e-3
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)  # the simulator's setting; 2 threads are slower on a shared 2-core machine
-    yield
-    torch.set_num_threads(old)
 
 
 def _edge_log_intensity(x: np.ndarray, xe: np.ndarray) -> np.ndarray:

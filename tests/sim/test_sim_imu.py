@@ -1,19 +1,10 @@
 """IMU synthesis: RK4 integration of noise-free readings reproduces the ground truth; noise statistics."""
 import numpy as np
-import pytest
 import torch
 
 from ekalibr_torch.sim import ImuSpec, Scenario, TrajectorySpec, simulate
 from ekalibr_torch.spline.rn import RnSpline
 from ekalibr_torch.spline.so3 import SO3Spline
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _quat_mul(a, b):

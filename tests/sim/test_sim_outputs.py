@@ -12,14 +12,6 @@ from ekalibr_torch.sim.__main__ import main as cli_main
 from ekalibr_torch.sim._cameras import fit_ellipse_centres
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def _scenario(duration=0.2, dist=(-0.1, 0.01, 0.0, 0.0, 0.0)) -> Scenario:
     ev = CameraSpec(name="ev", width=120, height=90, fx=110.0, fy=110.0, cx=59.5, cy=44.5, dist=dist,
                     events=EventSpec(background_rate_hz=1.0, hot_pixels=2))

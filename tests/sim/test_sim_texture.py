@@ -15,7 +15,6 @@ def _small(duration_s=0.25):
 
 @pytest.fixture(scope="module")
 def small_result():
-    torch.set_num_threads(1)
     return simulate(_small(), seed=5)
 
 

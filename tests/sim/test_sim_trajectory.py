@@ -6,14 +6,6 @@ import torch
 from ekalibr_torch.sim import default_scenario, prepare
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def _motion(mode, view="full", duration=10.0, **tr):
     sc = default_scenario(duration)
     sc.trajectory.mode = mode
