@@ -1,6 +1,7 @@
 """The compute device of a stage: a checked ``torch.device`` (CPU default, CUDA when asked and present)."""
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from ekalibr_torch.errors import ConfigError
@@ -21,3 +22,13 @@ def resolve_device(device, what: str = "device") -> torch.device:
     if dev.type not in ("cpu", "cuda"):
         raise ConfigError(f"{what}: {device!r}: only 'cpu' and 'cuda' are supported")
     return dev
+
+
+def to_numpy(x) -> np.ndarray:
+    """float64 numpy copy on the host of a tensor (detached, any device) or of anything np.asarray takes.
+
+    The one tensor -> numpy boundary of the calibration records (results, reports and exports are numpy).
+    """
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().double().numpy()
+    return np.asarray(x, dtype=np.float64)

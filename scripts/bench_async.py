@@ -68,9 +68,9 @@ def errors(result, truth) -> list[tuple]:
         if n == result.reference or n not in truth.extrinsics:
             continue
         t = truth.extrinsics[n]
-        d_r = np.degrees(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy())
-        d_p = (t.p_br_s - e.p_br_s) * 1e3
-        d_t = (t.dt_s_to_br - e.dt_s_to_br) * 1e3
+        d_r = np.degrees(so3_log(torch.as_tensor(e.R_br_sensor.T @ t.R_br_sensor)).numpy())
+        d_p = (t.p_br_sensor - e.p_br_sensor) * 1e3
+        d_t = (t.dt_sensor_to_br - e.dt_sensor_to_br) * 1e3
         z = np.concatenate([d_r / e.std_rot_deg, d_p / e.std_p_mm, [d_t / e.std_dt_ms]])
         rows.append((n, float(np.linalg.norm(d_r)), float(np.linalg.norm(d_p)), float(abs(d_t)), z,
                      (float(np.linalg.norm(e.std_rot_deg)), float(np.linalg.norm(e.std_p_mm)), float(e.std_dt_ms))))

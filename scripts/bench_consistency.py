@@ -2,7 +2,7 @@
 """Is the reported uncertainty honest? Calibrate the default simulated rig over many seeds and count how
 often the true error of each parameter lies within 3 reported standard deviations.
 
-Counted per scalar: each rotation-vector component of R_br_s^T R_true (deg), each translation component
+Counted per scalar: each rotation-vector component of R_br_sensor^T R_true (deg), each translation component
 (mm) and each time offset (ms), for every non-reference sensor. Detections = the simulator's true ellipse
 centres + noise; the reprojection sigma is set to that noise.
 
@@ -47,9 +47,9 @@ def run_seed(seed: int, duration: float, stages: int, noise_px: float) -> dict:
             continue
         t = truth.extrinsics[name]
         kind = "cj" if name in out.result.cameras else "bi"
-        d_rot = so3_log(torch.as_tensor(t.R_br_s.T @ e.R_br_s)).numpy() * 180 / np.pi
-        errs = {"rot": np.abs(d_rot), "p": np.abs((e.p_br_s - t.p_br_s) * 1e3),
-                "dt": np.array([abs((e.dt_s_to_br - t.dt_s_to_br) * 1e3)])}
+        d_rot = so3_log(torch.as_tensor(t.R_br_sensor.T @ e.R_br_sensor)).numpy() * 180 / np.pi
+        errs = {"rot": np.abs(d_rot), "p": np.abs((e.p_br_sensor - t.p_br_sensor) * 1e3),
+                "dt": np.array([abs((e.dt_sensor_to_br - t.dt_sensor_to_br) * 1e3)])}
         stds = {"rot": np.asarray(e.std_rot_deg), "p": np.asarray(e.std_p_mm), "dt": np.array([e.std_dt_ms])}
         keys = {"rot": f"R_br_{kind} {name}", "p": f"p_br_{kind} {name}", "dt": f"dt_{kind}_to_br {name}"}
         for k in inside:

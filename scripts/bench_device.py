@@ -84,8 +84,8 @@ def main() -> None:
     for d in ("cuda",):
         out.setdefault(f"frontend_s_{d}", None)
         out.setdefault(f"batch_s_{d}", None)
-    out["batch_max_p_diff_mm"] = (round(1e3 * max(float(np.abs(np.asarray(res["cuda"].extrinsics[k].p_br_s)
-                                                               - np.asarray(res["cpu"].extrinsics[k].p_br_s)).max())
+    out["batch_max_p_diff_mm"] = (round(1e3 * max(float(np.abs(np.asarray(res["cuda"].extrinsics[k].p_br_sensor)
+                                                               - np.asarray(res["cpu"].extrinsics[k].p_br_sensor)).max())
                                                    for k in res["cpu"].extrinsics), 9) if "cuda" in res else None)
     out["device"] = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     out["duration_s"] = a.duration

@@ -152,7 +152,7 @@ def _run_seed(args, seed: int, stats: dict) -> dict:
     if result is not None and truth is not None:
         for k in ext:
             e, t = result.extrinsics[k], truth.extrinsics[k]
-            dt_signed[k] = round((e.dt_s_to_br - t.dt_s_to_br) * 1e3, 5)
+            dt_signed[k] = round((e.dt_sensor_to_br - t.dt_sensor_to_br) * 1e3, 5)
             if e.std_dt_ms:
                 dt_z[k] = round(dt_signed[k] / e.std_dt_ms, 2)
     print(f"\nerrors vs truth, seed {seed} (the reference IMU is the frame br):")

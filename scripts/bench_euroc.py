@@ -72,13 +72,13 @@ def main() -> None:
     res = _calibrate(args.data, args.overrides)
     sec = time.perf_counter() - t0
     e = res.extrinsics["cam0"]
-    rot = float(so3_log(torch.as_tensor(e.R_br_s).T @ torch.as_tensor(R_pub)).norm()) * 180 / np.pi
-    dp = (np.asarray(e.p_br_s) - p_pub) * 1e3
+    rot = float(so3_log(torch.as_tensor(e.R_br_sensor).T @ torch.as_tensor(R_pub)).norm()) * 180 / np.pi
+    dp = (np.asarray(e.p_br_sensor) - p_pub) * 1e3
     ks = (res.diagnostics.get("knot_spacing") or {}).get("knot_dt_s")
     print(f"T_cam0_imu vs published: rotation {rot:.4f} deg, translation {np.linalg.norm(dp):.3f} mm {dp.round(2)}, "
-          f"dt {e.dt_s_to_br * 1e3:+.4f} +- {e.std_dt_ms:.4f} ms, knots {ks} s, {sec:.1f} s")
+          f"dt {e.dt_sensor_to_br * 1e3:+.4f} +- {e.std_dt_ms:.4f} ms, knots {ks} s, {sec:.1f} s")
     out = {"seconds": round(sec, 1), "rot_err_deg": round(rot, 4), "p_err_mm": round(float(np.linalg.norm(dp)), 3),
-           "dt_ms": round(e.dt_s_to_br * 1e3, 4), "dt_std_ms": None if e.std_dt_ms is None else round(e.std_dt_ms, 4),
+           "dt_ms": round(e.dt_sensor_to_br * 1e3, 4), "dt_std_ms": None if e.std_dt_ms is None else round(e.std_dt_ms, 4),
            "p_std_mm": None if e.std_p_mm is None else np.round(e.std_p_mm, 3).tolist(), "knot_dt_s": ks,
            "noise_factors": res.diagnostics.get("noise_scale")}
     out["rot_std_deg"] = None if e.std_rot_deg is None else np.round(e.std_rot_deg, 4).tolist()
@@ -88,11 +88,11 @@ def main() -> None:
         ra = _calibrate(args.data, [*args.overrides, "data.duration_s=37"])
         rb = _calibrate(args.data, [*args.overrides, "data.begin_s=35"])
         a, b = ra.extrinsics["cam0"], rb.extrinsics["cam0"]
-        diff = (np.asarray(a.p_br_s) - np.asarray(b.p_br_s)) * 1e3
+        diff = (np.asarray(a.p_br_sensor) - np.asarray(b.p_br_sensor)) * 1e3
         print(f"halves: p first - second {diff.round(2)} mm (|.| {np.linalg.norm(diff):.2f}), dt "
-              f"{a.dt_s_to_br * 1e3:+.4f} / {b.dt_s_to_br * 1e3:+.4f} ms")
+              f"{a.dt_sensor_to_br * 1e3:+.4f} / {b.dt_sensor_to_br * 1e3:+.4f} ms")
         out["p_half_diff_mm"] = diff.round(3).tolist()
-        out["dt_half_ms"] = [round(a.dt_s_to_br * 1e3, 4), round(b.dt_s_to_br * 1e3, 4)]
+        out["dt_half_ms"] = [round(a.dt_sensor_to_br * 1e3, 4), round(b.dt_sensor_to_br * 1e3, 4)]
         z = half_z_scores(ra, rb, "cam0")
         zh = half_z_scores(ra, rb, "cam0", hessian=True)
         for k, v in z.items():
@@ -150,8 +150,8 @@ def half_z_scores(ra, rb, cam: str, hessian: bool = False) -> dict:
         res = ra if r == "a" else rb
         s = {"rot": e.std_rot_deg, "p": e.std_p_mm, "dt": np.array([e.std_dt_ms])}
         std[r] = {k: (_hessian_std(res, names[k], v) if hessian else np.asarray(v)) for k, v in s.items()}
-    d_rot = so3_log(torch.as_tensor(a.R_br_s.T @ b.R_br_s)).numpy() * 180 / np.pi
-    d = {"rot": d_rot, "p": (a.p_br_s - b.p_br_s) * 1e3, "dt": np.array([(a.dt_s_to_br - b.dt_s_to_br) * 1e3])}
+    d_rot = so3_log(torch.as_tensor(a.R_br_sensor.T @ b.R_br_sensor)).numpy() * 180 / np.pi
+    d = {"rot": d_rot, "p": (a.p_br_sensor - b.p_br_sensor) * 1e3, "dt": np.array([(a.dt_sensor_to_br - b.dt_sensor_to_br) * 1e3])}
     return {k: d[k] / np.sqrt(std["a"][k] ** 2 + std["b"][k] ** 2) for k in d}
 
 

@@ -53,8 +53,8 @@ def _max_diff(a, b) -> float:
     d = 0.0
     for s, e in a.extrinsics.items():
         f = b.extrinsics[s]
-        d = max(d, float(np.abs(np.asarray(e.R_br_s) - np.asarray(f.R_br_s)).max()),
-                float(np.abs(np.asarray(e.p_br_s) - np.asarray(f.p_br_s)).max()), abs(e.dt_s_to_br - f.dt_s_to_br))
+        d = max(d, float(np.abs(np.asarray(e.R_br_sensor) - np.asarray(f.R_br_sensor)).max()),
+                float(np.abs(np.asarray(e.p_br_sensor) - np.asarray(f.p_br_sensor)).max()), abs(e.dt_sensor_to_br - f.dt_sensor_to_br))
     return d
 
 

@@ -45,10 +45,10 @@ def scenario(rig: str, duration_s: float):
 
 def z_scores(est, tru) -> np.ndarray:
     """Per component (rotation tangent x3, lever arm x3, offset) error / reported sigma."""
-    dR = so3_log(torch.as_tensor(est.R_br_s.T @ tru.R_br_s)).numpy()  # right perturbation, as the std devs
+    dR = so3_log(torch.as_tensor(est.R_br_sensor.T @ tru.R_br_sensor)).numpy()  # right perturbation, as the std devs
     z_r = np.degrees(dR) / est.std_rot_deg
-    z_p = (tru.p_br_s - est.p_br_s) * 1e3 / est.std_p_mm
-    z_t = (tru.dt_s_to_br - est.dt_s_to_br) * 1e3 / est.std_dt_ms
+    z_p = (tru.p_br_sensor - est.p_br_sensor) * 1e3 / est.std_p_mm
+    z_t = (tru.dt_sensor_to_br - est.dt_sensor_to_br) * 1e3 / est.std_dt_ms
     return np.concatenate([z_r, z_p, [z_t]])
 
 
@@ -76,9 +76,9 @@ def sweep(args) -> None:
                     "std_p_mm": round(float(np.linalg.norm(e.std_p_mm)), 4),
                     "std_rot_deg": round(float(np.linalg.norm(e.std_rot_deg)), 5),
                     "std_dt_ms": round(float(e.std_dt_ms), 5),
-                    "p_err_mm": round(float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3), 4),
-                    "rot_err_deg": round(float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy()))), 5),
-                    "dt_err_ms": round(float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3), 5)})
+                    "p_err_mm": round(float(np.linalg.norm(e.p_br_sensor - t.p_br_sensor) * 1e3), 4),
+                    "rot_err_deg": round(float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_sensor.T @ t.R_br_sensor)).numpy()))), 5),
+                    "dt_err_ms": round(float(abs(e.dt_sensor_to_br - t.dt_sensor_to_br) * 1e3), 5)})
         out.append(row)
         print(json.dumps(row), flush=True)
     print(json.dumps({"sweep": out, "duration_s": args.duration}))
@@ -108,9 +108,9 @@ def main() -> None:
                 if n == out.result.reference:
                     continue
                 t = truth.extrinsics[n]
-                rot = float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy())))
-                p = float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3)
-                dt = float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3)
+                rot = float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_sensor.T @ t.R_br_sensor)).numpy())))
+                p = float(np.linalg.norm(e.p_br_sensor - t.p_br_sensor) * 1e3)
+                dt = float(abs(e.dt_sensor_to_br - t.dt_sensor_to_br) * 1e3)
                 z = z_scores(e, t)
                 zs.append(z)
                 rows.append((rig, seed, n, rot, p, dt, float(np.abs(z).max())))

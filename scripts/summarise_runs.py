@@ -33,16 +33,16 @@ def _angle_deg(ra: np.ndarray, rb: np.ndarray) -> float:
 def summarise(runs: list) -> tuple[list[dict], dict]:
     """(rows, stats) of RunRecords: one flat dict per run, and the JSON summary."""
     sensors = sorted(set.intersection(*(set(r.result.extrinsics) for r in runs)))
-    mean_r = {s: mean_rotation(np.stack([np.asarray(r.result.extrinsics[s].R_br_s) for r in runs])) for s in sensors}
+    mean_r = {s: mean_rotation(np.stack([np.asarray(r.result.extrinsics[s].R_br_sensor) for r in runs])) for s in sensors}
     rows = []
     for r in runs:
         row = {"run": str(r.path), "overrides": " ".join(r.overrides),
                "seconds": round(float(sum(v for k, v in r.timings.items() if k.endswith("_s"))), 3) if r.timings else None}
         for s in sensors:
             e = r.result.extrinsics[s]
-            p = np.asarray(e.p_br_s, dtype=float) * 1e3
-            row.update({f"{s}.px_mm": p[0], f"{s}.py_mm": p[1], f"{s}.pz_mm": p[2], f"{s}.dt_ms": e.dt_s_to_br * 1e3,
-                        f"{s}.rot_from_mean_deg": _angle_deg(mean_r[s], np.asarray(e.R_br_s))})
+            p = np.asarray(e.p_br_sensor, dtype=float) * 1e3
+            row.update({f"{s}.px_mm": p[0], f"{s}.py_mm": p[1], f"{s}.pz_mm": p[2], f"{s}.dt_ms": e.dt_sensor_to_br * 1e3,
+                        f"{s}.rot_from_mean_deg": _angle_deg(mean_r[s], np.asarray(e.R_br_sensor))})
         for s, err in (r.errors or {}).items():
             if isinstance(err, dict):
                 for k, v in err.items():

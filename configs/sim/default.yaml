@@ -1,7 +1,7 @@
 # Default simulated scenario (mirrors ekalibr_torch.sim.Scenario; load with ekalibr_torch.sim.load_scenario).
 # DAVIS346-like stereo event rig with two IMUs, 4x11 asymmetric circle grid (50 mm, radius 20 mm), 30 s hand-held
 # at 1 rad/s RMS; IMU triads aligned (SO3_AtoG = I, as eKalibr models them; see misaligned_triads.yaml).
-# Conventions: q_* are (w, x, y, z); p_* metres; dt_s_to_br seconds with t_br = t_s + dt; dist in OpenCV order.
+# Conventions: q_* are (w, x, y, z); p_* metres; dt_sensor_to_br seconds with t_br = t_sensor + dt; dist in OpenCV order.
 name: davis346_stereo_imu
 duration_s: 30.0
 start_s: 0.5

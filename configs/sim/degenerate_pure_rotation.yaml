@@ -1,5 +1,5 @@
 # Degenerate motion 'pure_rotation' (10 s) for testing observability diagnostics.
-# Conventions: q_* are (w, x, y, z); p_* metres; dt_s_to_br seconds with t_br = t_s + dt; dist in OpenCV order.
+# Conventions: q_* are (w, x, y, z); p_* metres; dt_sensor_to_br seconds with t_br = t_sensor + dt; dist in OpenCV order.
 name: davis346_pure_rotation
 duration_s: 10.0
 start_s: 0.5

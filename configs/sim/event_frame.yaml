@@ -1,5 +1,5 @@
 # One event camera, one frame camera (20 Hz, 4 ms exposure) and one IMU watching the 4x11 asymmetric grid.
-# Conventions: q_* are (w, x, y, z); p_* metres; dt_s_to_br seconds with t_br = t_s + dt; dist in OpenCV order.
+# Conventions: q_* are (w, x, y, z); p_* metres; dt_sensor_to_br seconds with t_br = t_sensor + dt; dist in OpenCV order.
 name: davis346_event_frame_imu
 duration_s: 30.0
 start_s: 0.5

@@ -1,7 +1,7 @@
 # IMU-only rig (no camera): three IMUs (200, 200, 400 Hz) on one body, 30 s hand-held at 1 rad/s RMS.
 # The IMU-only multi-IMU calibration (ekalibr_torch.calib.multi_imu) runs on it:
 #   ekalibr-torch data.scenario=configs/sim/imu_only_three.yaml data.detections=truth
-# Conventions as configs/sim/default.yaml (q_* are w, x, y, z; p_* metres; t_br = t_s + dt).
+# Conventions as configs/sim/default.yaml (q_* are w, x, y, z; p_* metres; t_br = t_sensor + dt).
 name: three_imus_no_camera
 duration_s: 30.0
 start_s: 0.5

@@ -2,7 +2,7 @@
 # (SO3_AtoG != I). eKalibr's model fixes SO3_AtoG = I, so with the default settings the rotation extrinsics
 # are biased by up to that misalignment; stages.batch.estimate_gyro_rotation=true frees R_g_a (weakly observable).
 # Otherwise identical to default.yaml (load with ekalibr_torch.sim.load_scenario, or data.scenario=... in the pipeline).
-# Conventions: q_* are (w, x, y, z); p_* metres; dt_s_to_br seconds with t_br = t_s + dt; dist in OpenCV order.
+# Conventions: q_* are (w, x, y, z); p_* metres; dt_sensor_to_br seconds with t_br = t_sensor + dt; dist in OpenCV order.
 name: davis346_stereo_imu_misaligned_triads
 duration_s: 30.0
 start_s: 0.5

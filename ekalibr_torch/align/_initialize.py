@@ -22,6 +22,7 @@ from typing import Mapping
 
 import torch
 
+from ekalibr_torch._deprecated import renamed_fields
 from ekalibr_torch.align._camera import (CameraPoses, align_camera_rotation, board_poses, refine_world_spline,
                                          rotate_spline)
 from ekalibr_torch.align._gyro import align_imu_rotation, fit_gyro_spline
@@ -34,14 +35,16 @@ from ekalibr_torch.spline import SO3Spline
 Tensor = torch.Tensor
 
 
+@renamed_fields(estimate_time_offsets="optimize_time_offsets", time_padding_s="time_offset_padding_s",
+                pnp_min_points="min_pnp_points")
 @dataclass(frozen=True)
 class InitConfig:
     """Settings of :func:`initialize` (defaults = eKalibr's where it has one).
 
     Attributes:
         knot_dt_s: SO(3) knot spacing (2.5 x decay = 0.05 s).
-        estimate_time_offsets: estimate dt_bi_to_br / dt_cj_to_br (eKalibr OptTemporalParams).
-        max_lag_s: cross-correlation search range. time_padding_s: margin kept inside the spline range
+        optimize_time_offsets: estimate dt_bi_to_br / dt_cj_to_br (eKalibr OptTemporalParams).
+        max_lag_s: cross-correlation search range. time_offset_padding_s: margin kept inside the spline range
             (eKalibr TimeOffsetPadding 0.1 s).
         pair_dt_s: hand-eye / visual-inertial pose-pair spacing (eKalibr 5 poses ~ 0.1 s).
         refine_max_pair_dt_s: longest pairs used in the continuous hand-eye refinement.
@@ -61,13 +64,16 @@ class InitConfig:
         use_pose_covariance: weight the camera hand-eye refinement by each PnP pose's own rotation
             covariance (tilt of a small board ~10x less certain than its roll).
         max_position_std: lever arms with a larger predicted std [m] are unobservable (raise).
-        pnp_min_points, pnp_max_rms_px: PnP acceptance.
+        min_pnp_points, pnp_max_rms_px: PnP acceptance.
+
+    The names are those of the batch and multi-camera configs; the former names estimate_time_offsets,
+    time_padding_s and pnp_min_points are still accepted with a DeprecationWarning.
     """
 
     knot_dt_s: float = 0.05
-    estimate_time_offsets: bool = True
+    optimize_time_offsets: bool = True
     max_lag_s: float = 0.5
-    time_padding_s: float = 0.1
+    time_offset_padding_s: float = 0.1
     pair_dt_s: float = 0.1
     refine_max_pair_dt_s: float = 1.0
     handeye_min_pairs: int = 15
@@ -83,7 +89,7 @@ class InitConfig:
     estimate_gyro_bias: bool = True
     use_pose_covariance: bool = True
     max_position_std: float = 0.02
-    pnp_min_points: int = 8
+    min_pnp_points: int = 8
     pnp_max_rms_px: float = 3.0
 
 
@@ -116,7 +122,7 @@ def _to_poses(name, obs, cameras, cfg: InitConfig) -> CameraPoses:
     if isinstance(obs, GridDetections):
         if cameras is None or name not in cameras:
             raise ConfigError(f"initialize: detections of {name!r} need its camera model (cameras[{name!r}])")
-        return board_poses(obs, cameras[name], cfg.pnp_min_points, cfg.pnp_max_rms_px)
+        return board_poses(obs, cameras[name], cfg.min_pnp_points, cfg.pnp_max_rms_px)
     raise ConfigError(f"initialize: {name!r}: expected GridDetections or CameraPoses, got {type(obs).__name__}")
 
 
@@ -160,8 +166,8 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
         est.poses[c] = _to_poses(c, obs[c], cameras, cfg)
     diag["timings_s"]["pnp"] = time.perf_counter() - tic
     tic = time.perf_counter()
-    cam_kw = dict(estimate_time_offset=cfg.estimate_time_offsets, pair_dt_s=cfg.pair_dt_s, max_lag_s=cfg.max_lag_s,
-                  pad_s=cfg.time_padding_s, min_pairs=cfg.handeye_min_pairs, min_sv3=cfg.handeye_min_sv3,
+    cam_kw = dict(estimate_time_offset=cfg.optimize_time_offsets, pair_dt_s=cfg.pair_dt_s, max_lag_s=cfg.max_lag_s,
+                  pad_s=cfg.time_offset_padding_s, min_pairs=cfg.handeye_min_pairs, min_sv3=cfg.handeye_min_sv3,
                   min_sv_ratio=cfg.handeye_min_sv_ratio, refine_max_pair_dt_s=cfg.refine_max_pair_dt_s,
                   estimate_gyro_bias=cfg.estimate_gyro_bias and bool(cam_names),
                   use_pose_covariance=cfg.use_pose_covariance)
@@ -198,8 +204,8 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     for n in names[1:]:
         t_i, g_i, _ = imu[n]
         with torch.no_grad():
-            R, dt, d = align_imu_rotation(spline_b0, t_i, g_i, estimate_time_offset=cfg.estimate_time_offsets,
-                                          max_lag_s=cfg.max_lag_s, pad_s=cfg.time_padding_s, ref_t_ns=t_r,
+            R, dt, d = align_imu_rotation(spline_b0, t_i, g_i, estimate_time_offset=cfg.optimize_time_offsets,
+                                          max_lag_s=cfg.max_lag_s, pad_s=cfg.time_offset_padding_s, ref_t_ns=t_r,
                                           ref_gyro=g_ref, estimate_gyro_bias=cfg.estimate_gyro_bias)
         est.R_br_bi[n], est.dt_bi_to_br[n] = R, float(dt)
         est.gyro_bias[n] = d.pop("gyro_bias", torch.zeros(3, dtype=torch.float64))
@@ -214,7 +220,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
         for c in cam_names:
             p = est.poses[c]
             t_s = p.t_ns.double() * 1e-9 + est.dt_cj_to_br[c]
-            ok = (t_s >= spline_b0.t_min_ns * 1e-9 + cfg.time_padding_s) & (t_s < spline_b0.t_max_ns * 1e-9 - cfg.time_padding_s)
+            ok = (t_s >= spline_b0.t_min_ns * 1e-9 + cfg.time_offset_padding_s) & (t_s < spline_b0.t_max_ns * 1e-9 - cfg.time_offset_padding_s)
             with torch.no_grad():
                 R_b = spline_b0.rotation(t_s[ok])
             m = m + (p.R_w_c[ok] @ est.R_br_cj[c].T @ R_b.transpose(-1, -2)).sum(0)
@@ -226,7 +232,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
             sig_g = rig_data.imus[ref].gyro_noise_density * rig_data.imus[ref].rate_hz ** 0.5
             spline, d = refine_world_spline(spline, t_r, g_ref, [(est.poses[c], est.R_br_cj[c], est.dt_cj_to_br[c])
                                                                for c in cam_names], sigma_gyro=sig_g,
-                                            sigma_rot=cfg.camera_rotation_sigma, pad_s=cfg.time_padding_s)
+                                            sigma_rot=cfg.camera_rotation_sigma, pad_s=cfg.time_offset_padding_s)
             diag["world_spline"] = d
     est.spline = spline
     diag["timings_s"]["world_spline"] = time.perf_counter() - tic
@@ -240,7 +246,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     if len(names) >= 2:
         try:
             ia = InertialAlignment([imu[n][0] for n in names], [est.dt_bi_to_br[n] for n in names],
-                                   t_range_s=(rng[0] + cfg.time_padding_s, rng[1] - cfg.time_padding_s),
+                                   t_range_s=(rng[0] + cfg.time_offset_padding_s, rng[1] - cfg.time_offset_padding_s),
                                    block_s=cfg.inertial_block_s, quadrature=cfg.quadrature, accel_noise_density=sig_a,
                                    gravity_norm=cfg.gravity_norm, max_position_std=cfg.max_position_std)
             with torch.no_grad():
@@ -268,7 +274,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
                                       rng, pair_dt_s=cfg.pair_dt_s, quadrature=cfg.quadrature,
                                       accel_noise_density=sig_a, camera_position_sigma=cfg.camera_position_sigma,
                                       gravity_norm=cfg.gravity_norm, estimate_accel_bias=cfg.estimate_accel_bias,
-                                      max_position_std=cfg.max_position_std, pad_s=cfg.time_padding_s)
+                                      max_position_std=cfg.max_position_std, pad_s=cfg.time_offset_padding_s)
         with torch.no_grad():
             res = via(spline, accels, Rs, [est.poses[c].p_w_c for c in cam_names])
         for j, c in enumerate(cam_names):

@@ -7,15 +7,9 @@ with one real FFT; the peak is refined by the vertex of the parabola through it 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
+from ekalibr_torch._device import to_numpy as _as_np
 from ekalibr_torch.errors import UnobservableError
-
-
-def _as_np(x) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().double().numpy()
-    return np.asarray(x, dtype=np.float64)
 
 
 def xcorr_time_offset(t_a, x_a, t_b, x_b, max_lag_s: float = 0.5, step_s: float | None = None,

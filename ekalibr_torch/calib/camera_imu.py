@@ -14,12 +14,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ekalibr_torch._device import to_numpy as _np
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.calib.unobservable import batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
-from ekalibr_torch.sensors.models import model_name
+from ekalibr_torch.sensors.models import model_name, projector as _projector
 
 
 @dataclass
@@ -229,10 +230,6 @@ def save_initial_state(state: InitialState, folder) -> None:
     atomic_write_bytes(Path(folder) / "so3_spline.npz", buf.getvalue())
 
 
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().double().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
-
-
 def camera_calibration(model) -> CameraCalibration:
     kind = model_name(model)
     return CameraCalibration(int(model.width), int(model.height), _np(model.intrinsics), _np(model.distortion), kind)
@@ -310,8 +307,8 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     if missing:
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
-    icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
-                      time_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
+    icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, optimize_time_offsets=cfg.optimize_time_offsets,
+                      time_offset_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
     est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
@@ -329,13 +326,6 @@ class BatchOutput:
     result: CalibrationResult
     extras: dict = field(default_factory=dict)
     summaries: list = field(default_factory=list)
-
-
-def _projector(model):
-    """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
-    from ekalibr_torch.sensors.models import projector
-
-    return projector(model)
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):
@@ -546,9 +536,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         if poses is None:
             poses = board_poses(rig.detections[c], cameras[c])
         pdev = poses.p_w_c.device  # the board poses come from OpenCV (CPU): combine there, then move
-        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s, device=pdev),
-                                            torch.as_tensor(ex.p_br_s, device=pdev))
-        pos_costs.append(PositionCost(torch.as_tensor(t_c).to(dev) + int(round(ex.dt_s_to_br * 1e9)), on(p_c), pos0, weight=10.0,
+        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_sensor, device=pdev),
+                                            torch.as_tensor(ex.p_br_sensor, device=pdev))
+        pos_costs.append(PositionCost(torch.as_tensor(t_c).to(dev) + int(round(ex.dt_sensor_to_br * 1e9)), on(p_c), pos0, weight=10.0,
                                       name=f"position {c}"))
     imu = {n: rig.imus[n] for n in imu_names}
     step = {n: max(1, int(imu[n].rate_hz // cfg.imu_rate_hz)) for n in imu_names}
@@ -603,9 +593,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     cur = {"so3": so3_spline.knot_quaternions().detach().to(dtype), "pos": pos_knots.detach(), "g": g0}
     for n in imu_names:
         e, ic = res0.extrinsics[n], res0.imus[n]
-        cur[("R", n)] = on(e.R_br_s)
-        cur[("p", n)] = on(e.p_br_s)
-        cur[("dt", n)] = on(float(e.dt_s_to_br))
+        cur[("R", n)] = on(e.R_br_sensor)
+        cur[("p", n)] = on(e.p_br_sensor)
+        cur[("dt", n)] = on(float(e.dt_sensor_to_br))
         nk = bias_w[n].shape[1] if n in bias_w else 1
         cur[("bg", n)] = on(ic.gyro_bias).repeat(nk)
         cur[("ba", n)] = on(ic.accel_bias).repeat(nk)
@@ -614,9 +604,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         cur[("Rga", n)] = on(ic.R_g_a)
     for c in cam_names:
         e = res0.extrinsics[c]
-        cur[("R", c)] = on(e.R_br_s)
-        cur[("p", c)] = on(e.p_br_s)
-        cur[("dt", c)] = on(float(e.dt_s_to_br))
+        cur[("R", c)] = on(e.R_br_sensor)
+        cur[("p", c)] = on(e.p_br_sensor)
+        cur[("dt", c)] = on(float(e.dt_sensor_to_br))
     fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype, dev)
     if fixed_by_prior:
         say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")

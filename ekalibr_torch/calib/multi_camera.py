@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ekalibr_torch._device import to_numpy as _np
 from ekalibr_torch.calib.camera_imu import camera_calibration
 from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
 from ekalibr_torch.data import RigData
@@ -42,6 +43,7 @@ from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError
 from ekalibr_torch.lie import matrix_to_quat, so3_exp, so3_log
 from ekalibr_torch.optim import Cost
+from ekalibr_torch.sensors.models import projector as _projector
 
 Tensor = torch.Tensor
 _NS = 1_000_000_000
@@ -178,8 +180,8 @@ class MultiCameraResult(CalibrationResult):
 def relative_to(result: CalibrationResult, reference: str) -> CalibrationResult:
     """The same calibration with every extrinsic re-expressed relative to sensor ``reference``.
 
-    R_ref_s = R_br_ref^T R_br_s, p_ref_s = R_br_ref^T (p_br_s - p_br_ref), dt_s_to_ref = dt_s_to_br -
-    dt_ref_to_br (since t_br = t_s + dt_s_to_br = t_ref + dt_ref_to_br). Std devs are dropped (they do not
+    R_ref_sensor = R_br_ref^T R_br_sensor, p_ref_sensor = R_br_ref^T (p_br_sensor - p_br_ref), dt_sensor_to_ref = dt_sensor_to_br -
+    dt_ref_to_br (since t_br = t_sensor + dt_sensor_to_br = t_ref + dt_ref_to_br). Std devs are dropped (they do not
     transform independently). Used to compare a camera-only result with a simulator truth given relative to
     an IMU.
     """
@@ -188,7 +190,7 @@ def relative_to(result: CalibrationResult, reference: str) -> CalibrationResult:
     e0 = result.extrinsics[reference]
     ex = {}
     for n, e in result.extrinsics.items():
-        ex[n] = Extrinsic(e0.R_br_s.T @ e.R_br_s, e0.R_br_s.T @ (e.p_br_s - e0.p_br_s), e.dt_s_to_br - e0.dt_s_to_br)
+        ex[n] = Extrinsic(e0.R_br_sensor.T @ e.R_br_sensor, e0.R_br_sensor.T @ (e.p_br_sensor - e0.p_br_sensor), e.dt_sensor_to_br - e0.dt_sensor_to_br)
     ex[reference] = Extrinsic()
     g = None if result.gravity_w is None else np.array(result.gravity_w)
     return CalibrationResult(reference, ex, dict(result.cameras), dict(result.imus), g, dict(result.residual_stats),
@@ -589,17 +591,6 @@ def _absolute_alignment(so3, pos, t_ns: Tensor, R_w_c: Tensor, p_w_c: Tensor) ->
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().double().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
-
-
-def _projector(model):
-    """Detached projection p_c (M, 3) -> (uv (M, 2), valid (M,)) with the camera's fixed intrinsics."""
-    from ekalibr_torch.sensors.models import projector
-
-    return projector(model)
-
-
 def _poses_in_reference(poses, R_r_c: Tensor, p_r_c: Tensor, dt_s: float):
     """Camera poses mapped to the reference frame: (t on the r clock (int64 ns), R_w_r, p_w_r)."""
     R_w_r = poses.R_w_c @ R_r_c.T
@@ -612,8 +603,8 @@ def _reference_of(result: CalibrationResult, names: list[str]) -> str:
     else result.reference if that is a camera."""
     for n in [result.reference] + names:
         e = result.extrinsics.get(n)
-        if n in names and e is not None and np.allclose(e.R_br_s, np.eye(3), atol=1e-12) and not e.p_br_s.any() \
-                and e.dt_s_to_br == 0:
+        if n in names and e is not None and np.allclose(e.R_br_sensor, np.eye(3), atol=1e-12) and not e.p_br_sensor.any() \
+                and e.dt_sensor_to_br == 0:
             return n
     if result.reference in names:
         return result.reference
@@ -750,8 +741,8 @@ def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfi
             if e is None:
                 raise ConfigError(f"calibrate_multi_camera(initial=...): the initial estimate has no extrinsics "
                                   f"for {c!r}")
-            R_cr_cj[c], p_cr_cj[c] = torch.as_tensor(e.R_br_s, dtype=dtype), torch.as_tensor(e.p_br_s, dtype=dtype)
-            dt_cj_to_cr[c] = float(e.dt_s_to_br)
+            R_cr_cj[c], p_cr_cj[c] = torch.as_tensor(e.R_br_sensor, dtype=dtype), torch.as_tensor(e.p_br_sensor, dtype=dtype)
+            dt_cj_to_cr[c] = float(e.dt_sensor_to_br)
     # ----------------------------------------------------------------------- splines from every camera
     t_all, R_all, p_all, mapped = [], [], [], []
     for c in names:

@@ -30,9 +30,9 @@ def repeatability(results: list[CalibrationResult]) -> dict:
     for r in results[1:]:
         names &= set(r.extrinsics)
     for n in sorted(names):
-        rs = np.stack([r.extrinsics[n].R_br_s for r in results])
-        ps = np.stack([r.extrinsics[n].p_br_s for r in results]) * 100.0
-        ts = np.array([r.extrinsics[n].dt_s_to_br for r in results]) * 1e3
+        rs = np.stack([r.extrinsics[n].R_br_sensor for r in results])
+        ps = np.stack([r.extrinsics[n].p_br_sensor for r in results]) * 100.0
+        ts = np.array([r.extrinsics[n].dt_sensor_to_br for r in results]) * 1e3
         rm = mean_rotation(rs)
         dev = so3_log(torch.as_tensor(np.einsum("ji,kjl->kil", rm, rs))).numpy() * 180 / np.pi
         rv_mean = so3_log(torch.as_tensor(rm)).numpy() * 180 / np.pi

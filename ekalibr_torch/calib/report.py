@@ -28,9 +28,9 @@ def parameter_errors(result: CalibrationResult, truth: CalibrationResult) -> dic
         if name not in truth.extrinsics or name == result.reference:
             continue
         t = truth.extrinsics[name]
-        out[name] = {"rot_deg": _angle_deg(e.R_br_s, t.R_br_s),
-                     "p_mm": float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3),
-                     "dt_ms": float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3)}
+        out[name] = {"rot_deg": _angle_deg(e.R_br_sensor, t.R_br_sensor),
+                     "p_mm": float(np.linalg.norm(e.p_br_sensor - t.p_br_sensor) * 1e3),
+                     "dt_ms": float(abs(e.dt_sensor_to_br - t.dt_sensor_to_br) * 1e3)}
     if result.gravity_w is not None and truth.gravity_w is not None:
         g, gt = result.gravity_w, truth.gravity_w
         c = float(np.dot(g, gt) / (np.linalg.norm(g) * np.linalg.norm(gt)))
@@ -51,14 +51,14 @@ def _fmt3(v, scale=1.0, prec=3) -> str:
 def format_parameter_table(result: CalibrationResult, truth: CalibrationResult | None = None) -> str:
     """A fixed-width table: rotation vector (deg), translation (mm), time offset (ms) with 1-sigma, errors."""
     errs = parameter_errors(result, truth) if truth is not None else {}
-    lines = [f"reference frame br = {result.reference!r}; R_br_s as rotation vector [deg], p_br_s [mm], "
-             f"dt_s_to_br [ms] (t_br = t_s + dt)"]
+    lines = [f"reference frame br = {result.reference!r}; R_br_sensor as rotation vector [deg], p_br_sensor [mm], "
+             f"dt_sensor_to_br [ms] (t_br = t_sensor + dt)"]
     hdr = f"{'sensor':<18} {'rotation [deg]':<30} {'p [mm]':<30} {'dt [ms]':>9}"
     lines += [hdr, "-" * len(hdr)]
     for name, e in result.extrinsics.items():
         if name == result.reference:
             continue
-        lines.append(f"{name:<18} {_fmt3(_rotvec_deg(e.R_br_s)):<30} {_fmt3(e.p_br_s, 1e3, 2):<30} {e.dt_s_to_br * 1e3:+9.3f}")
+        lines.append(f"{name:<18} {_fmt3(_rotvec_deg(e.R_br_sensor)):<30} {_fmt3(e.p_br_sensor, 1e3, 2):<30} {e.dt_sensor_to_br * 1e3:+9.3f}")
         if e.std_rot_deg is not None or e.std_p_mm is not None or e.std_dt_ms is not None:
             s_r = _fmt3(e.std_rot_deg, 1.0, 4) if e.std_rot_deg is not None else "-"
             s_p = _fmt3(e.std_p_mm, 1.0, 3) if e.std_p_mm is not None else "-"

@@ -1,15 +1,17 @@
 """CalibrationResult: every estimated parameter of a rig, with standard deviations and diagnostics.
 
 Plain numpy inside (it is an output record, written to YAML and reports). Frames and names follow
-docs/conventions.md: every sensor s has R_br_s, p_br_s (its pose in the reference frame br) and
-dt_s_to_br (t_br = t_s + dt_s_to_br). The reference sensor has identity / zero.
+docs/conventions.md: every sensor has R_br_sensor, p_br_sensor (its pose in the reference frame br) and
+dt_sensor_to_br (t_br = t_sensor + dt_sensor_to_br). The reference sensor has identity / zero.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from ekalibr_torch._deprecated import deprecation_message, renamed_fields
 from ekalibr_torch.errors import ConfigError, ShapeError
 
 
@@ -20,32 +22,41 @@ def _vec(name: str, v, n: int) -> np.ndarray:
     return a
 
 
+@renamed_fields(R_br_s="R_br_sensor", p_br_s="p_br_sensor", dt_s_to_br="dt_sensor_to_br")
 @dataclass
 class Extrinsic:
     """Pose and time offset of one sensor relative to the reference frame br.
 
-    R_br_s (3, 3), p_br_s (3,) metres, dt_s_to_br seconds. std_*: 1-sigma uncertainties (rotation as a
-    right-perturbation tangent in degrees (3,), translation in mm (3,), offset in ms), None if unknown.
+    R_br_sensor (3, 3), p_br_sensor (3,) metres, dt_sensor_to_br seconds. std_*: 1-sigma uncertainties
+    (rotation as a right-perturbation tangent in degrees (3,), translation in mm (3,), offset in ms), None if
+    unknown. The former names R_br_s, p_br_s, dt_s_to_br (a trailing ``_s`` reads as seconds) still work,
+    with a DeprecationWarning.
     """
 
-    R_br_s: np.ndarray = field(default_factory=lambda: np.eye(3))
-    p_br_s: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    dt_s_to_br: float = 0.0
+    R_br_sensor: np.ndarray = field(default_factory=lambda: np.eye(3))
+    p_br_sensor: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    dt_sensor_to_br: float = 0.0
     std_rot_deg: np.ndarray | None = None
     std_p_mm: np.ndarray | None = None
     std_dt_ms: float | None = None
 
     def __post_init__(self) -> None:
-        self.R_br_s = np.asarray(self.R_br_s, dtype=np.float64)
-        if self.R_br_s.shape != (3, 3):
-            raise ShapeError(f"Extrinsic.R_br_s: expected (3, 3), got {self.R_br_s.shape}")
-        self.p_br_s = _vec("Extrinsic.p_br_s", self.p_br_s, 3)
-        self.dt_s_to_br = float(self.dt_s_to_br)
+        self.R_br_sensor = np.asarray(self.R_br_sensor, dtype=np.float64)
+        if self.R_br_sensor.shape != (3, 3):
+            raise ShapeError(f"Extrinsic.R_br_sensor: expected (3, 3), got {self.R_br_sensor.shape}")
+        self.p_br_sensor = _vec("Extrinsic.p_br_sensor", self.p_br_sensor, 3)
+        self.dt_sensor_to_br = float(self.dt_sensor_to_br)
+
+    def T_br_sensor(self) -> np.ndarray:
+        """(4, 4) homogeneous transform mapping sensor-frame points into br."""
+        t = np.eye(4)
+        t[:3, :3], t[:3, 3] = self.R_br_sensor, self.p_br_sensor
+        return t
 
     def T_br_s(self) -> np.ndarray:
-        t = np.eye(4)
-        t[:3, :3], t[:3, 3] = self.R_br_s, self.p_br_s
-        return t
+        """Deprecated name of :meth:`T_br_sensor`."""
+        warnings.warn(deprecation_message("Extrinsic", "T_br_s", "T_br_sensor"), DeprecationWarning, stacklevel=2)
+        return self.T_br_sensor()
 
 
 @dataclass
@@ -130,4 +141,4 @@ class CalibrationResult:
 
     def T_s1_s2(self, s1: str, s2: str) -> np.ndarray:
         """4x4 transform mapping points of sensor s2 into sensor s1."""
-        return np.linalg.inv(self.extrinsics[s1].T_br_s()) @ self.extrinsics[s2].T_br_s()
+        return np.linalg.inv(self.extrinsics[s1].T_br_sensor()) @ self.extrinsics[s2].T_br_sensor()

@@ -109,7 +109,7 @@ def segment_batch_inputs(detections: dict, extrinsics: dict, imu_data: dict, obs
     ``max_gap_s`` <= 0 (segmentation off) or there is no camera. ``extrinsics``: {sensor: Extrinsic} (offsets)."""
     if max_gap_s <= 0 or not detections:
         return None, None
-    dt = {n: e.dt_s_to_br for n, e in extrinsics.items()}
+    dt = {n: e.dt_sensor_to_br for n, e in extrinsics.items()}
     tl = break_timeline(detections, dt, max_gap_s, min_length_s)
     if len(tl.segments) < 2:
         return tl, None

@@ -228,11 +228,11 @@ def exportable(result) -> tuple[object, list[str]]:
             elif s in out.extrinsics:
                 e = out.extrinsics[s]
                 if v["kind"] == "lever_arm":
-                    e.p_br_s, e.std_p_mm = np.asarray(prior, dtype=np.float64), None
+                    e.p_br_sensor, e.std_p_mm = np.asarray(prior, dtype=np.float64), None
                 elif v["kind"] == "rotation":
-                    e.R_br_s, e.std_rot_deg = np.asarray(prior, dtype=np.float64).reshape(3, 3), None
+                    e.R_br_sensor, e.std_rot_deg = np.asarray(prior, dtype=np.float64).reshape(3, 3), None
                 elif v["kind"] == "time_offset":
-                    e.dt_s_to_br, e.std_dt_ms = float(prior), None
+                    e.dt_sensor_to_br, e.std_dt_ms = float(prior), None
         lines.append(f"  {v['parameter']}: {v['reason']}; fix: {v['fix']}")
     return out, lines
 
@@ -246,7 +246,7 @@ def neutral_prior(kind: str, sensor: str | None, initial) -> object:
     if kind == "time_offset":
         return 0.0
     if kind == "rotation" and initial is not None and sensor in initial.extrinsics:
-        return np.asarray(initial.extrinsics[sensor].R_br_s).tolist()
+        return np.asarray(initial.extrinsics[sensor].R_br_sensor).tolist()
     if kind == "gravity" and initial is not None and initial.gravity_w is not None:
         return np.asarray(initial.gravity_w).tolist()
     return None

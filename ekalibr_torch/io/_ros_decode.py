@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._images import mono_or_bgr
 
 _NS = 1_000_000_000
 #: ROS1 packed event (13 bytes).
@@ -398,36 +399,39 @@ def encode_imus(t_ns, gyro, accel, frame_id: str = "imu", cdr: bool = False,
 
 
 # ---------------------------------------------------------------------------------------------------- images
-_IMAGE_CHANNELS = {"mono8": 1, "8uc1": 1, "bgr8": 3, "8uc3": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4, "8uc4": 4}
+# encoding -> (channels, bytes per channel, channel order)
+_IMAGE_LAYOUTS = {"mono8": (1, 1, "bgr"), "8uc1": (1, 1, "bgr"), "mono16": (1, 2, "bgr"), "16uc1": (1, 2, "bgr"),
+                  "bgr8": (3, 1, "bgr"), "8uc3": (3, 1, "bgr"), "rgb8": (3, 1, "rgb"), "bgra8": (4, 1, "bgr"),
+                  "rgba8": (4, 1, "rgb"), "8uc4": (4, 1, "bgr")}
 
 
 def decode_image(raw, where: str, cdr: bool = False) -> tuple[int, np.ndarray]:
     """One ``sensor_msgs/Image`` -> (header stamp ns, (H, W) or (H, W, 3) uint8 BGR image, a copy).
 
-    Accepted encodings: mono8 / 8UC1, bgr8 / 8UC3, rgb8 (converted to BGR), bgra8 / rgba8 (alpha dropped).
+    Accepted encodings: mono8 / 8UC1, mono16 / 16UC1 (top 8 bits), bgr8 / 8UC3, rgb8 (converted to BGR),
+    bgra8 / rgba8 (alpha dropped); pixels as every reader gives them (io._images.mono_or_bgr).
     """
     c = _Cur(raw, where, cdr)
     stamp = c.header_stamp()
     h, w = c.unpack("II", 8, 4)
     enc = c.string()
-    c.u8()  # is_bigendian (irrelevant for 8-bit data)
+    big_endian = bool(c.u8())
     step = c.u32()
     data = c.blob()
     c.end(slack=3)
-    ch = _IMAGE_CHANNELS.get(enc.lower())
-    if ch is None:
+    layout = _IMAGE_LAYOUTS.get(enc.lower())
+    if layout is None:
         raise DataFormatError(f"{where}: image encoding {enc!r} is not supported; expected mono8 or bgr8 "
-                              f"(also rgb8, bgra8, rgba8)")
-    if h == 0 or w == 0 or step < w * ch or len(data) < step * h or h * w > (1 << 28):
+                              f"(also mono16, rgb8, bgra8, rgba8)")
+    ch, depth, order = layout
+    row = w * ch * depth
+    if h == 0 or w == 0 or step < row or len(data) < step * h or h * w > (1 << 28):
         raise DataFormatError(f"{where}: inconsistent image {w}x{h} {enc} step {step} with {len(data)} bytes")
-    img = np.frombuffer(data, dtype=np.uint8, count=step * h).reshape(h, step)[:, :w * ch].reshape(h, w, ch)
-    if ch == 1:
-        img = img[:, :, 0]
-    elif enc.lower().startswith("rgb"):
-        img = img[:, :, 2::-1]
-    elif ch == 4:
-        img = img[:, :, :3] if enc.lower().startswith("bgr") or enc.lower() == "8uc4" else img[:, :, 2::-1]
-    return stamp, np.array(img, order="C", copy=True)  # never a view of the (memory-mapped) message
+    rows = np.frombuffer(data, dtype=np.uint8, count=step * h).reshape(h, step)[:, :row]
+    dtype = np.dtype(np.uint8) if depth == 1 else np.dtype(">u2" if big_endian else "<u2")
+    img = np.ascontiguousarray(rows).view(dtype).reshape(h, w, ch)
+    native = img.astype(img.dtype.newbyteorder("="), copy=False)
+    return stamp, mono_or_bgr(native, where, order)  # a copy: never a view of the (memory-mapped) message
 
 
 def encode_image(stamp_ns: int, image: np.ndarray, seq: int = 0, frame_id: str = "cam", cdr: bool = False) -> bytes:
@@ -466,13 +470,7 @@ def decode_compressed_image(raw, where: str, cdr: bool = False) -> tuple[int, np
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if len(data) else None
     if img is None:
         raise DataFormatError(f"{where}: compressed image (format {fmt!r}) could not be decoded")
-    if img.dtype != np.uint8:
-        raise DataFormatError(f"{where}: compressed image is {img.dtype}, expected 8-bit mono or BGR")
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = img[:, :, :3]
-    elif img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
-    return stamp, np.ascontiguousarray(img)
+    return stamp, mono_or_bgr(img, f"{where} (compressed, format {fmt!r})")
 
 
 def encode_compressed_image(stamp_ns: int, image: np.ndarray, seq: int = 0, frame_id: str = "cam",

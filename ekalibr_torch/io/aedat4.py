@@ -28,6 +28,7 @@ import numpy as np
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
 from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors
+from ekalibr_torch.io._images import mono_or_bgr
 from ekalibr_torch.io._ros_decode import _gather
 from ekalibr_torch.io.rosbag import finish_rig, make_event_stream, make_frames, make_imu_samples
 
@@ -188,11 +189,7 @@ def decode_frame_packet(buf: bytes, where: str) -> tuple[int, int, int, np.ndarr
     if w <= 0 or h <= 0 or count != w * h * ch * depth:
         raise DataFormatError(f"{where}: frame {w}x{h}x{ch} (x{depth} bytes) does not match {count} pixel bytes")
     px = np.frombuffer(buf, dtype=np.uint8 if depth == 1 else "<u2", count=w * h * ch, offset=start)
-    if depth == 2:
-        px = (px >> 8).astype(np.uint8)
-    img = px.reshape(h, w, ch)
-    img = img[:, :, 0] if ch == 1 else img[:, :, :3]
-    return t, eb, ee, np.ascontiguousarray(img)
+    return t, eb, ee, mono_or_bgr(px.reshape(h, w, ch), where)
 
 
 @dataclass
@@ -393,15 +390,9 @@ def _assemble(streams, decoded, where, gravity_norm, imu_type, max_drop_fraction
     return finish_rig(where, log, imus=imus, events=events, frames=frames)
 
 
-def _bgr(px: np.ndarray, fmt: str) -> np.ndarray:
+def _bgr(px: np.ndarray, fmt: str, where: str = "aedat4 frame") -> np.ndarray:
     """The package's frame pixels as our Frames hold them: 8-bit mono or BGR (DV stores BGR; RGB is flipped)."""
-    if px.dtype != np.uint8:
-        px = (px >> 8).astype(np.uint8)
-    if px.ndim == 3:
-        px = px[:, :, 2::-1] if fmt.upper().startswith("RGB") else px[:, :, :3]
-        if px.shape[2] == 1:
-            px = px[:, :, 0]
-    return np.ascontiguousarray(px)
+    return mono_or_bgr(px, where, "rgb" if fmt.upper().startswith("RGB") else "bgr")
 
 
 def _read_ours(data: bytes, where: str, gravity_norm, imu_type, max_drop_fraction) -> RigData:

@@ -89,14 +89,14 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
     tree = {
         "Header": {"Software": "eKalibr", "Version": "1.0.0", "Address": "written by ekalibr_torch"},
         "EXTRI": {
-            "SO3_BiToBr": kv(imus, lambda n: _q_xyzw(ex[n].R_br_s)),
-            "POS_BiInBr": kv(imus, lambda n: _col(ex[n].p_br_s)),
-            "SO3_CjToBr": kv(cams, lambda n: _q_xyzw(ex[n].R_br_s)),
-            "POS_CjInBr": kv(cams, lambda n: _col(ex[n].p_br_s)),
+            "SO3_BiToBr": kv(imus, lambda n: _q_xyzw(ex[n].R_br_sensor)),
+            "POS_BiInBr": kv(imus, lambda n: _col(ex[n].p_br_sensor)),
+            "SO3_CjToBr": kv(cams, lambda n: _q_xyzw(ex[n].R_br_sensor)),
+            "POS_CjInBr": kv(cams, lambda n: _col(ex[n].p_br_sensor)),
         },
         "TEMPORAL": {
-            "TO_BiToBr": kv(imus, lambda n: float(ex[n].dt_s_to_br)),
-            "TO_CjToBr": kv(cams, lambda n: float(ex[n].dt_s_to_br)),
+            "TO_BiToBr": kv(imus, lambda n: float(ex[n].dt_sensor_to_br)),
+            "TO_CjToBr": kv(cams, lambda n: float(ex[n].dt_sensor_to_br)),
         },
         "INTRI": {"IMU": intri_imu, "Camera": intri_cam},
         "GRAVITY": _col(result.gravity_w if result.gravity_w is not None else np.array([0.0, 0.0, -9.81])),
@@ -173,7 +173,7 @@ def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
             yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: not an eKalibr parameter file ({type(exc).__name__}: {exc})") from None
     if reference is None:
-        zero = [k for k, e in ex.items() if np.allclose(e.R_br_s, np.eye(3)) and not e.p_br_s.any() and k in imus]
+        zero = [k for k, e in ex.items() if np.allclose(e.R_br_sensor, np.eye(3)) and not e.p_br_sensor.any() and k in imus]
         names = zero or sorted(imus) or sorted(cams) or sorted(ex)
         if not names:
             raise DataFormatError(f"{path}: an eKalibr parameter file without any sensor")
@@ -220,8 +220,8 @@ def kalibr_camchain_dict(result: CalibrationResult) -> dict:
                  "resolution": [int(c.width), int(c.height)], "rostopic": result.topic(n),
                  "cam_overlaps": [i for i in range(len(names)) if i != j]}
         if has_imu:
-            entry["T_cam_imu"] = _mat(np.linalg.inv(result.extrinsics[n].T_br_s()))
-            entry["timeshift_cam_imu"] = float(result.extrinsics[n].dt_s_to_br)
+            entry["T_cam_imu"] = _mat(np.linalg.inv(result.extrinsics[n].T_br_sensor()))
+            entry["timeshift_cam_imu"] = float(result.extrinsics[n].dt_sensor_to_br)
         if j > 0:
             entry["T_cn_cnm1"] = _mat(result.T_s1_s2(n, names[j - 1]))
         out[f"cam{j}"] = entry
@@ -236,10 +236,10 @@ def kalibr_imu_dict(result: CalibrationResult) -> dict:
         c = result.imus[n]
         e = result.extrinsics[n]
         identity = np.allclose(c.gyro_map, [1, 1, 1, 0, 0, 0]) and np.allclose(c.accel_map, [1, 1, 1, 0, 0, 0])
-        entry = {"T_i_b": _mat(np.linalg.inv(e.T_br_s())), "accelerometer_noise_density": c.accel_noise_density,
+        entry = {"T_i_b": _mat(np.linalg.inv(e.T_br_sensor())), "accelerometer_noise_density": c.accel_noise_density,
                  "accelerometer_random_walk": c.accel_random_walk, "gyroscope_noise_density": c.gyro_noise_density,
                  "gyroscope_random_walk": c.gyro_random_walk, "model": "calibrated" if identity else "scale-misalignment",
-                 "rostopic": result.topic(n), "time_offset": float(e.dt_s_to_br), "update_rate": float(c.rate_hz)}
+                 "rostopic": result.topic(n), "time_offset": float(e.dt_sensor_to_br), "update_rate": float(c.rate_hz)}
         if not identity:
             from ekalibr_torch.sensors.imu import upper_triangular
             m = lambda v: _mat(upper_triangular(torch.as_tensor(v)).numpy())  # noqa: E731

@@ -21,6 +21,7 @@ import numpy as np
 
 from ekalibr_torch.data import Frames, GridDetections, RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._images import mono_or_bgr
 from ekalibr_torch.io._common import (
     GRAVITY_NORM,
     DropCounts,
@@ -208,11 +209,7 @@ def _read_image(path: Path, where: str) -> np.ndarray:
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if img is None:
         raise DataFormatError(f"{where}: cannot read image {path}")
-    if img.dtype != np.uint8:
-        raise DataFormatError(f"{where}: image {path} is {img.dtype}; expected 8-bit mono or BGR")
-    if img.ndim == 3 and img.shape[2] == 4:
-        img = img[:, :, :3]
-    return np.ascontiguousarray(img)
+    return mono_or_bgr(img, f"{where}: image {path}")
 
 
 def _frames_from_list(t: np.ndarray, files: list[Path], name: str, where: str, log: dict) -> Frames:

@@ -112,9 +112,9 @@ def apply_kalibr_inputs(kcfg, data) -> list[str]:
                 e = chain.extrinsics.get(f)
                 if e is None:
                     raise ConfigError(f"data.kalibr.camchain_priors: {path} has no T_cam_imu for {f}")
-                priors += [SpatTempPrior("rotation", n, rig.reference_imu, e.R_br_s),
-                           SpatTempPrior("position", n, rig.reference_imu, e.p_br_s),
-                           SpatTempPrior("time_offset", n, rig.reference_imu, float(e.dt_s_to_br))]
+                priors += [SpatTempPrior("rotation", n, rig.reference_imu, e.R_br_sensor),
+                           SpatTempPrior("position", n, rig.reference_imu, e.p_br_sensor),
+                           SpatTempPrior("time_offset", n, rig.reference_imu, float(e.dt_sensor_to_br))]
             data.extra["priors"] = priors
             msgs.append(f"data.kalibr.camchain_priors: {len(priors)} priors (rotation, position, time offset of "
                         f"{sorted(m.values())} relative to {rig.reference_imu})")

@@ -73,7 +73,7 @@ class GroundTruth:
         return evaluate_pose(self.so3_spline, self.pos_spline, np.atleast_1d(t_s))
 
     def extrinsics(self, name: str) -> tuple[np.ndarray, np.ndarray, float]:
-        """(R_br_s, p_br_s, dt_s_to_br) of a sensor."""
+        """(R_br_sensor, p_br_sensor, dt_sensor_to_br) of a sensor."""
         if name in self.imus:
             s = self.imus[name]
             return s.R_br_bi, s.p_br_bi, s.dt_bi_to_br
@@ -84,11 +84,11 @@ class GroundTruth:
 
     def sensor_pose(self, name: str, t) -> tuple[np.ndarray, np.ndarray]:
         """(R_w_s, p_w_s) of sensor ``name`` at times on *its own* clock (int64 ns or float seconds)."""
-        R_br_s, p_br_s, dt = self.extrinsics(name)
+        R_br_sensor, p_br_sensor, dt = self.extrinsics(name)
         t = np.asarray(t)
         t_s = (t * 1e-9 if t.dtype.kind in "iu" else t.astype(np.float64)) + dt
         R, p = evaluate_pose(self.so3_spline, self.pos_spline, np.atleast_1d(t_s))
-        return R @ R_br_s, p + R @ p_br_s
+        return R @ R_br_sensor, p + R @ p_br_sensor
 
 
 @dataclass

@@ -240,11 +240,11 @@ def evaluate_pose(so3: SO3Spline, pos: RnSpline, t_s: np.ndarray) -> tuple[np.nd
     return np.concatenate(Rs), np.concatenate(ps)
 
 
-def sensor_pose(so3: SO3Spline, pos: RnSpline, t_sensor_s: np.ndarray, dt_s_to_br: float,
-                R_br_s: np.ndarray, p_br_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(R_w_s, p_w_s) of a sensor at its own clock times (seconds): T_w_br(t + dt) T_br_s."""
-    R, p = evaluate_pose(so3, pos, np.asarray(t_sensor_s, dtype=np.float64) + dt_s_to_br)
-    return R @ R_br_s, p + R @ p_br_s
+def sensor_pose(so3: SO3Spline, pos: RnSpline, t_sensor_s: np.ndarray, dt_sensor_to_br: float,
+                R_br_sensor: np.ndarray, p_br_sensor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R_w_s, p_w_s) of a sensor at its own clock times (seconds): T_w_br(t + dt) T_br_sensor."""
+    R, p = evaluate_pose(so3, pos, np.asarray(t_sensor_s, dtype=np.float64) + dt_sensor_to_br)
+    return R @ R_br_sensor, p + R @ p_br_sensor
 
 
 __all__ = ["TrajectoryDesign", "build_splines", "evaluate_pose", "sensor_pose"]

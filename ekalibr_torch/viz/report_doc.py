@@ -95,9 +95,9 @@ def report_html(result, truth=None, extras: dict | None = None, detections: dict
     for name, x in result.extrinsics.items():
         if name == result.reference:
             continue
-        rv = _rotvec_deg(x.R_br_s)
-        cells = [f'<td class="l">{e(name)}</td>'] + [_num(v, 4) for v in rv] + [_num(v * 1e3, 3) for v in x.p_br_s]
-        cells.append(_num(x.dt_s_to_br * 1e3, 4))
+        rv = _rotvec_deg(x.R_br_sensor)
+        cells = [f'<td class="l">{e(name)}</td>'] + [_num(v, 4) for v in rv] + [_num(v * 1e3, 3) for v in x.p_br_sensor]
+        cells.append(_num(x.dt_sensor_to_br * 1e3, 4))
         std = (list(x.std_rot_deg) if x.std_rot_deg is not None else [np.nan] * 3) + \
               (list(x.std_p_mm) if x.std_p_mm is not None else [np.nan] * 3) + \
               [x.std_dt_ms if x.std_dt_ms is not None else np.nan]
@@ -107,7 +107,7 @@ def report_html(result, truth=None, extras: dict | None = None, detections: dict
                                if "rot_deg" in er else "-") + "</td>")
         rows.append(f'<tr data-sensor="{e(name)}">' + "".join(cells) + "</tr>")
     parts.append(f'<section id="parameters"><h2>Parameters</h2><p>reference frame br = {e(result.reference)}; '
-                 "R_br_s as a rotation vector [deg], p_br_s [mm], dt_s_to_br [ms] with t_br = t_s + dt; 1 sigma as "
+                 "R_br_sensor as a rotation vector [deg], p_br_sensor [mm], dt_sensor_to_br [ms] with t_br = t_sensor + dt; 1 sigma as "
                  "rx/ry/rz [deg] / px/py/pz [mm] / dt [ms]</p>" + _table(
                      ["sensor", "rx", "ry", "rz", "px", "py", "pz", "dt", "1 sigma", "error vs truth"], rows,
                      "extrinsics"))

@@ -5,7 +5,7 @@ Entity tree (frame names follow docs/conventions.md):
     world/gravity                    gravity arrow at the board origin (static, scaled to 0.1 m per g)
     world/trajectory                 the reference-body path p_w_br(t) (static line strip)
     world/br                         T_w_br(t) on the ``time`` timeline
-    world/br/<sensor>                each sensor's extrinsic T_br_s (static); cameras carry a pinhole
+    world/br/<sensor>                each sensor's extrinsic T_br_sensor (static); cameras carry a pinhole
     cams/<camera>/detections         observed board points per observation time (2-D)
     cams/<camera>/frontend/...       with ``frontend``: the event front end's intermediate images per kept window,
                                      in the same 2-D space as the detections (``viz.frontend_log``):
@@ -75,7 +75,7 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
         rec.log("world/gravity", rr.Arrows3D(origins=[[0, 0, 0]], vectors=[g], colors=[255, 200, 0]), static=True)
     for name, ex in result.extrinsics.items():
         ent = f"world/br/{_safe(name)}"
-        rec.log(ent, rr.Transform3D(translation=ex.p_br_s, quaternion=_xyzw(ex.R_br_s)), static=True)
+        rec.log(ent, rr.Transform3D(translation=ex.p_br_sensor, quaternion=_xyzw(ex.R_br_sensor)), static=True)
         rec.log(ent, rr.TransformAxes3D(0.03) if hasattr(rr, "TransformAxes3D") else rr.Points3D([[0, 0, 0]]), static=True)
         cam = result.cameras.get(name)
         if cam is not None:

@@ -66,5 +66,5 @@ def test_batch_on_cuda_equals_cpu(small):
     a = batch_optimize(rig, cams, init, cfg, device="cpu").result
     b = batch_optimize(rig, cams, init, cfg, device="cuda").result
     for s in a.extrinsics:
-        np.testing.assert_allclose(b.extrinsics[s].p_br_s, a.extrinsics[s].p_br_s, atol=1e-9)
-        np.testing.assert_allclose(b.extrinsics[s].R_br_s, a.extrinsics[s].R_br_s, atol=1e-10)
+        np.testing.assert_allclose(b.extrinsics[s].p_br_sensor, a.extrinsics[s].p_br_sensor, atol=1e-9)
+        np.testing.assert_allclose(b.extrinsics[s].R_br_sensor, a.extrinsics[s].R_br_sensor, atol=1e-10)

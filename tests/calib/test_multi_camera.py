@@ -63,10 +63,10 @@ def test_stereo_extrinsics_and_time_offset_match_truth(sim, calibrated):
     R_t, p_t, dt_t = true_relative(res.truth, ref, cam)
     e = out.extrinsics[cam]
     T = out.T_s1_s2(ref, cam)  # T_cr_cj
-    np.testing.assert_allclose(T[:3, :3], e.R_br_s, atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3], e.R_br_sensor, atol=1e-12)
     err_rot = _rotvec_deg(R_t.T @ T[:3, :3])  # right-perturbation tangent, as the std devs
     err_p_mm = (T[:3, 3] - p_t) * 1e3
-    err_dt_ms = (e.dt_s_to_br - dt_t) * 1e3
+    err_dt_ms = (e.dt_sensor_to_br - dt_t) * 1e3
     assert np.linalg.norm(err_rot) < 0.05, err_rot
     assert np.linalg.norm(err_p_mm) < 1.0, err_p_mm
     assert abs(err_dt_ms) < 0.1, err_dt_ms
@@ -78,15 +78,15 @@ def test_stereo_extrinsics_and_time_offset_match_truth(sim, calibrated):
     assert abs(err_dt_ms) < 4 * e.std_dt_ms, (err_dt_ms, e.std_dt_ms)
     # the reference camera defines the frame and the clock
     r = out.extrinsics[ref]
-    assert np.allclose(r.R_br_s, np.eye(3)) and not r.p_br_s.any() and r.dt_s_to_br == 0 and r.std_rot_deg is None
+    assert np.allclose(r.R_br_sensor, np.eye(3)) and not r.p_br_sensor.any() and r.dt_sensor_to_br == 0 and r.std_rot_deg is None
     # the noise model fits: whitened reprojection rms ~ 1 for both cameras
     for c in (ref, cam):
         st = out.residual_stats[f"reprojection {c}"]
         assert 0.9 < st["normalised_rms"] < 1.1 and abs(st["rms"] - NOISE_PX) < 0.03, st
     # the initial estimate (hand-eye + spline refit) is close enough for the batch
     ei = out.initial.extrinsics[cam]
-    assert np.linalg.norm(_rotvec_deg(R_t.T @ ei.R_br_s)) < 1.0
-    assert np.linalg.norm(ei.p_br_s - p_t) < 0.01 and abs(ei.dt_s_to_br - dt_t) < 5e-3
+    assert np.linalg.norm(_rotvec_deg(R_t.T @ ei.R_br_sensor)) < 1.0
+    assert np.linalg.norm(ei.p_br_sensor - p_t) < 0.01 and abs(ei.dt_sensor_to_br - dt_t) < 5e-3
     d = out.diagnostics
     assert d["reference_camera"] == ref and d["segments"][cam]["count"] >= 1 and d["batch"]["iterations"] >= 1
     assert set(out.extras) >= {"so3_spline", "pos_spline", "residuals", "sigmas"}
@@ -99,8 +99,8 @@ def test_reference_override_gives_the_inverse(sim, calibrated):
     assert out.reference == other and out.diagnostics["reference_chosen_by"] == "config" and not out.summaries
     R_t, p_t, dt_t = true_relative(res.truth, other, calibrated.reference)
     e = out.extrinsics[calibrated.reference]
-    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_s)) < 1.0
-    assert np.linalg.norm(e.p_br_s - p_t) < 0.01 and abs(e.dt_s_to_br - dt_t) < 5e-3
+    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_sensor)) < 1.0
+    assert np.linalg.norm(e.p_br_sensor - p_t) < 0.01 and abs(e.dt_sensor_to_br - dt_t) < 5e-3
 
 
 def test_gap_in_the_recording_is_reported_and_bridged(sim):
@@ -120,8 +120,8 @@ def test_gap_in_the_recording_is_reported_and_bridged(sim):
     (cam,) = [c for c in out.extrinsics if c != ref]
     R_t, p_t, dt_t = true_relative(res.truth, ref, cam)
     e = out.extrinsics[cam]
-    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_s)) < 0.05
-    assert np.linalg.norm(e.p_br_s - p_t) * 1e3 < 1.0 and abs(e.dt_s_to_br - dt_t) * 1e3 < 0.1
+    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_sensor)) < 0.05
+    assert np.linalg.norm(e.p_br_sensor - p_t) * 1e3 < 1.0 and abs(e.dt_sensor_to_br - dt_t) * 1e3 < 0.1
 
 
 def test_gap_bridge_jacobian_matches_finite_differences():
@@ -221,10 +221,10 @@ def test_relative_to_composes_frames_and_clocks():
     res = CalibrationResult("imu", {"imu": Extrinsic(), "a": Extrinsic(R[0], rng.normal(size=3), 0.01),
                                     "b": Extrinsic(R[1], rng.normal(size=3), -0.02)})
     rel = relative_to(res, "a")
-    assert rel.reference == "a" and np.allclose(rel.extrinsics["a"].T_br_s(), np.eye(4))
+    assert rel.reference == "a" and np.allclose(rel.extrinsics["a"].T_br_sensor(), np.eye(4))
     np.testing.assert_allclose(rel.T_s1_s2("a", "b"), res.T_s1_s2("a", "b"), atol=1e-12)
-    assert rel.extrinsics["b"].dt_s_to_br == pytest.approx(-0.03)
-    assert rel.extrinsics["imu"].dt_s_to_br == pytest.approx(-0.01)
+    assert rel.extrinsics["b"].dt_sensor_to_br == pytest.approx(-0.03)
+    assert rel.extrinsics["imu"].dt_sensor_to_br == pytest.approx(-0.01)
 
 
 # ------------------------------------------------------------------------------------------------ pipeline

@@ -30,15 +30,15 @@ def test_two_imus_recover_extrinsics_within_three_sigma():
     out = calibrate_multi_imu(sim.rig, CameraImuConfig(knot_dt_s=0.05))
     res, truth = out.result, truth_to_result(sim.truth)
     e, t = res.extrinsics["imu_right"], truth.extrinsics["imu_right"]
-    d_rot = np.degrees(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy())
-    d_p = (t.p_br_s - e.p_br_s) * 1e3
-    d_t = (t.dt_s_to_br - e.dt_s_to_br) * 1e3
+    d_rot = np.degrees(so3_log(torch.as_tensor(e.R_br_sensor.T @ t.R_br_sensor)).numpy())
+    d_p = (t.p_br_sensor - e.p_br_sensor) * 1e3
+    d_t = (t.dt_sensor_to_br - e.dt_sensor_to_br) * 1e3
     # the initial lever arm is cm-level, the batch's mm-level after 8 s (sim: 1.86e-3 m/s^2/sqrt(Hz), 1 rad/s)
     assert np.linalg.norm(d_rot) < 0.05 and np.linalg.norm(d_p) < 5.0 and abs(d_t) < 0.1, (d_rot, d_p, d_t)
     z = np.concatenate([d_rot / e.std_rot_deg, d_p / e.std_p_mm, [d_t / e.std_dt_ms]])
     assert np.all(np.abs(z) < 4.0), z
     # relative gyro bias of imu_right: b_i - R^T b_ref (the reference's is absorbed by the spline)
-    R = t.R_br_s
+    R = t.R_br_sensor
     rel = truth.imus["imu_right"].gyro_bias - R.T @ truth.imus["imu_left"].gyro_bias
     assert np.abs(res.imus["imu_right"].gyro_bias - rel).max() < 5e-4
     # gravity is a prior (fixed in the batch), the reference biases are marked as not estimated

@@ -50,7 +50,7 @@ def test_wrong_camera_noise_is_reestimated_and_std_devs_follow(sim):
         # overconfident without re-estimation (the lever arm also rests on the IMUs, so less than the factor 4)
         assert (s_naive < s_right).all() and (s_naive / s_right).mean() < 0.9, (s_naive, s_right)
         # and the estimate itself is that of the correctly weighted solve
-        dp = np.linalg.norm(np.asarray(wrong.result.extrinsics[c].p_br_s) - np.asarray(right.result.extrinsics[c].p_br_s))
+        dp = np.linalg.norm(np.asarray(wrong.result.extrinsics[c].p_br_sensor) - np.asarray(right.result.extrinsics[c].p_br_sensor))
         assert dp * 1e3 < 2 * float(np.linalg.norm(s_right)), dp
 
 

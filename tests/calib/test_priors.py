@@ -83,15 +83,15 @@ def test_priors_in_batch(short_sim):
     out = batch_optimize(sim.rig, cams, init, cfg)
     ex = out.result.extrinsics
     # relative to the reference IMU: set to the prior and held fixed (no std reported)
-    np.testing.assert_allclose(ex["cam_left"].R_br_s, R_prior, atol=1e-12)
-    np.testing.assert_allclose(ex["cam_left"].p_br_s, p_prior, atol=1e-12)
+    np.testing.assert_allclose(ex["cam_left"].R_br_sensor, R_prior, atol=1e-12)
+    np.testing.assert_allclose(ex["cam_left"].p_br_sensor, p_prior, atol=1e-12)
     assert ex["cam_left"].std_rot_deg is None and ex["cam_left"].std_p_mm is None
     # soft PT prior between the cameras (sigma 1e-4 s): it pulls dt_right - dt_left towards the prior, but
     # the data (sigma ~0.03 ms) dominate, as in eKalibr
     cfg0 = CameraImuConfig(batch_stages=1, camera_sigma_px=0.2, max_iterations=15, priors=priors[:2])
     ex0 = batch_optimize(sim.rig, cams, init, cfg0).result.extrinsics
-    rel = ex["cam_right"].dt_s_to_br - ex["cam_left"].dt_s_to_br
-    rel0 = ex0["cam_right"].dt_s_to_br - ex0["cam_left"].dt_s_to_br
+    rel = ex["cam_right"].dt_sensor_to_br - ex["cam_left"].dt_sensor_to_br
+    rel0 = ex0["cam_right"].dt_sensor_to_br - ex0["cam_left"].dt_sensor_to_br
     assert 2e-5 < (rel - rel0) / np.sign(dt_rel - rel0) < abs(dt_rel - rel0) / 2, (rel0, rel)
 
 

@@ -37,7 +37,7 @@ def test_statistics_recover_known_spread():
     np.testing.assert_allclose(e["p_std_cm"], [0.1] * 3, rtol=0.15)
     assert abs(e["dt_std_ms"] - 0.1) < 0.015
     np.testing.assert_allclose(st["cameras"]["cam"]["intrinsics_std"], [0.5] * 4, rtol=0.15)
-    rm = mean_rotation(np.stack([r.extrinsics["cam"].R_br_s for r in res]))
+    rm = mean_rotation(np.stack([r.extrinsics["cam"].R_br_sensor for r in res]))
     ang = np.degrees(np.arccos(np.clip((np.trace(rm.T @ r0) - 1) / 2, -1, 1)))
     assert ang < 0.02
 

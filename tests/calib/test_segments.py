@@ -40,7 +40,7 @@ def test_batch_inputs_are_restricted_to_the_segments_only_when_there_are_gaps():
     t_imu = torch.arange(0, 8 * S + 1, 5_000_000, dtype=torch.int64)
     data = {"imu0": (t_imu, torch.zeros(t_imu.shape[0], 3), torch.zeros(t_imu.shape[0], 3))}
     obs = {"cam": visual_correspondences(det)}
-    ex = {"imu0": Extrinsic(), "cam": Extrinsic(dt_s_to_br=0.0)}
+    ex = {"imu0": Extrinsic(), "cam": Extrinsic(dt_sensor_to_br=0.0)}
     tl, stamps = segment_batch_inputs({"cam": det}, ex, data, obs, 0.5, 1.0)
     t_kept = data["imu0"][0].numpy() * 1e-9
     assert len(tl.segments) == 2 and not np.any((t_kept > 3.0 + 1e-9) & (t_kept < 5.0 - 1e-9))

@@ -92,13 +92,13 @@ def test_exports_write_the_prior_with_a_comment(tmp_path):
     res.diagnostics["unobservable"] = [{"parameter": "p_br_cj cam0", "kind": "lever_arm", "reason": "1-sigma 1.3 m",
                                         "fix": "rotate the rig", "prior": [0.0, 0.0, 0.0]}]
     out, lines = exportable(res)
-    assert np.allclose(out.extrinsics["cam0"].p_br_s, 0) and np.allclose(res.extrinsics["cam0"].p_br_s, [1.5, 0.2, -0.3])
-    assert out.extrinsics["cam0"].dt_s_to_br == pytest.approx(0.02)  # determined parameters stay
+    assert np.allclose(out.extrinsics["cam0"].p_br_sensor, 0) and np.allclose(res.extrinsics["cam0"].p_br_sensor, [1.5, 0.2, -0.3])
+    assert out.extrinsics["cam0"].dt_sensor_to_br == pytest.approx(0.02)  # determined parameters stay
     f = write_ekalibr_param(res, tmp_path / "ekalibr_param.yaml")
     text = f.read_text()
     assert "# UNOBSERVABLE" in text and "p_br_cj cam0" in text and "rotate the rig" in text
     back = read_ekalibr_param(f, reference="imu0")
-    assert np.allclose(back.extrinsics["cam0"].p_br_s, 0)
+    assert np.allclose(back.extrinsics["cam0"].p_br_sensor, 0)
     assert yaml.safe_load(text)["Unobservable"][0]["parameter"] == "p_br_cj cam0"
     chain = write_kalibr_camchain(res, tmp_path / "camchain.yaml").read_text()
     assert "# UNOBSERVABLE" in chain

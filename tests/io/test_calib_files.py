@@ -51,9 +51,9 @@ def test_ekalibr_param_round_trip_and_field_names(result, tmp_path):
     back = read_ekalibr_param(p)
     assert back.reference == "/imu0"
     for n, e in result.extrinsics.items():
-        np.testing.assert_allclose(back.extrinsics[n].R_br_s, e.R_br_s, atol=1e-12)
-        np.testing.assert_allclose(back.extrinsics[n].p_br_s, e.p_br_s)
-        assert back.extrinsics[n].dt_s_to_br == pytest.approx(e.dt_s_to_br)
+        np.testing.assert_allclose(back.extrinsics[n].R_br_sensor, e.R_br_sensor, atol=1e-12)
+        np.testing.assert_allclose(back.extrinsics[n].p_br_sensor, e.p_br_sensor)
+        assert back.extrinsics[n].dt_sensor_to_br == pytest.approx(e.dt_sensor_to_br)
     for n, c in result.cameras.items():
         np.testing.assert_allclose(back.cameras[n].intrinsics, c.intrinsics)
         np.testing.assert_allclose(back.cameras[n].distortion, c.distortion)
@@ -66,19 +66,19 @@ def test_kalibr_camchain_directions_and_round_trip(result, tmp_path):
     tree = yaml.safe_load(p.read_text())
     x_imu = np.array([0.3, -0.1, 1.2])
     e = result.extrinsics["/cam0"]
-    x_cam_ref = e.R_br_s.T @ (x_imu - e.p_br_s)  # our convention: x_br = R_br_c x_c + p_br_c
+    x_cam_ref = e.R_br_sensor.T @ (x_imu - e.p_br_sensor)  # our convention: x_br = R_br_c x_c + p_br_c
     t = np.array(tree["cam0"]["T_cam_imu"])
     np.testing.assert_allclose(t[:3, :3] @ x_imu + t[:3, 3], x_cam_ref, atol=1e-12)
     assert tree["cam0"]["timeshift_cam_imu"] == pytest.approx(-0.0131)  # t_imu = t_cam + shift
     # T_cn_cnm1 maps cam0 points into cam1
     t10 = np.array(tree["cam1"]["T_cn_cnm1"])
     e1 = result.extrinsics["/cam1"]
-    x_c1 = e1.R_br_s.T @ (e.R_br_s @ x_cam_ref + e.p_br_s - e1.p_br_s)
+    x_c1 = e1.R_br_sensor.T @ (e.R_br_sensor @ x_cam_ref + e.p_br_sensor - e1.p_br_sensor)
     np.testing.assert_allclose(t10[:3, :3] @ x_cam_ref + t10[:3, 3], x_c1, atol=1e-12)
     assert tree["cam0"]["distortion_model"] == "radtan" and len(tree["cam0"]["distortion_coeffs"]) == 4
     back = read_kalibr_camchain(p, reference="/imu0")
     for n in result.cameras:
-        np.testing.assert_allclose(back.extrinsics[n].T_br_s(), result.extrinsics[n].T_br_s(), atol=1e-12)
+        np.testing.assert_allclose(back.extrinsics[n].T_br_sensor(), result.extrinsics[n].T_br_sensor(), atol=1e-12)
         np.testing.assert_allclose(back.cameras[n].intrinsics, result.cameras[n].intrinsics)
 
 
@@ -88,7 +88,7 @@ def test_kalibr_imu_file(result, tmp_path):
     assert tree["imu0"]["rostopic"] == "/imu0" and tree["imu0"]["model"] == "calibrated"
     assert tree["imu1"]["model"] == "scale-misalignment"
     t_i_b = np.array(tree["imu1"]["T_i_b"])
-    np.testing.assert_allclose(t_i_b, np.linalg.inv(result.extrinsics["/imu1"].T_br_s()), atol=1e-12)
+    np.testing.assert_allclose(t_i_b, np.linalg.inv(result.extrinsics["/imu1"].T_br_sensor()), atol=1e-12)
     assert tree["imu1"]["time_offset"] == pytest.approx(0.0042)
 
 

@@ -43,13 +43,13 @@ POINTS_C = np.array([[0.1, -0.05, 1.2], [-0.3, 0.2, 2.0], [0.45, 0.3, 0.9], [0.0
 def expected_imu_point(res, cam, imu, p_c):
     """p_imu from the definitions: p_br = R_br_c p_c + p_br_c, p_imu = R_br_imu^T (p_br - p_br_imu)."""
     ec, ei = res.extrinsics[cam], res.extrinsics[imu]
-    p_br = p_c @ ec.R_br_s.T + ec.p_br_s
-    return (p_br - ei.p_br_s) @ ei.R_br_s
+    p_br = p_c @ ec.R_br_sensor.T + ec.p_br_sensor
+    return (p_br - ei.p_br_sensor) @ ei.R_br_sensor
 
 
 def expected_dt(res, cam, imu):
-    """t_br = t_s + dt_s_to_br for every sensor => t_imu = t_cam + (dt_cam - dt_imu)."""
-    return res.extrinsics[cam].dt_s_to_br - res.extrinsics[imu].dt_s_to_br
+    """t_br = t_sensor + dt_sensor_to_br for every sensor => t_imu = t_cam + (dt_cam - dt_imu)."""
+    return res.extrinsics[cam].dt_sensor_to_br - res.extrinsics[imu].dt_sensor_to_br
 
 
 def library_pixels(res, cam, p_c):
@@ -201,7 +201,7 @@ def test_export_round_trip(tmp_path, to, imu):
 
 def test_single_offset_consumers_warn_when_cameras_disagree(tmp_path):
     res = rig()
-    res.extrinsics["cam1"].dt_s_to_br = -0.008
+    res.extrinsics["cam1"].dt_sensor_to_br = -0.008
     for to in sorted(SINGLE_OFFSET):
         with pytest.warns(ExportWarning, match="one camera-IMU time offset"):
             export(res, tmp_path / to, to)
@@ -256,5 +256,5 @@ def test_ekalibr_param_json_round_trip(tmp_path):
     back = read_ekalibr_param(tmp_path / "p.json")
     for n in ("cam0", "cam1", "imu1"):
         key = res.topic(n)
-        np.testing.assert_allclose(back.extrinsics[key].T_br_s(), res.extrinsics[n].T_br_s(), atol=1e-12)
+        np.testing.assert_allclose(back.extrinsics[key].T_br_sensor(), res.extrinsics[n].T_br_sensor(), atol=1e-12)
     assert back.cameras["cam1"].model == "pinhole-equi"

@@ -36,7 +36,7 @@ def test_default_simulated_rig_end_to_end(tmp_path):
     import torch
 
     for cam, rv in truth.items():
-        est = so3_log(torch.as_tensor(res.extrinsics[cam].R_br_s)).numpy() * 180 / np.pi
+        est = so3_log(torch.as_tensor(res.extrinsics[cam].R_br_sensor)).numpy() * 180 / np.pi
         assert np.abs(est - np.array(rv)).max() < 0.5, (cam, est)
     chain = yaml.safe_load((out / "camchain-imucam.yaml").read_text())
     assert set(chain) == {"cam0", "cam1"} and "T_cam_imu" in chain["cam0"]

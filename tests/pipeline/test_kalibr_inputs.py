@@ -76,7 +76,7 @@ def test_our_camchain_and_imu_files_read_back_as_inputs(tmp_path):
         pytest.approx((2.1e-4, 2.5e-3, 3e-5, 5e-4))
     pri = {(p.kind, p.first): p for p in data.extra["priors"]}
     # priors are the camera's pose in the reference IMU: R_imu_cam, p_cam_in_imu, t_imu = t_cam + shift
-    np.testing.assert_allclose(pri[("rotation", "cam0")].value, res.extrinsics["/cam0/image_raw"].R_br_s, atol=1e-12)
+    np.testing.assert_allclose(pri[("rotation", "cam0")].value, res.extrinsics["/cam0/image_raw"].R_br_sensor, atol=1e-12)
     np.testing.assert_allclose(pri[("position", "cam0")].value, [0.01, -0.02, 0.03], atol=1e-12)
     assert pri[("time_offset", "cam1")].value == pytest.approx(0.0042)
     assert all(p.second == "imu0" for p in pri.values())

@@ -71,7 +71,7 @@ def test_report_html_sections_images_and_numbers(run):
     for name, e in res.extrinsics.items():
         if name == res.reference:
             continue
-        want = np.r_[_rotvec_deg(e.R_br_s), e.p_br_s * 1e3, e.dt_s_to_br * 1e3]
+        want = np.r_[_rotvec_deg(e.R_br_sensor), e.p_br_sensor * 1e3, e.dt_sensor_to_br * 1e3]
         np.testing.assert_allclose(doc.rows[f"data-sensor:{name}"], want, rtol=1e-9, atol=1e-9)
     for name, c in res.cameras.items():
         np.testing.assert_allclose(doc.rows[f"data-camera:{name}"], c.intrinsics, rtol=1e-12)

@@ -60,12 +60,12 @@ def rig_view(result: CalibrationResult, imu: str | None = None) -> RigView:
     if not result.cameras:
         raise ConfigError("export: the result has no camera; the VIO exports need at least one")
     base = imu if imu is not None else next(iter(result.cameras))
-    dt_base = result.extrinsics[base].dt_s_to_br
+    dt_base = result.extrinsics[base].dt_sensor_to_br
     cams = []
     for n, c in result.cameras.items():
         e = result.extrinsics[n]
         # t_br = t_cam + dt_cam_to_br and t_br = t_imu + dt_imu_to_br  =>  t_imu = t_cam + (dt_cam - dt_imu)
-        cams.append(CameraView(n, result.topic(n), result.T_s1_s2(base, n), float(e.dt_s_to_br - dt_base), c))
+        cams.append(CameraView(n, result.topic(n), result.T_s1_s2(base, n), float(e.dt_sensor_to_br - dt_base), c))
     g = float(np.linalg.norm(result.gravity_w)) if result.gravity_w is not None else 9.81
     return RigView(imu, result.imus.get(imu) if imu else None, cams, g)
 
