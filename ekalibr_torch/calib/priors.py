@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.lie import quat_to_matrix, so3_log
+from ekalibr_torch.lie import quat_to_matrix, quat_xyzw_to_wxyz, so3_log
 
 KINDS = {"SO3_Sen1ToSen2": "rotation", "POS_Sen1InSen2": "position", "TO_Sen1ToSen2": "time_offset"}
 PRIOR_WEIGHT = 1e4  # eKalibr's weight of the soft prior factors
@@ -49,7 +49,7 @@ def _entries(section, where: str) -> list:
 
 
 def _value(kind: str, v, where: str):
-    keys = {"rotation": ("qw", "qx", "qy", "qz"), "position": ("r0c0", "r1c0", "r2c0")}
+    keys = {"rotation": ("qx", "qy", "qz", "qw"), "position": ("r0c0", "r1c0", "r2c0")}
     try:
         x = np.array([float(v[k]) for k in keys[kind]]) if kind in keys else np.array([float(v)])
     except (KeyError, TypeError, ValueError, IndexError) as exc:
@@ -61,7 +61,7 @@ def _value(kind: str, v, where: str):
         n = float(np.linalg.norm(x))
         if abs(n - 1.0) > 1e-3:
             raise ConfigError(f"{where}: quaternion norm {n:.6g} is not 1")
-        return quat_to_matrix(torch.as_tensor(x / n)).numpy()
+        return quat_to_matrix(quat_xyzw_to_wxyz(torch.as_tensor(x / n))).numpy()
     return x if kind == "position" else float(x[0])
 
 

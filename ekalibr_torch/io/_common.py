@@ -6,8 +6,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.lie import matrix_to_quat, quat_to_matrix, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz
 
 #: eKalibr's default ``Prior.GravityNorm`` (m/s^2), used to scale accelerometers given in g.
 GRAVITY_NORM = 9.81
@@ -145,3 +147,16 @@ def read_header_lines(data, prefix: bytes, where: str, end_marker: bytes | None 
         if end_marker is not None and line.startswith(end_marker):
             break
     return lines, pos
+
+
+# ---------------------------------------------------------------------------------- quaternions in files
+def quat_dict(R) -> dict:
+    """A rotation matrix (3, 3) as the {qx, qy, qz, qw} map of eKalibr/cereal and Basalt files (w >= 0)."""
+    qx, qy, qz, qw = quat_wxyz_to_xyzw(matrix_to_quat(torch.as_tensor(R, dtype=torch.float64))).tolist()
+    return {"qx": qx, "qy": qy, "qz": qz, "qw": qw}
+
+
+def rotation_from_quat_dict(d: dict) -> np.ndarray:
+    """(3, 3) rotation of a {qx, qy, qz, qw} map (normalised)."""
+    q = quat_xyzw_to_wxyz(torch.tensor([float(d[k]) for k in ("qx", "qy", "qz", "qw")], dtype=torch.float64))
+    return quat_to_matrix(q).numpy()

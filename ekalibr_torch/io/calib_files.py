@@ -23,20 +23,10 @@ import yaml
 
 from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
 from ekalibr_torch.errors import ConfigError, DataFormatError
+from ekalibr_torch.io._common import quat_dict, rotation_from_quat_dict
 from ekalibr_torch.io.atomic import atomic_write_text
-from ekalibr_torch.lie import matrix_to_quat, quat_to_matrix
 
 _PTR_ID = 2147483649  # cereal's first shared-pointer id
-
-
-def _q_xyzw(r: np.ndarray) -> dict:
-    q = matrix_to_quat(torch.as_tensor(r, dtype=torch.float64)).numpy()  # w, x, y, z
-    return {"qx": float(q[1]), "qy": float(q[2]), "qz": float(q[3]), "qw": float(q[0])}
-
-
-def _r_from_q(d: dict) -> np.ndarray:
-    q = torch.tensor([d["qw"], d["qx"], d["qy"], d["qz"]], dtype=torch.float64)
-    return quat_to_matrix(q).numpy()
 
 
 def _col(v) -> dict:
@@ -70,7 +60,7 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
         intri_imu.append({"key": result.topic(n), "value": {"ptr_wrapper": {"id": _PTR_ID + i, "data": {
             "ACCE": {"BIAS": _col(c.accel_bias), "MAP_COEFF": _col(c.accel_map)},
             "GYRO": {"BIAS": _col(c.gyro_bias), "MAP_COEFF": _col(c.gyro_map)},
-            "SO3_AtoG": _q_xyzw(c.R_g_a)}}}})
+            "SO3_AtoG": quat_dict(c.R_g_a)}}}})
     intri_cam = []
     for j, n in enumerate(cams):
         c = result.cameras[n]
@@ -89,9 +79,9 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
     tree = {
         "Header": {"Software": "eKalibr", "Version": "1.0.0", "Address": "written by ekalibr_torch"},
         "EXTRI": {
-            "SO3_BiToBr": kv(imus, lambda n: _q_xyzw(ex[n].R_br_sensor)),
+            "SO3_BiToBr": kv(imus, lambda n: quat_dict(ex[n].R_br_sensor)),
             "POS_BiInBr": kv(imus, lambda n: _col(ex[n].p_br_sensor)),
-            "SO3_CjToBr": kv(cams, lambda n: _q_xyzw(ex[n].R_br_sensor)),
+            "SO3_CjToBr": kv(cams, lambda n: quat_dict(ex[n].R_br_sensor)),
             "POS_CjInBr": kv(cams, lambda n: _col(ex[n].p_br_sensor)),
         },
         "TEMPORAL": {
@@ -153,14 +143,14 @@ def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
         so3_c, pos_c = items(root["EXTRI"]["SO3_CjToBr"]), items(root["EXTRI"]["POS_CjInBr"])
         to_b, to_c = items(root["TEMPORAL"]["TO_BiToBr"]), items(root["TEMPORAL"]["TO_CjToBr"])
         for k in so3_b:
-            ex[k] = Extrinsic(_r_from_q(so3_b[k]), _from_col(pos_b[k], 3), float(to_b.get(k, 0.0)))
+            ex[k] = Extrinsic(rotation_from_quat_dict(so3_b[k]), _from_col(pos_b[k], 3), float(to_b.get(k, 0.0)))
         for k in so3_c:
-            ex[k] = Extrinsic(_r_from_q(so3_c[k]), _from_col(pos_c[k], 3), float(to_c.get(k, 0.0)))
+            ex[k] = Extrinsic(rotation_from_quat_dict(so3_c[k]), _from_col(pos_c[k], 3), float(to_c.get(k, 0.0)))
         for k, v in items(root["INTRI"]["IMU"]).items():
             d = v["ptr_wrapper"]["data"]
             imus[k] = ImuCalibration(gyro_bias=_from_col(d["GYRO"]["BIAS"], 3), accel_bias=_from_col(d["ACCE"]["BIAS"], 3),
                                      gyro_map=_from_col(d["GYRO"]["MAP_COEFF"], 6),
-                                     accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6), R_g_a=_r_from_q(d["SO3_AtoG"]))
+                                     accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6), R_g_a=rotation_from_quat_dict(d["SO3_AtoG"]))
         for k, v in items(root["INTRI"]["Camera"]).items():
             d = v["ptr_wrapper"]["data"]
             brown = v.get("polymorphic_name", "pinhole_brown_t2") == "pinhole_brown_t2"

@@ -28,12 +28,11 @@ import torch
 
 from ekalibr_torch.calib.result import CalibrationResult
 from ekalibr_torch.io.atomic import file_stem
-from ekalibr_torch.lie import matrix_to_quat
+from ekalibr_torch.lie import matrix_to_quat, quat_wxyz_to_xyzw
 
 
 def _xyzw(r: np.ndarray) -> np.ndarray:
-    q = matrix_to_quat(torch.as_tensor(r, dtype=torch.float64)).numpy()
-    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+    return quat_wxyz_to_xyzw(matrix_to_quat(torch.as_tensor(r, dtype=torch.float64))).numpy()
 
 
 def _safe(name: str) -> str:

@@ -15,18 +15,15 @@ import json
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ekalibr_torch.calib.result import CalibrationResult
+from ekalibr_torch.io._common import quat_dict
 from ekalibr_torch.io.atomic import atomic_write_text
 from ekalibr_torch.io.export._common import require_imu, rig_view, single_time_offset, warn
-from ekalibr_torch.lie import matrix_to_quat
 
 
 def _pose(T: np.ndarray) -> dict:
-    q = matrix_to_quat(torch.as_tensor(T[:3, :3], dtype=torch.float64)).numpy()  # w, x, y, z
-    return {"px": float(T[0, 3]), "py": float(T[1, 3]), "pz": float(T[2, 3]),
-            "qx": float(q[1]), "qy": float(q[2]), "qz": float(q[3]), "qw": float(q[0])}
+    return {"px": float(T[0, 3]), "py": float(T[1, 3]), "pz": float(T[2, 3]), **quat_dict(T[:3, :3])}
 
 
 def _rpmax(cam) -> float:
