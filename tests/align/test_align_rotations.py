@@ -10,7 +10,8 @@ from ekalibr_torch.align import (CameraPoses, align_camera_rotation, align_imu_r
                                  xcorr_time_offset)
 from ekalibr_torch.align._handeye import _smallest_eigenvector_naive
 from ekalibr_torch.errors import UnobservableError
-from ekalibr_torch.lie import matrix_to_quat, so3_exp, so3_log
+from ekalibr_torch.lie import hat, matrix_to_quat, so3_exp, so3_log
+from ekalibr_torch.testing import central_difference
 
 
 def _deg(Ra, Rb):
@@ -133,10 +134,25 @@ def test_camera_rotation_and_time_offset_clean(rig_short_clean, spline_clean):
     assert d["handeye_singular_values"][2] > 0.25
 
 
-def test_camera_rotation_gradient_flows_to_poses(rig_short_clean, spline_clean):
+def test_camera_rotation_gradient_matches_central_differences(rig_short_clean, spline_clean):
+    """d(w . R_br_c + 10 dt) / d(board poses) through the hand-eye Gauss-Newton, along a random tangent
+    direction of every pose (R_w_c <- R_w_c Exp(eps v_i)), against central differences of re-solves."""
     spl, _ = spline_clean
     t, Rw, pw = rig_short_clean.poses["cam0"]
-    Rw = torch.as_tensor(Rw).clone().requires_grad_(True)
-    R, dt, _ = align_camera_rotation(spl, CameraPoses(t, Rw, pw, "cam0"))
-    (R.sum() + dt).backward()
-    assert Rw.grad is not None and torch.isfinite(Rw.grad).all() and float(Rw.grad.abs().sum()) > 0
+    Rw = torch.as_tensor(Rw)
+    g = torch.Generator().manual_seed(0)
+    v = torch.randn(Rw.shape[0], 3, generator=g, dtype=torch.float64)
+    w = torch.randn(3, 3, generator=g, dtype=torch.float64)
+
+    def loss(R_w_c):
+        R, dt, _ = align_camera_rotation(spl, CameraPoses(t, R_w_c, pw, "cam0"))
+        return (w * R).sum() + 10.0 * dt
+
+    x = Rw.clone().requires_grad_(True)
+    loss(x).backward()
+    analytic = float((x.grad * (Rw @ hat(v))).sum())  # <dL/dR_i, R_i hat(v_i)> summed over the poses
+    with torch.no_grad():
+        fd = float(central_difference(lambda e: loss(Rw @ so3_exp(e * v)), torch.zeros(1, dtype=torch.float64),
+                                      1e-5)[0])
+    assert abs(fd) > 1e-2
+    assert analytic == pytest.approx(fd, rel=1e-4)

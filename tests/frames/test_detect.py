@@ -50,9 +50,11 @@ def test_rendered_circle_grid(board):
 
 def test_bgr_and_wrong_size():
     board = CalibrationBoard(BoardType.ASYMMETRIC_GRID, 4, 11, 0.02, 2.5)
-    img, _ = _render_circles(board, np.array([[1400.0, 0, 180.0], [0, 1400.0, 70.0], [0, 0, 1.0]]))
+    img, true = _render_circles(board, np.array([[1400.0, 0, 180.0], [0, 1400.0, 70.0], [0, 0, 1.0]]))
     bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    assert detect_in_image(bgr, board) is not None
+    got = detect_in_image(bgr, board)
+    assert got is not None and np.linalg.norm(got - true, axis=1).max() < 0.5  # the rendered centres
+    np.testing.assert_array_equal(got, detect_in_image(img, board))  # same as the mono image
     assert detect_in_image(img, CalibrationBoard(BoardType.ASYMMETRIC_GRID, 5, 11, 0.02, 2.5)) is None
 
 
@@ -103,9 +105,22 @@ def test_boofcv_chessboard_and_circle_grid():
     assert len(det) == ours and det.pixels.shape[1:] == (80, 2) and det.width == 640
 
 
-def test_boofcv_hexagonal_grid_does_not_crash():
-    d = _data("boofcv-data-calibration")
-    files = sorted((d / "mono" / "Sony_DSC-HX5V_CircleHexagonal").glob("*.jpg"))[:2]
+def test_boofcv_hexagonal_grid_is_refused_not_misdetected():
+    """A dense hexagonal grid that OpenCV's grid finder cannot order (BoofCV-Data SOURCE.txt): the whole board
+    is in view (the blob detector finds the number of circles its target file gives), and the detector says
+    'not found', as plain cv2.findCirclesGrid does: never a wrong or a partial grid."""
+    import yaml
+
+    d = _data("boofcv-data-calibration") / "mono" / "Sony_DSC-HX5V_CircleHexagonal"
+    grid = yaml.safe_load((d / "calibration_target.yaml").read_text())[
+        "boofcv.alg.fiducial.calib.ConfigCalibrationTarget"]["grid"]
+    n_circles = grid["numRows"] * grid["numCols"] // 2  # hexagonal: every other site of the rows x cols lattice
     board = CalibrationBoard(BoardType.ASYMMETRIC_GRID, 14, 24, 0.0085, 1.7)
+    assert board.num_points == n_circles == 336
+    files = sorted(d.glob("*.jpg"))[:2]
     for f in files:
-        detect_in_image(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE), board)  # OpenCV fails on this dense grid
+        blobs = cv2.SimpleBlobDetector_create().detect(cv2.imread(str(f), cv2.IMREAD_GRAYSCALE))
+        assert n_circles <= len(blobs) <= n_circles + 2, (f.name, len(blobs))
+    ours, cv = _agree_with_cv2(files, board, lambda im: cv2.findCirclesGrid(im, (14, 24),
+                                                                          flags=cv2.CALIB_CB_ASYMMETRIC_GRID))
+    assert (ours, cv) == (0, 0)

@@ -153,14 +153,23 @@ def test_gradcheck_exp_log_jacobians(angle, gen):
     assert torch.autograd.gradcheck(lambda dd: so3_log(r @ so3_exp(dd)), (d,), eps=1e-7, atol=1e-6)
 
 
-def test_gradients_finite_at_identity_and_pi():
-    for phi in (torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, np.pi], dtype=torch.float64)):
-        phi = phi.clone().requires_grad_(True)
-        (so3_log(so3_exp(phi)).sum() + so3_right_jacobian_inv(phi).sum()).backward()
-        assert bool(torch.isfinite(phi.grad).all())
+def test_gradients_at_identity_and_pi_are_the_true_ones():
+    zero, pi_z = torch.zeros(3, dtype=torch.float64), torch.tensor([0.0, 0.0, np.pi], dtype=torch.float64)
+    # log(exp(phi)) = phi away from the cut: gradient of its sum is (1, 1, 1), at 0 and (finite) at pi
+    for phi0 in (zero, pi_z):
+        phi = phi0.clone().requires_grad_(True)
+        so3_log(so3_exp(phi)).sum().backward()
+        np.testing.assert_allclose(phi.grad.numpy(), [1.0, 1.0, 1.0], atol=1e-12)
+    # J_r^-1: central differences (J_r^-1 = I + hat(phi) / 2 + O(phi^2) sums to a zero gradient at 0)
+    for phi0 in (zero, pi_z):
+        phi = phi0.clone().requires_grad_(True)
+        so3_right_jacobian_inv(phi).sum().backward()
+        fd = central_difference(lambda x: so3_right_jacobian_inv(x).sum(), phi0, 1e-6)
+        np.testing.assert_allclose(phi.grad.numpy(), fd.numpy(), atol=1e-8)
+    # d sum(log R) / dR at R = I is that of the first-order log vee((R - R^T) / 2): +-1/2 off the diagonal
     r = torch.eye(3, dtype=torch.float64, requires_grad=True)
     so3_log(r).sum().backward()
-    assert bool(torch.isfinite(r.grad).all())
+    np.testing.assert_allclose(r.grad.numpy(), [[0, -0.5, 0.5], [0.5, 0, -0.5], [-0.5, 0.5, 0]], atol=1e-12)
 
 
 def test_float32_supported(gen):

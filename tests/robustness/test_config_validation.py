@@ -67,4 +67,6 @@ def test_valid_configs_pass(tmp_path):
     for args in (["seed=3", "stages=init_only"], ["data.detections=truth", "+stages.frontend.decay_s=0.02"],
                  ["data=recording", "data.path=.", "data.topics={/a: DVS_EVENT}", "data.imu_noise={x: [1, 2]}"],
                  ["data=euroc_april", "data.path=.", "data.begin_s=10", "data.duration_s=20"]):
-        preflight([f"hydra.run.dir={tmp_path / 'ok'}", *args])
+        out = preflight([f"hydra.run.dir={tmp_path / 'ok'}", *args])
+        # passed on to Hydra untouched, the (free, not yet existing) run folder last
+        assert out == [*args, f"hydra.run.dir='{tmp_path / 'ok'}'"] and not (tmp_path / "ok").exists()

@@ -156,6 +156,10 @@ def test_behind_camera_masked_finite_with_finite_gradients(make):
     assert torch.isfinite(p.grad).all() and torch.isfinite(cam.intrinsic_params.grad).all()
     assert torch.isfinite(cam.distortion_params.grad).all()
     assert (p.grad[~valid] == 0).all()
+    # the valid point's gradient is the true one (central differences of its own projection)
+    with torch.no_grad():
+        fd = central_difference(lambda q: cam.project(q[None])[0].sum(), p[-1], 1e-6)
+    torch.testing.assert_close(p.grad[-1], fd, rtol=1e-6, atol=1e-6)
 
 
 def test_in_image():
@@ -223,22 +227,36 @@ def test_vmap_undistort_and_module_functional_call(make, undistort):
         return torch.func.functional_call(cam, prm, (pt,))[0]
 
     jac = vmap(jacrev(uv_of), in_dims=(None, 0))(params, pts)
-    assert jac["intrinsic_params"].shape == (5, 2, 4) and jac["distortion_params"].shape == (5, 2, cam.NUM_DIST)
-    ref = central_difference(lambda d: cam._project_fn(pts, params["intrinsic_params"], d)[0],
-                             params["distortion_params"].expand(5, cam.NUM_DIST), rowwise=True)
-    torch.testing.assert_close(jac["distortion_params"], ref, rtol=1e-6, atol=1e-5)
+    intr, dist = params["intrinsic_params"], params["distortion_params"]
+    ref_k = central_difference(lambda k: cam._project_fn(pts, k, dist)[0], intr.expand(5, 4), rowwise=True)
+    ref_d = central_difference(lambda d: cam._project_fn(pts, intr, d)[0], dist.expand(5, cam.NUM_DIST), rowwise=True)
+    torch.testing.assert_close(jac["intrinsic_params"], ref_k, rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(jac["distortion_params"], ref_d, rtol=1e-6, atol=1e-5)
 
 
 def test_broadcasting_and_float32():
     cam = _radtan_cam(torch.float32)
     assert cam.intrinsic_params.dtype == torch.float32
-    uv, valid = cam.project(torch.tensor([0.1, 0.2, 1.0]).expand(3, 1, 2, 3))
-    assert uv.shape == (3, 1, 2, 2) and valid.shape == (3, 1, 2) and uv.dtype == torch.float32
+    p = torch.tensor([0.1, 0.2, 1.0])
+    uv, valid = cam.project(p.expand(3, 1, 2, 3))
+    assert uv.shape == (3, 1, 2, 2) and valid.shape == (3, 1, 2) and uv.dtype == torch.float32 and valid.all()
+    K, dist = cam.to_opencv()
+    ref, _ = cv2.projectPoints(p.double().numpy()[None], np.zeros(3), np.zeros(3), K.astype(np.float64),
+                               dist.astype(np.float64))
+    np.testing.assert_allclose(uv.detach().reshape(-1, 2).numpy(), np.repeat(ref[:, 0], 6, axis=0), rtol=0, atol=1e-3)
     torch.testing.assert_close(cam.undistort(uv), torch.tensor([0.1, 0.2]).expand(3, 1, 2, 2), rtol=0, atol=1e-5)
-    # per-camera parameters (B, 1, .) against (N, 3) points -> (B, N, 2)
-    intr = torch.tensor(INTR, dtype=F64).expand(4, 1, 4)
-    uv, valid = project_kb4(_points_in_cone(7, 0.5, seed=9), intr, torch.tensor(KB4, dtype=F64).expand(4, 1, 4))
-    assert uv.shape == (4, 7, 2) and valid.shape == (4, 7)
+    # per-camera parameters (B, 1, .) against (N, 3) points -> (B, N, 2): row b is camera b's own projection
+    scale = torch.tensor([[1.0], [0.9], [1.1], [1.2]], dtype=F64)
+    intr = (torch.tensor(INTR, dtype=F64) * scale)[:, None]
+    dist = (torch.tensor(KB4, dtype=F64) * torch.tensor([[1.0], [0.5], [-1.0], [2.0]], dtype=F64))[:, None]
+    pts = _points_in_cone(7, 0.5, seed=9)
+    uv, valid = project_kb4(pts, intr, dist)
+    assert uv.shape == (4, 7, 2) and valid.shape == (4, 7) and valid.all()
+    for b in range(4):
+        fx, fy, cx, cy = intr[b, 0].tolist()
+        K_b = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        ref, _ = cv2.fisheye.projectPoints(pts.numpy()[:, None], np.zeros(3), np.zeros(3), K_b, dist[b, 0].numpy())
+        np.testing.assert_allclose(uv[b].numpy(), ref[:, 0], rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------- errors and I/O

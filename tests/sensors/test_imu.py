@@ -13,6 +13,7 @@ from ekalibr_torch.errors import ShapeError
 from ekalibr_torch.lie import hat, so3_exp
 from ekalibr_torch.sensors import ImuIntrinsics, predict_accel, predict_gyro, upper_triangular
 from ekalibr_torch.spline import SO3Spline, fit_rn_spline
+from ekalibr_torch.testing import central_difference
 
 DT_NS = 50_000_000
 G_W = torch.tensor([0.0, 0.0, -9.81], dtype=torch.float64)
@@ -111,15 +112,32 @@ def test_intrinsics_maps_biases_and_accel_to_gyro_rotation(splines):
                                ref_a.detach().numpy(), atol=1e-12)
 
 
-def test_defaults_are_identity_and_gradients_flow(splines):
+def test_defaults_are_identity_and_gradients_match_central_differences(splines):
     so3, p = splines
     t = torch.linspace(0.2, 1.0, 5, dtype=torch.float64)
-    dt = torch.tensor(0.003, dtype=torch.float64, requires_grad=True)
-    lever = torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64, requires_grad=True)
-    out = predict_accel(so3, p, t, G_W, p_br_bi=lever, dt_bi_to_br=dt)
-    out.sum().backward()
-    assert dt.grad is not None and torch.isfinite(dt.grad)
-    assert lever.grad is not None and bool(torch.isfinite(lever.grad).all())
+    # defaults = identity rotation, no lever arm, no offset, identity intrinsics = the closed-form body values
+    _, w_b, _, _ = closed_form(t)
+    explicit = dict(R_br_bi=torch.eye(3, dtype=torch.float64), dt_bi_to_br=0.0, intrinsics=ImuIntrinsics())
+    np.testing.assert_allclose(predict_gyro(so3, t).detach().numpy(), w_b.numpy(), atol=1e-9)
+    np.testing.assert_array_equal(predict_gyro(so3, t).detach().numpy(), predict_gyro(so3, t, **explicit).detach().numpy())
+    np.testing.assert_array_equal(predict_accel(so3, p, t, G_W).detach().numpy(),
+                                  predict_accel(so3, p, t, G_W, p_br_bi=torch.zeros(3, dtype=torch.float64),
+                                                **explicit).detach().numpy())
+    # gradients w.r.t. the time offset and the lever arm (a generic weighted sum of the readings)
+    wts = torch.randn(5, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    dt0, lever0 = torch.tensor(0.003, dtype=torch.float64), torch.tensor([0.1, 0.0, 0.0], dtype=torch.float64)
+
+    def loss(dt, lever):
+        return (wts * predict_accel(so3, p, t, G_W, p_br_bi=lever, dt_bi_to_br=dt)).sum()
+
+    dt, lever = dt0.clone().requires_grad_(True), lever0.clone().requires_grad_(True)
+    loss(dt, lever).backward()
+    with torch.no_grad():
+        fd_dt = central_difference(lambda d: loss(d, lever0), dt0, 1e-6)
+        fd_lever = central_difference(lambda x: loss(dt0, x), lever0, 1e-6)
+    assert float(fd_dt.abs().max()) > 1e-2 and float(fd_lever.abs().max()) > 1e-2  # not a trivially zero check
+    np.testing.assert_allclose(dt.grad.reshape(1).numpy(), fd_dt.numpy(), rtol=1e-6)
+    np.testing.assert_allclose(lever.grad.numpy(), fd_lever.numpy(), rtol=1e-6, atol=1e-9)
 
 
 def test_bad_shapes_raise():
