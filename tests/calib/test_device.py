@@ -36,6 +36,7 @@ def _moved_explicitly(path: str, line: int) -> bool:
     return ".to(" in linecache.getline(root + "ekalibr_torch/" + path, line)
 
 
+@pytest.mark.slow
 def test_batch_creates_no_tensor_off_the_problem_device(small):
     rig, cams, cfg, init = small
     with UndevicedFactories(_SOLVER_MODULES) as rec:

@@ -416,6 +416,7 @@ def _z_over_noise_draws(rho: float, draws: int, seed: int):
     return rms(z), rms(z_white), float(np.median(bw)), G
 
 
+@pytest.mark.slow
 def test_std_matches_monte_carlo_iid_noise():
     """I.i.d. Gaussian pixel noise: over 12 noise draws on 215 views, RMS of (error / reported std) over the 9
     parameters is ~1 for both the reported (HAC) std and the white-noise std (observed 1.00 / 0.97), and
@@ -426,6 +427,7 @@ def test_std_matches_monte_carlo_iid_noise():
     assert bw < 0.08, bw
 
 
+@pytest.mark.slow
 def test_std_matches_monte_carlo_correlated_noise():
     """Noise correlated over consecutive views (AR(1), rho = 0.6 per 20 ms: the variance of a sum of many views
     x4, as the event windows' centre errors): the white-noise std is too small (observed RMS z 1.71), the

@@ -53,6 +53,7 @@ def test_bad_settings_are_refused():
         select_knot_spacing(t, w[:, :2])
 
 
+@pytest.mark.slow
 def test_auto_setting_through_the_camera_imu_config():
     from ekalibr_torch.calib.camera_imu import CameraImuConfig, initialize
     from ekalibr_torch.sim import default_scenario, simulate

@@ -53,6 +53,7 @@ def _rotvec_deg(r):
     return so3_log(torch.as_tensor(r, dtype=torch.float64)).numpy() * 180 / np.pi
 
 
+@pytest.mark.slow
 def test_stereo_extrinsics_and_time_offset_match_truth(sim, calibrated):
     res, _ = sim
     out = calibrated
@@ -103,6 +104,7 @@ def test_reference_override_gives_the_inverse(sim, calibrated):
     assert np.linalg.norm(e.p_br_sensor - p_t) < 0.01 and abs(e.dt_sensor_to_br - dt_t) < 5e-3
 
 
+@pytest.mark.slow
 def test_gap_in_the_recording_is_reported_and_bridged(sim):
     """Both cameras lose the board for ~1 s: two segments each, one spline over both with the gap bridged."""
     res, cams = sim
@@ -237,6 +239,7 @@ def _compose(*overrides):
         return compose(config_name="config", overrides=list(overrides))
 
 
+@pytest.mark.slow
 def test_pipeline_runs_multi_camera_without_imu(tmp_path):
     from ekalibr_torch.io.calib_files import read_ekalibr_param
     from ekalibr_torch.pipeline.runner import run_pipeline
@@ -261,6 +264,7 @@ def test_pipeline_runs_multi_camera_without_imu(tmp_path):
     assert not (tmp_path / "resumed" / "stages" / "init").exists()
 
 
+@pytest.mark.slow
 def test_pipeline_single_camera_without_imu_is_intrinsics_only(sim, tmp_path):
     from ekalibr_torch.pipeline.data_sources import LoadedData, truth_to_result
     from ekalibr_torch.pipeline.runner import _run_without_imu

@@ -25,6 +25,7 @@ def _two_imu_rig(duration_s=8.0, seed=0):
     return simulate(sc, seed=seed, render=False)
 
 
+@pytest.mark.slow
 def test_two_imus_recover_extrinsics_within_three_sigma():
     sim = _two_imu_rig()
     out = calibrate_multi_imu(sim.rig, CameraImuConfig(knot_dt_s=0.05))

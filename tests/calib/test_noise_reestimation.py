@@ -29,6 +29,7 @@ def _run(sim, sigma_px, rounds):
     return batch_optimize(res.rig, cams, initialize(res.rig, cams, cfg), cfg)
 
 
+@pytest.mark.slow
 def test_wrong_camera_noise_is_reestimated_and_std_devs_follow(sim):
     right = _run(sim, NOISE_PX, 0)
     wrong = _run(sim, NOISE_PX / 4, 2)      # configured 4x too small

@@ -94,6 +94,7 @@ def test_imu_excitation_of_a_tilting_imu():
         imu_excitation(np.arange(5), np.zeros((5, 2)), np.zeros((5, 3)))
 
 
+@pytest.mark.slow
 def test_batch_reports_limits_and_excitation():
     from ekalibr_torch.calib.camera_imu import CameraImuConfig, batch_optimize, initialize
     from ekalibr_torch.calib.report import format_report

@@ -26,6 +26,7 @@ def asym_run():
     return seq, det, diag
 
 
+@pytest.mark.slow
 def test_grid_rate_accuracy_and_order(asym_run):
     seq, det, diag = asym_run
     # whole board visible and moving in every window of this sequence
@@ -106,6 +107,7 @@ def test_keep_images_every_subsamples_windows(asym_run):
         FrontEndConfig(keep_images=True, keep_images_every=0)
 
 
+@pytest.mark.slow
 def test_edge_offset_is_estimated_and_removed():
     """A DVS-like lead (leading edge seen 0.1 px outside the disc, trailing edge 0.4 px inside) displaces a single
     fitted ellipse along the motion; the radial model with the estimated edge offset (0.25 px) removes it."""
@@ -134,6 +136,7 @@ def test_window_batches_match_single_windows(asym_run):
     assert np.abs(d1.pixels[i1] - d16.pixels[i16])[ok].max() < 0.1
 
 
+@pytest.mark.slow
 def test_partial_board_is_tracked():
     """Board partly outside the image: incomplete grids are tracked from complete neighbours."""
     seq = generate_sequence(motion=SyntheticMotion(center_px=(280.0, 130.0), rot_amp_rad=0.05), duration_s=0.5,
@@ -148,6 +151,7 @@ def test_partial_board_is_tracked():
     assert rms <= 0.15 and wrong == 0
 
 
+@pytest.mark.slow
 def test_symmetric_grid():
     board = CalibrationBoard(BoardType.SYMMETRIC_GRID, 5, 4, 0.06, 3.0)
     seq = generate_sequence(board=board, motion=SyntheticMotion(px_per_m=400.0, rot_amp_rad=0.1), duration_s=0.4,
@@ -217,6 +221,7 @@ def test_container_rejects_bad_events():
 
 
 # ------------------------------------------------------------------------------------------ project simulator
+@pytest.mark.slow
 def test_on_project_simulator_events():
     """Events of the project simulator (DVS threshold model, distortion, perspective, board edges)."""
     sim = pytest.importorskip("ekalibr_torch.sim")

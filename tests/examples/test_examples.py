@@ -33,6 +33,7 @@ def _assert_gradient_close(an: torch.Tensor, fd: torch.Tensor, rtol: float = 1e-
 
 
 # ------------------------------------------------------------------------------------ train_imu_correction
+@pytest.mark.slow
 def test_training_through_calibration_halves_the_error():
     rep = tic.train(tic.Config.small(), verbose=False)
     for k in ("rotation_deg", "position_mm"):
@@ -46,11 +47,13 @@ def test_training_through_calibration_halves_the_error():
     assert tic.correction_error(rep.correction) < 0.5 * tic.correction_error(None)
 
 
+@pytest.mark.slow
 def test_training_cli_and_adam_path():
     rep = tic.main(["--size", "small", "--optimizer", "adam", "--steps", "3", "--train-rigs", "2", "--test-rigs", "1"])
     assert len(rep.loss_curve) == 3 and rep.loss_curve[-1] < rep.loss_curve[0]
 
 
+@pytest.mark.slow
 def test_training_gradient_matches_central_differences():
     """d(mean calibration loss)/d(correction parameters): autograd through align_imu_rotation (unrolled
     Gauss-Newton) and InertialAlignment (closed form) vs central differences of the same function."""
@@ -81,6 +84,7 @@ def test_training_gradient_matches_central_differences():
 
 
 # ----------------------------------------------------------------------------------------- refine_end_to_end
+@pytest.mark.slow
 def test_end_to_end_refinement_and_batch_resolve():
     rep = e2e.run(e2e.Config.small(), verbose=False)
     s, r, b = rep.start, rep.end_to_end, rep.batch
@@ -95,6 +99,7 @@ def test_end_to_end_refinement_and_batch_resolve():
     assert b["test_rms_px"] < s["test_rms_px"] / 4
 
 
+@pytest.mark.slow
 def test_end_to_end_gradient_matches_central_differences():
     """d(held-out loss)/d(extrinsic coordinates) through the batch solve's implicit gradients (exact Hessian)
     and the continuous-time reprojection vs central differences with re-solved inner problems."""
@@ -130,6 +135,7 @@ def small_batch():
     return rigs, ba.stack_rigs(rigs)
 
 
+@pytest.mark.slow
 def test_batched_alignment_equals_the_layer(small_batch):
     rigs, batch = small_batch
     with torch.no_grad():
@@ -149,6 +155,7 @@ def test_batched_alignment_equals_the_layer(small_batch):
     assert out["rms_lever_arm_error_mm"] < 20.0
 
 
+@pytest.mark.slow
 def test_batched_alignment_gradient_matches_central_differences(small_batch):
     """d loss / d gyro through the vmapped estimator (and through the layer) vs central differences."""
     rigs, batch = small_batch

@@ -104,6 +104,7 @@ def test_truncated_and_corrupted(tmp_path):
         read_aedat3(tmp_path / "w.aedat")
 
 
+@pytest.mark.slow
 @FUZZ
 @given(edits=st.lists(st.tuples(st.integers(0, 10**5), st.integers(0, 255)), max_size=6),
        cut=st.one_of(st.none(), st.integers(0, 4000)), noise=st.binary(max_size=300), use_noise=st.booleans())

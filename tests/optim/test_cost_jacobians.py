@@ -55,6 +55,7 @@ def test_gyro_cost(identity, gen):
     torch.testing.assert_close(cost.residual(values), 2.0 * (pred - meas), atol=1e-10, rtol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("identity", [False, True])
 @pytest.mark.parametrize("lever", [True, False])
 def test_accel_cost(identity, lever, gen):
@@ -77,6 +78,7 @@ def test_accel_cost(identity, lever, gen):
     torch.testing.assert_close(cost.residual(values), w[:, None] * (pred - meas), atol=1e-9, rtol=0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("form", ["meas_inv_spline", "spline_meas_inv"])
 def test_so3_and_position_costs(form, gen):
     n = 9
@@ -91,6 +93,7 @@ def test_so3_and_position_costs(form, gen):
             optim.PositionCost(t, pm, pos, weight=0.5, time_offset=dt)])
 
 
+@pytest.mark.slow
 def test_regularisation_and_priors(gen):
     n = 8
     q, p = random_knots(n, gen)
@@ -130,6 +133,7 @@ def test_offset_bounds_drop_residuals(gen):
     assert cost.num_residuals == 1 and cost.num_dropped == 2
 
 
+@pytest.mark.slow
 def test_time_varying_bias_costs(gen):
     """Piecewise-linear bias knots: Jacobians vs central differences, and the residual equals the constant-bias
     residual evaluated with the interpolated bias of each sample (independent computation)."""

@@ -1,15 +1,15 @@
 """Nuisance blocks (per-frame rotations) eliminated by Schur complement: Jacobians, optimum vs scipy,
 border covariance vs an independent dense Hessian, implicit gradients through the elimination."""
 import numpy as np
+import pytest
 import torch
 from scipy.optimize import least_squares
 
 from ekalibr_torch import optim
 from ekalibr_torch.lie import quat_exp, quat_rotate
+from ekalibr_torch.testing import central_difference
 
 from optim_helpers import central_jacobian
-
-from ekalibr_torch.testing import central_difference
 
 
 def _problem(gen, obs=None):
@@ -35,6 +35,7 @@ def _problem(gen, obs=None):
     return optim.Problem([cost]), (frames, s, t), obs
 
 
+@pytest.mark.slow
 def test_nuisance_schur_solve(gen):
     problem, (frames, s, t), _ = _problem(gen)
     assert problem.nd == 15 and problem.nb == 6 and problem.nk == 0
@@ -61,6 +62,7 @@ def test_nuisance_schur_solve(gen):
     torch.testing.assert_close(cov.matrix, h_inv[:6, :6], rtol=1e-5, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_nuisance_implicit_gradient(gen):
     _, _, obs = _problem(torch.Generator().manual_seed(99))
     obs = obs + 0.3 * torch.randn(obs.shape, generator=gen, dtype=torch.float64)  # large residuals

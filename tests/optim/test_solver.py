@@ -58,6 +58,7 @@ def _small_fit_problem(gen):
     return optim.Problem(costs)
 
 
+@pytest.mark.slow
 def test_small_spline_fit_matches_scipy(gen):
     problem = _small_fit_problem(gen)
     sol = optim.solve(problem, config=optim.SolverConfig(function_tolerance=1e-12, parameter_tolerance=1e-12))

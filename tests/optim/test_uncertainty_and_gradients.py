@@ -26,6 +26,7 @@ def _rig(gen, n=7, n_imu=30, n_pose=10):
     return q, p, t, tp, gyro, r_pose, p_pose
 
 
+@pytest.mark.slow
 def test_border_covariance_equals_inverse_dense_hessian(gen):
     q, p, t, tp, gyro, r_pose, p_pose = _rig(gen)
     so3 = optim.SO3Knots(q, 0, DT_NS)
@@ -98,6 +99,7 @@ def test_implicit_gradients_linear_problem(gen):
     _fd_check(build, [p_pose, w0], loss_of, TIGHT, 4, gen, "gauss_newton")
 
 
+@pytest.mark.slow
 def test_implicit_gradients_nonlinear_rotation_fit(gen):
     q, _, t, tp, gyro, r_pose, _ = _rig(gen)
     c = torch.randn(q.shape[0], 4, generator=gen, dtype=torch.float64)

@@ -59,6 +59,7 @@ def test_residual_matches_modules(setup):
     np.testing.assert_allclose(r.detach().numpy(), (1.25 * (ref - uv)).detach().numpy(), atol=1e-10)
 
 
+@pytest.mark.slow
 def test_jacobian_blocks_match_central_differences(setup):
     cost, vars_ = _cost(setup)
     prob = Problem([cost])

@@ -61,6 +61,7 @@ def test_examples_were_found():
     assert any("data=euroc_april" in " ".join(a) for _, a in EXAMPLES)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where,argv", EXAMPLES, ids=[f"{w}" for w, _ in EXAMPLES])
 def test_example_composes(where, argv):
     flags = {"--multirun", "-m", "--version", "--help", "-h"}
@@ -86,6 +87,7 @@ def test_every_config_key_is_documented():
             assert value == "" or doc, f"{path.relative_to(ROOT)}: key {key!r} has no comment"
 
 
+@pytest.mark.slow
 def test_help_lists_groups_keys_defaults_and_frontend_options():
     import dataclasses
 

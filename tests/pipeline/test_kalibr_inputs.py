@@ -150,6 +150,7 @@ def test_gravity_norm_setting():
         _gravity_norm({"gravity_norm": 1.0}, data)
 
 
+@pytest.mark.slow
 def test_gravity_norm_reaches_the_initial_alignment():
     """The initialisation (and so the batch's S2 gravity) takes |g| from CameraImuConfig.gravity_norm."""
     from ekalibr_torch.calib.camera_imu import CameraImuConfig, initialize
@@ -162,6 +163,7 @@ def test_gravity_norm_reaches_the_initial_alignment():
         assert np.linalg.norm(init.result.gravity_w) == pytest.approx(g, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_imu_less_path_of_detections_and_recording(tmp_path):
     from ekalibr_torch.io import write_npz
     from ekalibr_torch.pipeline.data_sources import load_data

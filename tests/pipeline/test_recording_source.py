@@ -36,6 +36,7 @@ def bag(tmp_path_factory):
     return path, seq
 
 
+@pytest.mark.slow
 def test_frontend_stage_on_a_bag_matches_the_front_end_and_caches(bag, tmp_path):
     from ekalibr_torch.io import read_any, read_npz
     from ekalibr_torch.pipeline.runner import run_pipeline
@@ -84,6 +85,7 @@ def test_frontend_stage_on_a_bag_matches_the_front_end_and_caches(bag, tmp_path)
     np.testing.assert_array_equal(data.rig.detections["/dvs/left/events"].pixels, cached.pixels)
 
 
+@pytest.mark.slow
 def test_recording_config_errors(bag, tmp_path):
     from ekalibr_torch.pipeline.runner import run_pipeline
 

@@ -18,6 +18,7 @@ def rig():
     return simulate(default_scenario(3.0), seed=0, render=False).rig
 
 
+@pytest.mark.slow
 def test_window_keeps_exactly_the_samples_inside(rig):
     spans = [(int(s.t_ns[0]), int(s.t_ns[-1])) for s in list(rig.imus.values()) + list(rig.detections.values())]
     t_first = min(a for a, _ in spans)
@@ -49,6 +50,7 @@ def test_window_refusals_name_the_problem(rig):
     assert "imu_left" in str(e.value) and "spans" in str(e.value)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not EUROC.is_dir(), reason="needs ../shared/data/euroc-imu-april")
 def test_detections_source_honours_the_window():
     from hydra import compose, initialize_config_dir

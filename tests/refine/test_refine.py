@@ -112,6 +112,7 @@ def textured():
     return res.rig.events["cam0"], sp, res.truth.cameras["cam0"]
 
 
+@pytest.mark.slow
 def test_contrast_curve_peaks_at_true_offset(textured):
     ev, sp, ct = textured
     step = 1e-3
@@ -122,6 +123,7 @@ def test_contrast_curve_peaks_at_true_offset(textured):
     assert abs(d[int(np.argmax(f))] - ct.dt_cj_to_br) <= step + 1e-12, (d, f)
 
 
+@pytest.mark.slow
 def test_recovery_reduced(textured):
     ev, sp, ct = textured
     t = time.perf_counter()

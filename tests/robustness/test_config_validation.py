@@ -24,6 +24,7 @@ def test_unknown_keys_name_the_nearest_valid_key(tmp_path, arg, nearest):
     assert "unknown key" in msg and f"did you mean '{nearest}" in msg or f"did you mean 'stages.frontend.{nearest}" in msg
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args,pattern", [
     (["data.duration_s=abc"], r"data\.duration_s: expected a number.*got 'abc'"),
     (["stages.batch.max_iterations=abc"], r"stages\.batch\.max_iterations: expected an integer.*'abc'"),
@@ -62,6 +63,7 @@ def test_relative_scenario_resolves_from_another_directory(tmp_path, monkeypatch
     assert any(a.startswith("hydra.run.dir=") for a in args)
 
 
+@pytest.mark.slow
 def test_valid_configs_pass(tmp_path):
     """The shipped configs and ordinary overrides are not refused (no false alarms)."""
     for args in (["seed=3", "stages=init_only"], ["data.detections=truth", "+stages.frontend.decay_s=0.02"],

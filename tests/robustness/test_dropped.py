@@ -32,6 +32,7 @@ def _load(f, *extra):
     return load_data(compose(*f.args(*extra)).data, 0)
 
 
+@pytest.mark.slow
 def test_nan_and_out_of_order_rows_are_counted_and_reported(make_folder):
     from ekalibr_torch.pipeline.input_checks import check_loaded
 

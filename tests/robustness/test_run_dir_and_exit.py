@@ -21,6 +21,7 @@ def _env():
     return {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
 
 
+@pytest.mark.slow
 def test_second_run_into_a_used_run_dir_is_refused_before_hydra_writes(tmp_path):
     run = tmp_path / "run"
     (run / ".hydra").mkdir(parents=True)
@@ -77,6 +78,7 @@ def test_result_files_get_the_mode_of_other_new_files(tmp_path):
     assert (tmp_path / "result.yaml").stat().st_mode == (tmp_path / "plain.yaml").stat().st_mode
 
 
+@pytest.mark.slow
 def test_internal_error_is_one_line_with_the_log_holding_the_traceback(tmp_path):
     code = ("import sys, ekalibr_torch.pipeline.app as a\n"
             "def boom(cfg, out):\n    raise ZeroDivisionError('deep inside')\n"
@@ -93,6 +95,7 @@ def test_internal_error_is_one_line_with_the_log_holding_the_traceback(tmp_path)
     assert log.is_file() and "Traceback" in log.read_text() and "deep inside" in log.read_text()
 
 
+@pytest.mark.slow
 def test_ctrl_c_ends_with_one_line(tmp_path):
     code = ("import sys, time, ekalibr_torch.pipeline.app as a\n"
             "def slow(cfg, out):\n    print('started', flush=True)\n    time.sleep(60)\n"

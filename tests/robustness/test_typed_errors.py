@@ -27,6 +27,7 @@ def test_bad_sensor_yaml_names_the_file_and_the_camera(folder_copy, tmp_path, ed
     assert "PinholeRadtan" not in str(e.value)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("stages", ["full", "init_only"])
 def test_imu_only_rig_from_detections_is_a_typed_error_before_any_stage(sim_folder, tmp_path, stages):
     """data.cameras=[] with one IMU: no TypeError after writing stages/init, no zero biases reported as a result
@@ -39,6 +40,7 @@ def test_imu_only_rig_from_detections_is_a_typed_error_before_any_stage(sim_fold
         run_pipeline(*sim_folder.args("data.cameras=[]", "stages.run=[intrinsics]"), out=tmp_path / "r2")
 
 
+@pytest.mark.slow
 def test_knot_spacing_that_cannot_follow_the_motion_names_the_key(sim_folder, tmp_path):
     with pytest.raises(ConfigError, match=r"stages\.batch\.knot_dt_s=1: a spline with 1 s knots cannot follow"):
         run_pipeline(*sim_folder.args("stages.run=[init]", "stages.batch.knot_dt_s=1"), out=tmp_path / "run")
@@ -85,6 +87,7 @@ def bag3s(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_bag_window_past_the_end_is_refused_like_every_other_format(bag3s, tmp_path):
     with pytest.raises(ConfigError, match=r"begin=100 s is past the end of the bag, which spans [23]\.\d+ s.*data\.begin_s"):
         run_pipeline("data=recording", f"data.path={bag3s}", "data.topics={/dvs: DVS_EVENT, /imu0: SENSOR_IMU}",

@@ -30,6 +30,7 @@ def test_gyroscope_in_deg_per_s_is_refused(make_folder, tmp_path):
         run_pipeline(*f.args("stages.run=[init]"), out=tmp_path / "run")
 
 
+@pytest.mark.slow
 def test_slow_gyroscope_in_deg_per_s_is_caught_by_the_camera_rate_ratio(sim_folder):
     """Below the +-2000 deg/s range test, the gyro vs PnP angular speed ratio (57.3) still names the unit."""
     from ekalibr_torch.calib.scale_check import check_imu_camera_scales
@@ -54,6 +55,7 @@ def test_slow_gyroscope_in_deg_per_s_is_caught_by_the_camera_rate_ratio(sim_fold
     assert abs(chk.gravity_norm - 9.81) < 0.3
 
 
+@pytest.mark.slow
 def test_board_ten_times_too_large_is_refused_naming_the_board(make_folder, tmp_path):
     f = make_folder(board_scale=10.0)
     with pytest.raises(DataFormatError, match=r"board_points\.csv.*board scale 0\.1\d*.*board size is wrong"):

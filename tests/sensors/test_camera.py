@@ -179,6 +179,7 @@ def test_gradcheck_project(fn, dist):
     assert torch.autograd.gradcheck(lambda a, b, c: fn(a, b, c)[0], (p, intr, d))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fn,dist", [(undistort_radtan, RADTAN), (undistort_kb4, KB4)])
 def test_gradcheck_undistort(fn, dist):
     g = torch.Generator().manual_seed(7)

@@ -1,5 +1,6 @@
 """IMU synthesis: RK4 integration of noise-free readings reproduces the ground truth; noise statistics."""
 import numpy as np
+import pytest
 import torch
 
 from ekalibr_torch.sim import ImuSpec, Scenario, TrajectorySpec, simulate
@@ -28,6 +29,7 @@ def _R_to_quat(R):
     return np.array([w, x, y, z])
 
 
+@pytest.mark.slow
 def test_rk4_integration_of_noise_free_imu_reproduces_the_ground_truth_pose():
     rate = 2000.0
     sc = Scenario(name="rk4", duration_s=5.0, imus=[ImuSpec(name="imu", rate_hz=rate, add_noise=False)],

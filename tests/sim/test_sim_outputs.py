@@ -43,6 +43,7 @@ def _streams(res):
     return out
 
 
+@pytest.mark.slow
 def test_same_seed_is_bit_identical_and_other_seeds_differ(small_result):
     a = _streams(small_result)
     b = _streams(simulate(_scenario(), seed=4))
@@ -54,6 +55,7 @@ def test_same_seed_is_bit_identical_and_other_seeds_differ(small_result):
         assert a[k].shape != c[k].shape or not np.array_equal(a[k], c[k]), k
 
 
+@pytest.mark.slow
 def test_parallel_cameras_give_the_same_output(small_result):
     par = _streams(simulate(_scenario(duration=0.1), seed=4, workers=2))
     ser = _streams(simulate(_scenario(duration=0.1), seed=4, workers=1))
@@ -148,6 +150,7 @@ def test_frames_show_a_detectable_grid_at_mid_exposure(small_result):
     assert hits >= 2
 
 
+@pytest.mark.slow
 def test_chessboard_and_symmetric_grid_render(tmp_path):
     for board in (CalibrationBoard("chessboard", 7, 5, 0.04), CalibrationBoard("symmetric_grid", 5, 4, 0.05, 3.0)):
         sc = _scenario(duration=0.05)
@@ -205,6 +208,7 @@ def test_rosbag_writer_message_counts_and_time_spans(tmp_path, small_result):
     assert (out / "detections.npz").exists()
 
 
+@pytest.mark.slow
 def test_cli_writes_a_folder_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "cli"
     cfg = tmp_path / "sc.yaml"

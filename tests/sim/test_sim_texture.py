@@ -18,6 +18,7 @@ def small_result():
     return simulate(_small(), seed=5)
 
 
+@pytest.mark.slow
 def test_texture_events_are_deterministic_and_board_free(small_result):
     res = small_result
     ev = res.rig.events["cam0"]

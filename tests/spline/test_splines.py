@@ -266,6 +266,7 @@ def test_float32_evaluation(gen):
     np.testing.assert_allclose(e32.R.detach().numpy(), e64.R.detach().numpy(), atol=1e-5)
 
 
+@pytest.mark.slow
 def test_compiled_kernels_match_eager(gen):
     """The torch.compile backend gives the same numbers as eager (skipped if compilation is impossible)."""
     spl = _random_so3(40, gen)

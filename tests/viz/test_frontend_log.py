@@ -75,6 +75,7 @@ def recorded(tmp_path_factory):
     return seq, det, diag, rows, static
 
 
+@pytest.mark.slow
 def test_entities_and_one_row_per_kept_window(recorded):
     seq, det, diag, rows, static = recorded
     assert diag.num_windows == 10 and len(det) >= 8
