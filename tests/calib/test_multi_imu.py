@@ -61,6 +61,7 @@ def test_rigs_it_cannot_calibrate_raise_typed_errors():
         initialize_multi_imu(flat.rig, CameraImuConfig(knot_dt_s=0.05))
 
 
+@pytest.mark.slow
 def test_pipeline_init_only_on_an_imu_only_rig(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "ekalibr_torch.pipeline.app", f"hydra.run.dir={out}", "data.duration_s=5",

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from ekalibr_torch.calib.repeatability import mean_rotation, repeatability
@@ -42,6 +43,7 @@ def test_statistics_recover_known_spread():
     assert ang < 0.02
 
 
+@pytest.mark.slow
 def test_script_over_run_directories(tmp_path):
     res, _ = _results(3)
     dirs = []

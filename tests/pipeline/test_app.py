@@ -46,6 +46,7 @@ def test_default_simulated_rig_end_to_end(tmp_path):
     assert (out2 / "ekalibr_param.yaml").exists()
 
 
+@pytest.mark.slow
 def test_bad_config_gives_one_readable_error(tmp_path):
     proc, _ = _run(tmp_path, "stages.run=[bogus]", name="bad")
     assert proc.returncode == 2

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 from ekalibr_torch.io.calib_files import read_ekalibr_param
@@ -28,6 +29,7 @@ def _run(tmp_path, *overrides):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path), out
 
 
+@pytest.mark.slow
 def test_blinking_mode_intrinsics_from_simulated_events(tmp_path):
     (tmp_path / "blink.yaml").write_text(SCENARIO)
     proc, out = _run(tmp_path, f"data.scenario={tmp_path / 'blink.yaml'}", "stages.frontend.mode=blinking")
@@ -49,6 +51,7 @@ def test_blinking_mode_intrinsics_from_simulated_events(tmp_path):
     assert np.all(std > 0) and np.all(np.abs(err) < 4 * std), (err, std)
 
 
+@pytest.mark.slow
 def test_unknown_frontend_mode_is_refused(tmp_path):
     (tmp_path / "blink.yaml").write_text(SCENARIO.replace("views: 16", "views: 2"))
     proc, _ = _run(tmp_path, f"data.scenario={tmp_path / 'blink.yaml'}", "stages.frontend.mode=flashing")

@@ -49,6 +49,7 @@ def run(tmp_path_factory):
     return out, proc
 
 
+@pytest.mark.slow
 def test_quiet_console_and_full_log(run):
     out, proc = run
     assert proc.stdout.strip() == ""
@@ -57,6 +58,7 @@ def test_quiet_console_and_full_log(run):
     assert (out / "export" / "vins" / "vins_config.yaml").exists()
 
 
+@pytest.mark.slow
 def test_report_html_sections_images_and_numbers(run):
     out, _ = run
     doc = _Doc()
