@@ -37,7 +37,7 @@ import torch
 
 from ekalibr_torch._device import to_numpy as _np
 from ekalibr_torch.calib.camera_imu import camera_calibration
-from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
+from ekalibr_torch.data.result import CalibrationResult, Extrinsic
 from ekalibr_torch.data import RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError
