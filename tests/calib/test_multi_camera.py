@@ -93,6 +93,7 @@ def test_stereo_extrinsics_and_time_offset_match_truth(sim, calibrated):
     assert set(out.extras) >= {"so3_spline", "pos_spline", "residuals", "sigmas"}
 
 
+@pytest.mark.slow
 def test_reference_override_gives_the_inverse(sim, calibrated):
     res, cams = sim
     other = [c for c in sorted(res.rig.detections) if c != calibrated.reference][0]
