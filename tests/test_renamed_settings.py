@@ -12,7 +12,8 @@ from ekalibr_torch.errors import ConfigError
 
 @pytest.mark.parametrize("old,new,value", [("estimate_time_offsets", "optimize_time_offsets", False),
                                            ("time_padding_s", "time_offset_padding_s", 0.25),
-                                           ("pnp_min_points", "min_pnp_points", 11)])
+                                           ("pnp_min_points", "min_pnp_points", 11),
+                                           ("handeye_min_pairs", "min_handeye_pairs", 20)])
 def test_init_config_former_names(old, new, value):
     with pytest.warns(DeprecationWarning, match=rf"InitConfig: '{old}' is deprecated, use '{new}'"):
         cfg = InitConfig(**{old: value})

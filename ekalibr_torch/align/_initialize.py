@@ -36,7 +36,7 @@ Tensor = torch.Tensor
 
 
 @renamed_fields(estimate_time_offsets="optimize_time_offsets", time_padding_s="time_offset_padding_s",
-                pnp_min_points="min_pnp_points")
+                pnp_min_points="min_pnp_points", handeye_min_pairs="min_handeye_pairs")
 @dataclass(frozen=True)
 class InitConfig:
     """Settings of :func:`initialize` (defaults = eKalibr's where it has one).
@@ -48,7 +48,7 @@ class InitConfig:
             (eKalibr TimeOffsetPadding 0.1 s).
         pair_dt_s: hand-eye / visual-inertial pose-pair spacing (eKalibr 5 poses ~ 0.1 s).
         refine_max_pair_dt_s: longest pairs used in the continuous hand-eye refinement.
-        handeye_min_pairs, handeye_min_sv3, handeye_min_sv_ratio: excitation test (eKalibr: 15, 0.25).
+        min_handeye_pairs, handeye_min_sv3, handeye_min_sv_ratio: excitation test (eKalibr: 15, 0.25).
         refine_world_spline: refit the world-frame spline to gyro + camera rotations (§5.5).
         camera_rotation_sigma: PnP rotation noise [rad] weighting that refit.
         inertial_block_s: inertial-alignment block length (0.1 s). quadrature: "cubic" | "trapezoid".
@@ -67,7 +67,7 @@ class InitConfig:
         min_pnp_points, pnp_max_rms_px: PnP acceptance.
 
     The names are those of the batch and multi-camera configs; the former names estimate_time_offsets,
-    time_padding_s and pnp_min_points are still accepted with a DeprecationWarning.
+    time_padding_s, pnp_min_points and handeye_min_pairs are still accepted with a DeprecationWarning.
     """
 
     knot_dt_s: float = 0.05
@@ -76,7 +76,7 @@ class InitConfig:
     time_offset_padding_s: float = 0.1
     pair_dt_s: float = 0.1
     refine_max_pair_dt_s: float = 1.0
-    handeye_min_pairs: int = 15
+    min_handeye_pairs: int = 15
     handeye_min_sv3: float = 0.25
     handeye_min_sv_ratio: float = 0.01
     refine_world_spline: bool = True
@@ -167,7 +167,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     diag["timings_s"]["pnp"] = time.perf_counter() - tic
     tic = time.perf_counter()
     cam_kw = dict(estimate_time_offset=cfg.optimize_time_offsets, pair_dt_s=cfg.pair_dt_s, max_lag_s=cfg.max_lag_s,
-                  pad_s=cfg.time_offset_padding_s, min_pairs=cfg.handeye_min_pairs, min_sv3=cfg.handeye_min_sv3,
+                  pad_s=cfg.time_offset_padding_s, min_pairs=cfg.min_handeye_pairs, min_sv3=cfg.handeye_min_sv3,
                   min_sv_ratio=cfg.handeye_min_sv_ratio, refine_max_pair_dt_s=cfg.refine_max_pair_dt_s,
                   estimate_gyro_bias=cfg.estimate_gyro_bias and bool(cam_names),
                   use_pose_covariance=cfg.use_pose_covariance)
