@@ -220,7 +220,8 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
         for c in cam_names:
             p = est.poses[c]
             t_s = p.t_ns.double() * 1e-9 + est.dt_cj_to_br[c]
-            ok = (t_s >= spline_b0.t_min_ns * 1e-9 + cfg.time_offset_padding_s) & (t_s < spline_b0.t_max_ns * 1e-9 - cfg.time_offset_padding_s)
+            pad = cfg.time_offset_padding_s
+            ok = (t_s >= spline_b0.t_min_ns * 1e-9 + pad) & (t_s < spline_b0.t_max_ns * 1e-9 - pad)
             with torch.no_grad():
                 R_b = spline_b0.rotation(t_s[ok])
             m = m + (p.R_w_c[ok] @ est.R_br_cj[c].T @ R_b.transpose(-1, -2)).sum(0)

@@ -147,7 +147,8 @@ def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
             d = v["ptr_wrapper"]["data"]
             imus[k] = ImuCalibration(gyro_bias=_from_col(d["GYRO"]["BIAS"], 3), accel_bias=_from_col(d["ACCE"]["BIAS"], 3),
                                      gyro_map=_from_col(d["GYRO"]["MAP_COEFF"], 6),
-                                     accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6), R_g_a=rotation_from_quat_dict(d["SO3_AtoG"]))
+                                     accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6),
+                                     R_g_a=rotation_from_quat_dict(d["SO3_AtoG"]))
         for k, v in items(root["INTRI"]["Camera"]).items():
             d = v["ptr_wrapper"]["data"]
             brown = v.get("polymorphic_name", "pinhole_brown_t2") == "pinhole_brown_t2"

@@ -119,7 +119,8 @@ def test_defaults_are_identity_and_gradients_match_central_differences(splines):
     _, w_b, _, _ = closed_form(t)
     explicit = dict(R_br_bi=torch.eye(3, dtype=torch.float64), dt_bi_to_br=0.0, intrinsics=ImuIntrinsics())
     np.testing.assert_allclose(predict_gyro(so3, t).detach().numpy(), w_b.numpy(), atol=1e-9)
-    np.testing.assert_array_equal(predict_gyro(so3, t).detach().numpy(), predict_gyro(so3, t, **explicit).detach().numpy())
+    np.testing.assert_array_equal(predict_gyro(so3, t).detach().numpy(),
+                                  predict_gyro(so3, t, **explicit).detach().numpy())
     np.testing.assert_array_equal(predict_accel(so3, p, t, G_W).detach().numpy(),
                                   predict_accel(so3, p, t, G_W, p_br_bi=torch.zeros(3, dtype=torch.float64),
                                                 **explicit).detach().numpy())
