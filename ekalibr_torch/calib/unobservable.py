@@ -207,7 +207,7 @@ def neutral_prior(kind: str, sensor: str | None, initial) -> object:
     if kind == "time_offset":
         return 0.0
     if kind == "rotation" and initial is not None and sensor in initial.extrinsics:
-        return np.asarray(initial.extrinsics[sensor].R_br_s).tolist()
+        return np.asarray(initial.extrinsics[sensor].R_br_sensor).tolist()
     if kind == "gravity" and initial is not None and initial.gravity_w is not None:
         return np.asarray(initial.gravity_w).tolist()
     return None

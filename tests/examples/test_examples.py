@@ -18,27 +18,9 @@ import batched_alignment as ba  # noqa: E402
 import refine_end_to_end as e2e  # noqa: E402
 import train_imu_correction as tic  # noqa: E402
 
+from ekalibr_torch.testing import central_difference  # noqa: E402
+
 F64 = torch.float64
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One intra-op thread (the 2-core box is shared), module-wide so the module fixtures get it too."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def _central_gradient(fn, x: torch.Tensor, h: float) -> torch.Tensor:
-    """d fn / d x (x flat (n,), fn -> 0-d) by central differences."""
-    g = torch.zeros_like(x)
-    for i in range(x.numel()):
-        e = torch.zeros_like(x)
-        e[i] = h
-        with torch.no_grad():
-            g[i] = (fn(x + e) - fn(x - e)) / (2 * h)
-    return g
 
 
 def _assert_gradient_close(an: torch.Tensor, fd: torch.Tensor, rtol: float = 1e-4):
@@ -51,6 +33,7 @@ def _assert_gradient_close(an: torch.Tensor, fd: torch.Tensor, rtol: float = 1e-
 
 
 # ------------------------------------------------------------------------------------ train_imu_correction
+@pytest.mark.slow
 def test_training_through_calibration_halves_the_error():
     rep = tic.train(tic.Config.small(), verbose=False)
     for k in ("rotation_deg", "position_mm"):
@@ -64,11 +47,13 @@ def test_training_through_calibration_halves_the_error():
     assert tic.correction_error(rep.correction) < 0.5 * tic.correction_error(None)
 
 
+@pytest.mark.slow
 def test_training_cli_and_adam_path():
     rep = tic.main(["--size", "small", "--optimizer", "adam", "--steps", "3", "--train-rigs", "2", "--test-rigs", "1"])
     assert len(rep.loss_curve) == 3 and rep.loss_curve[-1] < rep.loss_curve[0]
 
 
+@pytest.mark.slow
 def test_training_gradient_matches_central_differences():
     """d(mean calibration loss)/d(correction parameters): autograd through align_imu_rotation (unrolled
     Gauss-Newton) and InertialAlignment (closed form) vs central differences of the same function."""
@@ -93,10 +78,13 @@ def test_training_gradient_matches_central_differences():
     for x in (x0, torch.zeros_like(x0)):
         grads = torch.autograd.grad(loss_at(x), list(corr.parameters()))
         an = torch.cat([g.reshape(-1) for g in grads])
-        _assert_gradient_close(an, _central_gradient(loss_at, x, 1e-5))
+        with torch.no_grad():
+            fd = central_difference(loss_at, x, 1e-5)
+        _assert_gradient_close(an, fd)
 
 
 # ----------------------------------------------------------------------------------------- refine_end_to_end
+@pytest.mark.slow
 def test_end_to_end_refinement_and_batch_resolve():
     rep = e2e.run(e2e.Config.small(), verbose=False)
     s, r, b = rep.start, rep.end_to_end, rep.batch
@@ -111,6 +99,7 @@ def test_end_to_end_refinement_and_batch_resolve():
     assert b["test_rms_px"] < s["test_rms_px"] / 4
 
 
+@pytest.mark.slow
 def test_end_to_end_gradient_matches_central_differences():
     """d(held-out loss)/d(extrinsic coordinates) through the batch solve's implicit gradients (exact Hessian)
     and the continuous-time reprojection vs central differences with re-solved inner problems."""
@@ -134,7 +123,8 @@ def test_end_to_end_gradient_matches_central_differences():
 
     x = x0.clone().requires_grad_(True)
     loss_at(x).backward()
-    fd = _central_gradient(loss_at, x0, 1e-2)  # 1e-4 rad / 1e-4 m
+    with torch.no_grad():
+        fd = central_difference(loss_at, x0, 1e-2)  # 1e-4 rad / 1e-4 m
     _assert_gradient_close(x.grad, fd)
 
 
@@ -145,6 +135,7 @@ def small_batch():
     return rigs, ba.stack_rigs(rigs)
 
 
+@pytest.mark.slow
 def test_batched_alignment_equals_the_layer(small_batch):
     rigs, batch = small_batch
     with torch.no_grad():
@@ -164,6 +155,7 @@ def test_batched_alignment_equals_the_layer(small_batch):
     assert out["rms_lever_arm_error_mm"] < 20.0
 
 
+@pytest.mark.slow
 def test_batched_alignment_gradient_matches_central_differences(small_batch):
     """d loss / d gyro through the vmapped estimator (and through the layer) vs central differences."""
     rigs, batch = small_batch
@@ -191,7 +183,8 @@ def test_batched_alignment_gradient_matches_central_differences(small_batch):
     f_vmap = lambda sub: loss(*ba.batched_rotation_and_offset(batch, full_gyro(sub)))  # noqa: E731
     f_layer = lambda sub: loss(*ba.looped_rotation_and_offset(rigs, list(full_gyro(sub))))  # noqa: E731
     for f in (f_vmap, f_layer):
-        fd = _central_gradient(f, sub0, 1e-6)
+        with torch.no_grad():
+            fd = central_difference(f, sub0, 1e-6)
         x = sub0.clone().requires_grad_(True)
         (g,) = torch.autograd.grad(f(x), x)
         _assert_gradient_close(g, fd)

@@ -20,6 +20,7 @@ from ekalibr_torch.sensors.camera import (
     undistort_kb4,
     undistort_radtan,
 )
+from ekalibr_torch.testing import central_difference
 
 F64 = torch.float64
 RADTAN = (-0.28, 0.07, 1.2e-3, -2.1e-3, -0.012)  # k1, k2, p1, p2, k3 (strong barrel, like a wide DAVIS lens)
@@ -155,6 +156,10 @@ def test_behind_camera_masked_finite_with_finite_gradients(make):
     assert torch.isfinite(p.grad).all() and torch.isfinite(cam.intrinsic_params.grad).all()
     assert torch.isfinite(cam.distortion_params.grad).all()
     assert (p.grad[~valid] == 0).all()
+    # the valid point's gradient is the true one (central differences of its own projection)
+    with torch.no_grad():
+        fd = central_difference(lambda q: cam.project(q[None])[0].sum(), p[-1], 1e-6)
+    torch.testing.assert_close(p.grad[-1], fd, rtol=1e-6, atol=1e-6)
 
 
 def test_in_image():
@@ -174,6 +179,7 @@ def test_gradcheck_project(fn, dist):
     assert torch.autograd.gradcheck(lambda a, b, c: fn(a, b, c)[0], (p, intr, d))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fn,dist", [(undistort_radtan, RADTAN), (undistort_kb4, KB4)])
 def test_gradcheck_undistort(fn, dist):
     g = torch.Generator().manual_seed(7)
@@ -183,15 +189,6 @@ def test_gradcheck_undistort(fn, dist):
     d = torch.tensor(dist, dtype=F64, requires_grad=True)
     assert fn(uv, intr, d)[1].all()
     assert torch.autograd.gradcheck(lambda a, b, c: fn(a, b, c)[0], (uv, intr, d))
-
-
-def _central_diff(f, x, h=1e-6):
-    cols = []
-    for i in range(x.shape[-1]):
-        e = torch.zeros_like(x)
-        e[..., i] = h
-        cols.append((f(x + e) - f(x - e)) / (2 * h))
-    return torch.stack(cols, dim=-1)
 
 
 @pytest.mark.parametrize("fn,dist", [(project_radtan, RADTAN), (project_kb4, KB4)])
@@ -208,9 +205,12 @@ def test_vmap_jacrev_matches_central_differences(fn, dist):
     j_k, _ = vmap(jacrev(uv_of, argnums=1, has_aux=True), in_dims=(0, None, None))(p, intr, d)
     j_d, _ = vmap(jacrev(uv_of, argnums=2, has_aux=True), in_dims=(0, None, None))(p, intr, d)
     assert valid.shape == (8,) and valid.all()
-    torch.testing.assert_close(j_p, _central_diff(lambda x: fn(x, intr, d)[0], p), rtol=1e-6, atol=1e-5)
-    torch.testing.assert_close(j_k, _central_diff(lambda x: fn(p, x, d)[0], intr.expand(8, 4)), rtol=1e-6, atol=1e-5)
-    torch.testing.assert_close(j_d, _central_diff(lambda x: fn(p, intr, x)[0], d.expand(8, len(dist))), rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(j_p, central_difference(lambda x: fn(x, intr, d)[0], p, rowwise=True),
+                               rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(j_k, central_difference(lambda x: fn(p, x, d)[0], intr.expand(8, 4), rowwise=True),
+                               rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(j_d, central_difference(lambda x: fn(p, intr, x)[0], d.expand(8, len(dist)),
+                                                       rowwise=True), rtol=1e-6, atol=1e-5)
 
 
 @pytest.mark.parametrize("make,undistort", [(_radtan_cam, undistort_radtan), (_kb_cam, undistort_kb4)])
@@ -228,22 +228,36 @@ def test_vmap_undistort_and_module_functional_call(make, undistort):
         return torch.func.functional_call(cam, prm, (pt,))[0]
 
     jac = vmap(jacrev(uv_of), in_dims=(None, 0))(params, pts)
-    assert jac["intrinsic_params"].shape == (5, 2, 4) and jac["distortion_params"].shape == (5, 2, cam.NUM_DIST)
-    ref = _central_diff(lambda d: cam._project_fn(pts, params["intrinsic_params"], d)[0],
-                        params["distortion_params"].expand(5, cam.NUM_DIST))
-    torch.testing.assert_close(jac["distortion_params"], ref, rtol=1e-6, atol=1e-5)
+    intr, dist = params["intrinsic_params"], params["distortion_params"]
+    ref_k = central_difference(lambda k: cam._project_fn(pts, k, dist)[0], intr.expand(5, 4), rowwise=True)
+    ref_d = central_difference(lambda d: cam._project_fn(pts, intr, d)[0], dist.expand(5, cam.NUM_DIST), rowwise=True)
+    torch.testing.assert_close(jac["intrinsic_params"], ref_k, rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(jac["distortion_params"], ref_d, rtol=1e-6, atol=1e-5)
 
 
 def test_broadcasting_and_float32():
     cam = _radtan_cam(torch.float32)
     assert cam.intrinsic_params.dtype == torch.float32
-    uv, valid = cam.project(torch.tensor([0.1, 0.2, 1.0]).expand(3, 1, 2, 3))
-    assert uv.shape == (3, 1, 2, 2) and valid.shape == (3, 1, 2) and uv.dtype == torch.float32
+    p = torch.tensor([0.1, 0.2, 1.0])
+    uv, valid = cam.project(p.expand(3, 1, 2, 3))
+    assert uv.shape == (3, 1, 2, 2) and valid.shape == (3, 1, 2) and uv.dtype == torch.float32 and valid.all()
+    K, dist = cam.to_opencv()
+    ref, _ = cv2.projectPoints(p.double().numpy()[None], np.zeros(3), np.zeros(3), K.astype(np.float64),
+                               dist.astype(np.float64))
+    np.testing.assert_allclose(uv.detach().reshape(-1, 2).numpy(), np.repeat(ref[:, 0], 6, axis=0), rtol=0, atol=1e-3)
     torch.testing.assert_close(cam.undistort(uv), torch.tensor([0.1, 0.2]).expand(3, 1, 2, 2), rtol=0, atol=1e-5)
-    # per-camera parameters (B, 1, .) against (N, 3) points -> (B, N, 2)
-    intr = torch.tensor(INTR, dtype=F64).expand(4, 1, 4)
-    uv, valid = project_kb4(_points_in_cone(7, 0.5, seed=9), intr, torch.tensor(KB4, dtype=F64).expand(4, 1, 4))
-    assert uv.shape == (4, 7, 2) and valid.shape == (4, 7)
+    # per-camera parameters (B, 1, .) against (N, 3) points -> (B, N, 2): row b is camera b's own projection
+    scale = torch.tensor([[1.0], [0.9], [1.1], [1.2]], dtype=F64)
+    intr = (torch.tensor(INTR, dtype=F64) * scale)[:, None]
+    dist = (torch.tensor(KB4, dtype=F64) * torch.tensor([[1.0], [0.5], [-1.0], [2.0]], dtype=F64))[:, None]
+    pts = _points_in_cone(7, 0.5, seed=9)
+    uv, valid = project_kb4(pts, intr, dist)
+    assert uv.shape == (4, 7, 2) and valid.shape == (4, 7) and valid.all()
+    for b in range(4):
+        fx, fy, cx, cy = intr[b, 0].tolist()
+        K_b = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        ref, _ = cv2.fisheye.projectPoints(pts.numpy()[:, None], np.zeros(3), np.zeros(3), K_b, dist[b, 0].numpy())
+        np.testing.assert_allclose(uv[b].numpy(), ref[:, 0], rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------- errors and I/O
