@@ -106,13 +106,11 @@ class EventGenerator:
             nmax = int(cnt.max())
             # the i-th crossing of every pixel that crosses at least i levels; the arrays shrink with i (most
             # pixels cross one level per step), and events are appended in (i, pixel) order
-            j, pl, r, st, a, b = fire, pol, r0, step, l0, dl
+            j, pl, r, st, a, b, cnt_i = fire, pol, r0, step, l0, dl, cnt
             for i in range(1, nmax + 1):
                 if i > 1:
                     keep = (cnt_i >= i).nonzero()[0]
                     j, pl, r, st, a, b, cnt_i = j[keep], pl[keep], r[keep], st[keep], a[keep], b[keep], cnt_i[keep]
-                else:
-                    cnt_i = cnt
                 level = r + i * st
                 frac = np.minimum(np.maximum((level - a) / b, 0.0), 1.0)
                 te = ts[k - 1] + frac * dt
