@@ -7,6 +7,11 @@ configs/sim/imu_only_three.yaml (a third 400 Hz IMU, -6 ms). For every rig and s
 three batch stages; errors of each non-reference IMU's rotation (deg), time offset (ms) and lever arm (mm),
 and per component whether the error is inside 3 reported sigma.
 
+The rotation's truth is what IMUs alone determine: the rotation relative to the reference's gyro triad
+(calib.multi_imu.reference_triad_rotation; the simulated reference has a non-identity scale/misalignment map,
+which no IMU-only calibration can see). The body-frame rotation's figures are printed next to it
+(``rot_err_deg_max_body``, ``fraction_within_3sigma_body``): they differ by the second-order term of that map.
+
 Usage: python scripts/bench_imu_only.py [--seeds 3] [--duration 20] [--rigs two three] [--knot-dt 0.05]
        python scripts/bench_imu_only.py --sweep 0.1 0.25 0.5 1.0 [--duration 10]   (how much motion is needed:
        the two-IMU rig at each angular-rate RMS, rad/s; prints the excitation report next to the 1-sigma std devs
@@ -25,7 +30,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch.calib.camera_imu import CameraImuConfig
-from ekalibr_torch.calib.multi_imu import calibrate_multi_imu
+from ekalibr_torch.calib.multi_imu import calibrate_multi_imu, reference_triad_rotation
 from ekalibr_torch.lie import so3_log
 from ekalibr_torch.pipeline.data_sources import truth_to_result
 from ekalibr_torch.sim import default_scenario, load_scenario, simulate
@@ -43,9 +48,15 @@ def scenario(rig: str, duration_s: float):
     return sc
 
 
-def z_scores(est, tru) -> np.ndarray:
-    """Per component (rotation tangent x3, lever arm x3, offset) error / reported sigma."""
-    dR = so3_log(torch.as_tensor(est.R_br_s.T @ tru.R_br_s)).numpy()  # right perturbation, as the std devs
+def rot_err_deg(R_est, R_true) -> np.ndarray:
+    """(3,) right-perturbation rotation error Log(R_est^T R_true) in degrees (the std devs' tangent)."""
+    return np.degrees(so3_log(torch.as_tensor(R_est.T @ R_true)).numpy())
+
+
+def z_scores(est, tru, R_true=None) -> np.ndarray:
+    """Per component (rotation tangent x3, lever arm x3, offset) error / reported sigma; R_true: the rotation's
+    truth (default tru.R_br_s)."""
+    dR = np.radians(rot_err_deg(est.R_br_s, tru.R_br_s if R_true is None else R_true))
     z_r = np.degrees(dR) / est.std_rot_deg
     z_p = (tru.p_br_s - est.p_br_s) * 1e3 / est.std_p_mm
     z_t = (tru.dt_s_to_br - est.dt_s_to_br) * 1e3 / est.std_dt_ms
@@ -96,7 +107,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     if args.sweep:
         return sweep(args)
-    rows, zs, per_rig, secs = [], [], {}, []
+    rows, zs, zs_body, rot_body, per_rig, secs = [], [], [], [], {}, []
     for rig in args.rigs:
         for seed in range(args.seeds):
             sim = simulate(scenario(rig, args.duration), seed=seed, render=False)
@@ -108,11 +119,14 @@ def main() -> None:
                 if n == out.result.reference:
                     continue
                 t = truth.extrinsics[n]
-                rot = float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy())))
+                R_tri = reference_triad_rotation(t.R_br_s, truth.imus[n].gyro_map, truth.imus[out.result.reference].gyro_map)
+                rot = float(np.linalg.norm(rot_err_deg(e.R_br_s, R_tri)))
+                rot_body.append(float(np.linalg.norm(rot_err_deg(e.R_br_s, t.R_br_s))))
                 p = float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3)
                 dt = float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3)
-                z = z_scores(e, t)
+                z = z_scores(e, t, R_tri)
                 zs.append(z)
+                zs_body.append(z_scores(e, t))
                 rows.append((rig, seed, n, rot, p, dt, float(np.abs(z).max())))
                 r = per_rig.setdefault(rig, {"rot_err_deg_max": 0.0, "p_err_mm_max": 0.0, "dt_err_ms_max": 0.0})
                 r["rot_err_deg_max"] = max(r["rot_err_deg_max"], rot)
@@ -120,12 +134,20 @@ def main() -> None:
                 r["dt_err_ms_max"] = max(r["dt_err_ms_max"], dt)
                 print(f"{rig:<6} seed {seed} {n:<10} rot {rot:.4f} deg  p {p:.3f} mm  dt {dt:.4f} ms  "
                       f"(1 sigma {np.linalg.norm(e.std_rot_deg):.4f} deg, {np.linalg.norm(e.std_p_mm):.3f} mm, "
-                      f"{e.std_dt_ms:.4f} ms; max |z| {np.abs(z).max():.2f})  {secs[-1]:.1f} s", flush=True)
+                      f"{e.std_dt_ms:.4f} ms; max |z| {np.abs(z).max():.2f}; body-frame rotation {rot_body[-1]:.4f} deg, "
+                      f"max |z| {np.abs(zs_body[-1]).max():.2f})  {secs[-1]:.1f} s", flush=True)
+                print(f"       z = {np.round(z, 2).tolist()}", flush=True)
     z = np.concatenate(zs)
+    zc = np.stack(zs)  # (estimates, 7)
     res = {"rot_err_deg_max": round(max(r[3] for r in rows), 5), "dt_err_ms_max": round(max(r[5] for r in rows), 5),
            "p_err_mm_max": round(max(r[4] for r in rows), 4),
            "fraction_within_3sigma": round(float(np.mean(np.abs(z) <= 3.0)), 4),
            "rms_z": round(float(np.sqrt(np.mean(z ** 2))), 3), "components": int(z.size),
+           "rms_z_rot": round(float(np.sqrt(np.mean(zc[:, :3] ** 2))), 3),
+           "rms_z_p": round(float(np.sqrt(np.mean(zc[:, 3:6] ** 2))), 3),
+           "rms_z_dt": round(float(np.sqrt(np.mean(zc[:, 6] ** 2))), 3),
+           "rot_err_deg_max_body": round(max(rot_body), 5),
+           "fraction_within_3sigma_body": round(float(np.mean(np.abs(np.concatenate(zs_body)) <= 3.0)), 4),
            "per_rig": {k: {kk: round(vv, 5) for kk, vv in v.items()} for k, v in per_rig.items()},
            "seeds": args.seeds, "duration_s": args.duration, "seconds_per_calibration": round(float(np.mean(secs)), 2)}
     print(json.dumps(res))

@@ -8,9 +8,18 @@ recording (the IMUs keep recording: the board is out of view); "no_gaps": ``--tr
 (init + 3 batch stages); the gap recording with segments (IMU factors inside segments only, eKalibr) and with
 segmentation off (one trajectory through the gaps, ``--compare-off``).
 
-Usage: python scripts/bench_segments.py [--seeds 2] [--tracked 12] [--gap 2]
+Separate splines per segment (eKalibr) against our one knot grid with a gap chain: the segments share no
+factor, so the only coupling between them is the chain over the data-free gap knots
+(``calib.segments.GAP_BRIDGE_WEIGHT``). Its w -> 0 limit is exactly one spline pair per segment (the data-free
+knots then touch nothing the estimate depends on). ``--bridge-weights 1 0.01`` calibrates the gap recording
+with each weight and reports how far the calibration moves between them, in units of its reported sigma
+(``bridge_shift_sigma_max``): ~0 says the chain adds no information, i.e. the estimate is the separate
+splines' one.
+
+Usage: python scripts/bench_segments.py [--seeds 2] [--tracked 12] [--gap 2] [--bridge-weights 1 0.01]
 Ends with one JSON line: per variant rot_err_deg_max, p_err_mm_max, dt_err_ms_max, fraction_within_3sigma,
-segments; and ratio_p_err (gaps / no_gaps, max over seeds of the per-seed max errors).
+segments; ratio_p_err (gaps / no_gaps, max over seeds of the per-seed max errors), ratio_std_* (gaps / no_gaps
+mean reported std devs) and bridge_shift_sigma_max.
 """
 from __future__ import annotations
 
@@ -29,6 +38,7 @@ from ekalibr_torch.sim import default_scenario, simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_async as ba  # noqa: E402  (its error / summary helpers)
+from ekalibr_torch.calib import segments  # noqa: E402
 
 
 def _with_gaps(rig: RigData, gaps_s: list) -> RigData:
@@ -48,13 +58,19 @@ def main() -> None:
     ap.add_argument("--tracked", type=float, default=12.0)
     ap.add_argument("--gap", type=float, default=2.0)
     ap.add_argument("--compare-off", action="store_true", help="also calibrate the gap recording without segments")
+    ap.add_argument("--bridge-weights", type=float, nargs="+", default=[1.0],
+                    help="gap-chain weights of the gap recording; the first is the 'gaps' variant")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    variants = ["no_gaps", "gaps"] + (["gaps_unsegmented"] if args.compare_off else [])
+    w_other = [w for w in args.bridge_weights[1:]]
+    variants = ["no_gaps", "gaps"] + [f"gaps_w{w:g}" for w in w_other] + (["gaps_unsegmented"] if args.compare_off else [])
+    weights = dict(zip(["gaps"] + [f"gaps_w{w:g}" for w in w_other], args.bridge_weights))
     rows = {v: [] for v in variants}
-    nseg = {}
+    nseg, shift = {}, []
+    w_default = segments.GAP_BRIDGE_WEIGHT
     for seed in range(args.seeds):
+        est = {}
         for v in variants:
             total = args.tracked + (2 * args.gap if v != "no_gaps" else 0.0)
             sc = default_scenario(total)
@@ -66,15 +82,26 @@ def main() -> None:
             cams = {n: c.model.copy() for n, c in sim.truth.cameras.items()}
             cfg = CameraImuConfig(circle_radius_m=sc.board.spacing / sc.board.radius_rate, camera_sigma_px=0.2,
                                   segment_max_gap_s=0.0 if v == "gaps_unsegmented" else 0.5)
-            init = initialize(rig, cams, cfg)
-            out = batch_optimize(rig, cams, init, cfg)
+            segments.GAP_BRIDGE_WEIGHT = weights.get(v, w_default)  # the camera-IMU batch reads it at the call
+            try:
+                init = initialize(rig, cams, cfg)
+                out = batch_optimize(rig, cams, init, cfg)
+            finally:
+                segments.GAP_BRIDGE_WEIGHT = w_default
             tl = out.result.diagnostics.get("timeline")
             nseg[v] = len(tl["segments_s"]) if tl else 1
+            est[v] = out.result
             for row in ba.errors(out.result, truth_to_result(sim.truth)):
                 n, rot, p, dt, z, _ = row
                 rows[v].append(row)
                 print(f"seed {seed} {v:<16} {n:<10} rot {rot:.4f} deg  p {p:.3f} mm  dt {dt:.4f} ms  "
                       f"max |z| {np.abs(z).max():.2f}", flush=True)
+        for v in weights:
+            if v != "gaps":  # the same data, another chain weight: the estimate's move in its sigma
+                zg = np.concatenate([r[4] for r in ba.errors(est["gaps"], est[v])])
+                shift.append(float(np.abs(zg).max()))
+                print(f"seed {seed} {v}: calibration moved by at most {shift[-1]:.2e} sigma from weight "
+                      f"{weights['gaps']:g}", flush=True)
     res = {v: dict(ba.summary(rows[v], [0.0]), segments=nseg[v]) for v in variants}
     for v in res.values():
         v.pop("seconds_per_batch", None)
@@ -83,7 +110,10 @@ def main() -> None:
     res["ratio_dt_err"] = round(res["gaps"]["dt_err_ms_max"] / res["no_gaps"]["dt_err_ms_max"], 3)
     for k in ("rot_deg", "p_mm", "dt_ms"):  # precision: the reported std devs, less noisy than 3 seeds' errors
         res[f"ratio_std_{k}"] = round(res["gaps"][f"std_{k}_mean"] / res["no_gaps"][f"std_{k}_mean"], 3)
-    res.update({"seeds": args.seeds, "tracked_s": args.tracked, "gap_s": args.gap})
+    if shift:
+        res["bridge_shift_sigma_max"] = float(f"{max(shift):.3g}")
+    res.update({"seeds": args.seeds, "tracked_s": args.tracked, "gap_s": args.gap,
+                "bridge_weights": args.bridge_weights})
     print(json.dumps(res))
 
 

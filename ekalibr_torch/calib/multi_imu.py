@@ -14,7 +14,13 @@ What an IMU-only rig cannot determine, and how it is reported (``diagnostics["no
   the frame of the reference IMU at the first knot; the batch keeps it fixed;
 - the reference IMU's biases and scale/misalignment maps: the rotation spline absorbs a constant gyro bias
   and the position spline any body-frame accelerometer error, so they stay at their prior (zero / identity);
-  the other IMUs' biases and maps are estimated *relative* to the reference's.
+  the other IMUs' biases and maps are estimated *relative* to the reference's;
+- hence the rotations are those of the reference's *gyro triad*: the gyro factors determine only the product
+  M_g,bi R_br_bi^T M_g,br^-1, and the batch splits it into an upper-triangular map times a rotation, as if the
+  reference's map were the identity (:func:`reference_triad_rotation`). This differs from the body-frame
+  R_br_bi at second order, about angle(R_br_bi) x the reference's scale / misalignment error (0.013 deg for a
+  4 deg rotation and 1e-3 errors: 3 sigma of a 20 s, 400 Hz calibration); a camera, or a known reference map
+  (a prior), is needed to resolve it.
 The lever arms need rotation about at least two axes (the inertial alignment raises UnobservableError
 with its singular values otherwise); how much motion is enough: docs/imu_only.md.
 
@@ -24,6 +30,8 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from ekalibr_torch.calib.camera_imu import (BatchOutput, CameraImuConfig, InitialState, batch_optimize,
                                             initialize)
 from ekalibr_torch.data import RigData
@@ -32,7 +40,7 @@ from ekalibr_torch.errors import ConfigError
 GRAVITY_NOTE = ("gravity is not observable without a camera: held at the alignment's prior (mean specific force, "
                 "frame = reference IMU at the first knot)")
 REFERENCE_NOTE = ("the reference IMU's biases and scale maps are absorbed by the splines without a camera: held "
-                  "at their prior; the other IMUs' are relative to it")
+                  "at their prior; the other IMUs' biases, maps and rotations are relative to it (its gyro triad)")
 INIT_ACCEL_NOTE = "accelerometer biases are estimated by the batch only (the inertial alignment has none)"
 
 
@@ -42,6 +50,26 @@ INIT_ACCEL_NOTE = "accelerometer biases are estimated by the batch only (the ine
 # largest, so the covariance's Cholesky fails (three-IMU rig); a weight of 1 (1 rad, 1 m per knot) conditions them
 # while staying ~1e-6 of the IMU information per knot. The calibration parameters are gauge-invariant.
 GAUGE_KNOT_REGULARIZATION = 1.0
+
+
+def reference_triad_rotation(R_br_bi, gyro_map_bi, gyro_map_br) -> np.ndarray:
+    """The rotation of IMU bi that an IMU-only calibration determines (module docstring): Q^T of the RQ
+    decomposition M' Q = M_g,bi R_br_bi^T M_g,br^-1 (M' upper triangular with a positive diagonal).
+
+    Args: R_br_bi (3, 3) body-frame rotation; gyro_map_bi, gyro_map_br (6,) upper-triangular map coefficients
+    (sensors.imu.upper_triangular layout) of IMU bi and of the reference. Returns (3, 3); R_br_bi itself when
+    the reference's map is the identity.
+    """
+    import scipy.linalg
+
+    def tri(v):
+        v = np.asarray(v, dtype=np.float64)
+        return np.array([[v[0], v[3], v[4]], [0.0, v[1], v[5]], [0.0, 0.0, v[2]]])
+
+    X = tri(gyro_map_bi) @ np.asarray(R_br_bi, dtype=np.float64).T @ np.linalg.inv(tri(gyro_map_br))
+    M, Q = scipy.linalg.rq(X)
+    Q = np.diag(np.sign(np.diag(M))) @ Q  # the sign convention of a positive-diagonal map
+    return Q.T
 
 
 def _imu_only_config(cfg: CameraImuConfig | None) -> CameraImuConfig:

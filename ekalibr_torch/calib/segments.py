@@ -67,9 +67,12 @@ def break_timeline(detections: dict, dt_cj_to_br: dict, max_gap_s: float = 0.5,
     return Timeline(segs, gaps)
 
 
-def gap_bridges(knot_vars, factor_t_ns, weight: float = GAP_BRIDGE_WEIGHT) -> list:
+def gap_bridges(knot_vars, factor_t_ns, weight: float | None = None) -> list:
     """Knot-difference chains over the knots of ``knot_vars`` (SO3Knots / RnKnots on one grid) that the
-    factors at ``factor_t_ns`` (reference-clock stamps) leave (almost) untouched; [] when there are none."""
+    factors at ``factor_t_ns`` (reference-clock stamps) leave (almost) untouched; [] when there are none.
+    weight: per rad / m of knot difference; None: ``GAP_BRIDGE_WEIGHT`` (read at the call, so that
+    scripts/bench_segments.py can show that the estimates do not depend on it)."""
+    weight = GAP_BRIDGE_WEIGHT if weight is None else float(weight)
     k0 = knot_vars[0]
     pairs = _gap_pairs(torch.as_tensor(np.asarray(factor_t_ns, dtype=np.int64)), (k0.t0_ns, k0.dt_ns, k0.num_knots),
                        k0.order)

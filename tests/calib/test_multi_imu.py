@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from ekalibr_torch.calib.camera_imu import CameraImuConfig
-from ekalibr_torch.calib.multi_imu import calibrate_multi_imu, initialize_multi_imu
+from ekalibr_torch.calib.multi_imu import calibrate_multi_imu, initialize_multi_imu, reference_triad_rotation
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, UnobservableError
 from ekalibr_torch.lie import so3_log
@@ -30,7 +30,9 @@ def test_two_imus_recover_extrinsics_within_three_sigma():
     out = calibrate_multi_imu(sim.rig, CameraImuConfig(knot_dt_s=0.05))
     res, truth = out.result, truth_to_result(sim.truth)
     e, t = res.extrinsics["imu_right"], truth.extrinsics["imu_right"]
-    d_rot = np.degrees(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy())
+    # the rotation IMUs alone determine: relative to the reference's gyro triad (its map is not the identity)
+    R_tri = reference_triad_rotation(t.R_br_s, truth.imus["imu_right"].gyro_map, truth.imus["imu_left"].gyro_map)
+    d_rot = np.degrees(so3_log(torch.as_tensor(e.R_br_s.T @ R_tri)).numpy())
     d_p = (t.p_br_s - e.p_br_s) * 1e3
     d_t = (t.dt_s_to_br - e.dt_s_to_br) * 1e3
     # the initial lever arm is cm-level, the batch's mm-level after 8 s (sim: 1.86e-3 m/s^2/sqrt(Hz), 1 rad/s)
@@ -73,3 +75,30 @@ def test_pipeline_init_only_on_an_imu_only_rig(tmp_path):
     if html is not None:
         assert "not estimated" in html
     assert "WARNING" not in proc.stdout + proc.stderr
+
+
+def test_reference_triad_rotation_is_the_rq_factor_and_second_order_in_angle_times_map():
+    """IMUs alone see M_bi R^T M_br^-1; its rotation factor is R exactly for an identity reference map and
+    departs from it bilinearly in (rotation angle) x (reference map error)."""
+    from scipy.spatial.transform import Rotation
+
+    def tri(v):
+        return np.array([[v[0], v[3], v[4]], [0, v[1], v[5]], [0, 0, v[2]]])
+
+    rng = np.random.default_rng(3)
+    m_bi = np.array([1.001, 0.999, 1.0, 3e-4, -2e-4, 4e-4])
+    du = rng.normal(0, 1e-3, 6)  # reference map error
+    th = np.radians(rng.normal(0, 3.0, 3))
+
+    def gap_deg(scale_th, scale_u):
+        R = Rotation.from_rotvec(scale_th * th).as_matrix()
+        Q = reference_triad_rotation(R, m_bi, np.array([1, 1, 1, 0, 0, 0.0]) + scale_u * du)
+        M = tri(m_bi) @ R.T @ np.linalg.inv(tri(np.array([1, 1, 1, 0, 0, 0.0]) + scale_u * du)) @ Q
+        assert np.allclose(Q.T @ Q, np.eye(3), atol=1e-12) and np.linalg.det(Q) > 0
+        assert np.abs(np.tril(M, -1)).max() < 1e-12 and np.all(np.diag(M) > 0)  # X = M Q^T, M upper triangular
+        return np.degrees(np.linalg.norm(Rotation.from_matrix(Q.T @ R).as_rotvec()))
+
+    assert gap_deg(1.0, 0.0) < 1e-12
+    g = gap_deg(1.0, 1.0)
+    assert 1e-4 < g < 0.05
+    assert abs(gap_deg(0.5, 1.0) / g - 0.5) < 0.02 and abs(gap_deg(1.0, 0.5) / g - 0.5) < 0.02
