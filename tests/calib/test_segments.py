@@ -60,3 +60,37 @@ def test_batch_inputs_are_restricted_to_the_segments_only_when_there_are_gaps():
     obs2 = {"cam": visual_correspondences(det2)}
     tl2, stamps2 = segment_batch_inputs({"cam": det2}, ex, data2, obs2, 0.5, 1.0)
     assert len(tl2.segments) == 1 and stamps2 is None and data2["imu0"][0] is t_imu
+
+
+def test_gap_chain_tends_to_one_spline_per_segment():
+    """eKalibr fits one spline pair per segment; we chain the data-free knots of one grid. The segments share no
+    data, so the chain over the gap is their only coupling: its pull on them falls with the weight w and its
+    w -> 0 limit is the separate splines' fit (pose samples on 0-2 s and 4-6 s, 1 mm / 1 mrad noise, 0.05 s
+    knots; the separate fits chain their own weak grid ends with the same w, so that only the gap differs)."""
+    from ekalibr_torch.calib.multi_camera import fit_pose_splines
+    from ekalibr_torch.lie import quat_exp, quat_to_matrix
+
+    ms = 1_000_000
+    rng = np.random.default_rng(0)
+    t = np.concatenate([np.arange(0, 2000, 20), np.arange(4000, 6000, 20)]) * ms
+    ts = t * 1e-9
+    rv = np.stack([0.5 * np.sin(ts), 0.3 * np.cos(0.7 * ts), 0.2 * np.sin(1.3 * ts + 1)], 1)
+    p = np.stack([np.sin(0.9 * ts), 0.5 * ts, np.cos(ts)], 1) + rng.normal(0, 1e-3, (len(t), 3))
+    R = quat_to_matrix(quat_exp(torch.as_tensor(rv + rng.normal(0, 1e-3, rv.shape))))
+    tt, P = torch.as_tensor(t), torch.as_tensor(p)
+    halves = (slice(0, len(t) // 2), slice(len(t) // 2, None))
+
+    def fit(sel, grid, w):
+        return fit_pose_splines(tt[sel], R[sel], P[sel], grid, 10.0, 1e-3, 4, gap_bridge=w)[1]
+
+    def pull_m(w):
+        # the joint grid's knots 0-42 and 80-122 are those of the separate grids (same phase); 43-79 touch no data
+        separate = [fit(halves[0], (0, 50 * ms, 43), w), fit(halves[1], (4000 * ms, 50 * ms, 43), w)]
+        pos = fit(slice(None), (0, 50 * ms, 123), w)
+        return max(float((pos.evaluate(tt[s]) - sp.evaluate(tt[s])).abs().max()) for s, sp in zip(halves, separate))
+
+    pulls = [pull_m(w) for w in (1.0, 0.1, 0.01)]
+    # w = 1 against a pose weight of 10 per m (the rough fit's): about one noise sigma, at the samples next to
+    # the gap only; the camera-IMU batch's data weigh >= 1e3 times more (scripts/bench_segments.py)
+    assert pulls[0] < 2e-3 and pulls[1] < 0.3 * pulls[0] and pulls[2] < 0.1 * pulls[1], pulls
+    assert pulls[2] < 2e-5, pulls
