@@ -12,7 +12,9 @@ disjoint knot ranges of one spline pair: a gap of 0.5 s at 0.05 s knots leaves >
 touches, more than a cubic spline's 4-knot support, so no knot carries data of two segments. The knots in a
 gap are tied to their neighbours by the weak knot-difference chain of the multi-camera batch
 (``calib.multi_camera._GapBridge``), which keeps the normal equations regular without pulling the segments'
-data (its stiffness is ~w^2 / gap knots against the data's ~1e6).
+data (its stiffness is ~w^2 / gap knots against the data's ~1e6). Its w -> 0 limit is eKalibr's one spline
+pair per segment; ``scripts/bench_segments.py --bridge-weights 1 0.01`` measures the calibration moving by
+< 1e-5 sigma between the two weights (docs/pipeline.md, "Timeline segments").
 """
 from __future__ import annotations
 
