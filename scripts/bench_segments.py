@@ -16,7 +16,13 @@ with each weight and reports how far the calibration moves between them, in unit
 (``bridge_shift_sigma_max``): ~0 says the chain adds no information, i.e. the estimate is the separate
 splines' one.
 
+``--multi-camera 1 0.1``: the same for the multi-camera calibration (calib.multi_camera, the rig without IMUs,
+its ``gap_bridge_weight`` at each of these weights): ``multi_camera_bridge_shift_sigma_max`` and its segment
+count. (Its reprojection-only batch converges in a few iterations down to w = 0.1; at 0.01 it needs ~50 and
+stops higher: the ill-conditioning the chain is there to remove, so 0.1 is the smallest weight to compare.)
+
 Usage: python scripts/bench_segments.py [--seeds 2] [--tracked 12] [--gap 2] [--bridge-weights 1 0.01]
+       [--multi-camera 1 0.1]
 Ends with one JSON line: per variant rot_err_deg_max, p_err_mm_max, dt_err_ms_max, fraction_within_3sigma,
 segments; ratio_p_err (gaps / no_gaps, max over seeds of the per-seed max errors), ratio_std_* (gaps / no_gaps
 mean reported std devs) and bridge_shift_sigma_max.
@@ -60,6 +66,8 @@ def main() -> None:
     ap.add_argument("--compare-off", action="store_true", help="also calibrate the gap recording without segments")
     ap.add_argument("--bridge-weights", type=float, nargs="+", default=[1.0],
                     help="gap-chain weights of the gap recording; the first is the 'gaps' variant")
+    ap.add_argument("--multi-camera", type=float, nargs="*", default=None,
+                    help="gap-chain weights of the multi-camera calibration to compare (the first is the reference)")
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -102,6 +110,29 @@ def main() -> None:
                 shift.append(float(np.abs(zg).max()))
                 print(f"seed {seed} {v}: calibration moved by at most {shift[-1]:.2e} sigma from weight "
                       f"{weights['gaps']:g}", flush=True)
+    mc_shift, mc_seg = [], None
+    mc_w = args.multi_camera or []
+    if len(mc_w) > 1:
+        from ekalibr_torch.calib import MultiCameraConfig, calibrate_multi_camera
+
+        for seed in range(args.seeds):
+            total = args.tracked + 2 * args.gap
+            sc = default_scenario(total)
+            sc.imus = []
+            sim = simulate(sc, seed=seed, render=False)
+            t0 = sc.start_s
+            rig = _with_gaps(sim.rig, [(t0 + total / 3 - args.gap / 2, args.gap), (t0 + 2 * total / 3 - args.gap / 2, args.gap)])
+            cams = {n: c.model.copy() for n, c in sim.truth.cameras.items()}
+            outs = [calibrate_multi_camera(rig, cams, MultiCameraConfig(camera_sigma_px=0.2, gap_bridge_weight=w))
+                    for w in mc_w]
+            mc_seg = outs[0].diagnostics["union_segments"]["count"]
+            for w, o in zip(mc_w[1:], outs[1:]):
+                zg = np.concatenate([r[4] for r in ba.errors(outs[0], o)])
+                mc_shift.append(float(np.abs(zg).max()))
+                b0, b1 = outs[0].diagnostics["batch"], o.diagnostics["batch"]
+                print(f"seed {seed} multi-camera weight {w:g}: calibration moved by at most {mc_shift[-1]:.2e} sigma "
+                      f"from weight {mc_w[0]:g} (batch: {b1['iterations']} vs {b0['iterations']} iterations, final cost "
+                      f"{b1['final_cost']:.1f} vs {b0['final_cost']:.1f})", flush=True)
     res = {v: dict(ba.summary(rows[v], [0.0]), segments=nseg[v]) for v in variants}
     for v in res.values():
         v.pop("seconds_per_batch", None)
@@ -112,6 +143,10 @@ def main() -> None:
         res[f"ratio_std_{k}"] = round(res["gaps"][f"std_{k}_mean"] / res["no_gaps"][f"std_{k}_mean"], 3)
     if shift:
         res["bridge_shift_sigma_max"] = float(f"{max(shift):.3g}")
+    if mc_shift:
+        res["multi_camera_bridge_shift_sigma_max"] = float(f"{max(mc_shift):.3g}")
+        res["multi_camera_segments"] = mc_seg
+        res["multi_camera_bridge_weights"] = mc_w
     res.update({"seeds": args.seeds, "tracked_s": args.tracked, "gap_s": args.gap,
                 "bridge_weights": args.bridge_weights})
     print(json.dumps(res))

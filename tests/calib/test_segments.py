@@ -91,6 +91,6 @@ def test_gap_chain_tends_to_one_spline_per_segment():
 
     pulls = [pull_m(w) for w in (1.0, 0.1, 0.01)]
     # w = 1 against a pose weight of 10 per m (the rough fit's): about one noise sigma, at the samples next to
-    # the gap only; the camera-IMU batch's data weigh >= 1e3 times more (scripts/bench_segments.py)
+    # the gap only; in the camera-IMU batch < 1e-5 sigma of the calibration (scripts/bench_segments.py)
     assert pulls[0] < 2e-3 and pulls[1] < 0.3 * pulls[0] and pulls[2] < 0.1 * pulls[1], pulls
     assert pulls[2] < 2e-5, pulls
