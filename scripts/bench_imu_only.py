@@ -55,11 +55,11 @@ def rot_err_deg(R_est, R_true) -> np.ndarray:
 
 def z_scores(est, tru, R_true=None) -> np.ndarray:
     """Per component (rotation tangent x3, lever arm x3, offset) error / reported sigma; R_true: the rotation's
-    truth (default tru.R_br_s)."""
-    dR = np.radians(rot_err_deg(est.R_br_s, tru.R_br_s if R_true is None else R_true))
+    truth (default tru.R_br_sensor)."""
+    dR = np.radians(rot_err_deg(est.R_br_sensor, tru.R_br_sensor if R_true is None else R_true))
     z_r = np.degrees(dR) / est.std_rot_deg
-    z_p = (tru.p_br_s - est.p_br_s) * 1e3 / est.std_p_mm
-    z_t = (tru.dt_s_to_br - est.dt_s_to_br) * 1e3 / est.std_dt_ms
+    z_p = (tru.p_br_sensor - est.p_br_sensor) * 1e3 / est.std_p_mm
+    z_t = (tru.dt_sensor_to_br - est.dt_sensor_to_br) * 1e3 / est.std_dt_ms
     return np.concatenate([z_r, z_p, [z_t]])
 
 
@@ -87,9 +87,9 @@ def sweep(args) -> None:
                     "std_p_mm": round(float(np.linalg.norm(e.std_p_mm)), 4),
                     "std_rot_deg": round(float(np.linalg.norm(e.std_rot_deg)), 5),
                     "std_dt_ms": round(float(e.std_dt_ms), 5),
-                    "p_err_mm": round(float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3), 4),
-                    "rot_err_deg": round(float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_s.T @ t.R_br_s)).numpy()))), 5),
-                    "dt_err_ms": round(float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3), 5)})
+                    "p_err_mm": round(float(np.linalg.norm(e.p_br_sensor - t.p_br_sensor) * 1e3), 4),
+                    "rot_err_deg": round(float(np.degrees(np.linalg.norm(so3_log(torch.as_tensor(e.R_br_sensor.T @ t.R_br_sensor)).numpy()))), 5),
+                    "dt_err_ms": round(float(abs(e.dt_sensor_to_br - t.dt_sensor_to_br) * 1e3), 5)})
         out.append(row)
         print(json.dumps(row), flush=True)
     print(json.dumps({"sweep": out, "duration_s": args.duration}))
@@ -119,11 +119,12 @@ def main() -> None:
                 if n == out.result.reference:
                     continue
                 t = truth.extrinsics[n]
-                R_tri = reference_triad_rotation(t.R_br_s, truth.imus[n].gyro_map, truth.imus[out.result.reference].gyro_map)
-                rot = float(np.linalg.norm(rot_err_deg(e.R_br_s, R_tri)))
-                rot_body.append(float(np.linalg.norm(rot_err_deg(e.R_br_s, t.R_br_s))))
-                p = float(np.linalg.norm(e.p_br_s - t.p_br_s) * 1e3)
-                dt = float(abs(e.dt_s_to_br - t.dt_s_to_br) * 1e3)
+                R_tri = reference_triad_rotation(t.R_br_sensor, truth.imus[n].gyro_map,
+                                                 truth.imus[out.result.reference].gyro_map)
+                rot = float(np.linalg.norm(rot_err_deg(e.R_br_sensor, R_tri)))
+                rot_body.append(float(np.linalg.norm(rot_err_deg(e.R_br_sensor, t.R_br_sensor))))
+                p = float(np.linalg.norm(e.p_br_sensor - t.p_br_sensor) * 1e3)
+                dt = float(abs(e.dt_sensor_to_br - t.dt_sensor_to_br) * 1e3)
                 z = z_scores(e, t, R_tri)
                 zs.append(z)
                 zs_body.append(z_scores(e, t))

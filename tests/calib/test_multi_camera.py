@@ -16,8 +16,8 @@ from ekalibr_torch.data import GridDetections, RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError
 from ekalibr_torch.lie import so3_log
+from ekalibr_torch.testing import central_difference
 
-torch.set_num_threads(1)
 NOISE_PX = 0.2
 
 
@@ -53,6 +53,7 @@ def _rotvec_deg(r):
     return so3_log(torch.as_tensor(r, dtype=torch.float64)).numpy() * 180 / np.pi
 
 
+@pytest.mark.slow
 def test_stereo_extrinsics_and_time_offset_match_truth(sim, calibrated):
     res, _ = sim
     out = calibrated
@@ -63,10 +64,10 @@ def test_stereo_extrinsics_and_time_offset_match_truth(sim, calibrated):
     R_t, p_t, dt_t = true_relative(res.truth, ref, cam)
     e = out.extrinsics[cam]
     T = out.T_s1_s2(ref, cam)  # T_cr_cj
-    np.testing.assert_allclose(T[:3, :3], e.R_br_s, atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3], e.R_br_sensor, atol=1e-12)
     err_rot = _rotvec_deg(R_t.T @ T[:3, :3])  # right-perturbation tangent, as the std devs
     err_p_mm = (T[:3, 3] - p_t) * 1e3
-    err_dt_ms = (e.dt_s_to_br - dt_t) * 1e3
+    err_dt_ms = (e.dt_sensor_to_br - dt_t) * 1e3
     assert np.linalg.norm(err_rot) < 0.05, err_rot
     assert np.linalg.norm(err_p_mm) < 1.0, err_p_mm
     assert abs(err_dt_ms) < 0.1, err_dt_ms
@@ -78,20 +79,21 @@ def test_stereo_extrinsics_and_time_offset_match_truth(sim, calibrated):
     assert abs(err_dt_ms) < 4 * e.std_dt_ms, (err_dt_ms, e.std_dt_ms)
     # the reference camera defines the frame and the clock
     r = out.extrinsics[ref]
-    assert np.allclose(r.R_br_s, np.eye(3)) and not r.p_br_s.any() and r.dt_s_to_br == 0 and r.std_rot_deg is None
+    assert np.allclose(r.R_br_sensor, np.eye(3)) and not r.p_br_sensor.any() and r.dt_sensor_to_br == 0 and r.std_rot_deg is None
     # the noise model fits: whitened reprojection rms ~ 1 for both cameras
     for c in (ref, cam):
         st = out.residual_stats[f"reprojection {c}"]
         assert 0.9 < st["normalised_rms"] < 1.1 and abs(st["rms"] - NOISE_PX) < 0.03, st
     # the initial estimate (hand-eye + spline refit) is close enough for the batch
     ei = out.initial.extrinsics[cam]
-    assert np.linalg.norm(_rotvec_deg(R_t.T @ ei.R_br_s)) < 1.0
-    assert np.linalg.norm(ei.p_br_s - p_t) < 0.01 and abs(ei.dt_s_to_br - dt_t) < 5e-3
+    assert np.linalg.norm(_rotvec_deg(R_t.T @ ei.R_br_sensor)) < 1.0
+    assert np.linalg.norm(ei.p_br_sensor - p_t) < 0.01 and abs(ei.dt_sensor_to_br - dt_t) < 5e-3
     d = out.diagnostics
     assert d["reference_camera"] == ref and d["segments"][cam]["count"] >= 1 and d["batch"]["iterations"] >= 1
     assert set(out.extras) >= {"so3_spline", "pos_spline", "residuals", "sigmas"}
 
 
+@pytest.mark.slow
 def test_reference_override_gives_the_inverse(sim, calibrated):
     res, cams = sim
     other = [c for c in sorted(res.rig.detections) if c != calibrated.reference][0]
@@ -99,10 +101,11 @@ def test_reference_override_gives_the_inverse(sim, calibrated):
     assert out.reference == other and out.diagnostics["reference_chosen_by"] == "config" and not out.summaries
     R_t, p_t, dt_t = true_relative(res.truth, other, calibrated.reference)
     e = out.extrinsics[calibrated.reference]
-    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_s)) < 1.0
-    assert np.linalg.norm(e.p_br_s - p_t) < 0.01 and abs(e.dt_s_to_br - dt_t) < 5e-3
+    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_sensor)) < 1.0
+    assert np.linalg.norm(e.p_br_sensor - p_t) < 0.01 and abs(e.dt_sensor_to_br - dt_t) < 5e-3
 
 
+@pytest.mark.slow
 def test_gap_in_the_recording_is_reported_and_bridged(sim):
     """Both cameras lose the board for ~1 s: two segments each, one spline over both with the gap bridged."""
     res, cams = sim
@@ -120,8 +123,8 @@ def test_gap_in_the_recording_is_reported_and_bridged(sim):
     (cam,) = [c for c in out.extrinsics if c != ref]
     R_t, p_t, dt_t = true_relative(res.truth, ref, cam)
     e = out.extrinsics[cam]
-    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_s)) < 0.05
-    assert np.linalg.norm(e.p_br_s - p_t) * 1e3 < 1.0 and abs(e.dt_s_to_br - dt_t) * 1e3 < 0.1
+    assert np.linalg.norm(_rotvec_deg(R_t.T @ e.R_br_sensor)) < 0.05
+    assert np.linalg.norm(e.p_br_sensor - p_t) * 1e3 < 1.0 and abs(e.dt_sensor_to_br - dt_t) * 1e3 < 0.1
 
 
 def test_gap_bridge_jacobian_matches_finite_differences():
@@ -135,14 +138,12 @@ def test_gap_bridge_jacobian_matches_finite_differences():
         cost = _GapBridge(var, torch.tensor([1, 2, 5]), 2.0, "bridge")
         vals = Values({var: var.init})
         jac = cost.linearize(vals).knot_jac[var]  # (N, m, 2, p)
+        num = central_difference(lambda d: cost.residual(Values({var: var.retract(var.init, d)})),
+                                 torch.zeros(24, dtype=torch.float64))  # (N, m, 8 knots * 3)
         for n, i in enumerate(cost.first.tolist()):
             for w in range(2):
-                for p in range(3):
-                    d = torch.zeros(8, 3, dtype=torch.float64)
-                    d[i + w, p] = 1e-6
-                    rp = cost.residual(Values({var: var.retract(var.init, d.reshape(-1))}))[n]
-                    rm = cost.residual(Values({var: var.retract(var.init, -d.reshape(-1))}))[n]
-                    np.testing.assert_allclose(((rp - rm) / 2e-6).numpy(), jac[n, :, w, p].numpy(), atol=1e-7)
+                np.testing.assert_allclose(num[n, :, 3 * (i + w):3 * (i + w + 1)].numpy(), jac[n, :, w].numpy(),
+                                           atol=1e-7)
 
 
 # ------------------------------------------------------------------------------------------------ refusals
@@ -223,10 +224,10 @@ def test_relative_to_composes_frames_and_clocks():
     res = CalibrationResult("imu", {"imu": Extrinsic(), "a": Extrinsic(R[0], rng.normal(size=3), 0.01),
                                     "b": Extrinsic(R[1], rng.normal(size=3), -0.02)})
     rel = relative_to(res, "a")
-    assert rel.reference == "a" and np.allclose(rel.extrinsics["a"].T_br_s(), np.eye(4))
+    assert rel.reference == "a" and np.allclose(rel.extrinsics["a"].T_br_sensor(), np.eye(4))
     np.testing.assert_allclose(rel.T_s1_s2("a", "b"), res.T_s1_s2("a", "b"), atol=1e-12)
-    assert rel.extrinsics["b"].dt_s_to_br == pytest.approx(-0.03)
-    assert rel.extrinsics["imu"].dt_s_to_br == pytest.approx(-0.01)
+    assert rel.extrinsics["b"].dt_sensor_to_br == pytest.approx(-0.03)
+    assert rel.extrinsics["imu"].dt_sensor_to_br == pytest.approx(-0.01)
 
 
 # ------------------------------------------------------------------------------------------------ pipeline
@@ -239,6 +240,7 @@ def _compose(*overrides):
         return compose(config_name="config", overrides=list(overrides))
 
 
+@pytest.mark.slow
 def test_pipeline_runs_multi_camera_without_imu(tmp_path):
     from ekalibr_torch.io.calib_files import read_ekalibr_param
     from ekalibr_torch.pipeline.runner import run_pipeline
@@ -263,6 +265,7 @@ def test_pipeline_runs_multi_camera_without_imu(tmp_path):
     assert not (tmp_path / "resumed" / "stages" / "init").exists()
 
 
+@pytest.mark.slow
 def test_pipeline_single_camera_without_imu_is_intrinsics_only(sim, tmp_path):
     from ekalibr_torch.pipeline.data_sources import LoadedData, truth_to_result
     from ekalibr_torch.pipeline.runner import _run_without_imu

@@ -8,14 +8,6 @@ from ekalibr_torch.spline.rn import RnSpline
 from ekalibr_torch.spline.so3 import SO3Spline
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
 def _quat_mul(a, b):
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
@@ -37,6 +29,7 @@ def _R_to_quat(R):
     return np.array([w, x, y, z])
 
 
+@pytest.mark.slow
 def test_rk4_integration_of_noise_free_imu_reproduces_the_ground_truth_pose():
     rate = 2000.0
     sc = Scenario(name="rk4", duration_s=5.0, imus=[ImuSpec(name="imu", rate_hz=rate, add_noise=False)],
