@@ -9,7 +9,6 @@ import ast
 from functools import lru_cache
 from pathlib import Path
 
-import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ekalibr_torch"
 
