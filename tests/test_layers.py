@@ -177,3 +177,18 @@ def test_the_checker_sees_function_local_and_relative_imports_and_cycles(tmp_pat
     assert {"ekalibr_torch.calib", "ekalibr_torch.pipeline"} <= names
     assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _find_cycle({"a": {"b", "c"}, "b": {"c"}}) is None
+
+
+def test_reading_and_drawing_results_does_not_load_the_solver():
+    """io (readers, result files, exports) and viz import without loading calib or optim (they once did, through
+    the result record's old home in calib): a subprocess, so modules other tests imported do not count."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ekalibr_torch.io, ekalibr_torch.io.calib_files, ekalibr_torch.io.export, ekalibr_torch.viz\n"
+            "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith('ekalibr_torch.')}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=PACKAGE.parent).stdout
+    loaded = set(ast.literal_eval(out.strip().splitlines()[-1]))
+    assert "io" in loaded and "viz" in loaded, loaded  # the probe itself works
+    assert not loaded & {"calib", "optim", "align", "pipeline"}, loaded
