@@ -19,8 +19,8 @@ import numpy as np
 
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._assemble import finish_rig, make_event_stream
 from ekalibr_torch.io._common import DropCounts, existing_file, read_header_lines
-from ekalibr_torch.io.rosbag import finish_rig, make_event_stream
 
 MAGIC = b"#!AER-DAT2"
 RECORD = np.dtype([("addr", ">u4"), ("t", ">i4")])

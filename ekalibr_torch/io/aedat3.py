@@ -23,8 +23,8 @@ import numpy as np
 
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._assemble import finish_rig, make_event_stream, make_frames, make_imu_samples
 from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors, read_header_lines
-from ekalibr_torch.io.rosbag import finish_rig, make_event_stream, make_frames, make_imu_samples
 
 MAGIC = b"#!AER-DAT3"
 PACKET_HEADER = struct.Struct("<hhiiiiii")

@@ -27,9 +27,9 @@ import numpy as np
 
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._assemble import finish_rig, make_event_stream, make_frames, make_imu_samples
 from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors
 from ekalibr_torch.io._ros_decode import _gather
-from ekalibr_torch.io.rosbag import finish_rig, make_event_stream, make_frames, make_imu_samples
 
 MAGIC = b"#!AER-DAT4.0\r\n"
 EVENT_DTYPE = np.dtype({"names": ["t", "x", "y", "on"], "formats": ["<i8", "<i2", "<i2", "u1"],

@@ -17,8 +17,8 @@ import numpy as np
 
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._assemble import finish_rig, make_event_stream
 from ekalibr_torch.io._common import DropCounts, existing_file
-from ekalibr_torch.io.rosbag import finish_rig, make_event_stream
 
 MAGIC = b"\x89HDF\r\n\x1a\n"
 #: HDF5 filter ids we can name in errors

@@ -21,8 +21,8 @@ import numpy as np
 
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._assemble import finish_rig, make_imu_samples
 from ekalibr_torch.io._common import GRAVITY_NORM, DropCounts, existing_file, imu_factors
-from ekalibr_torch.io.rosbag import finish_rig, make_imu_samples
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm")
 IMU_FILES = ("imu.csv", "imu.txt", "imu0.csv", "imu0.txt", "imu_data.csv")

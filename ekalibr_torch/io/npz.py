@@ -14,8 +14,8 @@ import numpy as np
 
 from ekalibr_torch.data import EventStream, Frames, GridDetections, ImuSamples, RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._assemble import make_event_stream
 from ekalibr_torch.io._common import DropCounts, existing_file
-from ekalibr_torch.io.rosbag import make_event_stream
 
 FORMAT = "ekalibr_torch.rig/1"
 _FIELDS = {

@@ -23,8 +23,8 @@ import numpy as np
 
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import DataFormatError
+from ekalibr_torch.io._assemble import finish_rig, make_event_stream
 from ekalibr_torch.io._common import DropCounts, existing_file, read_header_lines
-from ekalibr_torch.io.rosbag import finish_rig, make_event_stream
 
 #: plugin-name fragment -> sensor geometry, for files whose header carries no geometry
 _PLUGIN_GEOMETRY = (("gen41", (1280, 720)), ("imx636", (1280, 720)), ("gen4", (1280, 720)),

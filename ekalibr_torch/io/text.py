@@ -29,7 +29,7 @@ from ekalibr_torch.io._common import (
     keep_strictly_increasing,
     seconds_to_ns,
 )
-from ekalibr_torch.io.rosbag import make_event_stream, make_imu_samples
+from ekalibr_torch.io._assemble import make_event_stream, make_imu_samples
 
 _IMU_ROW = [("t", "<i8"), ("a", "<f8", (3,)), ("b", "<f8", (3,))]
 
