@@ -139,20 +139,29 @@ def test_no_import_cycle_between_packages():
         f"{a}->{b} at {graph[a][b][0][0]}:{graph[a][b][0][1]}" for a, b in zip(cycle, cycle[1:])) + ")"
 
 
-def test_no_import_cycle_between_modules_of_a_package():
-    """Inside a package the module-level imports form no cycle either (an import-time cycle breaks whichever
-    module is imported first). Function-local imports are not counted here: they run once both modules are
-    loaded, and a few packages still use them to break a mutual dependency (docs/architecture.md lists them).
-    ``if TYPE_CHECKING:`` blocks are not module-level statements of their own, so they do not count either."""
+#: packages whose modules still need each other through function-local imports (docs/architecture.md): only
+#: their module-level imports are checked for cycles; every other package has no cycle at all
+FUNCTION_LOCAL_CYCLES_LEFT = {"calib", "pipeline"}
+
+
+def _module_edges(module_level_only) -> dict:
+    """{module: modules of the same package it imports} (re-exports of a package __init__ do not count)."""
     mods = _modules()
     edges: dict[str, set] = {}
     for module, path in mods.items():
         package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
-        for name, _ in _imports(module, path, module_level_only=True):
-            # a module of the same package (re-exports of its __init__ do not count)
+        for name, _ in _imports(module, path, module_level_only=module_level_only(module)):
             if name in mods and name != module and mods[name].name != "__init__.py" and name.rsplit(".", 1)[0] == package:
                 edges.setdefault(module, set()).add(name)
-    cycle = _find_cycle(edges)
+    return edges
+
+
+def test_no_import_cycle_between_modules_of_a_package():
+    """Inside a package the modules need each other without a cycle either, function-local imports included (a
+    cycle behind a function-local import is still two modules that cannot be understood one without the other).
+    The packages of FUNCTION_LOCAL_CYCLES_LEFT are checked at module level only (the top-level statements: an
+    import-time cycle breaks whichever module is imported first; ``if TYPE_CHECKING:`` blocks never run)."""
+    cycle = _find_cycle(_module_edges(lambda m: _unit(m) in FUNCTION_LOCAL_CYCLES_LEFT))
     assert cycle is None, "module import cycle " + " -> ".join(cycle)
 
 
