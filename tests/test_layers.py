@@ -30,8 +30,9 @@ LAYERS: dict[str, int] = {
     "pipeline": 7,
 }
 
-#: third-party packages only one unit may import (DESIGN.md: Hydra only in pipeline, rerun/matplotlib only in viz)
-ONLY_IN = {"hydra": {"pipeline"}, "omegaconf": {"pipeline"}, "rerun": {"viz"}, "matplotlib": {"viz"}}
+#: third-party packages only one unit may import (DESIGN.md: Hydra only in pipeline, rerun/matplotlib only in viz;
+#: no pypose anywhere: lie/ is the SO(3) library)
+ONLY_IN = {"hydra": {"pipeline"}, "omegaconf": {"pipeline"}, "rerun": {"viz"}, "matplotlib": {"viz"}, "pypose": set()}
 
 
 def _unit(module: str) -> str:
