@@ -15,8 +15,9 @@ PACKAGE = Path(__file__).resolve().parents[1] / "ekalibr_torch"
 #: layer of every top-level unit of ekalibr_torch (docs/architecture.md): a unit imports only units of its own
 #: or a lower layer. Units of one layer may import each other, but the package graph has no cycle.
 LAYERS: dict[str, int] = {
-    # 0: plain utilities every layer may use (errors, device/thread policy, atomic files, torch.func helpers)
-    "<root>": 0, "errors": 0, "_device": 0, "_threads": 0, "_functorch": 0, "_atomic": 0,
+    # 0: plain utilities every layer may use (errors, device/thread policy, atomic files, torch.func helpers,
+    # deprecated-name handling)
+    "<root>": 0, "errors": 0, "_device": 0, "_threads": 0, "_functorch": 0, "_atomic": 0, "_deprecated": 0,
     "lie": 1,
     "spline": 2,
     "sensors": 3, "data": 3,
@@ -126,7 +127,7 @@ def test_no_import_goes_to_a_higher_layer():
     bad: dict = {}
     for src, targets in _graph().items():
         for dst, sites in targets.items():
-            if dst in LAYERS and LAYERS[dst] > LAYERS[src]:
+            if src in LAYERS and dst in LAYERS and LAYERS[dst] > LAYERS[src]:  # (no layer: the test above)
                 for m, line, name in sites:  # one line per statement ("from a import b" also lists a.b)
                     bad.setdefault((m, line), f"{m}:{line} imports {name} (layer {LAYERS[dst]} '{dst}' above "
                                               f"layer {LAYERS[src]} '{src}')")
