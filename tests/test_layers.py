@@ -15,8 +15,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "ekalibr_torch"
 #: layer of every top-level unit of ekalibr_torch (docs/architecture.md): a unit imports only units of its own
 #: or a lower layer. Units of one layer may import each other, but the package graph has no cycle.
 LAYERS: dict[str, int] = {
-    # 0: plain utilities every layer may use (errors, device/thread policy, atomic files, torch.func helpers,
-    # deprecated-name handling)
+    # 0: plain utilities every layer may use (errors, device/thread policy, atomic files, torch.func helpers)
     "<root>": 0, "errors": 0, "_device": 0, "_threads": 0, "_functorch": 0, "_atomic": 0, "_deprecated": 0,
     "lie": 1,
     "spline": 2,
