@@ -25,19 +25,9 @@ from ekalibr_torch._atomic import atomic_write_text
 from ekalibr_torch.data.result import (CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration, exportable,
                                        unobservable)
 from ekalibr_torch.errors import ConfigError, DataFormatError
-from ekalibr_torch.lie import matrix_to_quat, quat_to_matrix
+from ekalibr_torch.io._common import quat_dict, rotation_from_quat_dict
 
 _PTR_ID = 2147483649  # cereal's first shared-pointer id
-
-
-def _q_xyzw(r: np.ndarray) -> dict:
-    q = matrix_to_quat(torch.as_tensor(r, dtype=torch.float64)).numpy()  # w, x, y, z
-    return {"qx": float(q[1]), "qy": float(q[2]), "qz": float(q[3]), "qw": float(q[0])}
-
-
-def _r_from_q(d: dict) -> np.ndarray:
-    q = torch.tensor([d["qw"], d["qx"], d["qy"], d["qz"]], dtype=torch.float64)
-    return quat_to_matrix(q).numpy()
 
 
 def _col(v) -> dict:
@@ -71,7 +61,7 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
         intri_imu.append({"key": result.topic(n), "value": {"ptr_wrapper": {"id": _PTR_ID + i, "data": {
             "ACCE": {"BIAS": _col(c.accel_bias), "MAP_COEFF": _col(c.accel_map)},
             "GYRO": {"BIAS": _col(c.gyro_bias), "MAP_COEFF": _col(c.gyro_map)},
-            "SO3_AtoG": _q_xyzw(c.R_g_a)}}}})
+            "SO3_AtoG": quat_dict(c.R_g_a)}}}})
     intri_cam = []
     for j, n in enumerate(cams):
         c = result.cameras[n]
@@ -90,14 +80,14 @@ def ekalibr_param_dict(result: CalibrationResult) -> dict:
     tree = {
         "Header": {"Software": "eKalibr", "Version": "1.0.0", "Address": "written by ekalibr_torch"},
         "EXTRI": {
-            "SO3_BiToBr": kv(imus, lambda n: _q_xyzw(ex[n].R_br_s)),
-            "POS_BiInBr": kv(imus, lambda n: _col(ex[n].p_br_s)),
-            "SO3_CjToBr": kv(cams, lambda n: _q_xyzw(ex[n].R_br_s)),
-            "POS_CjInBr": kv(cams, lambda n: _col(ex[n].p_br_s)),
+            "SO3_BiToBr": kv(imus, lambda n: quat_dict(ex[n].R_br_sensor)),
+            "POS_BiInBr": kv(imus, lambda n: _col(ex[n].p_br_sensor)),
+            "SO3_CjToBr": kv(cams, lambda n: quat_dict(ex[n].R_br_sensor)),
+            "POS_CjInBr": kv(cams, lambda n: _col(ex[n].p_br_sensor)),
         },
         "TEMPORAL": {
-            "TO_BiToBr": kv(imus, lambda n: float(ex[n].dt_s_to_br)),
-            "TO_CjToBr": kv(cams, lambda n: float(ex[n].dt_s_to_br)),
+            "TO_BiToBr": kv(imus, lambda n: float(ex[n].dt_sensor_to_br)),
+            "TO_CjToBr": kv(cams, lambda n: float(ex[n].dt_sensor_to_br)),
         },
         "INTRI": {"IMU": intri_imu, "Camera": intri_cam},
         "GRAVITY": _col(result.gravity_w if result.gravity_w is not None else np.array([0.0, 0.0, -9.81])),
@@ -150,14 +140,15 @@ def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
         so3_c, pos_c = items(root["EXTRI"]["SO3_CjToBr"]), items(root["EXTRI"]["POS_CjInBr"])
         to_b, to_c = items(root["TEMPORAL"]["TO_BiToBr"]), items(root["TEMPORAL"]["TO_CjToBr"])
         for k in so3_b:
-            ex[k] = Extrinsic(_r_from_q(so3_b[k]), _from_col(pos_b[k], 3), float(to_b.get(k, 0.0)))
+            ex[k] = Extrinsic(rotation_from_quat_dict(so3_b[k]), _from_col(pos_b[k], 3), float(to_b.get(k, 0.0)))
         for k in so3_c:
-            ex[k] = Extrinsic(_r_from_q(so3_c[k]), _from_col(pos_c[k], 3), float(to_c.get(k, 0.0)))
+            ex[k] = Extrinsic(rotation_from_quat_dict(so3_c[k]), _from_col(pos_c[k], 3), float(to_c.get(k, 0.0)))
         for k, v in items(root["INTRI"]["IMU"]).items():
             d = v["ptr_wrapper"]["data"]
             imus[k] = ImuCalibration(gyro_bias=_from_col(d["GYRO"]["BIAS"], 3), accel_bias=_from_col(d["ACCE"]["BIAS"], 3),
                                      gyro_map=_from_col(d["GYRO"]["MAP_COEFF"], 6),
-                                     accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6), R_g_a=_r_from_q(d["SO3_AtoG"]))
+                                     accel_map=_from_col(d["ACCE"]["MAP_COEFF"], 6),
+                                     R_g_a=rotation_from_quat_dict(d["SO3_AtoG"]))
         for k, v in items(root["INTRI"]["Camera"]).items():
             d = v["ptr_wrapper"]["data"]
             brown = v.get("polymorphic_name", "pinhole_brown_t2") == "pinhole_brown_t2"
@@ -170,7 +161,7 @@ def read_ekalibr_param(path, reference: str | None = None) -> CalibrationResult:
             yaml.YAMLError) as exc:
         raise DataFormatError(f"{path}: not an eKalibr parameter file ({type(exc).__name__}: {exc})") from None
     if reference is None:
-        zero = [k for k, e in ex.items() if np.allclose(e.R_br_s, np.eye(3)) and not e.p_br_s.any() and k in imus]
+        zero = [k for k, e in ex.items() if np.allclose(e.R_br_sensor, np.eye(3)) and not e.p_br_sensor.any() and k in imus]
         names = zero or sorted(imus) or sorted(cams) or sorted(ex)
         if not names:
             raise DataFormatError(f"{path}: an eKalibr parameter file without any sensor")
@@ -217,8 +208,8 @@ def kalibr_camchain_dict(result: CalibrationResult) -> dict:
                  "resolution": [int(c.width), int(c.height)], "rostopic": result.topic(n),
                  "cam_overlaps": [i for i in range(len(names)) if i != j]}
         if has_imu:
-            entry["T_cam_imu"] = _mat(np.linalg.inv(result.extrinsics[n].T_br_s()))
-            entry["timeshift_cam_imu"] = float(result.extrinsics[n].dt_s_to_br)
+            entry["T_cam_imu"] = _mat(np.linalg.inv(result.extrinsics[n].T_br_sensor()))
+            entry["timeshift_cam_imu"] = float(result.extrinsics[n].dt_sensor_to_br)
         if j > 0:
             entry["T_cn_cnm1"] = _mat(result.T_s1_s2(n, names[j - 1]))
         out[f"cam{j}"] = entry
@@ -233,10 +224,10 @@ def kalibr_imu_dict(result: CalibrationResult) -> dict:
         c = result.imus[n]
         e = result.extrinsics[n]
         identity = np.allclose(c.gyro_map, [1, 1, 1, 0, 0, 0]) and np.allclose(c.accel_map, [1, 1, 1, 0, 0, 0])
-        entry = {"T_i_b": _mat(np.linalg.inv(e.T_br_s())), "accelerometer_noise_density": c.accel_noise_density,
+        entry = {"T_i_b": _mat(np.linalg.inv(e.T_br_sensor())), "accelerometer_noise_density": c.accel_noise_density,
                  "accelerometer_random_walk": c.accel_random_walk, "gyroscope_noise_density": c.gyro_noise_density,
                  "gyroscope_random_walk": c.gyro_random_walk, "model": "calibrated" if identity else "scale-misalignment",
-                 "rostopic": result.topic(n), "time_offset": float(e.dt_s_to_br), "update_rate": float(c.rate_hz)}
+                 "rostopic": result.topic(n), "time_offset": float(e.dt_sensor_to_br), "update_rate": float(c.rate_hz)}
         if not identity:
             from ekalibr_torch.sensors.imu import upper_triangular
             m = lambda v: _mat(upper_triangular(torch.as_tensor(v)).numpy())  # noqa: E731

@@ -76,7 +76,7 @@ def test_our_camchain_and_imu_files_read_back_as_inputs(tmp_path):
         pytest.approx((2.1e-4, 2.5e-3, 3e-5, 5e-4))
     pri = {(p.kind, p.first): p for p in data.extra["priors"]}
     # priors are the camera's pose in the reference IMU: R_imu_cam, p_cam_in_imu, t_imu = t_cam + shift
-    np.testing.assert_allclose(pri[("rotation", "cam0")].value, res.extrinsics["/cam0/image_raw"].R_br_s, atol=1e-12)
+    np.testing.assert_allclose(pri[("rotation", "cam0")].value, res.extrinsics["/cam0/image_raw"].R_br_sensor, atol=1e-12)
     np.testing.assert_allclose(pri[("position", "cam0")].value, [0.01, -0.02, 0.03], atol=1e-12)
     assert pri[("time_offset", "cam1")].value == pytest.approx(0.0042)
     assert all(p.second == "imu0" for p in pri.values())
@@ -150,6 +150,7 @@ def test_gravity_norm_setting():
         _gravity_norm({"gravity_norm": 1.0}, data)
 
 
+@pytest.mark.slow
 def test_gravity_norm_reaches_the_initial_alignment():
     """The initialisation (and so the batch's S2 gravity) takes |g| from CameraImuConfig.gravity_norm."""
     from ekalibr_torch.calib.camera_imu import CameraImuConfig, initialize
@@ -162,6 +163,7 @@ def test_gravity_norm_reaches_the_initial_alignment():
         assert np.linalg.norm(init.result.gravity_w) == pytest.approx(g, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_imu_less_path_of_detections_and_recording(tmp_path):
     from ekalibr_torch.io import write_npz
     from ekalibr_torch.pipeline.data_sources import load_data

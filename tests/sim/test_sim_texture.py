@@ -15,10 +15,10 @@ def _small(duration_s=0.25):
 
 @pytest.fixture(scope="module")
 def small_result():
-    torch.set_num_threads(1)
     return simulate(_small(), seed=5)
 
 
+@pytest.mark.slow
 def test_texture_events_are_deterministic_and_board_free(small_result):
     res = small_result
     ev = res.rig.events["cam0"]
