@@ -6,7 +6,8 @@ AprilGrids by the ``aprilgrid`` package (frames._aprilgrid), ChArUco boards by O
   (dark blobs on a light board), ``CALIB_CB_ASYMMETRIC_GRID`` or ``CALIB_CB_SYMMETRIC_GRID``: eKalibr's frame
   path. No ellipse refinement, no centre velocity (frame cameras give discrete observations).
 * Chessboards: ``cv2.findChessboardCorners`` (adaptive threshold + normalise, fast check) refined by
-  ``cv2.cornerSubPix`` (11 x 11 window, 30 iterations / 1e-3 px); when that fails, the sector-based
+  ``cv2.cornerSubPix`` (30 iterations / 1e-3 px; half window 0.4 of the shortest corner spacing, at most 11:
+  :func:`subpix_half_window`); when that fails, the sector-based
   ``cv2.findChessboardCornersSB`` is tried (``use_sb_fallback``).
 
 AprilGrid and ChArUco views may be partial (their points carry ids); circle grids and chessboards are whole.
@@ -61,6 +62,21 @@ def detect_in_image(image: np.ndarray, board: CalibrationBoard, use_sb_fallback:
     return got[0]
 
 
+def subpix_half_window(grid: np.ndarray, largest: int = 11) -> int:
+    """Half-size of the ``cv2.cornerSubPix`` window for a chessboard lattice (rows, cols, 2) of pixels.
+
+    The window must stay within the four squares around a corner: one reaching the next corner, or the board's
+    outer edge beyond a border corner, pulls the corner towards that edge (on a foreshortened or distant board
+    the squares are only a few pixels wide). 0.4 of the shortest corner spacing (5th percentile over the
+    lattice), between 2 and ``largest`` (OpenCV's usual 11).
+    """
+    d = np.concatenate([np.linalg.norm(np.diff(grid, axis=0), axis=-1).ravel(),
+                        np.linalg.norm(np.diff(grid, axis=1), axis=-1).ravel()])
+    if d.size == 0 or not np.all(np.isfinite(d)):
+        return int(largest)
+    return int(np.clip(np.floor(0.4 * np.percentile(d, 5)), 2, largest))
+
+
 def _detect_whole(gray: np.ndarray, board: CalibrationBoard, use_sb_fallback: bool) -> np.ndarray | None:
     size = (int(board.cols), int(board.rows))
     P = board.num_points
@@ -70,7 +86,8 @@ def _detect_whole(gray: np.ndarray, board: CalibrationBoard, use_sb_fallback: bo
             found, corners = cv2.findChessboardCorners(gray, size, flags=flags)
             if found:
                 crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
-                corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (11, 11), (-1, -1), crit)
+                win = subpix_half_window(corners.reshape(int(board.rows), int(board.cols), 2))
+                corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (win, win), (-1, -1), crit)
             elif use_sb_fallback:
                 found, corners = cv2.findChessboardCornersSB(gray, size, flags=0)
         else:

@@ -4,6 +4,10 @@
   every other ``stages.frontend`` key is a FrontEndConfig field.
 * ``blinking``: a still camera watching a pattern flashing on a monitor (``events.extract_blinking_views``);
   ``stages.frontend.blinking`` holds BlinkingConfig fields.
+* ``accumulate``: a moving camera; fixed-time or fixed-count event frames, warped by the gyro of the rig's
+  IMU (the reference IMU, else the first), fed to the frame detectors (circle grids, chessboards, AprilGrid,
+  ChArUco; ``events._accumulate.extract_accumulated``); ``stages.frontend.accumulate`` holds AccumulateConfig
+  fields. For boards the circle front end cannot extract, or when its extraction fails.
 
 Plain Python (no Hydra): the runner passes the ``stages.frontend`` mapping.
 """
@@ -11,9 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from ekalibr_torch.errors import ConfigError
 
-MODES = ("circles", "blinking")
+MODES = ("circles", "blinking", "accumulate")
 
 
 def split_frontend_config(given: dict) -> tuple[str, dict, dict]:
@@ -26,6 +32,12 @@ def split_frontend_config(given: dict) -> tuple[str, dict, dict]:
     return mode, given, own.get(mode, {})
 
 
+def _tuples(d: dict) -> dict:
+    """Lists of a YAML / Hydra mapping as tuples (the frozen config dataclasses hold tuples)."""
+    return {k: tuple(v) if isinstance(v, (list, tuple)) or type(v).__name__ == "ListConfig" else v
+            for k, v in d.items()}
+
+
 def _build(cls, d: dict, where: str):
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - names)
@@ -34,15 +46,30 @@ def _build(cls, d: dict, where: str):
     return cls(**d)
 
 
-def run_event_frontend(mode: str, own: dict, events, board, circles_config, progress=None):
+def run_event_frontend(mode: str, own: dict, events, board, circles_config, progress=None, imu=None):
     """Board observations of one event camera by the chosen mode (``progress``: the circle front end's
-    per-window progress callback).
+    per-window progress callback; ``imu``: ImuSamples whose gyro compensates the accumulate mode's frames).
 
     Returns:
         (GridDetections, summary dict for stages/frontend/summary.yaml, intermediate images, messages): the
-        images are the circle front end's WindowImages (for the rerun recording), or the blinking mode's
-        uint8 view images (:func:`write_view_images`).
+        images are the circle front end's WindowImages (for the rerun recording), or the blinking /
+        accumulate mode's uint8 view images (:func:`write_view_images`).
     """
+    if mode == "accumulate":
+        from ekalibr_torch.events._accumulate import AccumulateConfig, extract_accumulated
+
+        cfg = _build(AccumulateConfig, _tuples(own), "stages.frontend.accumulate")
+        det, diag = extract_accumulated(events, board, cfg, imu)
+        summary = {"kind": "events", "mode": "accumulate", "events": int(diag.num_events),
+                   "frames": int(diag.num_frames), "compensation": diag.compensation,
+                   "first_pass_detections": int(diag.first_pass_detections), "views": int(len(det)),
+                   "complete": int(det.complete.sum()), "messages": list(diag.messages)}
+        if diag.R_c_i is not None:
+            summary["R_c_i_guess"] = np.round(diag.R_c_i, 6).tolist()
+        imgs = list(diag.images)
+        if imgs:  # (keep_images) what write_view_images marks
+            summary["found"] = list(diag.found)
+        return det, summary, imgs, [diag.messages[-1], *diag.messages[:-1]]
     if mode == "blinking":
         from ekalibr_torch.events import BlinkingConfig, extract_blinking_views
 

@@ -310,8 +310,9 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
                 mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
                 bar = WindowProgress(n) if mode == "circles" else None
                 try:
+                    imu = rig.imus.get(rig.reference_imu) or next(iter(rig.imus.values()), None)
                     det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg,
-                                                                     progress=bar)
+                                                                     progress=bar, imu=imu)
                 finally:
                     if bar is not None:
                         bar.close()
