@@ -9,12 +9,16 @@ split into two disjoint halves (alternating, each with half the complete views) 
 z = (fx_a - fx_b) / sqrt(std_a^2 + std_b^2) should be within 3.
 Ends with one JSON line:
     {"views_found", "views_total", "complete", "rms_px", "fx", "fy", "cx", "cy", "fx_std", "fy_std", "cx_std",
-     "cy_std", "halves_fx_z"}
+     "cy_std", "halves_fx_z", "fx_over_fy", "square_aspect_fit", "rms_px_fx_eq_fy_fitted_aspect",
+     "rms_px_fx_eq_fy_square"}
+The square-aspect check (:func:`square_aspect_check`) tells a board whose squares are not square (a pattern
+stretched to fill a monitor) from a sensor whose pixels are not (fx != fy).
 
 With ``--sim configs/sim/blinking.yaml`` it runs the simulated blinking board instead and ends with
     {"views_found", "views_total", "rms_px", "fx_err_pct", "fy_err_pct", "cx_err_px", "cy_err_px", "fx_std", ...}
 
 Usage: python scripts/bench_blinking.py [--data ../shared/data/dvs128-blinking-checkerboard] [--model pinhole-radtan]
+                                        [--square-aspect 1.0667]
        python scripts/bench_blinking.py --sim configs/sim/blinking.yaml [--seed 0]
 """
 from __future__ import annotations
@@ -50,6 +54,37 @@ def merge(dets: list[GridDetections], gap_ns: int = 1_000_000_000) -> GridDetect
     d0 = dets[0]
     return GridDetections(np.concatenate(t), np.concatenate(px), v, d0.board_points, d0.width, d0.height, d0.name,
                           v.all(axis=1))
+
+
+def square_aspect_check(det: GridDetections, aspects=np.linspace(0.90, 1.15, 26)) -> tuple[float, float, float]:
+    """Is fx != fy the lens/sensor or the board? OpenCV calibrations with fx = fy forced (a DVS128's pixels are
+    square, 40 um) of the board with its squares stretched along the board's x axis (the monitor's horizontal)
+    by each ``aspect``: the aspect of least reprojection RMS (parabola through the three best), and that
+    RMS next to the square board's. Pixel anisotropy and board anisotropy are the same for a fronto-parallel
+    view only; tilted views tell them apart.
+
+    Returns:
+        (aspect of least RMS, RMS there, RMS of the square board), both calibrations with fx = fy.
+    """
+    import cv2
+
+    def rms_at(a):
+        obj, img = [], []
+        for g in range(len(det)):
+            v = det.valid[g]
+            q = det.board_points[v].copy()
+            q[:, 0] *= a
+            obj.append(q.astype(np.float32))
+            img.append(det.pixels[g][v].astype(np.float32))
+        K0 = np.array([[det.width, 0, det.width / 2], [0, det.width, det.height / 2], [0, 0, 1.0]])
+        return cv2.calibrateCamera(obj, img, (det.width, det.height), K0, None,
+                                   flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_ASPECT_RATIO)[0]
+
+    rms = np.array([rms_at(a) for a in aspects])
+    k = int(np.clip(np.argmin(rms), 1, len(aspects) - 2))
+    c = np.polyfit(aspects[k - 1:k + 2], rms[k - 1:k + 2], 2)
+    best = float(-c[1] / (2 * c[0])) if c[0] > 0 else float(aspects[k])
+    return best, float(rms_at(best)), float(rms_at(1.0))
 
 
 def calibrate(det: GridDetections, model: str):
@@ -88,6 +123,8 @@ def main() -> None:
     ap.add_argument("--model", default="pinhole-radtan", choices=["pinhole-radtan", "pinhole-equi"])
     ap.add_argument("--sim", default=None, help="a kind: blinking scenario YAML (configs/sim/blinking.yaml)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--square-aspect", type=float, default=1.0,
+                    help="width / height of one board square (e.g. 1.0667: the 10 x 6 board full screen on 16:9)")
     a = ap.parse_args()
     if a.sim:
         return bench_sim(a)
@@ -105,6 +142,9 @@ def main() -> None:
         print(f"{f.name}: {len(ev)} events, {diag.messages[-1]}; views: {diag.found}", flush=True)
     t_front = time.perf_counter() - tic
     det = merge(dets)
+    if a.square_aspect != 1.0:  # the board's squares are wider than tall (board x axis = the monitor's horizontal)
+        pts = det.board_points * np.array([a.square_aspect, 1.0, 1.0])
+        det = GridDetections(det.t_ns, det.pixels, det.valid, pts, det.width, det.height, det.name, det.complete)
     res, k, s = calibrate(det, a.model)
     dist = res.camera.distortion.detach().numpy()
     print(f"front end: {t_front:.1f} s for {len(files)} files; {len(det)} views "
@@ -125,11 +165,17 @@ def main() -> None:
               f"{sb[0]:.2f} px -> z = {z:.2f}")
     except Exception as exc:  # a half may be too small to calibrate: say so, keep the full result
         print(f"halves: not calibratable ({type(exc).__name__}: {exc})")
+    aspect, rms_a, rms_1 = square_aspect_check(det)
+    print(f"square aspect check (OpenCV, fx = fy): least RMS {rms_a:.4f} px with the squares {aspect:.4f} x as wide as "
+          f"tall, {rms_1:.4f} px with square squares; fx / fy of the free fit = {k[0] / k[1]:.4f} (a 10 x 6-square "
+          f"board shown full screen on a 16:9 monitor has squares (16 / 9) / (10 / 6) = 1.0667 x as wide as tall)")
     print(json.dumps({"views_found": n_found, "views_total": len(files), "complete": n_complete,
                       "views": len(det), "rms_px": round(res.rms_px, 4),
                       **{n: round(float(v), 3) for n, v in zip(("fx", "fy", "cx", "cy"), k)},
                       **{f"{n}_std": round(float(v), 3) for n, v in zip(("fx", "fy", "cx", "cy"), s)},
-                      "halves_fx_z": round(z, 3)}))
+                      "halves_fx_z": round(z, 3), "fx_over_fy": round(float(k[0] / k[1]), 4),
+                      "square_aspect_fit": round(aspect, 4), "rms_px_fx_eq_fy_fitted_aspect": round(rms_a, 4),
+                      "rms_px_fx_eq_fy_square": round(rms_1, 4)}))
 
 
 if __name__ == "__main__":

@@ -67,7 +67,7 @@ class BlinkingConfig:
     still_correlation: float = 0.6
     min_periods: int = 1
     max_gap_s: float = 0.25
-    min_detect_size: int = 540
+    min_detect_size: int = 360
     denoise_h: float = 15.0
     partial_chessboards: bool = True
     min_partial_fraction: float = 0.5

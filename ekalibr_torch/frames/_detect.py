@@ -6,8 +6,8 @@ AprilGrids by the ``aprilgrid`` package (frames._aprilgrid), ChArUco boards by O
   (dark blobs on a light board), ``CALIB_CB_ASYMMETRIC_GRID`` or ``CALIB_CB_SYMMETRIC_GRID``: eKalibr's frame
   path. No ellipse refinement, no centre velocity (frame cameras give discrete observations).
 * Chessboards: ``cv2.findChessboardCorners`` (adaptive threshold + normalise, fast check) refined by
-  ``cv2.cornerSubPix`` (30 iterations / 1e-3 px; half window 0.4 of the shortest corner spacing, at most 11:
-  :func:`subpix_half_window`); when that fails, the sector-based
+  ``cv2.cornerSubPix`` (30 iterations / 1e-3 px; half window per corner, 0.4 of its shortest corner spacing, at most 11:
+  :func:`subpix_half_windows`); when that fails, the sector-based
   ``cv2.findChessboardCornersSB`` is tried (``use_sb_fallback``).
 
 AprilGrid and ChArUco views may be partial (their points carry ids); circle grids and chessboards are whole.
@@ -62,19 +62,39 @@ def detect_in_image(image: np.ndarray, board: CalibrationBoard, use_sb_fallback:
     return got[0]
 
 
-def subpix_half_window(grid: np.ndarray, largest: int = 11) -> int:
-    """Half-size of the ``cv2.cornerSubPix`` window for a chessboard lattice (rows, cols, 2) of pixels.
+def subpix_half_windows(grid: np.ndarray, fraction: float = 0.4, largest: int = 11) -> np.ndarray:
+    """Per-corner half-size of the ``cv2.cornerSubPix`` window for a chessboard lattice (rows, cols, 2) of pixels.
 
     The window must stay within the four squares around a corner: one reaching the next corner, or the board's
     outer edge beyond a border corner, pulls the corner towards that edge (on a foreshortened or distant board
-    the squares are only a few pixels wide). 0.4 of the shortest corner spacing (5th percentile over the
-    lattice), between 2 and ``largest`` (OpenCV's usual 11).
+    the squares are only a few pixels wide). ``fraction`` of the corner's shortest spacing to its lattice
+    neighbours, between 2 and ``largest`` (OpenCV's usual 11). Returns (rows * cols,) int.
     """
-    d = np.concatenate([np.linalg.norm(np.diff(grid, axis=0), axis=-1).ravel(),
-                        np.linalg.norm(np.diff(grid, axis=1), axis=-1).ravel()])
-    if d.size == 0 or not np.all(np.isfinite(d)):
-        return int(largest)
-    return int(np.clip(np.floor(0.4 * np.percentile(d, 5)), 2, largest))
+    d_r = np.linalg.norm(np.diff(grid, axis=0), axis=-1)
+    d_c = np.linalg.norm(np.diff(grid, axis=1), axis=-1)
+    near = np.full(grid.shape[:2], np.inf)
+    for sl, d in (((slice(1, None), slice(None)), d_r), ((slice(None, -1), slice(None)), d_r),
+                  ((slice(None), slice(1, None)), d_c), ((slice(None), slice(None, -1)), d_c)):
+        near[sl] = np.minimum(near[sl], d)
+    near = np.where(np.isfinite(near), near, 2.5 * largest)
+    return np.clip(np.floor(fraction * near), 2, largest).astype(int).ravel()
+
+
+def _corner_subpix(gray: np.ndarray, corners: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """cornerSubPix of a chessboard's corners, each with its own window, twice: half the corner spacing first
+    (findChessboardCorners' corners can be several pixels off, beyond a small window's reach), then 0.4 of it
+    from there (:func:`subpix_half_windows`), so that no window reaches a neighbouring corner or the board's
+    outer edge, whose pull biases the corner."""
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
+    pts = corners.reshape(-1, 1, 2).astype(np.float32)
+    for fraction in (0.5, 0.4):
+        win = subpix_half_windows(pts.reshape(rows, cols, 2).astype(np.float64), fraction)
+        out = pts.copy()
+        for w in np.unique(win):
+            sel = np.nonzero(win == w)[0]
+            out[sel] = cv2.cornerSubPix(gray, pts[sel].copy(), (int(w), int(w)), (-1, -1), crit)
+        pts = out
+    return pts
 
 
 def _detect_whole(gray: np.ndarray, board: CalibrationBoard, use_sb_fallback: bool) -> np.ndarray | None:
@@ -85,9 +105,7 @@ def _detect_whole(gray: np.ndarray, board: CalibrationBoard, use_sb_fallback: bo
             flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
             found, corners = cv2.findChessboardCorners(gray, size, flags=flags)
             if found:
-                crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
-                win = subpix_half_window(corners.reshape(int(board.rows), int(board.cols), 2))
-                corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (win, win), (-1, -1), crit)
+                corners = _corner_subpix(gray, corners, int(board.rows), int(board.cols))
             elif use_sb_fallback:
                 found, corners = cv2.findChessboardCornersSB(gray, size, flags=0)
         else:

@@ -65,7 +65,19 @@ def _agree_with_cv2(files, board, cv2_detect):
         found_cv += bool(ok)
         if ok:
             assert ours is not None, f"missed the board in {f.name}, where plain cv2 finds it"
-            assert np.abs(ours - ref.reshape(-1, 2)).max() < 1.0
+            ref = ref.reshape(-1, 2)
+            off = np.linalg.norm(ours - ref, axis=1)
+            if off.max() >= 1.0 and board.type == BoardType.CHESSBOARD:
+                # our corner-spacing window undid plain cv2's 11 x 11 window's pull towards the board's edge
+                # (left02.jpg, corner 27: 3.5 px); OpenCV's independent sector-based detector must agree
+                _, sb = cv2.findChessboardCornersSB(img, (board.cols, board.rows),
+                                                    flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE)
+                sb = sb.reshape(-1, 2)
+                sb = sb[np.linalg.norm(sb[:, None] - ref[None], axis=2).argmin(axis=0)]  # in ref's order
+                far = off >= 1.0
+                assert (np.linalg.norm(ours - sb, axis=1)[far] < np.linalg.norm(ref - sb, axis=1)[far]).all()
+            else:
+                assert off.max() < 1.0
         found_ours += ours is not None
     return found_ours, found_cv
 
