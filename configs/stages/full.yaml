@@ -3,8 +3,9 @@ run: [frontend, intrinsics, init, batch]  # stages to run, in order (frontend, i
 frontend:                  # event front end overrides (any FrontEndConfig field, listed by --help), e.g.
                            #   stages.frontend.ransac_inlier_ratio_thd=0.8 stages.frontend.decay_s=0.015
   mode: circles            # event cameras: circles (eKalibr's circle grids from raw events) | blinking (still
-                           # camera, pattern flashing on a monitor; stages.frontend.blinking.<BlinkingConfig field>);
-                           # docs/recording.md
+                           # camera, pattern flashing on a monitor; stages.frontend.blinking.<BlinkingConfig field>)
+                           # | accumulate (moving camera: gyro-compensated event frames -> frame detectors, any
+                           # board; stages.frontend.accumulate.<AccumulateConfig field>); docs/recording.md
 init:
   knot_dt_s: auto          # the batch's setting is used (kept for the init-only runs)
   quadrature: cubic        # alignment integration rule (cubic | trapezoid)

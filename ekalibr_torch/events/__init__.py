@@ -4,6 +4,9 @@ Public entry point: ``extract_grids(events, board, config) -> (GridDetections, F
 The stage functions are exported too, for tests, visualisation and experiments. A small analytic event
 generator with exact disc centres lives in ``ekalibr_torch.events._synthetic`` (tests and benchmarks).
 """
+from ekalibr_torch.events._accumulate import AccumulateConfig as AccumulateConfig
+from ekalibr_torch.events._accumulate import AccumulateDiagnostics as AccumulateDiagnostics
+from ekalibr_torch.events._accumulate import extract_accumulated as extract_accumulated
 from ekalibr_torch.events._blinking import BlinkingConfig as BlinkingConfig
 from ekalibr_torch.events._blinking import BlinkingDiagnostics as BlinkingDiagnostics
 from ekalibr_torch.events._blinking import extract_blinking_views as extract_blinking_views
@@ -31,6 +34,9 @@ from ekalibr_torch.events._sae import trigger_indices as trigger_indices
 from ekalibr_torch.events._tracking import track_incomplete as track_incomplete
 
 __all__ = [
+    "AccumulateConfig",
+    "AccumulateDiagnostics",
+    "extract_accumulated",
     "BlinkingConfig",
     "BlinkingDiagnostics",
     "extract_blinking_views",

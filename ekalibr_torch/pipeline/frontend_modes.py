@@ -56,7 +56,7 @@ def run_event_frontend(mode: str, own: dict, events, board, circles_config, prog
         accumulate mode's uint8 view images (:func:`write_view_images`).
     """
     if mode == "accumulate":
-        from ekalibr_torch.events._accumulate import AccumulateConfig, extract_accumulated
+        from ekalibr_torch.events import AccumulateConfig, extract_accumulated
 
         cfg = _build(AccumulateConfig, _tuples(own), "stages.frontend.accumulate")
         det, diag = extract_accumulated(events, board, cfg, imu)

@@ -50,9 +50,17 @@ def _oracle(res, **kw) -> AccumulateConfig:
 def test_compensated_frames_match_truth_at_reference_time(tiny_rig):
     res = tiny_rig
     ev, imu = res.rig.events["cam0"], res.rig.imus["imu0"]
-    det, diag = extract_accumulated(ev, res.truth.board, _oracle(res), imu)
+    from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
+
+    cfg = _oracle(res)
+    # through the pipeline's mode switch, lists as Hydra gives them
+    mode, _, own = split_frontend_config({"mode": "accumulate", "accumulate": {
+        "q_c_i_wxyz": list(cfg.q_c_i_wxyz), "dt_c_to_i_s": cfg.dt_c_to_i_s, "intrinsics": list(cfg.intrinsics),
+        "dist": list(cfg.dist)}})
+    det, summary, _, msgs = run_event_frontend(mode, own, ev, res.truth.board, None, imu=imu)
     plain, _ = extract_accumulated(ev, res.truth.board, AccumulateConfig(compensation="none"), imu)
-    assert diag.compensation == "gyro" and det.t_ns.dtype == np.int64
+    assert summary["compensation"] == "gyro" and summary["views"] == len(det) and det.t_ns.dtype == np.int64
+    assert "gyro-compensated" in msgs[0]
     assert len(det) >= 10 and len(det) >= len(plain)  # the gyro warp sharpens the frames
     err = np.linalg.norm(det.pixels - _truth_pixels(res, det.t_ns), axis=2)[det.valid]
     # the pattern's centroids are the imaged-ellipse centres (a few 0.1 px from the projected circle centres)
