@@ -19,7 +19,7 @@ With ``--sim configs/sim/blinking.yaml`` it runs the simulated blinking board in
 
 Usage: python scripts/bench_blinking.py [--data ../shared/data/dvs128-blinking-checkerboard] [--model pinhole-radtan]
                                         [--square-aspect 1.0667]
-       python scripts/bench_blinking.py --sim configs/sim/blinking.yaml [--seed 0]
+       python scripts/bench_blinking.py --sim configs/sim/blinking.yaml [--seed 0] [--views N]
 """
 from __future__ import annotations
 
@@ -97,7 +97,10 @@ def bench_sim(a) -> None:
 
     from ekalibr_torch.sim._blinking import blinking_from_dict, simulate_blinking
 
-    sc = blinking_from_dict(yaml.safe_load(Path(a.sim).read_text()))
+    d = yaml.safe_load(Path(a.sim).read_text())
+    if a.views:
+        d["views"] = int(a.views)
+    sc = blinking_from_dict(d)
     tic = time.perf_counter()
     res = simulate_blinking(sc, a.seed)
     print(f"simulated {sc.views} views, {len(res.events)} events ({time.perf_counter() - tic:.1f} s)")
@@ -123,6 +126,7 @@ def main() -> None:
     ap.add_argument("--model", default="pinhole-radtan", choices=["pinhole-radtan", "pinhole-equi"])
     ap.add_argument("--sim", default=None, help="a kind: blinking scenario YAML (configs/sim/blinking.yaml)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--views", type=int, default=None, help="--sim: number of views (default: the scenario's)")
     ap.add_argument("--square-aspect", type=float, default=1.0,
                     help="width / height of one board square (e.g. 1.0667: the 10 x 6 board full screen on 16:9)")
     a = ap.parse_args()
