@@ -18,7 +18,11 @@ Prints the errors of the event camera against the simulator truth and ends with 
     {"circles": {rot_err_deg, p_err_mm, dt_err_ms, fx_err_pct, cx_err_px, views, frontend_s}, "accumulate": {...},
      "accumulate_no_comp": {...}[, "accumulate_chessboard": {...}], "duration_s", "seed"}
 
-Usage: python scripts/bench_accumulate.py [--duration 10] [--seed 0] [--chessboard] [--window-ms 12]
+``accumulate_true_intrinsics`` (``--variants``) runs ``accumulate`` with the simulator's intrinsics fixed
+(``data.intrinsics=truth``): the front end's camera-IMU accuracy apart from the intrinsics it gives.
+
+Usage: python scripts/bench_accumulate.py [--duration 10] [--seed 0] [--chessboard] [--window-ms 15]
+                                         [--variants circles,accumulate,...]
 """
 from __future__ import annotations
 
@@ -104,6 +108,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--window-ms", type=float, default=None, help="stages.frontend.accumulate.window_ms")
     ap.add_argument("--chessboard", action="store_true", help="also: accumulate on a chessboard recording")
+    ap.add_argument("--variants", default=None,
+                    help="comma-separated subset of circles, accumulate, accumulate_no_comp, "
+                         "accumulate_true_intrinsics, accumulate_chessboard")
     args = ap.parse_args()
     import torch
 
@@ -113,13 +120,17 @@ def main() -> None:
     acc = ["stages.frontend.mode=accumulate"] + ([f"++stages.frontend.accumulate.window_ms={args.window_ms}"]
                                                  if args.window_ms else [])
     sc = _scenario_file(tmp, args.duration, False)
-    out = {"circles": _run(sc, args, [], "circles"),
-           "accumulate": _run(sc, args, acc, "accumulate"),
-           "accumulate_no_comp": _run(sc, args, acc + ["++stages.frontend.accumulate.compensation=none"],
-                                      "accumulate_no_comp")}
-    if args.chessboard:
-        out["accumulate_chessboard"] = _run(_scenario_file(tmp, args.duration, True), args, acc,
-                                            "accumulate_chessboard")
+    variants = {"circles": (sc, []), "accumulate": (sc, acc),
+                "accumulate_no_comp": (sc, acc + ["++stages.frontend.accumulate.compensation=none"]),
+                # the front end's camera-IMU accuracy apart from its intrinsics (the simulator's true ones)
+                "accumulate_true_intrinsics": (sc, acc + ["data.intrinsics=truth"]),
+                "accumulate_chessboard": (_scenario_file(tmp, args.duration, True), acc)}
+    chosen = args.variants.split(",") if args.variants else \
+        ["circles", "accumulate", "accumulate_no_comp"] + (["accumulate_chessboard"] if args.chessboard else [])
+    unknown = sorted(set(chosen) - set(variants))
+    if unknown:
+        raise SystemExit(f"bench_accumulate: unknown --variants {unknown}; choose from {sorted(variants)}")
+    out = {v: _run(*variants[v][:1], args, variants[v][1], v) for v in chosen}
     out.update(duration_s=args.duration, seed=args.seed)
     print(json.dumps(out))
 
