@@ -42,9 +42,11 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import torch
 
 from ekalibr_torch.data import BoardType, CalibrationBoard, EventStream, GridDetections, ImuSamples
 from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.lie.so3 import quat_to_matrix
 
 COMPENSATION = ("auto", "gyro", "none")
 
@@ -371,7 +373,7 @@ def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateCon
         else:
             # one rotation per 0.25 ms bin (the rotation changes by < 0.01 deg inside one at 1 rad/s)
             b = ((t - t[0]) // 250_000).astype(np.int64)
-            t_bin = t[0] + b.max(initial=0) * 0 + np.arange(int(b.max()) + 1) * 250_000 + 125_000
+            t_bin = t[0] + np.arange(int(b.max()) + 1) * 250_000 + 125_000
             R_i = gyro.at(t_bin + dt_i)
             R_ref = gyro.at(np.array([int(tr) + dt_i]))[0]
             R_ck_c = R_c_i @ np.einsum("ji,njk->nik", R_ref, R_i) @ R_c_i.T
@@ -421,11 +423,8 @@ def _first_pass_intrinsics(det: GridDetections, W: int, H: int):
     sel = idx[np.linspace(0, idx.size - 1, min(idx.size, 40)).astype(int)]  # bounded cost
     obj = [det.board_points.astype(np.float32) for _ in sel]
     img = [det.pixels[g].astype(np.float32) for g in sel]
-    flags = cv2.CALIB_FIX_K3 if det.board_points[:, 2].any() else 0
-    if det.board_points[:, 2].any():
-        return None  # a non-planar board: not a board of this library
-    try:
-        rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (W, H), None, None, flags=flags | cv2.CALIB_FIX_K3)
+    try:  # k3 fixed: a guess for the warp, from few views
+        rms, K, dist, _, _ = cv2.calibrateCamera(obj, img, (W, H), None, None, flags=cv2.CALIB_FIX_K3)
     except cv2.error:
         return None
     return (K, dist.ravel()) if np.isfinite(rms) and rms < 5.0 else None
@@ -517,7 +516,8 @@ def extract_accumulated(events: EventStream, board: CalibrationBoard, config: Ac
         K, dist = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.asarray(cfg.dist or (0.0,) * 5, np.float64)
     else:
         K, dist = None, None
-    R_c_i = None if cfg.q_c_i_wxyz is None else _quat_wxyz_to_matrix(cfg.q_c_i_wxyz)
+    R_c_i = None if cfg.q_c_i_wxyz is None else quat_to_matrix(
+        torch.tensor(cfg.q_c_i_wxyz, dtype=torch.float64)).numpy()
     if mode == "none" or len(t_ref) == 0:
         det = _detect_frames(events, board, t_ref, cfg, diag)
         diag.messages.append(f"{len(t_ref)} frames ({_layout(cfg)}), no motion compensation"
@@ -559,10 +559,3 @@ def extract_accumulated(events: EventStream, board: CalibrationBoard, config: Ac
 def _layout(cfg: AccumulateConfig) -> str:
     return (f"{cfg.events_per_frame} events each" if cfg.events_per_frame is not None
             else f"{cfg.window_ms:g} ms each") + f" at {cfg.rate_hz:g} Hz"
-
-
-def _quat_wxyz_to_matrix(q) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    w, x, y, z = (float(v) for v in q)
-    return Rotation.from_quat([x, y, z, w]).as_matrix()
