@@ -11,7 +11,7 @@ front end -> intrinsics (estimated) -> init -> batch three times on it:
   pass) fed to OpenCV's circle-grid detector;
 * ``accumulate_no_comp``: the same frames without motion compensation.
 
-With ``--chessboard`` the same trajectory is simulated with a 7 x 5-corner chessboard (60 mm squares), which
+With ``--chessboard`` the same trajectory is simulated with a 7 x 6-corner chessboard (60 mm squares), which
 the circle front end cannot extract, and the accumulate mode runs on it (``accumulate_chessboard``).
 
 Prints the errors of the event camera against the simulator truth and ends with one JSON line
@@ -43,7 +43,7 @@ def _scenario_file(tmp: Path, duration: float, chessboard: bool) -> Path:
     d["cameras"] = [c for c in d["cameras"] if c.get("kind") == "event"]
     d["duration_s"] = float(duration)
     if chessboard:
-        d["board"] = {"type": "chessboard", "cols": 7, "rows": 5, "spacing": 0.06}
+        d["board"] = {"type": "chessboard", "cols": 7, "rows": 6, "spacing": 0.06}
         d["name"] += "_chessboard"
     p = tmp / ("accumulate_chessboard.yaml" if chessboard else "accumulate.yaml")
     p.write_text(yaml.safe_dump(d, sort_keys=False))

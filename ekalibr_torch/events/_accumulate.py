@@ -31,6 +31,9 @@ an AprilGrid, a circle grid whose extraction fails): turn the events into images
 5. **Detection**: ``frames.detect_points`` (OpenCV circle grids / chessboards with sub-pixel refinement, the
    ``aprilgrid`` package) on the pattern image upsampled to ``min_detect_size`` pixels.
 
+Chessboards and symmetric grids are 180-degree symmetric, and an event frame has no absolute colour:
+their labelling is kept consistent from frame to frame (:func:`consistent_labelling`).
+
 The detections carry ``t_k`` (int64 ns): the frame is the board at ``t_k`` (centred windows blur
 symmetrically about it). Edges parallel to the image motion fire no events; a window whose motion is along
 one direction gives open regions, and its board is not found (the summary says how many frames found it).
@@ -406,12 +409,37 @@ def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
             ts.append(int(tr))
             pix.append(got[0])
             val.append(got[1])
+    if board.type in (BoardType.CHESSBOARD, BoardType.SYMMETRIC_GRID):
+        pix, val = consistent_labelling(pix, val)
     valid = np.stack(val) if ts else np.zeros((0, P), bool)
     det = GridDetections(np.asarray(ts, np.int64), np.stack(pix) if ts else np.zeros((0, P, 2)), valid,
                          board.points(), events.width, events.height, events.name, valid.all(axis=1))
     if diag is not None:
         diag.found, diag.images = found, images
     return det
+
+
+def consistent_labelling(pix: list, val: list) -> tuple[list, list]:
+    """One labelling of a 180-degree symmetric board (chessboard, symmetric circle grid) across the frames.
+
+    OpenCV may return such a board's points in reverse order, and an event frame cannot tell its colours
+    apart (the pattern image's sign is unknown), so even an odd x even chessboard is ambiguous. Each
+    detection takes the order (as found, or reversed) closer to the previous detection's points: the board
+    moves a few pixels between frames, a flip moves every point by up to the board's size. The first
+    detection fixes the board frame (either choice is a rigid board frame: the point set is symmetric).
+    """
+    out_p, out_v = [], []
+    for p, v in zip(pix, val):
+        if out_p:
+            q, w = out_p[-1], out_v[-1]
+            both, both_r = v & w, v[::-1] & w
+            d = np.linalg.norm(p[both] - q[both], axis=1).mean() if both.any() else np.inf
+            d_r = np.linalg.norm(p[::-1][both_r] - q[both_r], axis=1).mean() if both_r.any() else np.inf
+            if d_r < d:
+                p, v = p[::-1].copy(), v[::-1].copy()
+        out_p.append(p)
+        out_v.append(v)
+    return out_p, out_v
 
 
 # ------------------------------------------------------------------------------------ R_c_i from a first pass

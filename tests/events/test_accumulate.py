@@ -133,6 +133,17 @@ def test_outlier_point_rejection():
     assert not keep[7] and keep.sum() == len(xy) - 1
 
 
+def test_consistent_labelling_undoes_flips():
+    from ekalibr_torch.events._accumulate import consistent_labelling
+
+    base = np.stack(np.meshgrid(np.arange(7.0), np.arange(5.0)), -1).reshape(-1, 2) * 12 + 30
+    pix = [base + k * np.array([2.0, 1.0]) for k in range(6)]
+    val = [np.ones(len(base), bool) for _ in pix]
+    flipped = [p[::-1].copy() if k % 2 else p for k, p in enumerate(pix)]
+    got, _ = consistent_labelling(flipped, val)
+    assert all(np.allclose(g, p) for g, p in zip(got, pix))
+
+
 def test_accumulate_config_errors():
     from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config
 
