@@ -36,9 +36,9 @@ def _moved_explicitly(path: str, line: int) -> bool:
     return ".to(" in linecache.getline(root + "ekalibr_torch/" + path, line)
 
 
+@pytest.mark.slow
 def test_batch_creates_no_tensor_off_the_problem_device(small):
     rig, cams, cfg, init = small
-    torch.set_num_threads(1)
     with UndevicedFactories(_SOLVER_MODULES) as rec:
         out = batch_optimize(rig, cams, init, cfg, device="cpu")
     stray = sorted({c for c in rec.calls if not _moved_explicitly(c[0], c[1])})
@@ -67,5 +67,5 @@ def test_batch_on_cuda_equals_cpu(small):
     a = batch_optimize(rig, cams, init, cfg, device="cpu").result
     b = batch_optimize(rig, cams, init, cfg, device="cuda").result
     for s in a.extrinsics:
-        np.testing.assert_allclose(b.extrinsics[s].p_br_s, a.extrinsics[s].p_br_s, atol=1e-9)
-        np.testing.assert_allclose(b.extrinsics[s].R_br_s, a.extrinsics[s].R_br_s, atol=1e-10)
+        np.testing.assert_allclose(b.extrinsics[s].p_br_sensor, a.extrinsics[s].p_br_sensor, atol=1e-9)
+        np.testing.assert_allclose(b.extrinsics[s].R_br_sensor, a.extrinsics[s].R_br_sensor, atol=1e-10)

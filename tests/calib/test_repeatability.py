@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from ekalibr_torch.calib.repeatability import mean_rotation, repeatability
@@ -37,11 +38,12 @@ def test_statistics_recover_known_spread():
     np.testing.assert_allclose(e["p_std_cm"], [0.1] * 3, rtol=0.15)
     assert abs(e["dt_std_ms"] - 0.1) < 0.015
     np.testing.assert_allclose(st["cameras"]["cam"]["intrinsics_std"], [0.5] * 4, rtol=0.15)
-    rm = mean_rotation(np.stack([r.extrinsics["cam"].R_br_s for r in res]))
+    rm = mean_rotation(np.stack([r.extrinsics["cam"].R_br_sensor for r in res]))
     ang = np.degrees(np.arccos(np.clip((np.trace(rm.T @ r0) - 1) / 2, -1, 1)))
     assert ang < 0.02
 
 
+@pytest.mark.slow
 def test_script_over_run_directories(tmp_path):
     res, _ = _results(3)
     dirs = []
