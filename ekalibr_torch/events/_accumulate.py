@@ -391,9 +391,11 @@ def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateCon
 def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
     P = board.num_points
     ts, pix, val, found, images = [], [], [], [], []
-    edges = accumulate_frames(events, t_ref, cfg, **warp)
+    edges = None
     for k, tr in enumerate(t_ref):
-        pat = pattern_image(edges[k], cfg)
+        if k % 16 == 0:  # 16 frames at a time: bounded memory on large sensors and long recordings
+            edges = accumulate_frames(events, t_ref[k:k + 16], cfg, **warp)
+        pat = pattern_image(edges[k % 16], cfg)
         got = None if pat is None else _detect(pat, board, cfg)
         if got is not None and cfg.max_point_residual_px > 0:
             kept = reject_outlier_points(board.points()[:, :2], got[0], got[1], cfg.max_point_residual_px)
