@@ -21,7 +21,8 @@ an AprilGrid, a circle grid whose extraction fails): turn the events into images
    blurred by ``edge_sigma_px``: the board's edges at ``t_k``, a ridge along every edge.
 4. **Pattern image**: the detectors need filled squares, discs and tags, not edges. Every board pattern is
    two-coloured, and every edge separates a dark and a light region, so: threshold the edge image
-   (``edge_threshold`` x its 99th percentile), label the connected regions between the ridges (dropping
+   (``edge_threshold`` x its 99th percentile; a closing of radius ``close_px`` bridges short gaps), label the
+   connected regions between the ridges (dropping
    regions under ``min_region_px``), give every ridge pixel to its nearest region (distance transform), build
    the region adjacency (shared boundary >= ``min_boundary_px``: squares meeting at a corner only are not
    neighbours) and two-colour it along the longest shared boundaries first (a maximum spanning tree, so a
@@ -29,7 +30,13 @@ an AprilGrid, a circle grid whose extraction fails): turn the events into images
    ``d_dark / (d_dark + d_light)`` of the distances to the two colours (its 0.5 level is the ridge midline,
    with sub-pixel precision). The global sign is unknown: the detectors run on the image and its inverse.
 5. **Detection**: ``frames.detect_points`` (OpenCV circle grids / chessboards with sub-pixel refinement, the
-   ``aprilgrid`` package) on the pattern image upsampled to ``min_detect_size`` pixels.
+   ``aprilgrid`` package) on the pattern image upsampled to ``min_detect_size`` pixels; a point off the affine
+   prediction of its board neighbours by more than ``max_point_residual_px`` is dropped (a leak through a
+   missing edge moves one disc's centroid by pixels).
+
+Measured (scripts/bench_accumulate.py, docs/recording.md section 4): the points of a frame match the board
+0.5-1 ms before ``t_k`` (a log-intensity sensor fires a dark-going edge's events late in the crossing), and
+the intrinsics from these frames come out 1.3-2.8 % long in fx; give the intrinsics where known.
 
 Chessboards and symmetric grids are 180-degree symmetric, and an event frame has no absolute colour:
 their labelling is kept consistent from frame to frame (:func:`consistent_labelling`).
