@@ -25,6 +25,12 @@ from ekalibr_torch.spline import SO3Spline, solve_banded_normal_equations
 
 Tensor = torch.Tensor
 
+# grid step of the angular-speed cross-correlation (s): 2 ms resolves the offset far below a 50 Hz pose spacing
+# before Gauss-Newton refines it
+_XCORR_STEP_S = 0.002
+# Gauss-Newton stops when no parameter moves by more than this (rad, s, rad/s)
+_GN_STEP_TOL = 1e-9
+
 
 @dataclass
 class CameraPoses:
@@ -259,90 +265,136 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
     Returns (R_br_c (3, 3), dt 0-d tensor, diagnostics incl. "handeye_singular_values").
     """
     diag: dict = {}
+    dt0 = _initial_time_offset(spline, poses, dt_init, estimate_time_offset, max_lag_s, diag)
+    step = default_pair_step(poses.t_ns, pair_dt_s) if pair_step is None else int(pair_step)
+    pairs = _pairs_in_window(spline, poses, make_pairs(poses.t_ns, step), dt0, pad_s)
+    diag.update({"pair_step": step, "num_pairs": int(pairs.shape[0])})
+    if R_init is None:
+        R = _handeye_rotation(spline, poses, pairs, dt0, min_pairs, min_sv3, min_sv_ratio, diag)
+    else:
+        R = torch.as_tensor(R_init, dtype=torch.float64)
+    rp = _refinement_pairs(spline, poses, pairs, step, dt0, pad_s, refine_max_pair_dt_s)
+    diag["num_refine_pairs"] = int(rp.shape[0])
+    prob = _HandEyeProblem(spline, poses, rp, estimate_time_offset, estimate_gyro_bias, dt0)
+    if use_pose_covariance and poses.R_cov is not None:
+        prob.set_pose_covariance_weights(R, spline_rotation_sigma)
+        diag["pose_covariance_weighting"] = True
+    R_it, dt_it, b_it, it = prob.gauss_newton(R.detach(), dt0, iterations)
+    return prob.final_step(R_it, dt_it, b_it, it, diag)
+
+
+def _initial_time_offset(spline: SO3Spline, poses: CameraPoses, dt_init: float | None, estimate_time_offset: bool,
+                         max_lag_s: float, diag: dict) -> float:
+    """dt_c_to_br to start from: the FFT cross-correlation of the angular speeds (2 ms grid), unless given."""
     if dt_init is None and estimate_time_offset:
         tm, w_c = camera_angular_velocity(poses.t_ns, poses.R_w_c.detach())
-        t_a, s_a = angular_speed_on_grid(spline, step_s=0.002)
-        dt0, xc = xcorr_time_offset(t_a, s_a, tm, w_c.norm(dim=-1), max_lag_s=max_lag_s, step_s=0.002)
+        t_a, s_a = angular_speed_on_grid(spline, step_s=_XCORR_STEP_S)
+        dt0, xc = xcorr_time_offset(t_a, s_a, tm, w_c.norm(dim=-1), max_lag_s=max_lag_s, step_s=_XCORR_STEP_S)
         diag["xcorr"] = xc
     else:
         dt0 = 0.0 if dt_init is None else float(dt_init)
     diag["dt_xcorr"] = dt0
-    step = default_pair_step(poses.t_ns, pair_dt_s) if pair_step is None else int(pair_step)
-    pairs = make_pairs(poses.t_ns, step)
+    return dt0
+
+
+def _pairs_in_window(spline: SO3Spline, poses: CameraPoses, pairs: Tensor, dt0: float, pad_s: float) -> Tensor:
+    """The pose pairs whose two stamps, shifted by dt0, lie inside the spline's padded time range."""
     t_s = poses.t_ns.double() * 1e-9
     ok = _in_window(spline, t_s[pairs[:, 0]] + dt0, pad_s) & _in_window(spline, t_s[pairs[:, 1]] + dt0, pad_s)
-    pairs = pairs[ok]
-    diag.update({"pair_step": step, "num_pairs": int(pairs.shape[0])})
+    return pairs[ok]
+
+
+def _handeye_rotation(spline: SO3Spline, poses: CameraPoses, pairs: Tensor, dt0: float, min_pairs: int,
+                      min_sv3: float, min_sv_ratio: float, diag: dict) -> Tensor:
+    """Closed-form quaternion hand-eye R_br_c on the pairs, with eKalibr's excitation check (§5.3)."""
+    t_s = poses.t_ns.double() * 1e-9
     R_c_rel = poses.R_w_c[pairs[:, 0]].transpose(-1, -2) @ poses.R_w_c[pairs[:, 1]]
     with torch.no_grad():
         R_b_s = spline.rotation(t_s[pairs[:, 0]], dt0)
         R_b_e = spline.rotation(t_s[pairs[:, 1]], dt0)
     q_b = relative_quaternions(R_b_s, R_b_e)
     q_c = matrix_to_quat(R_c_rel)
-    if R_init is None:
-        R, hd = solve_handeye_rotation(q_b, q_c, min_pairs=min_pairs, min_sv3=min_sv3, min_sv_ratio=min_sv_ratio)
-        diag["handeye_singular_values"] = hd["singular_values"]
-        diag["R_handeye"] = R.detach().clone()
-    else:
-        R = torch.as_tensor(R_init, dtype=torch.float64)
-    # continuous refinement on pairs of several strides (longer pairs carry more rotation, hence more
-    # information on R_br_c; estimate_gyro_bias keeps the longer ones free of the gyro bias)
+    R, hd = solve_handeye_rotation(q_b, q_c, min_pairs=min_pairs, min_sv3=min_sv3, min_sv_ratio=min_sv_ratio)
+    diag["handeye_singular_values"] = hd["singular_values"]
+    diag["R_handeye"] = R.detach().clone()
+    return R
+
+
+def _refinement_pairs(spline: SO3Spline, poses: CameraPoses, pairs: Tensor, step: int, dt0: float, pad_s: float,
+                      refine_max_pair_dt_s: float) -> Tensor:
+    """The hand-eye pairs plus pairs of strides 2, 4, 8, ... x step up to ``refine_max_pair_dt_s``: longer pairs
+    carry more rotation, hence more information on R_br_c (and keep a gyro-bias estimate free of the bias)."""
     all_pairs = [pairs]
+    spacing_ns = float((poses.t_ns[1:] - poses.t_ns[:-1]).double().median())
     mult = 2
     while True:
         sp = make_pairs(poses.t_ns, step * mult, max_dt_s=refine_max_pair_dt_s)
-        if sp.shape[0] == 0 or mult * step * float((poses.t_ns[1:] - poses.t_ns[:-1]).double().median()) * 1e-9 > refine_max_pair_dt_s:
+        if sp.shape[0] == 0 or mult * step * spacing_ns * 1e-9 > refine_max_pair_dt_s:
             break
-        okp = _in_window(spline, t_s[sp[:, 0]] + dt0, pad_s) & _in_window(spline, t_s[sp[:, 1]] + dt0, pad_s)
-        all_pairs.append(sp[okp])
+        all_pairs.append(_pairs_in_window(spline, poses, sp, dt0, pad_s))
         mult *= 2
-    rp = torch.cat(all_pairs)
-    diag["num_refine_pairs"] = int(rp.shape[0])
-    ts, te = t_s[rp[:, 0]], t_s[rp[:, 1]]
-    R_c_rel = poses.R_w_c[rp[:, 0]].transpose(-1, -2) @ poses.R_w_c[rp[:, 1]]
-    npar = 3 + int(estimate_time_offset) + 3 * int(estimate_gyro_bias)
-    kmat = None
-    if estimate_gyro_bias:
-        with torch.no_grad():
-            kmat = _rotation_integral(spline, ts + dt0, te + dt0)
+    return torch.cat(all_pairs)
 
-    wmat = None
-    if use_pose_covariance and poses.R_cov is not None:
-        # residual noise ~ M (phi_s - R_c_rel phi_e), M ~ R0^T R_b_rel^T R0 (near a rotation) -> whiten with
-        # the covariance in the residual's frame, evaluated once at the hand-eye start
+
+class _HandEyeProblem:
+    """eKalibr's continuous hand-eye residual (factor H) on the pose pairs ``rp`` with the spline fixed, in the
+    unknowns (R_br_c, dt_c_to_br [if estimated], gyro bias [if estimated]); Gauss-Newton and its last,
+    differentiable step."""
+
+    def __init__(self, spline: SO3Spline, poses: CameraPoses, rp: Tensor, estimate_time_offset: bool,
+                 estimate_gyro_bias: bool, dt0: float):
+        self.spline, self.poses, self.rp = spline, poses, rp
+        self.estimate_time_offset, self.estimate_gyro_bias = estimate_time_offset, estimate_gyro_bias
+        self.dt0 = dt0
+        t_s = poses.t_ns.double() * 1e-9
+        self.ts, self.te = t_s[rp[:, 0]], t_s[rp[:, 1]]
+        self.R_c_rel = poses.R_w_c[rp[:, 0]].transpose(-1, -2) @ poses.R_w_c[rp[:, 1]]
+        self.ib = 3 + int(estimate_time_offset)  # first gyro-bias column
+        self.kmat = None
+        if estimate_gyro_bias:
+            with torch.no_grad():
+                self.kmat = _rotation_integral(spline, self.ts + dt0, self.te + dt0)
+        self.wmat = None
+        used, inv = torch.unique(rp.reshape(-1), return_inverse=True)  # evaluate each pose time once
+        self.inv = inv.reshape(-1, 2)
+        self.t_used = t_s[used]
+
+    def set_pose_covariance_weights(self, R: Tensor, spline_rotation_sigma: float) -> None:
+        """Whitening of each pair's residual by its poses' rotation covariances, evaluated once at R.
+
+        The residual noise is ~ M (phi_s - R_c_rel phi_e) with M ~ R^T R_b_rel^T R (near a rotation): the
+        covariance is taken in the residual's frame, plus the spline's own relative-rotation noise."""
         with torch.no_grad():
-            R_b_rel = spline.rotation(ts, dt0).transpose(-1, -2) @ spline.rotation(te, dt0)
+            spl = self.spline
+            R_b_rel = spl.rotation(self.ts, self.dt0).transpose(-1, -2) @ spl.rotation(self.te, self.dt0)
             m = R.T @ R_b_rel.transpose(-1, -2) @ R
-            cs, ce = poses.R_cov[rp[:, 0]].to(R_c_rel.dtype), poses.R_cov[rp[:, 1]].to(R_c_rel.dtype)
+            R_c_rel, rp = self.R_c_rel, self.rp
+            cs, ce = self.poses.R_cov[rp[:, 0]].to(R_c_rel.dtype), self.poses.R_cov[rp[:, 1]].to(R_c_rel.dtype)
             cov = cs + R_c_rel @ ce @ R_c_rel.transpose(-1, -2)
             cov = m @ cov @ m.transpose(-1, -2) + spline_rotation_sigma ** 2 * torch.eye(3, dtype=cov.dtype)
-            wmat = torch.linalg.inv(torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2))))
-        diag["pose_covariance_weighting"] = True
+            self.wmat = torch.linalg.inv(torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2))))
 
-    used, inv = torch.unique(rp.reshape(-1), return_inverse=True)  # evaluate each pose time once
-    inv = inv.reshape(-1, 2)
-    t_used = t_s[used]
-
-    def eval_at(dt_0):
-        ev = spline.evaluate(t_used, dt_0, derivatives=1)
+    def eval_at(self, dt_0):
+        ev = self.spline.evaluate(self.t_used, dt_0, derivatives=1)
+        inv = self.inv
         return ev.R[inv[:, 0]], ev.omega_b[inv[:, 0]], ev.R[inv[:, 1]], ev.omega_b[inv[:, 1]]
 
-    def residual(R0, ev, bias=None):
+    def residual(self, R0, ev, bias=None):
         R_s, _, R_e, _ = ev
-        r = handeye_residuals(R_s, R_e, R_c_rel, R0)
+        r = handeye_residuals(R_s, R_e, self.R_c_rel, R0)
         if bias is not None:  # first-order effect of a gyro bias on the spline's relative rotation
-            r = r + (so3_left_jacobian_inv(r.detach()) @ (R0.T @ (kmat @ bias)[..., None]))[..., 0]
+            r = r + (so3_left_jacobian_inv(r.detach()) @ (R0.T @ (self.kmat @ bias)[..., None]))[..., 0]
         return r
 
-    def whiten(r, jac):
+    def whiten(self, r, jac):
         """Whitened residual (P*3,) and Jacobian (P*3, npar) (unit weights without pose covariances)."""
-        if wmat is None:
+        if self.wmat is None:
             return r.reshape(-1), jac
-        rw = (wmat @ r.reshape(-1, 3)[..., None])[..., 0].reshape(-1)
-        jw = (wmat @ jac.reshape(-1, 3, jac.shape[-1])).reshape(-1, jac.shape[-1])
+        rw = (self.wmat @ r.reshape(-1, 3)[..., None])[..., 0].reshape(-1)
+        jw = (self.wmat @ jac.reshape(-1, 3, jac.shape[-1])).reshape(-1, jac.shape[-1])
         return rw, jw
 
-    def jacobian(R0, ev, r):
+    def jacobian(self, R0, ev, r):
         """Analytic (P*3, npar) Jacobian of the residual w.r.t. (R0 Exp(phi), dt + d).
 
         With M = R0^T R_b_rel^T R0 and Q0 = M R_c_rel: Q(phi) ~ Exp((M - I) phi) Q0 and, from
@@ -353,54 +405,65 @@ def align_camera_rotation(spline: SO3Spline, poses: CameraPoses, dt_init: float 
         m = R0.T @ R_rel.transpose(-1, -2) @ R0
         jl = so3_left_jacobian_inv(r)
         cols = [jl @ (m - torch.eye(3, dtype=m.dtype))]
-        if estimate_time_offset:
+        if self.estimate_time_offset:
             u = (R_rel @ w_e[..., None])[..., 0] - w_s
             cols.append(-(jl @ m @ (R0.T @ u[..., None])))
-        if estimate_gyro_bias:
-            cols.append(jl @ R0.T @ kmat)
+        if self.estimate_gyro_bias:
+            cols.append(jl @ R0.T @ self.kmat)
         jac = torch.cat(cols, dim=-1)
         return jac.reshape(-1, jac.shape[-1])
 
-    R_it, dt_it = R.detach(), torch.tensor(dt0, dtype=torch.float64)
-    b_it = torch.zeros(3, dtype=torch.float64) if estimate_gyro_bias else None
-    ib = 3 + int(estimate_time_offset)
-    it = 0
-    for it in range(1, iterations + 1):
+    def gauss_newton(self, R_it: Tensor, dt0: float, iterations: int):
+        """(R, dt, bias or None, iterations done) of Gauss-Newton from (R_it, dt0, 0), without gradients."""
+        dt_it = torch.tensor(dt0, dtype=torch.float64)
+        b_it = torch.zeros(3, dtype=torch.float64) if self.estimate_gyro_bias else None
+        ib = self.ib
+        it = 0
+        for it in range(1, iterations + 1):
+            with torch.no_grad():
+                ev = self.eval_at(dt_it)
+                r = self.residual(R_it, ev, b_it)
+                rw, jac = self.whiten(r, self.jacobian(R_it, ev, r))
+                dx = -torch.linalg.solve(jac.T @ jac, jac.T @ rw)
+            R_it = R_it @ so3_exp(dx[:3])
+            if self.estimate_time_offset:
+                dt_it = dt_it + dx[3]
+            if self.estimate_gyro_bias:
+                b_it = b_it + dx[ib:ib + 3]
+            if float(dx.abs().max()) < _GN_STEP_TOL:
+                break
+        return R_it, dt_it, b_it, it
+
+    def final_step(self, R_it: Tensor, dt_it: Tensor, b_it: Tensor | None, it: int, diag: dict):
+        """One differentiable Gauss-Newton step at the solution (its derivative w.r.t. the poses and the spline is
+        the implicit-function derivative of the least-squares estimate) and the covariance of the estimate.
+
+        Returns (R_br_c, dt, diag) with "std_rot_rad", "std_dt_s", "rms_rad", "iterations" (and the gyro-bias
+        entries) added."""
+        ib = self.ib
+        ev = self.eval_at(dt_it)
+        r0 = self.residual(R_it, ev, b_it)
         with torch.no_grad():
-            ev = eval_at(dt_it)
-            r = residual(R_it, ev, b_it)
-            rw, jac = whiten(r, jacobian(R_it, ev, r))
-            dx = -torch.linalg.solve(jac.T @ jac, jac.T @ rw)
-        R_it = R_it @ so3_exp(dx[:3])
-        if estimate_time_offset:
-            dt_it = dt_it + dx[3]
-        if estimate_gyro_bias:
-            b_it = b_it + dx[ib:ib + 3]
-        if float(dx.abs().max()) < 1e-9:
-            break
-    # one differentiable Gauss-Newton step at the solution: its derivative w.r.t. the poses and the
-    # spline is the implicit-function derivative of the least-squares estimate
-    ev = eval_at(dt_it)
-    r0 = residual(R_it, ev, b_it)
-    with torch.no_grad():
-        jac0 = jacobian(R_it, ev, r0.detach())
-    r, jac = whiten(r0, jac0)
-    dx = -torch.linalg.solve(jac.T @ jac, jac.T @ r)
-    R = R_it @ so3_exp(dx[:3])
-    dt = dt_it + dx[3] if estimate_time_offset else dt_it
-    if estimate_gyro_bias:
-        diag["gyro_bias"] = (b_it + dx[ib:ib + 3]).detach()
-    with torch.no_grad():
-        res = r.detach().reshape(-1, 3)
-        cov = torch.linalg.inv(jac.T @ jac) * float(res.pow(2).mean()) * 3.0
-    diag["std_rot_rad"] = cov.diagonal()[:3].sqrt().tolist()
-    if estimate_time_offset:
-        diag["std_dt_s"] = float(cov[3, 3].sqrt())
-    if estimate_gyro_bias:
-        diag["std_gyro_bias"] = cov.diagonal()[ib:ib + 3].sqrt().tolist()
-        diag["gyro_bias_information"] = (jac.T @ jac)[ib:ib + 3, ib:ib + 3] / (float(res.pow(2).mean()) * 3.0)
-    diag.update({"rms_rad": float(res.pow(2).sum(-1).mean().sqrt()), "iterations": it + 1})
-    return R, dt, diag
+            jac0 = self.jacobian(R_it, ev, r0.detach())
+        r, jac = self.whiten(r0, jac0)
+        dx = -torch.linalg.solve(jac.T @ jac, jac.T @ r)
+        R = R_it @ so3_exp(dx[:3])
+        dt = dt_it + dx[3] if self.estimate_time_offset else dt_it
+        if self.estimate_gyro_bias:
+            diag["gyro_bias"] = (b_it + dx[ib:ib + 3]).detach()
+        with torch.no_grad():
+            res = r.detach().reshape(-1, 3)
+            # the residual's variance (per pair, 3 components) scales the inverse information
+            sigma2 = float(res.pow(2).mean()) * 3.0
+            cov = torch.linalg.inv(jac.T @ jac) * float(res.pow(2).mean()) * 3.0
+        diag["std_rot_rad"] = cov.diagonal()[:3].sqrt().tolist()
+        if self.estimate_time_offset:
+            diag["std_dt_s"] = float(cov[3, 3].sqrt())
+        if self.estimate_gyro_bias:
+            diag["std_gyro_bias"] = cov.diagonal()[ib:ib + 3].sqrt().tolist()
+            diag["gyro_bias_information"] = (jac.T @ jac)[ib:ib + 3, ib:ib + 3] / sigma2
+        diag.update({"rms_rad": float(res.pow(2).sum(-1).mean().sqrt()), "iterations": it + 1})
+        return R, dt, diag
 
 
 def _rotation_integral(spline: SO3Spline, ts: Tensor, te: Tensor, n_gauss: int = 5) -> Tensor:

@@ -17,6 +17,7 @@ from ekalibr_torch.events._clusters import match_clusters as match_clusters
 from ekalibr_torch.events._config import FrontEndConfig as FrontEndConfig
 from ekalibr_torch.events._config import FrontEndDiagnostics as FrontEndDiagnostics
 from ekalibr_torch.events._config import WindowImages as WindowImages
+from ekalibr_torch.events._config import WindowStatus as WindowStatus
 from ekalibr_torch.events._fit import fit_circles as fit_circles
 from ekalibr_torch.events._fit import fit_ellipses as fit_ellipses
 from ekalibr_torch.events._frontend import extract_grids as extract_grids
@@ -43,6 +44,7 @@ __all__ = [
     "NormalFlows",
     "SurfaceOfActiveEvents",
     "WindowImages",
+    "WindowStatus",
     "cluster_flows",
     "decayed_surface",
     "estimate_normal_flows",

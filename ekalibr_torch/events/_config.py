@@ -1,6 +1,7 @@
 """Configuration and diagnostics of the event front end."""
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -185,6 +186,15 @@ class WindowImages:
     window: int = -1
 
 
+class WindowStatus(enum.IntEnum):
+    """``FrontEndDiagnostics.window_status`` of an extraction window (stored as int8)."""
+
+    NO_GRID = 0  # no circle was kept in the window
+    COMPLETE = 1  # the full grid was recognised (grid finder or temporal prior)
+    TRACKED = 2  # an incomplete grid, tracked from complete neighbours (pipeline.md §2.9)
+    DROPPED = 3  # circles found, no full grid, and the tracker could not place them
+
+
 @dataclass
 class FrontEndDiagnostics:
     """What the front end did, for logs, reports and tests.
@@ -194,8 +204,8 @@ class FrontEndDiagnostics:
         num_accepted_events: events kept by the SAE refractory rule.
         window_t_ns: (W,) trigger times of the extraction windows.
         num_flows, num_clusters, num_pairs, num_circles: (W,) per-window counts.
-        window_status: (W,) int8: 0 no grid, 1 complete grid, 2 incomplete grid later tracked,
-            3 incomplete grid dropped (not trackable).
+        window_status: (W,) int8 ``WindowStatus``: 0 no grid, 1 complete grid, 2 incomplete grid later
+            tracked, 3 incomplete grid dropped (not trackable).
         num_complete, num_tracked, num_dropped: grid counts.
         num_grids_from_prior: complete grids recognised by the temporal prior instead of the OpenCV finder.
         edge_offset_px: the edge offset used by the radial ellipse refinement (estimated or configured); None

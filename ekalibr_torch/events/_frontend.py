@@ -14,6 +14,7 @@ leading and trailing arcs of a moving disc (``ekalibr_torch.events._fit``), esti
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,7 +22,7 @@ import numpy as np
 from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
-from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages
+from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages, WindowStatus
 from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha
 from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
 from ekalibr_torch.events._grid import find_grid_in_points, match_to_prediction
@@ -29,6 +30,21 @@ from ekalibr_torch.events._normal_flow import estimate_normal_flows
 from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, decayed_surface, refractory_mask,
                                       trigger_indices)
 from ekalibr_torch.events._tracking import track_incomplete
+
+# A time-varying circle has 6 parameters (centre, centre velocity, root radius and its rate): a pair with fewer
+# events leaves its fit underdetermined (our threshold; eKalibr hands Ceres whatever the pair has)
+MIN_CIRCLE_FIT_EVENTS = 6
+# padded samples per batched fit call: bounds one LM call's (B, N, P) Jacobian to ~150 MB (P <= 9, float64)
+_FIT_CHUNK_SAMPLES = 2_000_000
+# columns of the fit results: fit_circles (cx, cy, r_root, vx, vy, r_root_rate), fit_ellipses (..., e)
+_CIRCLE_COLS, _ELLIPSE_COLS, _ELLIPSE_EDGE_COL = 6, 10, 9
+# a refined ellipse whose centre lies more than max(2 px, r / 2) from its circle's diverged (the circle is kept):
+# both fit the same events and agree to a fraction of a pixel when they converge
+_MAX_REFINE_SHIFT_PX, _MAX_REFINE_SHIFT_RADII = 2.0, 0.5
+# observations farther apart than this many extraction periods are not neighbours of the curvature correction:
+# consecutive windows are one period apart; 1.5 tolerates the trigger jitter (a trigger is the first event after
+# its target time), not a missed window
+_CURVATURE_MAX_GAP_PERIODS = 1.5
 
 
 @dataclass
@@ -64,11 +80,10 @@ def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray 
     cap = config.max_fit_events if extra is not None else config.max_circle_fit_events
     used = counts if cap is None else np.minimum(counts, int(cap))
     order = np.argsort(used, kind="stable")
-    budget = 2_000_000  # padded samples per chunk
     i = 0
     while i < order.shape[0]:
         nmax = max(int(used[order[min(i + config.fit_chunk, order.shape[0]) - 1]]), 1)
-        n = max(1, min(config.fit_chunk, budget // nmax))
+        n = max(1, min(config.fit_chunk, _FIT_CHUNK_SAMPLES // nmax))
         idx = order[i:i + n]
         g = groups_sel[idx]
         lens = used[idx]
@@ -98,9 +113,9 @@ def _estimate_edge_offset(uq: np.ndarray, ps: _PairSet, circles: np.ndarray, con
     ellipses evenly spread over the stream (e is a property of the sensor and the board contrast)."""
     n = min(uq.shape[0], int(config.edge_offset_circles))
     sub = uq[np.linspace(0, uq.shape[0] - 1, n).round().astype(np.int64)] if n < uq.shape[0] else uq
-    ell = _fit_in_chunks(fit_ellipses, sub, ps, circles[sub], config, 10, config.ellipse_fit_iterations, side=True,
-                         edge_offset=None, model="radial", grazing_px=config.edge_offset_grazing_px)
-    e = ell[:, 9]
+    ell = _fit_in_chunks(fit_ellipses, sub, ps, circles[sub], config, _ELLIPSE_COLS, config.ellipse_fit_iterations,
+                         side=True, edge_offset=None, model="radial", grazing_px=config.edge_offset_grazing_px)
+    e = ell[:, _ELLIPSE_EDGE_COL]
     e = e[np.isfinite(e)]
     return float(np.median(e)) if e.shape[0] else 0.0
 
@@ -131,142 +146,247 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
                           f"{board.type.value}")
     diag = FrontEndDiagnostics(num_events=len(events))
     diag.images = [] if config.keep_images else None
-    # images of every `keep_every`-th window only (0.5-1 MB each); window index -> position in diag.images
-    keep_every = int(config.keep_images_every)
-    img_pos: dict[int, int] = {}
-    timings = {k: 0.0 for k in ("sae", "normal_flow", "clusters", "circle_fit", "grid", "tracking", "ellipse_fit")}
-    diag.timings_s = timings
-    P = board.num_points
-    W, H = int(events.width), int(events.height)
+    diag.timings_s = {k: 0.0 for k in _STAGES}
     if len(events) == 0:
         diag.messages.append(f"{events.name}: the event stream is empty; no extraction window")
         return _empty_detections(events, board), diag
+    with _timed(diag.timings_s, "sae"):
+        acc, trig = _accepted_events_and_triggers(events, config, diag)
+    G = trig.shape[0]
+    if G == 0:
+        diag.messages.append(
+            f"{events.name}: the stream spans {(events.t_ns[-1] - events.t_ns[0]) * 1e-9:.3f} s, shorter than the "
+            f"start delay {config.start_delay_s} s; no extraction window")
+        return _empty_detections(events, board), diag
+    img_pos: dict[int, int] = {}  # window index -> position in diag.images
+    ps = _pair_events_of_windows(events, acc, trig, config, diag, img_pos, progress)
+    with _timed(diag.timings_s, "circle_fit"):
+        circ = _fit_pair_circles(ps, config)
+    with _timed(diag.timings_s, "grid"):
+        win_circles, complete, grid_ids = _recognise_grids(ps, circ, board, config, diag, img_pos)
+    with _timed(diag.timings_s, "tracking"):
+        tracked = _track_incomplete_grids(circ, win_circles, complete, grid_ids, config, diag)
+    _set_window_status(diag, complete, tracked)
+    if progress is not None:
+        progress(G, G)
+    sel = np.nonzero(tracked)[0]
+    used = grid_ids[sel]  # (observations, P) global pair id of each board point, -1 where not valid
+    with _timed(diag.timings_s, "ellipse_fit"):
+        centers, vel = _refine_grid_ellipses(np.unique(used[used >= 0]), ps, circ, config, diag)
+    _messages(diag, board, complete, tracked, events.name)
+    if sel.shape[0] == 0:
+        return _empty_detections(events, board), diag
+    return _assemble_detections(events, board, config, diag, ps, circ, centers, vel, sel, used, complete), diag
 
+
+_STAGES = ("sae", "normal_flow", "clusters", "circle_fit", "grid", "tracking", "ellipse_fit")
+
+
+@contextmanager
+def _timed(timings: dict[str, float], stage: str):
+    """Add the wall time of the block to ``timings[stage]``."""
     tic = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[stage] += time.perf_counter() - tic
+
+
+def _accepted_events_and_triggers(events: EventStream, config: FrontEndConfig, diag: FrontEndDiagnostics
+                                  ) -> tuple[np.ndarray, np.ndarray]:
+    """SAE refractory mask (N,) bool and trigger event indices (G,) (pipeline.md §2.1-2.2); sets the
+    per-window diagnostics arrays."""
+    W = int(events.width)
     acc = refractory_mask(events.x, events.y, events.t_ns, events.polarity, W, int(round(config.refractory_s * 1e9)))
     diag.num_accepted_events = int(acc.sum())
     trig = trigger_indices(events.t_ns, int(round(config.start_delay_s * 1e9)), config.decay_ns)
-    timings["sae"] += time.perf_counter() - tic
     G = trig.shape[0]
     diag.window_t_ns = events.t_ns[trig].copy()
     diag.num_flows = np.zeros(G, np.int64)
     diag.num_clusters = np.zeros(G, np.int64)
     diag.num_pairs = np.zeros(G, np.int64)
     diag.num_circles = np.zeros(G, np.int64)
-    diag.window_status = np.zeros(G, np.int8)
-    if G == 0:
-        diag.messages.append(
-            f"{events.name}: the stream spans {(events.t_ns[-1] - events.t_ns[0]) * 1e-9:.3f} s, shorter than the "
-            f"start delay {config.start_delay_s} s; no extraction window")
-        return _empty_detections(events, board), diag
+    diag.window_status = np.full(G, WindowStatus.NO_GRID, np.int8)
+    return acc, trig
 
-    sae = SurfaceOfActiveEvents(W, H)
-    rng = np.random.default_rng(config.seed)
-    cos_thd = config.circle_cluster_pair_dir_thd_deg
-    win_list, c0_list, r0_list = [], [], []
-    evp, evx, evy, evt, evs = [], [], [], [], []
-    n_pairs_total = 0
-    # accepted events once; window k adds the accepted events in (trigger k-1, trigger k]
-    tic = time.perf_counter()
-    acc_idx = np.nonzero(acc)[0]
-    ax, ay, at, ap = events.x[acc_idx], events.y[acc_idx], events.t_ns[acc_idx], events.polarity[acc_idx]
-    acc_end = np.searchsorted(acc_idx, trig, side="right")
-    timings["sae"] += time.perf_counter() - tic
-    # windows are processed in batches: their time surfaces (relative to their own trigger times) are stacked
-    # every `period` rows (blank rows between), so that normal flows, clustering and pair events run once per
-    # batch instead of once per window; pairing stays per window
+
+def _tile_period(height: int, config: FrontEndConfig) -> int:
+    """Rows between the stacked time surfaces of a window batch: the image height plus a blank gap wide enough
+    that neither the dilation of the clustering nor a plane-fit window reaches the next image, rounded up to
+    the seed lattice (2 ws) so that every image sees the same seed classes (``select_seeds``)."""
     gap = max(int(config.cluster_dilate_size), 2 * int(config.win_size_in_plane_fit)) + 1
     step = 2 * int(config.win_size_in_plane_fit)
-    period = -(-(H + gap) // step) * step
+    return -(-(height + gap) // step) * step
+
+
+def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarray, config: FrontEndConfig,
+                            diag: FrontEndDiagnostics, img_pos: dict[int, int], progress) -> _PairSet:
+    """SAE -> normal flows -> clusters -> pairs -> pair events of every window (pipeline.md §2.2-2.6).
+
+    Windows are processed in batches of ``window_batch``: their time surfaces (relative to their own trigger
+    times) are stacked every ``_tile_period`` rows (blank rows between), so that normal flows, clustering and
+    pair events run once per batch instead of once per window; pairing stays per window. Window k adds the
+    accepted events in (trigger k-1, trigger k].
+    """
+    timings = diag.timings_s
+    W, H = int(events.width), int(events.height)
+    G = trig.shape[0]
+    with _timed(timings, "sae"):
+        acc_idx = np.nonzero(acc)[0]
+        accepted = (events.x[acc_idx], events.y[acc_idx], events.t_ns[acc_idx], events.polarity[acc_idx])
+        acc_end = np.searchsorted(acc_idx, trig, side="right")
+    sae = SurfaceOfActiveEvents(W, H)
+    rng = np.random.default_rng(config.seed)
+    period = _tile_period(H, config)
+    keep_every = int(config.keep_images_every)  # images of every `keep_every`-th window only (0.5-1 MB each)
     nb = max(1, int(config.window_batch))
+    parts = _PairSetBuilder()
     a0 = 0
     for k0 in range(0, G, nb):
         if progress is not None and k0 > 0:
             progress(k0, G)
         ks = range(k0, min(G, k0 + nb))
-        nk = len(ks)
-        tic = time.perf_counter()
-        T_all = np.full((nk * period, W), NO_EVENT, np.int64)
-        pol_all = np.zeros((nk * period, W), bool)
-        t_nows = []
-        for j, k in enumerate(ks):
-            a1 = int(acc_end[k])
-            sae.update(ax[a0:a1], ay[a0:a1], at[a0:a1], ap[a0:a1])
-            a0 = a1
-            t_now = int(events.t_ns[int(trig[k])])
-            t_nows.append(t_now)
-            T, pol = sae.time_surface()
-            tile = T_all[j * period:j * period + H]
-            np.subtract(T, t_now, out=tile, where=T != NO_EVENT)
-            pol_all[j * period:j * period + H] = pol
-        timings["sae"] += time.perf_counter() - tic
-        tic = time.perf_counter()
-        flows = estimate_normal_flows(T_all, 0, config.decay_ns, config.win_size_in_plane_fit,
-                                      config.ransac_max_iterations, config.ransac_inlier_ratio_thd,
-                                      config.event_to_plane_time_dist_thd_s, config.max_normal_flow_px_s, rng,
-                                      tile_period=period, tile_height=H)
-        timings["normal_flow"] += time.perf_counter() - tic
-        tic = time.perf_counter()
-        keep_js = [j for j, k in enumerate(ks) if k % keep_every == 0] if diag.images is not None else []
-        # the label image is for visualisation only: built only for batches holding a kept window
-        cl = cluster_flows(flows, pol_all, config.cluster_dilate_size, config.valid_cluster_area_thd,
-                           label_image=bool(keep_js))
-        cl_win = (cl.center[:, 1] // period).astype(np.int64) if len(cl) else np.zeros(0, np.int64)
-        fl_win = flows.xy[:, 1] // period
-        pair_list = []
-        for j, k in enumerate(ks):
-            idx = np.nonzero(cl_win == j)[0]
-            sub = Clusters(cl.flow_cluster[:0], cl.center[idx], cl.direction[idx], cl.polarity[idx], cl.kind[idx],
-                           cl.label_image[:0, :0])
-            pr = match_clusters(sub, cos_thd)
-            pair_list.append(idx[pr])
-            diag.num_clusters[k] = idx.shape[0]
-            diag.num_pairs[k] = pr.shape[0]
-        diag.num_flows[k0:k0 + nk] = np.bincount(fl_win, minlength=nk)[:nk]
+        with _timed(timings, "sae"):
+            T_all, pol_all, t_nows, a0 = _stacked_time_surfaces(sae, accepted, a0, acc_end, events.t_ns[trig], ks,
+                                                                period)
+        with _timed(timings, "normal_flow"):
+            flows = estimate_normal_flows(T_all, 0, config.decay_ns, config.win_size_in_plane_fit,
+                                          config.ransac_max_iterations, config.ransac_inlier_ratio_thd,
+                                          config.event_to_plane_time_dist_thd_s, config.max_normal_flow_px_s, rng,
+                                          tile_period=period, tile_height=H)
+        with _timed(timings, "clusters"):
+            keep_js = [j for j, k in enumerate(ks) if k % keep_every == 0] if diag.images is not None else []
+            # the label image is for visualisation only: built only for batches holding a kept window
+            cl = cluster_flows(flows, pol_all, config.cluster_dilate_size, config.valid_cluster_area_thd,
+                               label_image=bool(keep_js))
+            cl_win = (cl.center[:, 1] // period).astype(np.int64) if len(cl) else np.zeros(0, np.int64)
+            fl_win = flows.xy[:, 1] // period
+            pair_list = _pair_clusters_per_window(cl, cl_win, ks, config.circle_cluster_pair_dir_thd_deg, diag)
+            diag.num_flows[k0:k0 + len(ks)] = np.bincount(fl_win, minlength=len(ks))[:len(ks)]
+            parts.add_batch(flows, cl, pair_list, k0, period, W)
+        for j in keep_js:
+            img_pos[ks[j]] = len(diag.images)
+            diag.images.append(_window_images(flows, fl_win, cl, cl_win, T_all, pol_all, j, ks[j], t_nows[j],
+                                              period, H, config))
+    return parts.build()
+
+
+def _stacked_time_surfaces(sae: SurfaceOfActiveEvents, accepted: tuple, a0: int, acc_end: np.ndarray,
+                           t_trig: np.ndarray, ks: range, period: int):
+    """Insert each window's accepted events into ``sae`` and stack the trigger-relative time surfaces.
+
+    Returns (T_all (nk * period, W) int64 ns relative to each window's trigger, ``NO_EVENT`` where empty,
+    pol_all (nk * period, W) bool, trigger times (nk,), index of the next accepted event).
+    """
+    ax, ay, at, ap = accepted
+    H, W = sae.height, sae.width
+    nk = len(ks)
+    T_all = np.full((nk * period, W), NO_EVENT, np.int64)
+    pol_all = np.zeros((nk * period, W), bool)
+    t_nows = []
+    for j, k in enumerate(ks):
+        a1 = int(acc_end[k])
+        sae.update(ax[a0:a1], ay[a0:a1], at[a0:a1], ap[a0:a1])
+        a0 = a1
+        t_now = int(t_trig[k])
+        t_nows.append(t_now)
+        T, pol = sae.time_surface()
+        tile = T_all[j * period:j * period + H]
+        np.subtract(T, t_now, out=tile, where=T != NO_EVENT)
+        pol_all[j * period:j * period + H] = pol
+    return T_all, pol_all, t_nows, a0
+
+
+def _pair_clusters_per_window(cl: Clusters, cl_win: np.ndarray, ks: range, dir_thd_deg: float,
+                              diag: FrontEndDiagnostics) -> list[np.ndarray]:
+    """(chase, run) cluster pairs of each window of the batch (batch cluster ids); records the counts."""
+    pair_list = []
+    for j, k in enumerate(ks):
+        idx = np.nonzero(cl_win == j)[0]
+        sub = Clusters(cl.flow_cluster[:0], cl.center[idx], cl.direction[idx], cl.polarity[idx], cl.kind[idx],
+                       cl.label_image[:0, :0])
+        pr = match_clusters(sub, dir_thd_deg)
+        pair_list.append(idx[pr])
+        diag.num_clusters[k] = idx.shape[0]
+        diag.num_pairs[k] = pr.shape[0]
+    return pair_list
+
+
+class _PairSetBuilder:
+    """Collects the pair events of window batches into one ``_PairSet`` (global pair ids, per-window rows)."""
+
+    def __init__(self):
+        self.win, self.c0, self.r0 = [], [], []
+        self.evp, self.evx, self.evy, self.evt, self.evs = [], [], [], [], []
+        self.n_pairs = 0
+
+    def add_batch(self, flows, cl: Clusters, pair_list: list[np.ndarray], k0: int, period: int, width: int) -> None:
         pairs = np.concatenate(pair_list) if pair_list else np.zeros((0, 2), np.int64)
-        pid, x, y, t, side = gather_pair_events(flows, cl, pairs, W)
-        timings["clusters"] += time.perf_counter() - tic
-        if pairs.shape[0]:
-            pwin = np.repeat(np.arange(nk), [len(p_) for p_ in pair_list])
-            cc, cr = cl.center[pairs[:, 0]].copy(), cl.center[pairs[:, 1]].copy()
-            cc[:, 1] -= pwin * period
-            cr[:, 1] -= pwin * period
-            win_list.append(k0 + pwin)
-            c0_list.append(0.5 * (cc + cr))
-            r0_list.append(0.5 * np.linalg.norm(cc - cr, axis=1))
-            evp.append(pid + n_pairs_total)
-            evx.append(x.astype(np.float32))  # integer pixels: exact in float32, half the memory
-            evy.append((y - pwin[pid] * period).astype(np.float32))
-            evt.append(t)
-            evs.append((2 * side.astype(np.int8) - 1).astype(np.int8))
-            n_pairs_total += pairs.shape[0]
-        if keep_js:
-            for j in keep_js:
-                k = ks[j]
-                fm = fl_win == j
-                xy = flows.xy[fm].astype(np.float64)
-                xy[:, 1] -= j * period
-                fl = np.concatenate([xy, flows.nf[fm]], 1) if fm.any() else np.zeros((0, 4))
-                idx = np.nonzero(cl_win == j)[0]
-                lab = cl.label_image[j * period:j * period + H]
-                lab = np.where(lab >= 0, np.searchsorted(idx, np.maximum(lab, 0)), -1).astype(np.int32)
-                T_rel = T_all[j * period:j * period + H]
-                img_pos[k] = len(diag.images)
-                diag.images.append(WindowImages(t_nows[j], decayed_surface(T_rel, 0, config.decay_s),
-                                                pol_all[j * period:j * period + H].copy(), fl, lab,
-                                                cl.kind[idx].copy(), np.zeros((0, 3)), False, window=k))
+        pid, x, y, t, side = gather_pair_events(flows, cl, pairs, width)
+        if not pairs.shape[0]:
+            return
+        pwin = np.repeat(np.arange(len(pair_list)), [len(p_) for p_ in pair_list])
+        cc, cr = cl.center[pairs[:, 0]].copy(), cl.center[pairs[:, 1]].copy()
+        cc[:, 1] -= pwin * period
+        cr[:, 1] -= pwin * period
+        # the initial circle of a pair (pipeline.md §2.7): centre midway between the two cluster centres,
+        # radius half their distance
+        self.win.append(k0 + pwin)
+        self.c0.append(0.5 * (cc + cr))
+        self.r0.append(0.5 * np.linalg.norm(cc - cr, axis=1))
+        self.evp.append(pid + self.n_pairs)
+        self.evx.append(x.astype(np.float32))  # integer pixels: exact in float32, half the memory
+        self.evy.append((y - pwin[pid] * period).astype(np.float32))
+        self.evt.append(t)
+        self.evs.append((2 * side.astype(np.int8) - 1).astype(np.int8))
+        self.n_pairs += pairs.shape[0]
 
-    cat = lambda lst, dt, shape=(0,): np.concatenate(lst) if lst else np.zeros(shape, dt)  # noqa: E731
-    ps = _PairSet(cat(win_list, np.int64), cat(c0_list, np.float64, (0, 2)), cat(r0_list, np.float64),
-                  cat(evp, np.int64), cat(evx, np.float32), cat(evy, np.float32), cat(evt, np.float64), cat(evs, np.int8))
+    def build(self) -> _PairSet:
+        def cat(lst, dt, shape=(0,)):
+            return np.concatenate(lst) if lst else np.zeros(shape, dt)
+
+        return _PairSet(cat(self.win, np.int64), cat(self.c0, np.float64, (0, 2)), cat(self.r0, np.float64),
+                        cat(self.evp, np.int64), cat(self.evx, np.float32), cat(self.evy, np.float32),
+                        cat(self.evt, np.float64), cat(self.evs, np.int8))
+
+
+def _window_images(flows, fl_win: np.ndarray, cl: Clusters, cl_win: np.ndarray, T_all: np.ndarray,
+                   pol_all: np.ndarray, j: int, k: int, t_now: int, period: int, H: int,
+                   config: FrontEndConfig) -> WindowImages:
+    """The visualisation images of window k (row j of its batch); circles are filled in by the grid stage."""
+    fm = fl_win == j
+    xy = flows.xy[fm].astype(np.float64)
+    xy[:, 1] -= j * period
+    fl = np.concatenate([xy, flows.nf[fm]], 1) if fm.any() else np.zeros((0, 4))
+    idx = np.nonzero(cl_win == j)[0]
+    lab = cl.label_image[j * period:j * period + H]
+    lab = np.where(lab >= 0, np.searchsorted(idx, np.maximum(lab, 0)), -1).astype(np.int32)
+    T_rel = T_all[j * period:j * period + H]
+    return WindowImages(t_now, decayed_surface(T_rel, 0, config.decay_s), pol_all[j * period:j * period + H].copy(),
+                        fl, lab, cl.kind[idx].copy(), np.zeros((0, 3)), False, window=k)
+
+
+@dataclass
+class _PairCircles:
+    """Time-varying circle of every pair (Q rows, ``fit_circles`` layout, NaN where not fitted) and the event
+    statistics the later stages use."""
+
+    circles: np.ndarray  # (Q, 6)
+    good: np.ndarray  # (Q,) fitted, finite, radii within [min_radius_px, max_radius_px]
+    t_lo: np.ndarray  # (Q,) first and last event time, s from the window's trigger
+    t_hi: np.ndarray
+    t_mean: np.ndarray  # (Q,) mean event time
+    r_mean: np.ndarray  # (Q,) radius at the mean event time, px
+
+
+def _fit_pair_circles(ps: _PairSet, config: FrontEndConfig) -> _PairCircles:
+    """Batched time-varying circle fits over every pair of every window and eKalibr's radius test (§2.7)."""
     Q = ps.window.shape[0]
-
-    # batched time-varying circle fits over every pair of every window
-    tic = time.perf_counter()
     counts = np.bincount(ps.ev_pair, minlength=Q)
-    fit_ok = counts >= 6
-    circ = _fit_in_chunks(fit_circles, np.nonzero(fit_ok)[0], ps, None, config, 6, config.circle_fit_iterations)
-    circles = np.full((Q, 6), np.nan)
+    fit_ok = counts >= MIN_CIRCLE_FIT_EVENTS
+    circ = _fit_in_chunks(fit_circles, np.nonzero(fit_ok)[0], ps, None, config, _CIRCLE_COLS,
+                          config.circle_fit_iterations)
+    circles = np.full((Q, _CIRCLE_COLS), np.nan)
     circles[fit_ok] = circ
     t_lo = np.full(Q, np.inf)
     t_hi = np.full(Q, -np.inf)
@@ -277,27 +397,40 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
     r_mean = (circles[:, 2] + circles[:, 5] * t_mean) ** 2
     good = (fit_ok & np.isfinite(circles).all(1) & (r_end >= config.min_radius_px) & (r_end <= config.max_radius_px)
             & (r_mean >= config.min_radius_px) & (r_mean <= config.max_radius_px))
-    timings["circle_fit"] += time.perf_counter() - tic
+    return _PairCircles(circles, good, t_lo, t_hi, t_mean, r_mean)
 
-    # per window: overlap filter (drop the bigger of two overlapping circles), then grid search
-    tic = time.perf_counter()
-    win_circles: list[np.ndarray] = []  # global pair ids kept per window
+
+def _drop_overlapping(ids: np.ndarray, circ: _PairCircles) -> np.ndarray:
+    """eKalibr's overlap filter (§2.7): of two circles closer than the sum of their radii, drop the bigger."""
+    if ids.shape[0] <= 1:
+        return ids
+    c, r = circ.circles[ids, 0:2], circ.r_mean[ids]
+    d = np.linalg.norm(c[:, None] - c[None], axis=2)
+    ov = d < (r[:, None] + r[None, :])
+    np.fill_diagonal(ov, False)
+    rank = np.argsort(np.argsort(r, kind="stable"), kind="stable")
+    bigger = rank[None, :] > rank[:, None]  # [i, j]: j bigger than i
+    drop = (ov & bigger).any(0)
+    return ids[~drop]
+
+
+def _recognise_grids(ps: _PairSet, circ: _PairCircles, board: CalibrationBoard, config: FrontEndConfig,
+                     diag: FrontEndDiagnostics, img_pos: dict[int, int]
+                     ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Per window: overlap filter, then the temporal prior or the grid finder (§2.8).
+
+    Returns (global pair ids of the circles kept per window (G arrays), complete (G,) bool, grid_ids (G, P)
+    global pair id of each board point of the complete grids, -1 elsewhere).
+    """
+    G, P = diag.num_windows, board.num_points
+    win_circles: list[np.ndarray] = []
     complete = np.zeros(G, bool)
-    grid_ids = np.full((G, P), -1, np.int64)  # global pair id of each board point
+    grid_ids = np.full((G, P), -1, np.int64)
     n_prior = 0
     win_bounds = np.searchsorted(ps.window, np.arange(G + 1))  # pairs are stored window by window
     for k in range(G):
         lo_k, hi_k = win_bounds[k], win_bounds[k + 1]
-        ids = lo_k + np.nonzero(good[lo_k:hi_k])[0]
-        if ids.shape[0] > 1:
-            c, r = circles[ids, 0:2], r_mean[ids]
-            d = np.linalg.norm(c[:, None] - c[None], axis=2)
-            ov = d < (r[:, None] + r[None, :])
-            np.fill_diagonal(ov, False)
-            rank = np.argsort(np.argsort(r, kind="stable"), kind="stable")
-            bigger = rank[None, :] > rank[:, None]  # [i, j]: j bigger than i
-            drop = (ov & bigger).any(0)
-            ids = ids[~drop]
+        ids = _drop_overlapping(lo_k + np.nonzero(circ.good[lo_k:hi_k])[0], circ)
         win_circles.append(ids)
         diag.num_circles[k] = ids.shape[0]
         if ids.shape[0] >= P:
@@ -305,85 +438,101 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
             if config.grid_prior and k > 0 and complete[k - 1]:
                 prev = grid_ids[k - 1]
                 dt_s = (diag.window_t_ns[k] - diag.window_t_ns[k - 1]) * 1e-9
-                order = match_to_prediction(circles[prev, 0:2] + circles[prev, 3:5] * dt_s, circles[ids, 0:2])
+                order = match_to_prediction(circ.circles[prev, 0:2] + circ.circles[prev, 3:5] * dt_s,
+                                            circ.circles[ids, 0:2])
                 n_prior += order is not None
             if order is None:
-                order = find_grid_in_points(circles[ids, 0:2], board)
+                order = find_grid_in_points(circ.circles[ids, 0:2], board)
             if order is not None:
                 complete[k] = True
                 grid_ids[k] = ids[order]
         if k in img_pos:
             im = diag.images[img_pos[k]]
-            im.circles = np.concatenate([circles[ids, 0:2], r_mean[ids, None]], 1)
+            im.circles = np.concatenate([circ.circles[ids, 0:2], circ.r_mean[ids, None]], 1)
             im.grid_found = bool(complete[k])
-    timings["grid"] += time.perf_counter() - tic
     diag.num_grids_from_prior = int(n_prior)
+    return win_circles, complete, grid_ids
 
-    # incomplete-grid tracking
-    tic = time.perf_counter()
+
+def _track_incomplete_grids(circ: _PairCircles, win_circles: list[np.ndarray], complete: np.ndarray,
+                            grid_ids: np.ndarray, config: FrontEndConfig, diag: FrontEndDiagnostics) -> np.ndarray:
+    """Incomplete-grid tracking (§2.9): fills ``grid_ids`` of the tracked windows; returns tracked (G,) bool
+    (complete or tracked)."""
     tracked = complete.copy()
-    if config.track_incomplete and complete.any() and (~complete).any():
-        t_s = (diag.window_t_ns - diag.window_t_ns[0]) * 1e-9
-        ordered = np.full((G, P, 2), -1.0)
-        ordered[complete] = circles[grid_ids[complete], 0:2]
-        valid0 = complete[:, None] & np.ones((G, P), bool)
-        cands = [circles[ids, 0:2] for ids in win_circles]
-        slot, tracked = track_incomplete(t_s, complete, ordered, valid0, cands)
-        for k in np.nonzero(tracked & ~complete)[0]:
-            s = slot[k]
-            grid_ids[k] = np.where(s >= 0, win_circles[k][np.maximum(s, 0)], -1)
-    timings["tracking"] += time.perf_counter() - tic
-    diag.window_status[complete] = 1
-    diag.window_status[tracked & ~complete] = 2
+    if not (config.track_incomplete and complete.any() and (~complete).any()):
+        return tracked
+    G, P = grid_ids.shape
+    t_s = (diag.window_t_ns - diag.window_t_ns[0]) * 1e-9
+    ordered = np.full((G, P, 2), -1.0)
+    ordered[complete] = circ.circles[grid_ids[complete], 0:2]
+    valid0 = complete[:, None] & np.ones((G, P), bool)
+    cands = [circ.circles[ids, 0:2] for ids in win_circles]
+    slot, tracked = track_incomplete(t_s, complete, ordered, valid0, cands)
+    for k in np.nonzero(tracked & ~complete)[0]:
+        s = slot[k]
+        grid_ids[k] = np.where(s >= 0, win_circles[k][np.maximum(s, 0)], -1)
+    return tracked
+
+
+def _set_window_status(diag: FrontEndDiagnostics, complete: np.ndarray, tracked: np.ndarray) -> None:
+    diag.window_status[complete] = WindowStatus.COMPLETE
+    diag.window_status[tracked & ~complete] = WindowStatus.TRACKED
     incomplete_with_circles = (~complete) & (diag.num_circles > 0)
-    diag.window_status[incomplete_with_circles & ~tracked] = 3
+    diag.window_status[incomplete_with_circles & ~tracked] = WindowStatus.DROPPED
     diag.num_complete = int(complete.sum())
     diag.num_tracked = int((tracked & ~complete).sum())
     diag.num_dropped = int((incomplete_with_circles & ~tracked).sum())
 
-    if progress is not None:
-        progress(G, G)
-    # time-varying ellipse refinement of every circle used by an observation
-    tic = time.perf_counter()
-    sel = np.nonzero(tracked)[0]
-    used = grid_ids[sel]
-    uq = np.unique(used[used >= 0])
-    centers = circles[:, 0:2].copy()
-    vel = circles[:, 3:5].copy()
-    if config.refine_ellipses and uq.shape[0]:
-        ell_kw = {}
-        if config.ellipse_model == "radial":
-            e = config.edge_offset_px
-            if e is None:
-                e = _estimate_edge_offset(uq, ps, circles, config)
-            diag.edge_offset_px = float(e)
-            ell_kw = dict(side=True, edge_offset=float(e))
-        ell_kw["model"] = config.ellipse_model
-        ell = _fit_in_chunks(fit_ellipses, uq, ps, circles[uq], config, 10, config.ellipse_fit_iterations, **ell_kw)
-        shift = np.linalg.norm(ell[:, 0:2] - circles[uq, 0:2], axis=1)
-        # a diverged refinement (non-finite, or centre moved by more than max(2 px, r / 2)) keeps the circle
-        ok = np.isfinite(ell).all(1) & (shift < np.maximum(2.0, 0.5 * r_mean[uq]))
-        centers[uq[ok]] = ell[ok, 0:2]
-        vel[uq[ok]] = ell[ok, 4:6]
-    timings["ellipse_fit"] += time.perf_counter() - tic
 
-    _messages(diag, board, complete, tracked, events.name)
-    if sel.shape[0] == 0:
-        return _empty_detections(events, board), diag
+def _refine_grid_ellipses(uq: np.ndarray, ps: _PairSet, circ: _PairCircles, config: FrontEndConfig,
+                          diag: FrontEndDiagnostics) -> tuple[np.ndarray, np.ndarray]:
+    """Time-varying ellipse refinement (§2.8) of the circles ``uq`` (global pair ids) used by an observation.
+
+    Returns the centres (Q, 2) and centre velocities (Q, 2) of every pair: the ellipse's where it converged,
+    the circle's elsewhere. Estimates the edge offset first when the radial model has none configured.
+    """
+    centers = circ.circles[:, 0:2].copy()
+    vel = circ.circles[:, 3:5].copy()
+    if not (config.refine_ellipses and uq.shape[0]):
+        return centers, vel
+    ell_kw = {}
+    if config.ellipse_model == "radial":
+        e = config.edge_offset_px
+        if e is None:
+            e = _estimate_edge_offset(uq, ps, circ.circles, config)
+        diag.edge_offset_px = float(e)
+        ell_kw = dict(side=True, edge_offset=float(e))
+    ell_kw["model"] = config.ellipse_model
+    ell = _fit_in_chunks(fit_ellipses, uq, ps, circ.circles[uq], config, _ELLIPSE_COLS, config.ellipse_fit_iterations,
+                         **ell_kw)
+    shift = np.linalg.norm(ell[:, 0:2] - circ.circles[uq, 0:2], axis=1)
+    # a diverged refinement (non-finite, or centre moved too far from its circle) keeps the circle
+    ok = np.isfinite(ell).all(1) & (shift < np.maximum(_MAX_REFINE_SHIFT_PX, _MAX_REFINE_SHIFT_RADII * circ.r_mean[uq]))
+    centers[uq[ok]] = ell[ok, 0:2]
+    vel[uq[ok]] = ell[ok, 4:6]
+    return centers, vel
+
+
+def _assemble_detections(events: EventStream, board: CalibrationBoard, config: FrontEndConfig,
+                         diag: FrontEndDiagnostics, ps: _PairSet, circ: _PairCircles, centers: np.ndarray,
+                         vel: np.ndarray, sel: np.ndarray, used: np.ndarray, complete: np.ndarray) -> GridDetections:
+    """GridDetections of the windows ``sel`` (board point -> pair id ``used``), with the curvature correction
+    and the event span of each observation."""
     valid = used >= 0
     u0 = np.maximum(used, 0)
     pixels = np.where(valid[..., None], centers[u0], -1.0)
     velocity = np.where(valid[..., None], vel[u0], 0.0)
     t_ns = diag.window_t_ns[sel]
     if config.curvature_correction:
-        alpha, _ = line_end_alpha(ps.ev_pair, ps.ev_t, Q)
-        pixels, _ = correct_curvature((t_ns - t_ns[0]) * 1e-9, pixels, valid, velocity, np.where(valid, t_mean[u0], 0.0),
-                                      np.where(valid, alpha[u0], 0.0), max_gap_s=1.5 * config.decay_s)
-    lo = np.where(valid, t_lo[u0], np.inf).min(1)
-    hi = np.where(valid, t_hi[u0], -np.inf).max(1)
+        alpha, _ = line_end_alpha(ps.ev_pair, ps.ev_t, ps.window.shape[0])
+        pixels, _ = correct_curvature((t_ns - t_ns[0]) * 1e-9, pixels, valid, velocity,
+                                      np.where(valid, circ.t_mean[u0], 0.0), np.where(valid, alpha[u0], 0.0),
+                                      max_gap_s=_CURVATURE_MAX_GAP_PERIODS * config.decay_s)
+    lo = np.where(valid, circ.t_lo[u0], np.inf).min(1)
+    hi = np.where(valid, circ.t_hi[u0], -np.inf).max(1)
     span = np.stack([t_ns + np.rint(lo * 1e9).astype(np.int64), t_ns + np.rint(hi * 1e9).astype(np.int64)], 1)
-    det = GridDetections(t_ns, pixels, valid, board.points(), W, H, events.name, complete[sel], velocity, span)
-    return det, diag
+    return GridDetections(t_ns, pixels, valid, board.points(), int(events.width), int(events.height), events.name,
+                          complete[sel], velocity, span)
 
 
 def _messages(diag: FrontEndDiagnostics, board: CalibrationBoard, complete, tracked, name: str) -> None:
