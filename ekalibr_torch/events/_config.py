@@ -66,7 +66,9 @@ class FrontEndConfig:
             eKalibr). The fits cost O(events); 64 costs ~0.003 px RMS on the synthetic tests.
         max_circle_fit_events: the same for the circle fits of every pair (they only propose grid candidates
             and start the ellipse refinement, which uses ``max_fit_events``).
-        fit_chunk: maximum number of circles per batched fit call (bounds memory).
+        fit_chunk: maximum number of circles per batched fit call (bounds memory). 1024 (64 events each: 4 MB
+            per Jacobian column set) keeps the LM's temporaries in cache: ~20% less CPU than 4096, same results
+            (the fits are independent per circle).
         window_batch: extraction windows whose normal flows, clusters and pair events are computed in one
             vectorised pass (their time surfaces stacked; same results as one window at a time, up to the RANSAC
             draws). 1: window by window. Memory ~ 1 MB per window.
@@ -105,7 +107,7 @@ class FrontEndConfig:
     seed: int = 0
     max_fit_events: int | None = 64
     max_circle_fit_events: int | None = 64
-    fit_chunk: int = 4096
+    fit_chunk: int = 1024
     window_batch: int = 16
     fit_threads: int | None = 1
     device: str | None = None

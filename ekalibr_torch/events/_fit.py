@@ -93,6 +93,10 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
     lam = torch.full((B,), lam0, dtype=p.dtype, device=p.device)
     eye = torch.eye(P, dtype=p.dtype, device=p.device)
     tol = torch.as_tensor(step_tol, dtype=p.dtype, device=p.device)
+    # converged problems are frozen in place (never accept a step) and the working set is compacted only when
+    # less than half of it still iterates: every compaction copies all data, Jacobians and Hessians
+    alive = torch.ones(B, dtype=torch.bool, device=p.device)
+    n_alive = B
     need_h = True
     for _ in range(int(iterations)):
         if need_h:
@@ -110,30 +114,40 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
         # next iteration's
         r_new, J_new = fn(p_new, *d, jacobian=True)
         cost_new = _huber_cost(r_new, m, huber)
-        better = (cost_new < cost) & torch.isfinite(cost_new)
+        better = (cost_new < cost) & torch.isfinite(cost_new) & alive
         p = torch.where(better[:, None], p_new, p)
         rel = (cost - cost_new) / cost.clamp_min(1e-300)
         cost = torch.where(better, cost_new, cost)
         lam = torch.where(better, lam * 0.3, lam * 4.0).clamp(1e-9, 1e9)
         need_h = bool(better.any())
         if need_h:
-            r = torch.where(better[:, None], r_new, r)
-            J = torch.where(better[:, None, None], J_new, J)
+            # keep the rejected rows' residuals and Jacobians (few: most steps are accepted; frozen rows' are
+            # never used again)
+            rej = alive & ~better
+            if bool(rej.any()):
+                r_new[rej] = r[rej]
+                J_new[rej] = J[rej]
+            r, J = r_new, J_new
         # converged: small step relative to the parameters, tiny relative improvement, or damping exhausted
         small = (step.abs() <= tol).all(1)
-        active = ~((better & ((rel < rel_tol) | small)) | (lam >= 1e4))
-        if bool(active.all()):
+        done = alive & ((better & ((rel < rel_tol) | small)) | (lam >= 1e4))
+        if not bool(done.any()):
             continue
-        out[idx] = p
-        if not bool(active.any()):
+        out[idx[done]] = p[done]
+        alive &= ~done
+        n_alive = int(alive.sum())
+        if n_alive == 0:
             return out
-        # shrink the working set to the problems still iterating (H, g, diag are per problem: keep them)
-        idx, p, cost, lam = idx[active], p[active], cost[active], lam[active]
-        H, g, diag, floor = H[active], g[active], diag[active], floor[active]
-        r, J = r[active], J[active]
-        d = tuple(x[active] for x in d)
-        m = m[active]
-    out[idx] = p
+        if 2 * n_alive < alive.shape[0]:
+            # shrink the working set to the problems still iterating (H, g, diag are per problem: keep them)
+            a = alive
+            idx, p, cost, lam = idx[a], p[a], cost[a], lam[a]
+            H, g, diag, floor = H[a], g[a], diag[a], floor[a]
+            r, J = r[a], J[a]
+            d = tuple(x[a] for x in d)
+            m = m[a]
+            alive = alive[a]
+    out[idx[alive]] = p[alive]
     return out
 
 
