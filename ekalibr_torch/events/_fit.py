@@ -69,7 +69,8 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
 
     Args:
         p0: (B, P) initial parameters.
-        fn: (parameters (b, P), *data rows, jacobian: bool) -> (residuals (b, N), Jacobian (b, N, P) or None).
+        fn: (parameters (b, P), *data rows, jacobian: bool) -> (residuals (b, N), Jacobian (b, P, N) or None;
+            parameter-major: each column a contiguous block, written in place by ``_columns``).
         data: tensors (B, N) passed to ``fn`` (rows sliced to the working set).
         mask: (B, N) float, 1 for real samples.
         huber: Huber threshold on the residual (Ceres ``HuberLoss(a)`` semantics).
@@ -101,9 +102,9 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
     for _ in range(int(iterations)):
         if need_h:
             w = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp_min(1e-300)) * m
-            Jw = J * w[..., None]
-            H = Jw.transpose(1, 2) @ J
-            g = (Jw * r[..., None]).sum(1)
+            Jw = J * w[:, None, :]
+            H = Jw @ J.transpose(1, 2)
+            g = (Jw @ r[..., None])[..., 0]
             diag = torch.diagonal(H, dim1=1, dim2=2)
             floor = 1e-12 * (diag.abs().amax(1, keepdim=True) + 1.0)
         Hd = H + (lam[:, None] * diag + floor)[..., None] * eye
@@ -151,6 +152,11 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
     return out
 
 
+def _columns(res: torch.Tensor, P: int) -> torch.Tensor:
+    """An uninitialised (b, P, N) Jacobian shaped after the residuals (b, N)."""
+    return torch.empty((res.shape[0], P, res.shape[1]), dtype=res.dtype, device=res.device)
+
+
 def _circle_fn(p, x, y, t, jacobian=True):
     bx, by, bm, ax, ay, am = p.unbind(1)
     cx = bx[:, None] + ax[:, None] * t
@@ -161,8 +167,11 @@ def _circle_fn(p, x, y, t, jacobian=True):
     res = dx * dx + dy * dy - r * r
     if not jacobian:
         return res, None
-    jb_m = -4.0 * m * m * m
-    J = torch.stack([-2 * dx, -2 * dy, jb_m, -2 * dx * t, -2 * dy * t, jb_m * t], -1)
+    J = _columns(res, 6)
+    torch.mul(dx, -2.0, out=J[:, 0])
+    torch.mul(dy, -2.0, out=J[:, 1])
+    torch.mul(m * m * m, -4.0, out=J[:, 2])
+    torch.mul(J[:, 0:3], t[:, None], out=J[:, 3:6])
     return res, J
 
 
@@ -216,7 +225,11 @@ def _ellipse_fn(p, x, y, t, jacobian=True):
     jmx = (2 * vy * vy * rx - 2 * rx * ry2) * 2 * mx
     jmy = (2 * vx * vx * ry - 2 * ry * rx2) * 2 * my
     jth = 2 * vx * vy * (rx2 - ry2)
-    J = torch.stack([jbx, jby, jmx, jmy, jbx * t, jby * t, jmx * t, jmy * t, jth], -1)
+    J = _columns(res, 9)
+    for k, col in enumerate((jbx, jby, jmx, jmy)):
+        J[:, k] = col
+    torch.mul(J[:, 0:4], t[:, None], out=J[:, 4:8])
+    J[:, 8] = jth
     return res, J
 
 
@@ -247,10 +260,18 @@ def _ellipse_radial_fn(p, x, y, t, side, e_fixed, qscale, jacobian=True):
     gx = a * vx + g * Qvx
     gy = a * vy + g * Qvy
     hq = 0.5 * g * qscale
-    cols = [-gx, -gy, -gx * t, -gy * t, hq * vx * vx, 2.0 * hq * vx * vy, hq * vy * vy, -n * t / rho]
+    J = _columns(res, p.shape[1])
+    torch.neg(gx, out=J[:, 0])
+    torch.neg(gy, out=J[:, 1])
+    torch.mul(J[:, 0:2], t[:, None], out=J[:, 2:4])
+    hvx = hq * vx
+    torch.mul(hvx, vx, out=J[:, 4])
+    torch.mul(hvx, 2.0 * vy, out=J[:, 5])
+    torch.mul(hq * vy, vy, out=J[:, 6])
+    torch.div(-n * t, rho, out=J[:, 7])
     if p.shape[1] > 8:
-        cols.append(-side.expand_as(res))
-    return res, torch.stack(cols, -1)
+        torch.neg(side.expand_as(res), out=J[:, 8])
+    return res, J
 
 
 def _centred_conic(p0c: torch.Tensor, X, Y, T, M) -> tuple[torch.Tensor, torch.Tensor]:

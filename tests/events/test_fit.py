@@ -62,7 +62,7 @@ def test_analytic_jacobians_match_autograd():
         for b in range(1):
             Jb = torch.autograd.functional.jacobian(lambda q: fn(q[None], X[b:b + 1], Y[b:b + 1], T[b:b + 1],
                                                                  jacobian=False)[0][0], p[b])
-            torch.testing.assert_close(J[b], Jb, rtol=1e-9, atol=1e-9)
+            torch.testing.assert_close(J[b].T, Jb, rtol=1e-9, atol=1e-9)  # J is (B, P, N)
 
 
 def test_radial_jacobian_matches_autograd():
@@ -83,7 +83,7 @@ def test_radial_jacobian_matches_autograd():
             Jb = torch.autograd.functional.jacobian(
                 lambda q: _ellipse_radial_fn(q[None], X[b:b + 1], Y[b:b + 1], T[b:b + 1], S[b:b + 1], E[b:b + 1],
                                              K[b:b + 1], jacobian=False)[0][0], p[b])
-            torch.testing.assert_close(J[b], Jb, rtol=1e-8, atol=1e-9)
+            torch.testing.assert_close(J[b].T, Jb, rtol=1e-8, atol=1e-9)  # J is (B, P, N)
 
 
 def test_radial_ellipse_with_edge_offset():
