@@ -136,9 +136,10 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     sel = fc >= 0
     ci = fc[sel]
     inl = flows.inliers[sel]
+    wx_s, wy_s = flows.win_x[sel], flows.win_y[sel]
     ninl = inl.sum(1).astype(np.float64)
-    sx = np.bincount(ci, (flows.win_x[sel] * inl).sum(1), K)
-    sy = np.bincount(ci, (flows.win_y[sel] * inl).sum(1), K)
+    sx = np.bincount(ci, (wx_s * inl).sum(1), K)
+    sy = np.bincount(ci, (wy_s * inl).sum(1), K)
     cnt = np.bincount(ci, ninl, K)
     center = np.stack([sx, sy], 1) / np.maximum(cnt, 1)[:, None]
     dirs = flows.direction[sel]
@@ -151,8 +152,8 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     cr_flow = dirs[:, 0] * d[:, 1] - dirs[:, 1] * d[:, 0]
     use_flow = np.abs(cr_flow) > 1e-6  # skip flows collinear with the cluster direction
     row = (cr_flow < 0).astype(np.int64)
-    px = flows.win_x[sel] - center[ci, 0:1]
-    py = flows.win_y[sel] - center[ci, 1:2]
+    px = wx_s - center[ci, 0:1]
+    py = wy_s - center[ci, 1:2]
     cr_pt = px * d[:, 1:2] - py * d[:, 0:1]
     use_pt = inl & use_flow[:, None] & (cr_pt != 0)
     col = (cr_pt < 0).astype(np.int64)
