@@ -176,183 +176,110 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     return Clusters(fc, center, direction, polarity, kind, lab_full)
 
 
-def pair_distances(c: np.ndarray, d: np.ndarray, pol: np.ndarray, real: np.ndarray, cos_thd: float) -> np.ndarray:
-    """(B, K, K) distance of every (chase i, run j) role assignment passing the polarity and direction tests.
-
-    Args:
-        c, d: (B, K, 2) cluster centres and unit directions of B windows (padded to K clusters); pol (B, K) bool;
-            real (B, K) bool, False for padding.
+def pair_distances(cl: Clusters, cos_thd: float) -> np.ndarray:
+    """(K, K) distance of every (chase i, run j) role assignment passing the polarity and direction tests.
 
     The "no third cluster centre inside the circle on the pair's diameter" test is not applied here (it
     costs O(K^3)); ``match_clusters`` applies it lazily to the candidates it is about to pick (``_blocked``).
     """
-    diff = c[:, None, :, :] - c[:, :, None, :]  # [b, i, j] = run j - chase i
-    dist = np.sqrt(np.einsum("bijk,bijk->bij", diff, diff))
-    ok = (pol[:, :, None] != pol[:, None, :]) & (dist > 0) & real[:, :, None] & real[:, None, :]
-    ok &= (d @ d.transpose(0, 2, 1)) >= cos_thd
+    c, d, pol = cl.center, cl.direction, cl.polarity
+    diff = c[None, :, :] - c[:, None, :]  # [i, j] = run j - chase i
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    ok = (pol[:, None] != pol[None, :]) & (dist > 0)
+    ok &= (d @ d.T) >= cos_thd
     inv = 1.0 / np.where(dist > 0, dist, 1.0)
-    ok &= np.einsum("bijk,bik->bij", diff, d) * inv >= cos_thd
-    ok &= np.einsum("bijk,bjk->bij", diff, d) * inv >= cos_thd
+    ok &= np.einsum("ijk,ik->ij", diff, d) * inv >= cos_thd
+    ok &= np.einsum("ijk,jk->ij", diff, d) * inv >= cos_thd
     return np.where(ok, dist, np.inf)
 
 
-def _blocked(c: np.ndarray, real: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """True where another cluster centre of window b lies inside the circle whose diameter is c_i c_j."""
+def _blocked(c: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """True where another cluster centre lies inside the circle whose diameter is the segment c_i c_j."""
     if i.shape[0] == 0:
         return np.zeros(0, bool)
-    ci, cj = c[b, i], c[b, j]
-    mid = 0.5 * (ci + cj)
-    rad2 = 0.25 * ((ci - cj) ** 2).sum(1)
-    e = c[b] - mid[:, None, :]
+    mid = 0.5 * (c[i] + c[j])
+    rad2 = 0.25 * ((c[i] - c[j]) ** 2).sum(1)
+    e = c[None, :, :] - mid[:, None, :]
     dk2 = np.einsum("qkx,qkx->qk", e, e)
     q = np.arange(i.shape[0])
     dk2[q, i] = np.inf
     dk2[q, j] = np.inf
-    dk2[~real[b]] = np.inf
     return (dk2 < rad2[:, None]).any(1)
 
 
-def _nearest(D: np.ndarray, b: np.ndarray, rows: np.ndarray, cols_mask: np.ndarray, c: np.ndarray,
-             real: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """For each (window b, row) its nearest valid column among ``cols_mask`` (B, K): (dist, b, row, col) arrays.
+def _greedy(cands: list[tuple[float, int, int]]) -> list[tuple[float, int, int]]:
+    used: set[int] = set()
+    out = []
+    for dist, i, j in sorted(cands):
+        if i in used or j in used:
+            continue
+        used.add(i)
+        used.add(j)
+        out.append((dist, i, j))
+    return out
+
+
+def _nearest(D: np.ndarray, rows: np.ndarray, cols_mask: np.ndarray, c: np.ndarray) -> list[tuple[float, int, int]]:
+    """For each row index, its nearest valid column among ``cols_mask``: (dist, row, col) triples.
 
     Candidates blocked by a third cluster (``_blocked``) are removed from D (both role orders) and the next
-    nearest is tried, so the result equals an eager check of every pair (each row retries on its own: the
-    result does not depend on which other rows or windows are processed at the same time).
+    nearest is tried, so the result equals an eager check of every pair.
     """
-    out = [], [], [], []
-    todo_b, todo = b, rows
+    if rows.shape[0] == 0:
+        return []
+    out: list[tuple[float, int, int]] = []
+    todo = rows
     for _ in range(_MAX_BLOCKED_RETRIES):
-        if todo.shape[0] == 0:
-            break
-        sub = np.where(cols_mask[todo_b], D[todo_b, todo], np.inf)
+        sub = np.where(cols_mask[None, :], D[todo], np.inf)
         j = np.argmin(sub, axis=1)
         dist = sub[np.arange(todo.shape[0]), j]
         fin = np.isfinite(dist)
-        todo_b, todo, j, dist = todo_b[fin], todo[fin], j[fin], dist[fin]
-        bl = _blocked(c, real, todo_b, todo, j)
-        D[todo_b[bl], todo[bl], j[bl]] = np.inf
-        D[todo_b[bl], j[bl], todo[bl]] = np.inf
-        for lst, v in zip(out, (dist, todo_b, todo, j)):
-            lst.append(v[~bl])
-        todo_b, todo = todo_b[bl], todo[bl]
-    if not out[0]:
-        return np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
-    return tuple(np.concatenate(lst) for lst in out)
-
-
-def _greedy(dist: np.ndarray, b: np.ndarray, i: np.ndarray, j: np.ndarray, K: int) -> np.ndarray:
-    """Shortest-first one-to-one matching of candidate links, per window: indices of the accepted candidates,
-    ordered by (window, dist, i, j).
-
-    Equal to scanning each window's candidates sorted by (dist, i, j) and keeping a link when neither end is
-    taken yet; computed in rounds over all windows at once: a link that comes first (in that order) among all
-    remaining links at both of its ends is kept, links touching a kept end are dropped.
-    """
-    n = dist.shape[0]
-    if n == 0:
-        return np.zeros(0, np.int64)
-    order = np.lexsort((j, i, dist, b))
-    rank = np.empty(n, np.int64)
-    rank[order] = np.arange(n)
-    u, v = b * K + i, b * K + j  # global node ids
-    alive = np.ones(n, bool)
-    taken = np.zeros(int(b.max() + 1) * K, bool)
-    keep = []
-    big = np.iinfo(np.int64).max
-    while alive.any():
-        a = np.flatnonzero(alive)
-        first = np.full(taken.shape[0], big, np.int64)
-        np.minimum.at(first, u[a], rank[a])
-        np.minimum.at(first, v[a], rank[a])
-        dom = a[(first[u[a]] == rank[a]) & (first[v[a]] == rank[a])]
-        keep.append(dom)
-        taken[u[dom]] = True
-        taken[v[dom]] = True
-        alive &= ~(taken[u] | taken[v])
-    kept = np.concatenate(keep)
-    return kept[np.argsort(rank[kept])]
-
-
-def match_clusters_windows(center: np.ndarray, direction: np.ndarray, polarity: np.ndarray, kind: np.ndarray,
-                           window: np.ndarray, num_windows: int, dir_thd_deg: float = 30.0) -> list[np.ndarray]:
-    """Cluster pairs of several windows at once (clusters pair only inside their window).
-
-    Args:
-        center, direction: (K, 2); polarity, kind: (K,) of the clusters of all windows.
-        window: (K,) window of each cluster, in [0, num_windows).
-
-    Returns:
-        num_windows arrays (Q_w, 2) int64 of (chase, run) cluster indices (into the K clusters), each cluster in
-        at most one pair, ordered as the greedy matching accepts them (by distance).
-    """
-    K = center.shape[0]
-    empty = [np.zeros((0, 2), np.int64) for _ in range(num_windows)]
-    if K < 2:
-        return empty
-    order = np.argsort(window, kind="stable")  # clusters grouped by window, ascending ids inside
-    w_sorted = window[order]
-    counts = np.bincount(window, minlength=num_windows)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    loc = np.arange(K) - starts[w_sorted]
-    Km = int(counts.max())
-    B = num_windows
-    real = np.zeros((B, Km), bool)
-    real[w_sorted, loc] = True
-    gid = np.full((B, Km), -1, np.int64)  # cluster index of every slot
-    gid[w_sorted, loc] = order
-
-    def pad(a, fill):
-        out = np.full((B, Km) + a.shape[1:], fill, a.dtype)
-        out[w_sorted, loc] = a[order]
-        return out
-
-    c, d = pad(center, 0.0), pad(direction, 0.0)
-    pol, kd = pad(polarity, False), pad(kind, np.int8(-1))
-    D = pair_distances(c, d, pol, real, float(np.cos(np.deg2rad(dir_thd_deg))))
-    DT = D.transpose(0, 2, 1)  # a view: blocking updates are seen through both
-    is_run, is_chase, is_other = kd == RUN, kd == CHASE, kd == OTHER
-
-    def cands_of(mask):
-        bb, ii = np.nonzero(mask)
-        return bb, ii
-
-    def matched_of(cand, sel):
-        m = np.zeros((B, Km), bool)
-        m[cand[1][sel], cand[2][sel]] = True
-        m[cand[1][sel], cand[3][sel]] = True
-        return m
-
-    def cat(*cs):
-        return tuple(np.concatenate(x) for x in zip(*cs))
-
-    # pass 1: every CHASE to its nearest valid RUN
-    cand = _nearest(D, *cands_of(is_chase), is_run, c, real)
-    sel = _greedy(cand[0], cand[1], cand[2], cand[3], Km)
-    # pass 2: unmatched RUN / CHASE with the nearest valid OTHER in the complementary role
-    matched = matched_of(cand, sel)
-    c2 = _nearest(D, *cands_of(is_chase & ~matched), is_other, c, real)
-    dr, br, ir, jr = _nearest(DT, *cands_of(is_run & ~matched), is_other, c, real)
-    cand = cat(cand, c2, (dr, br, jr, ir))  # the RUN is the run end of its link
-    sel = _greedy(cand[0], cand[1], cand[2], cand[3], Km)
-    # pass 3: OTHER <-> OTHER, the better of the two role assignments
-    free = is_other & ~matched_of(cand, sel)
-    if int(free.sum(1).max()) >= 2:
-        Dsym = np.minimum(D, DT)
-        d3, b3, i3, j3 = _nearest(Dsym, *cands_of(free), free, c, real)
-        fwd = D[b3, i3, j3] <= D[b3, j3, i3]
-        cand = cat(cand, (d3, b3, np.where(fwd, i3, j3), np.where(fwd, j3, i3)))
-        sel = _greedy(cand[0], cand[1], cand[2], cand[3], Km)
-    bs = cand[1][sel]
-    pairs = np.stack([gid[bs, cand[2][sel]], gid[bs, cand[3][sel]]], 1)
-    bounds = np.searchsorted(bs, np.arange(B + 1))  # sel is ordered by window
-    return [pairs[bounds[w]:bounds[w + 1]] for w in range(B)]
+        todo, j, dist = todo[fin], j[fin], dist[fin]
+        bl = _blocked(c, todo, j)
+        D[todo[bl], j[bl]] = np.inf
+        D[j[bl], todo[bl]] = np.inf
+        out += list(zip(dist[~bl].tolist(), todo[~bl].tolist(), j[~bl].tolist()))
+        todo = todo[bl]
+        if todo.shape[0] == 0:
+            break
+    return out
 
 
 def match_clusters(cl: Clusters, dir_thd_deg: float = 30.0) -> np.ndarray:
-    """(Q, 2) int64 pairs (chase cluster, run cluster) of one window, each cluster in at most one pair."""
-    return match_clusters_windows(cl.center, cl.direction, cl.polarity, cl.kind, np.zeros(len(cl), np.int64), 1,
-                                  dir_thd_deg)[0]
+    """(Q, 2) int64 pairs (chase cluster, run cluster), each cluster in at most one pair."""
+    K = len(cl)
+    if K < 2:
+        return np.zeros((0, 2), np.int64)
+    D = pair_distances(cl, float(np.cos(np.deg2rad(dir_thd_deg))))
+    DT = D.T  # a view: blocking updates are seen through both
+    c = cl.center
+    kind = cl.kind
+    # pass 1: every CHASE to its nearest valid RUN
+    cands = _nearest(D, np.nonzero(kind == CHASE)[0], kind == RUN, c)
+    pairs = _greedy(cands)
+    # pass 2: unmatched RUN / CHASE with the nearest valid OTHER in the complementary role
+    matched = np.zeros(K, bool)
+    for _, a, b in pairs:
+        matched[a] = matched[b] = True
+    is_other = kind == OTHER
+    cands += _nearest(D, np.nonzero((kind == CHASE) & ~matched)[0], is_other, c)
+    cands += [(dd, j, i) for dd, i, j in _nearest(DT, np.nonzero((kind == RUN) & ~matched)[0], is_other, c)]
+    pairs = _greedy(cands)
+    # pass 3: OTHER <-> OTHER, the better of the two role assignments
+    matched[:] = False
+    for _, a, b in pairs:
+        matched[a] = matched[b] = True
+    o = np.nonzero(is_other & ~matched)[0]
+    if o.shape[0] >= 2:
+        free = np.zeros(K, bool)
+        free[o] = True
+        Dsym = np.minimum(D, DT)
+        for dd, i, j in _nearest(Dsym, o, free, c):
+            cands.append((dd, i, j) if D[i, j] <= D[j, i] else (dd, j, i))
+        pairs = _greedy(cands)
+    if not pairs:
+        return np.zeros((0, 2), np.int64)
+    return np.asarray([(i, j) for _, i, j in pairs], np.int64)
 
 
 def gather_pair_events(flows: NormalFlows, cl: Clusters, pairs: np.ndarray, width: int

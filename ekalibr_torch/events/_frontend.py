@@ -21,7 +21,7 @@ import numpy as np
 
 from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters_windows
+from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
 from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages, WindowStatus
 from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha
 from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
@@ -299,10 +299,19 @@ def _stacked_time_surfaces(sae: SurfaceOfActiveEvents, accepted: tuple, a0: int,
 
 def _pair_clusters_per_window(cl: Clusters, cl_win: np.ndarray, ks: range, dir_thd_deg: float,
                               diag: FrontEndDiagnostics) -> list[np.ndarray]:
-    """(chase, run) cluster pairs of each window of the batch (batch cluster ids); records the counts."""
-    pair_list = match_clusters_windows(cl.center, cl.direction, cl.polarity, cl.kind, cl_win, len(ks), dir_thd_deg)
-    diag.num_clusters[ks.start:ks.stop] = np.bincount(cl_win, minlength=len(ks))[:len(ks)]
-    diag.num_pairs[ks.start:ks.stop] = [p_.shape[0] for p_ in pair_list]
+    """(chase, run) cluster pairs of each window of the batch (batch cluster ids); records the counts.
+
+    Per window: a batched version over the windows of a batch (padded distance blocks) was measured no faster
+    (~90 clusters per window: the padding costs what the Python loop saves)."""
+    pair_list = []
+    for j, k in enumerate(ks):
+        idx = np.nonzero(cl_win == j)[0]
+        sub = Clusters(cl.flow_cluster[:0], cl.center[idx], cl.direction[idx], cl.polarity[idx], cl.kind[idx],
+                       cl.label_image[:0, :0])
+        pr = match_clusters(sub, dir_thd_deg)
+        pair_list.append(idx[pr])
+        diag.num_clusters[k] = idx.shape[0]
+        diag.num_pairs[k] = pr.shape[0]
     return pair_list
 
 

@@ -57,12 +57,14 @@ def refractory_mask(x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np
     acc = np.zeros(n, bool)
     if n == 0:
         return acc
-    pix_all = y.astype(np.int64) * int(width) + x.astype(np.int64)
-    npix = int(pix_all.max()) + 1
+    npix = (int(y.max()) + 1) * int(width)
+    # pixel indices per block, in int32 when they fit (half the memory traffic of int64 on tens of millions)
+    pix_dtype = np.int32 if npix < 1 << 31 else np.int64
     latest = np.full((2, npix), NO_EVENT, np.int64)  # eKalibr's saeLatest[p], raw event times
     for c0 in range(0, n, int(chunk)):
         sl = slice(c0, min(n, c0 + int(chunk)))
-        acc[sl] = _refractory_block(pix_all[sl], t_ns[sl], polarity[sl], refractory_ns, latest)
+        pix = y[sl].astype(pix_dtype) * pix_dtype(width) + x[sl].astype(pix_dtype)
+        acc[sl] = _refractory_block(pix, t_ns[sl], polarity[sl], refractory_ns, latest)
     return acc
 
 
