@@ -121,3 +121,22 @@ def test_pad_groups_layout():
     mask, (a,) = pad_groups(g, 3, np.arange(5.0))
     np.testing.assert_array_equal(mask, [[1, 1, 0], [0, 0, 0], [1, 1, 1]])
     np.testing.assert_array_equal(a[2], [2, 3, 4])
+
+
+def test_batched_fits_equal_one_problem_at_a_time():
+    """Problems converge after different numbers of LM iterations: freezing the converged ones and compacting the
+    working set must leave every problem's result as if it had been fitted alone."""
+    rng = np.random.default_rng(5)
+    B = 24
+    c0, v, r, x, y, t = _moving_circles(rng, B, n=64, outliers=0.1)
+    mask = np.ones_like(x, bool)
+    init = c0 + rng.normal(0, rng.uniform(0.1, 3.0, (B, 1)), c0.shape)  # spread of iteration counts
+    batch = fit_circles(x, y, t, mask, init, r * 0.8)
+    alone = np.concatenate([fit_circles(x[b:b + 1], y[b:b + 1], t[b:b + 1], mask[b:b + 1], init[b:b + 1],
+                                        r[b:b + 1] * 0.8) for b in range(B)])
+    np.testing.assert_allclose(batch, alone, rtol=0, atol=1e-9)
+    side = np.where(rng.random(x.shape) < 0.5, 1.0, -1.0)
+    ell = fit_ellipses(x, y, t, mask, batch, side=side, edge_offset=None)
+    ell_alone = np.concatenate([fit_ellipses(x[b:b + 1], y[b:b + 1], t[b:b + 1], mask[b:b + 1], batch[b:b + 1],
+                                             side=side[b:b + 1], edge_offset=None) for b in range(B)])
+    np.testing.assert_allclose(ell, ell_alone, rtol=0, atol=1e-9)
