@@ -38,6 +38,9 @@ import torch
 from ekalibr_torch._threads import torch_threads  # noqa: F401  (re-exported for the front end)
 
 TIME_SCALE_S = 0.01
+# Levenberg-Marquardt damping: multiplied by 0.3 after an accepted step, by 4 after a rejected one, kept in
+# [1e-9, 1e9]; a problem whose damping reaches 1e4 found no descent direction and stops
+_LM_DAMP_DOWN, _LM_DAMP_UP, _LM_DAMP_MIN, _LM_DAMP_MAX, _LM_DAMP_STOP = 0.3, 4.0, 1e-9, 1e9, 1e4
 
 
 def pad_groups(group: np.ndarray, num_groups: int, *arrays: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -119,7 +122,7 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
         p = torch.where(better[:, None], p_new, p)
         rel = (cost - cost_new) / cost.clamp_min(1e-300)
         cost = torch.where(better, cost_new, cost)
-        lam = torch.where(better, lam * 0.3, lam * 4.0).clamp(1e-9, 1e9)
+        lam = torch.where(better, lam * _LM_DAMP_DOWN, lam * _LM_DAMP_UP).clamp(_LM_DAMP_MIN, _LM_DAMP_MAX)
         need_h = bool(better.any())
         if need_h:
             # keep the rejected rows' residuals and Jacobians (few: most steps are accepted; frozen rows' are
@@ -131,7 +134,7 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
             r, J = r_new, J_new
         # converged: small step relative to the parameters, tiny relative improvement, or damping exhausted
         small = (step.abs() <= tol).all(1)
-        done = alive & ((better & ((rel < rel_tol) | small)) | (lam >= 1e4))
+        done = alive & ((better & ((rel < rel_tol) | small)) | (lam >= _LM_DAMP_STOP))
         if not bool(done.any()):
             continue
         out[idx[done]] = p[done]

@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
+# eKalibr-Stereo's acceptance of a tracked grid: at least max(int(0.4 P), 4) matched board points (pipeline.md §2.9)
+MIN_TRACKED_FRACTION, MIN_TRACKED_POINTS = 0.4, 4
+
 
 def _lagrange3(t3: np.ndarray, v3: np.ndarray, t: float) -> np.ndarray:
     t0, t1, t2 = t3
@@ -57,7 +60,7 @@ def track_incomplete(t_s: np.ndarray, complete: np.ndarray, ordered: np.ndarray,
     val = valid.copy()
     avg = float(np.mean(np.linalg.norm(ordered[complete, 0] - ordered[complete, 1], axis=1)))
     thd = match_ratio * avg
-    min_cnt = max(int(0.4 * P), 4) if min_points is None else int(min_points)
+    min_cnt = max(int(MIN_TRACKED_FRACTION * P), MIN_TRACKED_POINTS) if min_points is None else int(min_points)
     done = np.zeros(G, bool)
     n_pass = 0
     idle = 0

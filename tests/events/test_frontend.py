@@ -4,7 +4,7 @@ import pytest
 
 from ekalibr_torch.data import BoardType, CalibrationBoard, EventStream
 from ekalibr_torch.errors import ConfigError, InvalidValueError
-from ekalibr_torch.events import FrontEndConfig, extract_grids
+from ekalibr_torch.events import FrontEndConfig, WindowStatus, extract_grids
 from ekalibr_torch.events._synthetic import SyntheticMotion, generate_sequence
 
 
@@ -94,7 +94,7 @@ def test_keep_images_every_subsamples_windows(asym_run):
         assert im.t_ns == ref.t_ns == g0.window_t_ns[im.window]
         for name in ("time_surface", "polarity", "flows", "cluster_labels", "cluster_types", "circles"):
             np.testing.assert_array_equal(getattr(im, name), getattr(ref, name), err_msg=name)
-        assert im.grid_found == ref.grid_found == (g0.window_status[im.window] == 1)
+        assert im.grid_found == ref.grid_found == (g0.window_status[im.window] == WindowStatus.COMPLETE)
         assert im.circles.shape[0] == g0.num_circles[im.window]
     for d, g in ((d1, g1), (d4, g4)):
         assert len(d) == len(d0) > 0
