@@ -12,7 +12,9 @@ disjoint knot ranges of one spline pair: a gap of 0.5 s at 0.05 s knots leaves >
 touches, more than a cubic spline's 4-knot support, so no knot carries data of two segments. The knots in a
 gap are tied to their neighbours by the weak knot-difference chain of the multi-camera batch
 (``calib.multi_camera._GapBridge``), which keeps the normal equations regular without pulling the segments'
-data (its stiffness is ~w^2 / gap knots against the data's ~1e6).
+data (its stiffness is ~w^2 / gap knots against the data's ~1e6). Its w -> 0 limit is eKalibr's one spline
+pair per segment; ``scripts/bench_segments.py --bridge-weights 1 0.01`` measures the calibration moving by
+< 1e-5 sigma between the two weights (docs/pipeline.md, "Timeline segments").
 """
 from __future__ import annotations
 
@@ -67,9 +69,12 @@ def break_timeline(detections: dict, dt_cj_to_br: dict, max_gap_s: float = 0.5,
     return Timeline(segs, gaps)
 
 
-def gap_bridges(knot_vars, factor_t_ns, weight: float = GAP_BRIDGE_WEIGHT) -> list:
+def gap_bridges(knot_vars, factor_t_ns, weight: float | None = None) -> list:
     """Knot-difference chains over the knots of ``knot_vars`` (SO3Knots / RnKnots on one grid) that the
-    factors at ``factor_t_ns`` (reference-clock stamps) leave (almost) untouched; [] when there are none."""
+    factors at ``factor_t_ns`` (reference-clock stamps) leave (almost) untouched; [] when there are none.
+    weight: per rad / m of knot difference; None: ``GAP_BRIDGE_WEIGHT`` (read at the call, so that
+    scripts/bench_segments.py can show that the estimates do not depend on it)."""
+    weight = GAP_BRIDGE_WEIGHT if weight is None else float(weight)
     k0 = knot_vars[0]
     pairs = _gap_pairs(torch.as_tensor(np.asarray(factor_t_ns, dtype=np.int64)), (k0.t0_ns, k0.dt_ns, k0.num_knots),
                        k0.order)

@@ -4,6 +4,9 @@ Public entry point: ``extract_grids(events, board, config) -> (GridDetections, F
 The stage functions are exported too, for tests, visualisation and experiments. The analytic event
 generator with exact disc centres (tests and benchmarks) is ``ekalibr_torch.sim.generate_sequence``.
 """
+from ekalibr_torch.events._accumulate import AccumulateConfig as AccumulateConfig
+from ekalibr_torch.events._accumulate import AccumulateDiagnostics as AccumulateDiagnostics
+from ekalibr_torch.events._accumulate import extract_accumulated as extract_accumulated
 from ekalibr_torch.events._blinking import BlinkingConfig as BlinkingConfig
 from ekalibr_torch.events._blinking import BlinkingDiagnostics as BlinkingDiagnostics
 from ekalibr_torch.events._blinking import extract_blinking_views as extract_blinking_views
@@ -17,6 +20,7 @@ from ekalibr_torch.events._clusters import match_clusters as match_clusters
 from ekalibr_torch.events._config import FrontEndConfig as FrontEndConfig
 from ekalibr_torch.events._config import FrontEndDiagnostics as FrontEndDiagnostics
 from ekalibr_torch.events._config import WindowImages as WindowImages
+from ekalibr_torch.events._config import WindowStatus as WindowStatus
 from ekalibr_torch.events._fit import fit_circles as fit_circles
 from ekalibr_torch.events._fit import fit_ellipses as fit_ellipses
 from ekalibr_torch.events._frontend import extract_grids as extract_grids
@@ -31,6 +35,9 @@ from ekalibr_torch.events._sae import trigger_indices as trigger_indices
 from ekalibr_torch.events._tracking import track_incomplete as track_incomplete
 
 __all__ = [
+    "AccumulateConfig",
+    "AccumulateDiagnostics",
+    "extract_accumulated",
     "BlinkingConfig",
     "BlinkingDiagnostics",
     "extract_blinking_views",
@@ -43,6 +50,7 @@ __all__ = [
     "NormalFlows",
     "SurfaceOfActiveEvents",
     "WindowImages",
+    "WindowStatus",
     "cluster_flows",
     "decayed_surface",
     "estimate_normal_flows",

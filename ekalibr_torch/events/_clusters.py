@@ -30,6 +30,8 @@ from ekalibr_torch.events._sae import stable_argsort_u32
 
 RUN, CHASE, OTHER = 0, 1, 2
 _SQ = np.sqrt(0.5)
+# a pairing candidate blocked by a third cluster is replaced by the row's next nearest at most this many times
+_MAX_BLOCKED_RETRIES = 64
 _TEMPLATES = np.array([[[_SQ, 0.0], [0.0, _SQ]], [[0.0, _SQ], [_SQ, 0.0]], [[0.5, 0.5], [0.5, 0.5]]])
 
 
@@ -134,9 +136,10 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     sel = fc >= 0
     ci = fc[sel]
     inl = flows.inliers[sel]
+    wx_s, wy_s = flows.win_x[sel], flows.win_y[sel]
     ninl = inl.sum(1).astype(np.float64)
-    sx = np.bincount(ci, (flows.win_x[sel] * inl).sum(1), K)
-    sy = np.bincount(ci, (flows.win_y[sel] * inl).sum(1), K)
+    sx = np.bincount(ci, (wx_s * inl).sum(1), K)
+    sy = np.bincount(ci, (wy_s * inl).sum(1), K)
     cnt = np.bincount(ci, ninl, K)
     center = np.stack([sx, sy], 1) / np.maximum(cnt, 1)[:, None]
     dirs = flows.direction[sel]
@@ -149,8 +152,8 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     cr_flow = dirs[:, 0] * d[:, 1] - dirs[:, 1] * d[:, 0]
     use_flow = np.abs(cr_flow) > 1e-6  # skip flows collinear with the cluster direction
     row = (cr_flow < 0).astype(np.int64)
-    px = flows.win_x[sel] - center[ci, 0:1]
-    py = flows.win_y[sel] - center[ci, 1:2]
+    px = wx_s - center[ci, 0:1]
+    py = wy_s - center[ci, 1:2]
     cr_pt = px * d[:, 1:2] - py * d[:, 0:1]
     use_pt = inl & use_flow[:, None] & (cr_pt != 0)
     col = (cr_pt < 0).astype(np.int64)
@@ -226,7 +229,7 @@ def _nearest(D: np.ndarray, rows: np.ndarray, cols_mask: np.ndarray, c: np.ndarr
         return []
     out: list[tuple[float, int, int]] = []
     todo = rows
-    for _ in range(64):
+    for _ in range(_MAX_BLOCKED_RETRIES):
         sub = np.where(cols_mask[None, :], D[todo], np.inf)
         j = np.argmin(sub, axis=1)
         dist = sub[np.arange(todo.shape[0]), j]

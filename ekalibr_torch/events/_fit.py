@@ -38,6 +38,9 @@ import torch
 from ekalibr_torch._threads import torch_threads  # noqa: F401  (re-exported for the front end)
 
 TIME_SCALE_S = 0.01
+# Levenberg-Marquardt damping: multiplied by 0.3 after an accepted step, by 4 after a rejected one, kept in
+# [1e-9, 1e9]; a problem whose damping reaches 1e4 found no descent direction and stops
+_LM_DAMP_DOWN, _LM_DAMP_UP, _LM_DAMP_MIN, _LM_DAMP_MAX, _LM_DAMP_STOP = 0.3, 4.0, 1e-9, 1e9, 1e4
 
 
 def pad_groups(group: np.ndarray, num_groups: int, *arrays: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -69,7 +72,8 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
 
     Args:
         p0: (B, P) initial parameters.
-        fn: (parameters (b, P), *data rows, jacobian: bool) -> (residuals (b, N), Jacobian (b, N, P) or None).
+        fn: (parameters (b, P), *data rows, jacobian: bool) -> (residuals (b, N), Jacobian (b, P, N) or None;
+            parameter-major: each column a contiguous block, written in place by ``_columns``).
         data: tensors (B, N) passed to ``fn`` (rows sliced to the working set).
         mask: (B, N) float, 1 for real samples.
         huber: Huber threshold on the residual (Ceres ``HuberLoss(a)`` semantics).
@@ -93,13 +97,17 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
     lam = torch.full((B,), lam0, dtype=p.dtype, device=p.device)
     eye = torch.eye(P, dtype=p.dtype, device=p.device)
     tol = torch.as_tensor(step_tol, dtype=p.dtype, device=p.device)
+    # converged problems are frozen in place (never accept a step) and the working set is compacted only when
+    # less than half of it still iterates: every compaction copies all data, Jacobians and Hessians
+    alive = torch.ones(B, dtype=torch.bool, device=p.device)
+    n_alive = B
     need_h = True
     for _ in range(int(iterations)):
         if need_h:
             w = torch.where(r.abs() <= huber, torch.ones_like(r), huber / r.abs().clamp_min(1e-300)) * m
-            Jw = J * w[..., None]
-            H = Jw.transpose(1, 2) @ J
-            g = (Jw * r[..., None]).sum(1)
+            Jw = J * w[:, None, :]
+            H = Jw @ J.transpose(1, 2)
+            g = (Jw @ r[..., None])[..., 0]
             diag = torch.diagonal(H, dim1=1, dim2=2)
             floor = 1e-12 * (diag.abs().amax(1, keepdim=True) + 1.0)
         Hd = H + (lam[:, None] * diag + floor)[..., None] * eye
@@ -110,31 +118,46 @@ def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tens
         # next iteration's
         r_new, J_new = fn(p_new, *d, jacobian=True)
         cost_new = _huber_cost(r_new, m, huber)
-        better = (cost_new < cost) & torch.isfinite(cost_new)
+        better = (cost_new < cost) & torch.isfinite(cost_new) & alive
         p = torch.where(better[:, None], p_new, p)
         rel = (cost - cost_new) / cost.clamp_min(1e-300)
         cost = torch.where(better, cost_new, cost)
-        lam = torch.where(better, lam * 0.3, lam * 4.0).clamp(1e-9, 1e9)
+        lam = torch.where(better, lam * _LM_DAMP_DOWN, lam * _LM_DAMP_UP).clamp(_LM_DAMP_MIN, _LM_DAMP_MAX)
         need_h = bool(better.any())
         if need_h:
-            r = torch.where(better[:, None], r_new, r)
-            J = torch.where(better[:, None, None], J_new, J)
+            # keep the rejected rows' residuals and Jacobians (few: most steps are accepted; frozen rows' are
+            # never used again)
+            rej = alive & ~better
+            if bool(rej.any()):
+                r_new[rej] = r[rej]
+                J_new[rej] = J[rej]
+            r, J = r_new, J_new
         # converged: small step relative to the parameters, tiny relative improvement, or damping exhausted
         small = (step.abs() <= tol).all(1)
-        active = ~((better & ((rel < rel_tol) | small)) | (lam >= 1e4))
-        if bool(active.all()):
+        done = alive & ((better & ((rel < rel_tol) | small)) | (lam >= _LM_DAMP_STOP))
+        if not bool(done.any()):
             continue
-        out[idx] = p
-        if not bool(active.any()):
+        out[idx[done]] = p[done]
+        alive &= ~done
+        n_alive = int(alive.sum())
+        if n_alive == 0:
             return out
-        # shrink the working set to the problems still iterating (H, g, diag are per problem: keep them)
-        idx, p, cost, lam = idx[active], p[active], cost[active], lam[active]
-        H, g, diag, floor = H[active], g[active], diag[active], floor[active]
-        r, J = r[active], J[active]
-        d = tuple(x[active] for x in d)
-        m = m[active]
-    out[idx] = p
+        if 2 * n_alive < alive.shape[0]:
+            # shrink the working set to the problems still iterating (H, g, diag are per problem: keep them)
+            a = alive
+            idx, p, cost, lam = idx[a], p[a], cost[a], lam[a]
+            H, g, diag, floor = H[a], g[a], diag[a], floor[a]
+            r, J = r[a], J[a]
+            d = tuple(x[a] for x in d)
+            m = m[a]
+            alive = alive[a]
+    out[idx[alive]] = p[alive]
     return out
+
+
+def _columns(res: torch.Tensor, P: int) -> torch.Tensor:
+    """An uninitialised (b, P, N) Jacobian shaped after the residuals (b, N)."""
+    return torch.empty((res.shape[0], P, res.shape[1]), dtype=res.dtype, device=res.device)
 
 
 def _circle_fn(p, x, y, t, jacobian=True):
@@ -147,8 +170,11 @@ def _circle_fn(p, x, y, t, jacobian=True):
     res = dx * dx + dy * dy - r * r
     if not jacobian:
         return res, None
-    jb_m = -4.0 * m * m * m
-    J = torch.stack([-2 * dx, -2 * dy, jb_m, -2 * dx * t, -2 * dy * t, jb_m * t], -1)
+    J = _columns(res, 6)
+    torch.mul(dx, -2.0, out=J[:, 0])
+    torch.mul(dy, -2.0, out=J[:, 1])
+    torch.mul(m * m * m, -4.0, out=J[:, 2])
+    torch.mul(J[:, 0:3], t[:, None], out=J[:, 3:6])
     return res, J
 
 
@@ -202,7 +228,11 @@ def _ellipse_fn(p, x, y, t, jacobian=True):
     jmx = (2 * vy * vy * rx - 2 * rx * ry2) * 2 * mx
     jmy = (2 * vx * vx * ry - 2 * ry * rx2) * 2 * my
     jth = 2 * vx * vy * (rx2 - ry2)
-    J = torch.stack([jbx, jby, jmx, jmy, jbx * t, jby * t, jmx * t, jmy * t, jth], -1)
+    J = _columns(res, 9)
+    for k, col in enumerate((jbx, jby, jmx, jmy)):
+        J[:, k] = col
+    torch.mul(J[:, 0:4], t[:, None], out=J[:, 4:8])
+    J[:, 8] = jth
     return res, J
 
 
@@ -233,10 +263,18 @@ def _ellipse_radial_fn(p, x, y, t, side, e_fixed, qscale, jacobian=True):
     gx = a * vx + g * Qvx
     gy = a * vy + g * Qvy
     hq = 0.5 * g * qscale
-    cols = [-gx, -gy, -gx * t, -gy * t, hq * vx * vx, 2.0 * hq * vx * vy, hq * vy * vy, -n * t / rho]
+    J = _columns(res, p.shape[1])
+    torch.neg(gx, out=J[:, 0])
+    torch.neg(gy, out=J[:, 1])
+    torch.mul(J[:, 0:2], t[:, None], out=J[:, 2:4])
+    hvx = hq * vx
+    torch.mul(hvx, vx, out=J[:, 4])
+    torch.mul(hvx, 2.0 * vy, out=J[:, 5])
+    torch.mul(hq * vy, vy, out=J[:, 6])
+    torch.div(-n * t, rho, out=J[:, 7])
     if p.shape[1] > 8:
-        cols.append(-side.expand_as(res))
-    return res, torch.stack(cols, -1)
+        torch.neg(side.expand_as(res), out=J[:, 8])
+    return res, J
 
 
 def _centred_conic(p0c: torch.Tensor, X, Y, T, M) -> tuple[torch.Tensor, torch.Tensor]:
