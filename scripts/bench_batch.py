@@ -4,7 +4,8 @@ simulator's true imaged-ellipse centres + 0.2 px noise, intrinsics known; initia
 three cumulative batch stages. Prints the parameter table with std devs and errors against the truth.
 
 Usage: python scripts/bench_batch.py [--duration 30] [--seed 0] [--stages 3] [--threads 1]
-Ends with one JSON line: seconds (batch stages), peak_mem_gb, rot_err_deg_max, p_err_mm_max, dt_err_ms_max.
+Ends with one JSON line: seconds (batch stages, wall), cpu_seconds (their process CPU time: the figure to compare
+on a shared machine), peak_mem_gb, rot_err_deg_max, p_err_mm_max, dt_err_ms_max.
 """
 from __future__ import annotations
 
@@ -39,20 +40,20 @@ def main() -> None:
     t0 = time.perf_counter()
     init = initialize(sim.rig, cams, cfg)
     t_init = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out = batch_optimize(sim.rig, cams, init, cfg, progress=print)
-    t_batch = time.perf_counter() - t0
+    t_batch, cpu_batch = time.perf_counter() - t0, time.process_time() - c0
     truth = truth_to_result(sim.truth)
     print(format_parameter_table(out.result, truth))
     err = parameter_errors(out.result, truth)
     sensors = [k for k in err if isinstance(err[k], dict) and "rot_deg" in err[k]]
     peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
-    res = {"seconds": round(t_batch, 3), "peak_mem_gb": round(peak_gb, 3),
+    res = {"seconds": round(t_batch, 3), "cpu_seconds": round(cpu_batch, 3), "peak_mem_gb": round(peak_gb, 3),
            "rot_err_deg_max": max(err[k]["rot_deg"] for k in sensors),
            "p_err_mm_max": max(err[k]["p_mm"] for k in sensors),
            "dt_err_ms_max": max(err[k]["dt_ms"] for k in sensors),
            "gravity_err_deg": err.get("gravity_deg"), "init_seconds": round(t_init, 3)}
-    print(f"init {t_init:.1f} s, batch {t_batch:.1f} s, peak RSS {peak_gb:.2f} GB")
+    print(f"init {t_init:.1f} s, batch {t_batch:.1f} s (CPU {cpu_batch:.1f} s), peak RSS {peak_gb:.2f} GB")
     print(json.dumps(res))
 
 

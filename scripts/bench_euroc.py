@@ -5,7 +5,8 @@ with the pipeline's settings (`data=euroc_april`), against the published Kalibr 
 
 Usage: python scripts/bench_euroc.py [--data ../shared/data/euroc-imu-april] [--halves] [--docs] [OVERRIDE ...]
   OVERRIDE: Hydra overrides, e.g. stages.batch.knot_dt_s=0.05 (eKalibr's fixed spacing).
-Ends with one JSON line: seconds, rot_err_deg, p_err_mm, dt_ms, dt_std_ms, p_std_mm, rot_std_deg, knot_dt_s,
+Ends with one JSON line: seconds (load + init + batch of the whole recording), batch_seconds, batch_share
+(batch / seconds), batch_cpu_seconds (process CPU time of the batch: compare these on a shared machine), rot_err_deg, p_err_mm, dt_ms, dt_std_ms, p_std_mm, rot_std_deg, knot_dt_s,
 noise_factors, covariance (method), unobservable; with --halves also p_half_diff_mm, dt_half_ms,
 halves_within_3sigma (every per-axis |z| <= 3, z = (first - second) / sqrt(s_first^2 + s_second^2) with the
 reported std devs), z_rot, z_p, z_dt, z_hessian_max (the largest |z| with the inverse-Hessian std devs) and
@@ -46,9 +47,15 @@ def _calibrate(data: Path, overrides: list):
     if sigma is not None:
         ccfg.camera_sigma_px = float(sigma)
     init = camera_imu.initialize(loaded.rig, loaded.cameras, ccfg)
+    t0, c0 = time.perf_counter(), time.process_time()
     out = camera_imu.batch_optimize(loaded.rig, loaded.cameras, init, ccfg)
+    TIMES["batch_seconds"] = time.perf_counter() - t0
+    TIMES["batch_cpu_seconds"] = time.process_time() - c0
     out.result.extras = out.extras  # the solution, for --bandwidths
     return out.result
+
+
+TIMES: dict = {}  # of the last _calibrate: batch wall and CPU seconds (time.process_time, all threads)
 
 
 def main() -> None:
@@ -77,7 +84,10 @@ def main() -> None:
     ks = (res.diagnostics.get("knot_spacing") or {}).get("knot_dt_s")
     print(f"T_cam0_imu vs published: rotation {rot:.4f} deg, translation {np.linalg.norm(dp):.3f} mm {dp.round(2)}, "
           f"dt {e.dt_s_to_br * 1e3:+.4f} +- {e.std_dt_ms:.4f} ms, knots {ks} s, {sec:.1f} s")
-    out = {"seconds": round(sec, 1), "rot_err_deg": round(rot, 4), "p_err_mm": round(float(np.linalg.norm(dp)), 3),
+    print(f"batch {TIMES['batch_seconds']:.1f} s of {sec:.1f} s (CPU {TIMES['batch_cpu_seconds']:.1f} s)")
+    out = {"seconds": round(sec, 1), "batch_seconds": round(TIMES["batch_seconds"], 1),
+           "batch_share": round(TIMES["batch_seconds"] / sec, 3), "batch_cpu_seconds": round(TIMES["batch_cpu_seconds"], 1),
+           "rot_err_deg": round(rot, 4), "p_err_mm": round(float(np.linalg.norm(dp)), 3),
            "dt_ms": round(e.dt_s_to_br * 1e3, 4), "dt_std_ms": None if e.std_dt_ms is None else round(e.std_dt_ms, 4),
            "p_std_mm": None if e.std_p_mm is None else np.round(e.std_p_mm, 3).tolist(), "knot_dt_s": ks,
            "noise_factors": res.diagnostics.get("noise_scale")}

@@ -49,11 +49,43 @@ class Linearization:
     border_jac: dict = field(default_factory=dict)
     block_jac: dict = field(default_factory=dict)  # {NuisanceBlocks: (N, m, block_dof)}
     block_index: dict = field(default_factory=dict)  # {NuisanceBlocks: (N,) block of each residual}
+    knot_factor: "KnotFactor | None" = None  # instead of knot_jac_soa, when the Problem asked for it
 
     @property
     def knot_jac(self) -> dict:
         """{knot var: (N, m, W, p)} (views of ``knot_jac_soa``)."""
         return {v: j.permute(3, 0, 2, 1) for v, j in self.knot_jac_soa.items()}
+
+
+@dataclass
+class KnotFactor:
+    """Knot Jacobians in factored form, for residuals whose knot dependence goes through a few per-group
+    quantities (the points of one camera frame share one pose): d r_n / d knots = K_n @ M_g(n).
+
+    K: (N, m, q) per residual. M: {knot var: (G, q, W, p)} per group. first_knot: (G,) first active knot of
+    each group. slots: (N,) place of each residual in the zero-padded (G, group_size) stack of its group
+    (:func:`frame_slots`). The Problem reduces
+    sum_n K_n^T K_n per group before multiplying by M (q x q instead of (W p) x (W p) per residual).
+    """
+
+    K: Tensor
+    M: dict
+    first_knot: Tensor
+    slots: Tensor
+    group_size: int
+
+
+def frame_slots(group: Tensor, num_groups: int) -> tuple[Tensor, int]:
+    """((N,) slot g * cmax + i of residual n, the i-th of its group g; cmax the largest group) of a (N,) group
+    index: the layout of the padded per-group stacks (G, cmax, ...)."""
+    n = group.shape[0]
+    counts = torch.bincount(group, minlength=num_groups)
+    cmax = int(counts.max()) if n else 0
+    order = torch.argsort(group, stable=True)
+    starts = torch.cumsum(counts, 0) - counts
+    slots = torch.empty(n, dtype=torch.long, device=group.device)
+    slots[order] = group[order] * cmax + torch.arange(n, device=group.device) - starts[group[order]]
+    return slots, cmax
 
 
 def _seconds(t: Tensor) -> Tensor:

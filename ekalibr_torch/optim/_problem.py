@@ -218,7 +218,8 @@ class Problem:
                     torch.zeros(nb, v.num_blocks, v.block_dof, dtype=dt, device=dev)) for v in self.nuisance_vars}
         total = 0.0
         per = {}
-        cache = {"requests": self._so3_requests}
+        # "factored": costs may hand their knot Jacobians as a KnotFactor (reduced per group below)
+        cache = {"requests": self._so3_requests, "factored": True}
         for c in self.costs:
             lin = c.linearize(values, cache=cache)
             r = lin.residual
@@ -253,6 +254,10 @@ class Problem:
                     loc = torch.zeros(var.num_blocks, jb.shape[-1], var.block_dof, dtype=dt, device=dev)
                     loc.index_add_(0, idx, torch.einsum("nmb,nmd->nbd", jb, jd))
                     emat[bcols] += loc.transpose(0, 1)
+            if lin.knot_factor is not None:
+                self._scatter_factor(c, lin.knot_factor, sw if c.loss is not None else None, r, jb, bcols, ab, g_k,
+                                     bmat)
+                continue
             if jk is None:
                 continue
             self._scatter_knots(c, lin.first_knot, jk, r, jb, bcols, base, ab, g_k, bmat)
@@ -261,19 +266,69 @@ class Problem:
     def _knot_jacobian(self, c: Cost, lin: Linearization):
         """(J (m, P_c, W, N) structure-of-arrays, base (W * P_c,) local -> global column offsets)."""
         kv = [v for v in c.knot_vars() if not v.fixed]
-        if not kv:
+        if not kv or lin.knot_factor is not None:
             return None, None
         kv.sort(key=lambda v: self.knot_offset[v])
-        w = self.windows[c]
         blocks = [lin.knot_jac_soa[v] for v in kv]  # each (m, p, W, N)
         j = blocks[0] if len(blocks) == 1 else torch.cat(blocks, dim=1)
+        return j, self._knot_base(c, kv)
+
+    def _knot_base(self, c: Cost, kv: list):
+        """(W * P_c,) local -> global column offsets of the free knot variables ``kv`` (sorted) of cost ``c``."""
         key = (id(c), "base")
         base = self._pattern_cache.get(key)
         if base is None:
             offs = torch.cat([torch.arange(v.dof_per_knot, device=self.device) + self.knot_offset[v] for v in kv])
-            base = (torch.arange(w, device=self.device)[:, None] * self.P + offs[None, :]).reshape(-1)
+            base = (torch.arange(self.windows[c], device=self.device)[:, None] * self.P + offs[None, :]).reshape(-1)
             self._pattern_cache[key] = base
-        return j, base
+        return base
+
+    def _band_pattern(self, c: Cost, base: Tensor, L: int):
+        """(lower-triangle entries of an L x L block, their flat offsets in the band at segment 0)."""
+        key = (id(c), "tri", L)
+        tri = self._pattern_cache.get(key)
+        if tri is None:
+            li, lj = torch.tril_indices(L, L, device=self.device)
+            flat0 = (base[li] - base[lj]) * self.nk + base[lj]
+            tri = (li * L + lj, flat0)
+            self._pattern_cache[key] = tri
+        return tri
+
+    def _scatter_factor(self, c, kf, sw, r, jb, bcols, ab, g_k, bmat):
+        """Band, gradient and knot-border blocks of a cost with factored knot Jacobians (``KnotFactor``):
+        per group g, J_g^T J_g = M_g^T (sum_n K_n^T K_n) M_g and J_g^T [J_b | r] = M_g^T sum_n K_n^T [J_b | r]."""
+        kv = [v for v in c.knot_vars() if not v.fixed]
+        kv.sort(key=lambda v: self.knot_offset[v])
+        base = self._knot_base(c, kv)
+        K = kf.K if sw is None else kf.K * sw[:, None, None]
+        n, m, q = K.shape
+        mats = [kf.M[v] for v in kv]  # each (G, q, W, p)
+        M = (mats[0] if len(mats) == 1 else torch.cat(mats, dim=3))
+        g = M.shape[0]
+        M = M.reshape(g, q, -1)  # (G, q, L), w-major columns
+        L = M.shape[-1]
+        nbc = 0 if jb is None else jb.shape[-1]
+        d = q + nbc + 1
+        z = K.new_zeros(g * kf.group_size, m, d)  # the groups' [K | J_b | r] rows, zero-padded to group_size
+        z[kf.slots, :, :q] = K
+        if jb is not None:
+            z[kf.slots, :, q: q + nbc] = jb
+        z[kf.slots, :, -1] = r
+        z = z.reshape(g, -1, d)
+        zz = z.transpose(1, 2) @ z  # (G, d, d)
+        mt = M.transpose(1, 2)
+        h = mt @ zz[:, :q, :q] @ M  # (G, L, L)
+        gt = mt @ zz[:, :q, q:]  # (G, L, nb_c + 1)
+        tri_flat, flat0 = self._band_pattern(c, base, L)
+        rows = kf.first_knot * self.P
+        ab.view(-1).index_add_(0, (flat0[None, :] + rows[:, None]).reshape(-1),
+                               torch.index_select(h.reshape(g, L * L), 1, tri_flat).reshape(-1))
+        gidx = (rows[:, None] + base[None, :]).reshape(-1)
+        g_k.index_add_(0, gidx, gt[:, :, -1].reshape(-1))
+        if jb is not None:
+            loc = torch.zeros(self.nk, jb.shape[-1], dtype=bmat.dtype, device=bmat.device)
+            loc.index_add_(0, gidx, gt[:, :, :-1].reshape(-1, jb.shape[-1]))
+            bmat[:, bcols] += loc
 
     def _border_jacobian(self, c: Cost, lin: Linearization):
         bv = [v for v in c.border_vars() if not v.fixed]
@@ -345,14 +400,7 @@ class Problem:
                 b_seg = jst @ jbpad[idx].reshape(nseg, cmax * m, -1)
             seg_rows = torch.arange(nseg, device=s.device)
             use_pattern = (0, nseg)
-        key = (id(c), "tri", L)
-        tri = self._pattern_cache.get(key)
-        if tri is None:
-            li, lj = torch.tril_indices(L, L, device=self.device)
-            flat0 = (base[li] - base[lj]) * self.nk + base[lj]
-            tri = (li * L + lj, flat0)
-            self._pattern_cache[key] = tri
-        tri_flat, flat0 = tri
+        tri_flat, flat0 = self._band_pattern(c, base, L)
         if use_pattern is not None:
             key2 = (id(c), "flat", use_pattern, L)
             flat = self._pattern_cache.get(key2)

@@ -272,7 +272,7 @@ def solve(problem: Problem, initial: Values | None = None, config: SolverConfig 
                         stop = "parameter_tolerance"
                     else:
                         new_values = problem.retract(values, dx)
-                        new_cost, _ = problem.evaluate(new_values)
+                        new_cost, new_per = problem.evaluate(new_values)
                         model = -(float(g @ dx) + 0.5 * float(dx @ ne.matvec(dx)))
                         if not math.isfinite(new_cost):
                             ok, rho = False, -1.0
@@ -290,13 +290,16 @@ def solve(problem: Problem, initial: Values | None = None, config: SolverConfig 
                             change = cost - new_cost
                             values = new_values
                             strat.accepted(rho, step_norm)
-                            ne, cost, per = problem.linearize(values)
-                            g = ne.gradient()
-                            x_norm = problem.parameter_norm(values)
-                            if abs(change) <= cfg.function_tolerance * (cost + change):
+                            if abs(change) <= cfg.function_tolerance * cost:
+                                # converged: the cost is known from the trial, a linearisation would go unused
+                                cost, per = new_cost, new_per
                                 stop = "function_tolerance"
-                            elif _gradient_norm(problem, values, g) <= cfg.gradient_tolerance:
-                                stop = "gradient_tolerance"
+                            else:
+                                ne, cost, per = problem.linearize(values)
+                                g = ne.gradient()
+                                x_norm = problem.parameter_norm(values)
+                                if _gradient_norm(problem, values, g) <= cfg.gradient_tolerance:
+                                    stop = "gradient_tolerance"
                         if tiny_model and stop is None:
                             stop = "function_tolerance"
                 invalid = 0 if ok else invalid + 1

@@ -13,11 +13,10 @@ from dataclasses import dataclass
 import torch
 
 from ekalibr_torch.errors import ShapeError
-from ekalibr_torch.lie import hat
 from ekalibr_torch.optim import _soa as soa
-from ekalibr_torch.optim._costs import Linearization, _SplineCost, _weight
+from ekalibr_torch.optim._costs import KnotFactor, Linearization, _SplineCost, _weight, frame_slots
 from ekalibr_torch.optim._variables import RnKnots, SO3Knots, SO3Var, TimeOffsetVar, Values, VectorVar
-from ekalibr_torch.optim.spline_jacobians import rn_local_basis
+from ekalibr_torch.optim.spline_jacobians import rn_local_basis, so3_local_soa
 
 Tensor = torch.Tensor
 
@@ -82,6 +81,10 @@ class VisualProjectionCost(_SplineCost):
             if self.weight.ndim:
                 self.weight = self.weight[keep]
         self.t = t
+        # the observations of one frame share one stamp: the spline is evaluated once per distinct stamp and
+        # gathered per point (bit-identical to a per-point evaluation, ~50x fewer spline evaluations)
+        self._t_frames, self._frame_of = torch.unique(t, return_inverse=True)
+        self._frame_slots = frame_slots(self._frame_of, int(self._t_frames.shape[0]))
 
     @property
     def num_residuals(self) -> int:
@@ -94,8 +97,7 @@ class VisualProjectionCost(_SplineCost):
         return [v for v in (self.R_br_c, self.p_br_c, self.time_offset) if v is not None]
 
     def so3_request(self):
-        to_free = self.time_offset is not None and not self.time_offset.fixed
-        return self._eval_key(), 1 if to_free else 0, True
+        return None  # evaluated per frame (``_t_frames``), not shared with other costs
 
     def linearize(self, values: Values, jacobians: bool = True, cache: dict | None = None) -> Linearization:
         dt_ = self.uv.dtype
@@ -104,12 +106,22 @@ class VisualProjectionCost(_SplineCost):
         off = self._offset(values, self.time_offset)
         to_free = self.time_offset is not None and not self.time_offset.fixed
         k = self.so3.order
-        s, u = self._segments(self.so3, self.t, off, dt_)
-        pl = self._gather(values[self.pos], s, k)  # (3, k, N)
+        fi = self._frame_of
+        # per frame (F stamps): segment, splines and their knot Jacobians
+        s_f, u_f = self._segments(self.so3, self._t_frames, off, dt_)
+        pl = self._gather(values[self.pos], s_f, k)  # (3, k, F)
         nder = 1 if (jacobians and to_free) else 0
-        rot, om, _, jr, _, _ = self._so3_shared(values, cache, s, u, nder, jacobians, True)
-        b0 = rn_local_basis(u, k, self.pos.dt_s, 0).T  # (k, N)
-        p = (pl * b0).sum(1)  # (3, N)
+        rot, om, _, jr, _, _ = so3_local_soa(self._gather(values[self.so3], s_f, k), u_f, self.so3.dt_s, nder,
+                                             jacobians=jacobians,
+                                             pairs=self._pairs(values, self.so3, s_f, jacobians, cache),
+                                             need_rotation=True)
+        b0_f = rn_local_basis(u_f, k, self.pos.dt_s, 0).T  # (k, F)
+        # per point (N): gathered from its frame
+        s = s_f[fi]
+        rot_f = rot
+        rot = rot_f[..., fi]
+        b0 = b0_f[:, fi]
+        p = (pl * b0_f).sum(1)[:, fi]  # (3, N)
         rt = soa.tr(rot)
         y = soa.mv(rt, self.points_w.T - p)  # (3, N) point in br
         x_c = (rbc.T @ (y - pbc[:, None])).T  # (N, 3)
@@ -128,20 +140,44 @@ class VisualProjectionCost(_SplineCost):
         jx = wj * jp  # (N, 2, 3) d r / d x_c
         jy = jx @ rbc.T  # d r / d y
         jy_soa = jy.permute(1, 2, 0)  # (2, 3, N)
-        if not self.so3.fixed:
-            # d y = hat(y) J_R delta  (right perturbation of R_w_br)
-            dy = soa.mm(soa.hat(y)[:, :, None], jr)  # (3, 3, k, N)
-            lin.knot_jac_soa[self.so3] = torch.einsum("abn,bckn->ackn", jy_soa, dy)
-        if not self.pos.fixed:
-            # d y / d P_j = -R^T b_j
-            lin.knot_jac_soa[self.pos] = -torch.einsum("abn,bcn,kn->ackn", jy_soa, rt, b0)
+        if cache is not None and cache.get("factored") and not (self.so3.fixed and self.pos.fixed):
+            lin.knot_factor = self._knot_factor(jy_soa, y, jr, soa.tr(rot_f), b0_f, s_f)
+        else:
+            if not self.so3.fixed:
+                # d y = hat(y) J_R delta  (right perturbation of R_w_br)
+                dy = soa.mm(soa.hat(y)[:, :, None], jr[..., fi])  # (3, 3, k, N)
+                lin.knot_jac_soa[self.so3] = torch.einsum("abn,bckn->ackn", jy_soa, dy)
+            if not self.pos.fixed:
+                # d y / d P_j = -R^T b_j
+                lin.knot_jac_soa[self.pos] = -torch.einsum("abn,bcn,kn->ackn", jy_soa, rt, b0)
         if not self.R_br_c.fixed:
-            lin.border_jac[self.R_br_c] = jx @ hat(x_c)
+            # row a of jx hat(x_c) is jx_a x x_c (no batched 3x3 matmul)
+            lin.border_jac[self.R_br_c] = torch.linalg.cross(jx, x_c[:, None, :].expand_as(jx), dim=-1)
         if not self.p_br_c.fixed:
             lin.border_jac[self.p_br_c] = -jy
         if to_free:
-            b1 = rn_local_basis(u, k, self.pos.dt_s, 1).T
-            vel = (pl * b1).sum(1)
-            dydt = -soa.cross(om, y) - soa.mv(rt, vel)  # d/dtau of R^T (P - p)
-            lin.border_jac[self.time_offset] = (jy @ dydt.T[:, :, None])
+            b1 = rn_local_basis(u_f, k, self.pos.dt_s, 1).T
+            vel = (pl * b1).sum(1)[:, fi]
+            dydt = -soa.cross(om[:, fi], y) - soa.mv(rt, vel)  # d/dtau of R^T (P - p)
+            lin.border_jac[self.time_offset] = (jy * dydt.T[:, None, :]).sum(-1, keepdim=True)
         return lin
+
+    def _knot_factor(self, jy_soa: Tensor, y: Tensor, jr_f: Tensor | None, rt_f: Tensor, b0_f: Tensor,
+                     s_f: Tensor) -> KnotFactor:
+        """The knot Jacobian of point n as K_n (2, 6) @ M_f(n) (6, k * p): dr/dy [hat(y) | I] times the per-frame
+        d [rotation tangent of y; -p_w_br] / d knots (J_R of the frame, -R^T b_j)."""
+        jy = jy_soa
+        # row a of jy hat(y) is jy_a x y
+        k_rot = torch.stack([soa.cross(jy[a], y) for a in range(jy.shape[0])])  # (2, 3, N)
+        K = torch.cat([k_rot, jy], dim=1).permute(2, 0, 1)  # (N, 2, 6)
+        nf, k = s_f.shape[0], self.so3.order
+        M = {}
+        if not self.so3.fixed:
+            m_r = rt_f.new_zeros(nf, 6, k, 3)
+            m_r[:, :3] = jr_f.permute(3, 0, 2, 1)
+            M[self.so3] = m_r
+        if not self.pos.fixed:
+            m_p = rt_f.new_zeros(nf, 6, k, 3)
+            m_p[:, 3:] = -(rt_f.permute(2, 0, 1)[:, :, None, :] * b0_f.T[:, None, :, None])
+            M[self.pos] = m_p
+        return KnotFactor(K, M, s_f, *self._frame_slots)

@@ -73,3 +73,27 @@ def test_jacobian_blocks_match_central_differences(setup):
         rm = prob.dense_jacobian(prob.retract(vals, -dx))[0]
         num[:, i] = (rp - rm) / (2 * h)
     np.testing.assert_allclose(jac.numpy(), num.numpy(), atol=2e-5 * float(num.abs().max()))
+
+
+@pytest.mark.parametrize("fixed", ["", "so3", "pos"])
+def test_factored_normal_equations_equal_dense_jacobian(setup, fixed):
+    """The per-frame factored assembly (points sharing a stamp, KnotFactor) gives the J^T J and J^T r of the
+    per-point Jacobian blocks (themselves checked against central differences above), Huber loss included."""
+    from ekalibr_torch.optim import HuberLoss
+    from ekalibr_torch.optim._robust import irls_weights
+
+    so3, pos, cam, R_br_c, p_br_c, t, pts, uv = setup
+    t = t[:10].repeat_interleave(4)[: t.shape[0]]  # 4 board points per stamp, frames out of order
+    cost, vars_ = _cost((so3, pos, cam, R_br_c, p_br_c, t, pts, uv))
+    cost.loss = HuberLoss(1.0)
+    if fixed:
+        getattr(cost, fixed).fixed = True
+    prob = Problem([cost])
+    vals = Values({v: v.init for v in vars_})
+    r, jac = prob.dense_jacobian(vals)
+    _, sw = irls_weights(cost.loss, r.reshape(-1, 2))
+    sw = sw.repeat_interleave(2)
+    jw, rw = jac * sw[:, None], r * sw
+    ne, _, _ = prob.linearize(vals)
+    np.testing.assert_allclose(ne.dense().numpy(), (jw.T @ jw).numpy(), rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(ne.gradient().numpy(), (jw.T @ rw).numpy(), rtol=1e-10, atol=1e-9)
