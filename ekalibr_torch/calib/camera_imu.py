@@ -8,18 +8,46 @@ Frames: w = board, br = reference IMU. Cameras' observations come from GridDetec
 """
 from __future__ import annotations
 
+import dataclasses
+import io
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from functools import partial
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 
+from ekalibr_torch._device import resolve_device
+from ekalibr_torch.align import InitConfig, board_poses
+from ekalibr_torch.align import initialize as align_initialize
+from ekalibr_torch.calib import priors as pri
+from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, DEG, CameraBlock, as_numpy, camera_calibration,
+                                                extrinsic_stddev, group_residuals, group_statistics,
+                                                residual_summary)
+from ekalibr_torch.calib.circle_bias import debias_detections
+from ekalibr_torch.calib.correspondences import MODES as CORRESPONDENCE_MODES
+from ekalibr_torch.calib.correspondences import visual_correspondences
+from ekalibr_torch.calib.knot_spacing import select_knot_spacing
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
-from ekalibr_torch.calib.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
-from ekalibr_torch.calib.unobservable import batch_verdicts, format_verdicts, weak_imu_maps
+from ekalibr_torch.calib.priors import check_priors
+from ekalibr_torch.calib.result import CalibrationResult, Extrinsic, ImuCalibration
+from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
+from ekalibr_torch.calib.unobservable import ObservabilityBounds, batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
-from ekalibr_torch.sensors.models import model_name
+from ekalibr_torch.optim import (AccelCost, AutoDiffCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization,
+                                 PositionCost, Problem, RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar,
+                                 VectorVar, VisualProjectionCost, batch_covariance, bias_interpolation,
+                                 bias_knot_count, solve)
+from ekalibr_torch.optim._sandwich import COVARIANCE_METHODS
+from ekalibr_torch.sensors.models import projector
+from ekalibr_torch.spline import RnSpline, SO3Spline
+
+Tensor = torch.Tensor
+__all__ = ["BatchOutput", "CameraImuConfig", "InitialState", "batch_optimize", "camera_calibration", "debias_rig",
+           "estimate_to_result", "initialize", "noise_factors", "resolve_knot_spacing", "save_initial_state"]
 
 
 @dataclass
@@ -104,12 +132,10 @@ class CameraImuConfig:
     @classmethod
     def from_mapping(cls, stages) -> "CameraImuConfig":
         """From the Hydra ``stages`` group (init / batch sub-sections)."""
-        from ekalibr_torch.calib.correspondences import MODES
-
         init = stages.get("init", {}) or {}
         batch = stages.get("batch", {}) or {}
-        if str(batch.get("correspondences", cls.correspondences)) not in MODES:
-            raise ConfigError(f"stages.batch.correspondences: expected one of {list(MODES)}, got "
+        if str(batch.get("correspondences", cls.correspondences)) not in CORRESPONDENCE_MODES:
+            raise ConfigError(f"stages.batch.correspondences: expected one of {list(CORRESPONDENCE_MODES)}, got "
                               f"{batch.get('correspondences')!r}")
         return cls(knot_dt_s=_knot_dt(batch.get("knot_dt_s", init.get("knot_dt_s", 0.05))),
                    quadrature=str(init.get("quadrature", "cubic")),
@@ -139,8 +165,6 @@ def _opt_float(v) -> float | None:
 
 def _check_covariance(cfg: CameraImuConfig) -> None:
     """Refuse a bad covariance setting before the solve, not after it."""
-    from ekalibr_torch.optim._sandwich import COVARIANCE_METHODS
-
     if cfg.covariance not in COVARIANCE_METHODS:
         raise ConfigError(f"stages.batch.covariance: expected one of {COVARIANCE_METHODS}, got {cfg.covariance!r}")
     if not float(cfg.covariance_bin_s) > 0:
@@ -151,8 +175,6 @@ def _check_covariance(cfg: CameraImuConfig) -> None:
 
 
 def _bounds(mapping):
-    from ekalibr_torch.calib.unobservable import ObservabilityBounds
-
     return ObservabilityBounds.from_mapping(mapping)
 
 
@@ -171,8 +193,6 @@ def _knot_dt(value) -> float | str:
 
 def resolve_knot_spacing(rig: RigData, cfg: CameraImuConfig) -> tuple[float, dict | None]:
     """(knot spacing in s, the automatic choice's evidence or None) for ``cfg.knot_dt_s``."""
-    from ekalibr_torch.calib.knot_spacing import select_knot_spacing
-
     dt = _knot_dt(cfg.knot_dt_s)
     if dt != "auto":
         return float(dt), None
@@ -194,11 +214,6 @@ class InitialState:
                     folder=None):
         """Resume from a saved initial estimate: the parameters and the world-frame rotation spline that
         :func:`save_initial_state` wrote into ``folder``."""
-        from pathlib import Path
-        from types import SimpleNamespace
-
-        from ekalibr_torch.spline import SO3Spline
-
         missing = [n for n in list(rig.imus) + list(rig.detections) if n not in result.extrinsics]
         if missing:
             raise ConfigError(f"resume_from: the saved initial estimate has no parameters for {missing}")
@@ -218,9 +233,7 @@ class InitialState:
 
 def save_initial_state(state: InitialState, folder) -> None:
     """Write the init stage's world-frame rotation spline (so3_spline.npz) next to its parameter file."""
-    import io
-    from pathlib import Path
-
+    # function-local: io imports calib.result (io.calib_files), so calib cannot import io at module level
     from ekalibr_torch.io.atomic import atomic_write_bytes
 
     sp = state.estimate.spline
@@ -229,32 +242,23 @@ def save_initial_state(state: InitialState, folder) -> None:
     atomic_write_bytes(Path(folder) / "so3_spline.npz", buf.getvalue())
 
 
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().double().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
-
-
-def camera_calibration(model) -> CameraCalibration:
-    kind = model_name(model)
-    return CameraCalibration(int(model.width), int(model.height), _np(model.intrinsics), _np(model.distortion), kind)
-
-
 def estimate_to_result(est, rig: RigData, cameras: dict) -> CalibrationResult:
     """align.InitialEstimate -> CalibrationResult."""
     ref = rig.reference_imu
     ex, imus, cams = {}, {}, {}
     for n, s in rig.imus.items():
-        ex[n] = Extrinsic(_np(est.R_br_bi.get(n, torch.eye(3))), _np(est.p_br_bi.get(n, torch.zeros(3))),
+        ex[n] = Extrinsic(as_numpy(est.R_br_bi.get(n, torch.eye(3))), as_numpy(est.p_br_bi.get(n, torch.zeros(3))),
                           float(est.dt_bi_to_br.get(n, 0.0)))
-        imus[n] = ImuCalibration(gyro_bias=_np(est.gyro_bias.get(n, torch.zeros(3))),
-                                 accel_bias=_np(est.accel_bias.get(n, torch.zeros(3))),
+        imus[n] = ImuCalibration(gyro_bias=as_numpy(est.gyro_bias.get(n, torch.zeros(3))),
+                                 accel_bias=as_numpy(est.accel_bias.get(n, torch.zeros(3))),
                                  gyro_noise_density=s.gyro_noise_density, accel_noise_density=s.accel_noise_density,
                                  gyro_random_walk=s.gyro_random_walk, accel_random_walk=s.accel_random_walk,
                                  rate_hz=s.rate_hz)
     for c in rig.detections:
-        ex[c] = Extrinsic(_np(est.R_br_cj[c]), _np(est.p_br_cj.get(c, torch.zeros(3))), float(est.dt_cj_to_br[c]))
+        ex[c] = Extrinsic(as_numpy(est.R_br_cj[c]), as_numpy(est.p_br_cj.get(c, torch.zeros(3))), float(est.dt_cj_to_br[c]))
         if cameras.get(c) is not None:
             cams[c] = camera_calibration(cameras[c])
-    g = None if est.gravity_w is None else _np(est.gravity_w)
+    g = None if est.gravity_w is None else as_numpy(est.gravity_w)
     diag = {"init": _summarise(est.diagnostics)}
     return CalibrationResult(ref, ex, cams, imus, g, {}, diag)
 
@@ -277,11 +281,6 @@ def _summarise(d, depth: int = 0):
 def debias_rig(rig: RigData, cameras: dict, radius_m: float, poses: dict | None = None) -> tuple[RigData, dict]:
     """A copy of ``rig`` whose circle detections are corrected to projected circle centres
     (:func:`ekalibr_torch.calib.circle_bias.debias_detections`), with PnP poses computed when not given."""
-    import dataclasses
-
-    from ekalibr_torch.align import board_poses
-    from ekalibr_torch.calib.circle_bias import debias_detections
-
     dets, info = {}, {}
     for c, det in rig.detections.items():
         pc = (poses or {}).get(c)
@@ -301,9 +300,6 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     launches and host syncs would cost more than they compute on a GPU; its result is numbers (and a spline
     that :func:`batch_optimize` moves to its device).
     """
-    from ekalibr_torch.align import InitConfig, initialize as align_initialize
-    from ekalibr_torch._device import resolve_device
-
     resolve_device(device, "initialize: device")
     cfg = cfg or CameraImuConfig()
     missing = [c for c in rig.detections if cameras.get(c) is None]
@@ -331,11 +327,141 @@ class BatchOutput:
     summaries: list = field(default_factory=list)
 
 
-def _projector(model):
-    """A detached functional projection p_c (M, 3) -> (uv, valid) for the cost (intrinsics are fixed)."""
-    from ekalibr_torch.sensors.models import projector
+# Position-spline initialisation (pipeline §5.9, eKalibr InitPosSpline): camera-derived positions with eKalibr's
+# weight 10 (about 1 / (0.1 m) against the accelerometer's 1 / sigma)
+POSITION_INIT_WEIGHT = 10.0
+# eKalibr's InitPosSpline has no regularisation; here the knots that neither a camera position nor an
+# accelerometer sample reaches (before the first frame, in tracking gaps) need one: eKalibr's knot weight (R factor)
+POSITION_INIT_REGULARIZATION = 1e-3
+# a linear least-squares problem (rotation fixed): Levenberg-Marquardt with (almost) no damping takes the exact
+# Gauss-Newton step. The dogleg's relative regulariser (1e-8 diag H) is not negligible here: the accelerometer
+# rows make diag H ~1e10 while the modes the accelerometer leaves open (offsets, detection gaps, the span between
+# frames on fine knot grids) have eigenvalues ~1e2, so 20 dogleg iterations did not converge on EuRoC with
+# 0.0125 s knots and left the board behind the camera.
+POSITION_INIT_SOLVER = dict(strategy="levenberg_marquardt", max_iterations=20, initial_trust_region_radius=1e12)
+MAX_BATCH_STAGES = 3  # 0: splines, gravity, cameras; 1: + IMU extrinsics and biases; 2: + IMU maps
+MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged, or its noise settings are wrong
+NOISE_FACTOR_TOLERANCE = 1.2  # re-estimation stops when every group's factor is within [1/1.2, 1.2]
+NOISE_FACTOR_CLIP = (1e-2, 1e2)  # a wilder factor means divergence (reported apart), not misweighting
+NOISE_FACTOR_WARN = 3.0  # a configured noise off by more than this factor (either way) is reported
+MIN_NOISE_RESIDUALS = 10  # residual components below which a group's noise is not re-estimated (too few)
+COST_RISE_TOLERANCE = 1e-9  # relative rise of a stage's cost that is round-off, not an uphill solve
 
-    return projector(model)
+
+@dataclass
+class ImuBlock:
+    """One IMU's batch quantities: current values (tensors) or the stage's optim variables.
+
+    R: R_br_bi. p: p_br_bi [m]. dt: dt_bi_to_br [s]. bg, ba: gyro [rad/s] / accel [m/s^2] bias, (3K,) for K bias
+    knots (K = 1: constant). mg, ma: gyro / accel scale-misalignment map (6,) (upper triangular). Rga: R_g_a."""
+
+    R: object
+    p: object
+    dt: object
+    bg: object
+    ba: object
+    mg: object
+    ma: object
+    Rga: object
+
+
+@dataclass
+class BatchState:
+    """Everything the batch estimates, as values (carried across stages) or as one stage's variables:
+    so3 (n, 4) wxyz knots of R_w_br / SO3Knots, pos (n, 3) knots of p_w_br / RnKnots, gravity (3,) g_w / S2Var,
+    and one block per sensor."""
+
+    so3: object
+    pos: object
+    gravity: object
+    imus: dict
+    cameras: dict
+
+    def sensor(self, name: str):
+        return self.imus[name] if name in self.imus else self.cameras[name]
+
+    def items(self):
+        """((sensor, field), value) of every sensor quantity."""
+        for name, block in (*self.imus.items(), *self.cameras.items()):
+            for f in fields(block):
+                yield (name, f.name), getattr(block, f.name)
+
+
+# the block field of each prior kind (calib.priors) and of each IMU map name (as the covariance blocks name them)
+_PRIOR_FIELD = {"rotation": "R", "position": "p", "time_offset": "dt"}
+_MAP_FIELD = {"gyro_map": "mg", "accel_map": "ma"}
+
+
+@dataclass
+class _BatchInputs:
+    """What every stage is built from: names, device, the knot grid, the (downsampled) IMU samples, the visual
+    correspondences, the noise sigmas per residual group, the bias interpolation, segments and held values."""
+
+    rig: RigData
+    cameras: dict
+    cfg: CameraImuConfig
+    ref: str
+    imu_names: list
+    cam_names: list
+    device: object
+    dtype: torch.dtype
+    grid: tuple  # (t0_ns, dt_ns, order) of the spline pair
+    imu_data: dict  # {imu: (t (N,) int64 ns, gyro (N, 3), accel (N, 3))}
+    obs: dict  # {camera: calib.correspondences.VisualCorrespondences}
+    sig: dict  # {group: sigma}: "gyro <imu>" rad/s, "accel <imu>" m/s^2, "reprojection <camera>" px
+    eff_counts: dict  # {group: independent observations} of correlated (asynchronous) groups
+    timeline: object  # calib.segments timeline or None
+    seg_t: object  # segment bounds for the gap bridges or None
+    bias_w: dict  # {imu: (N, K) bias interpolation} of time-varying biases
+    bias_dt: dict  # {imu: bias knot spacing s}
+    held: set  # {(sensor, field)} held at their value in every stage (gauge freedoms, priors)
+    hold_gravity: bool
+
+    def on(self, x) -> Tensor:
+        """numpy / CPU values onto the problem's device and dtype."""
+        return torch.as_tensor(x, dtype=self.dtype, device=self.device)
+
+
+def _imu_only_held(ref: str) -> set:
+    """What a batch without cameras holds at its initial value besides gravity (the position spline absorbs any
+    common acceleration): the reference IMU's biases and scale maps (absorbed by the splines); the other IMUs'
+    biases and maps are then estimated relative to the reference's."""
+    return {(ref, f) for f in ("bg", "ba", "mg", "ma", "Rga")}
+
+
+def _apply_reference_priors(priors, state: BatchState, ref: str, sensors: set, dtype, device=None) -> set:
+    """Priors relative to the reference IMU set the first sensor's parameter and fix it; returns the
+    {(sensor, field)} they fix."""
+    check_priors(priors, sensors, ref)
+    fixed = set()
+    for p in priors:
+        if p.second == ref:
+            key = (p.first, _PRIOR_FIELD[p.kind])
+            setattr(state.sensor(p.first), key[1], torch.as_tensor(p.value, dtype=dtype, device=device))
+            fixed.add(key)
+    return fixed
+
+
+def _prior_costs(priors, V: BatchState, ref: str) -> list:
+    """eKalibr's soft PR / PP / PT factors (weight 1e4) for priors between two non-reference sensors."""
+    out = []
+    w = pri.PRIOR_WEIGHT
+    dev = V.so3.init.device
+    for p in priors:
+        if p.second == ref:
+            continue
+        a, b = V.sensor(p.first), V.sensor(p.second)
+        name = f"prior {p.kind} {p.first}->{p.second}"
+        if p.kind == "rotation":
+            fn = partial(pri.rotation_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
+            out.append(AutoDiffCost(fn, [a.R, b.R], name=name))
+        elif p.kind == "position":
+            fn = partial(pri.position_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
+            out.append(AutoDiffCost(fn, [b.R, a.p, b.p], name=name))
+        else:
+            fn = partial(pri.time_prior_residual, prior=torch.tensor(float(p.value), dtype=torch.float64, device=dev), w=w)
+            out.append(AutoDiffCost(fn, [a.dt, b.dt], name=name))
+    return out
 
 
 def _camera_position_samples(est_poses, R_br_c, p_br_c):
@@ -345,34 +471,12 @@ def _camera_position_samples(est_poses, R_br_c, p_br_c):
     return t, p
 
 
-def _stats_dict(stats, sigmas=None, noise_scale=None, counts=None) -> dict:
-    """Per group: count, rms (physical units: rad/s, m/s^2, px, where the group's sigma is known), normalised_rms
-    (in units of the *configured* sigma), noise_factor (re-estimation factor, 1 when none), chi2 per dof and the
-    largest residual norm (both in units of the final sigma). ``counts``: independent observations of groups
-    whose residuals are down-weighted for their correlation (asynchronous samples): their rms is per observation."""
-    sigmas, noise_scale, counts = sigmas or {}, noise_scale or {}, counts or {}
-    out = {}
-    for n, s in stats.items():
-        f = noise_scale.get(n, 1.0)
-        c = (s.count / counts[n]) ** 0.5 if counts.get(n) else 1.0
-        out[n] = {"count": s.count, "rms": c * (s.rms * sigmas[n] if n in sigmas else s.rms), "normalised_rms": c * s.rms * f,
-                  "noise_factor": f, "chi2_per_dof": s.chi2_per_dof, "max_norm": s.max_norm}
-    return out
-
-
-_PRIOR_KEY = {"rotation": "R", "position": "p", "time_offset": "dt"}
-MAX_NORMALISED_RMS = 30.0  # a sensor's residuals this many sigma off: diverged, or its noise settings are wrong
-
-
-NOISE_FACTOR_TOLERANCE = 1.2  # re-estimation stops when every group's factor is within [1/1.2, 1.2]
-
-
 def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, counts: dict | None = None,
                   lower: bool = False, scale: dict | None = None) -> dict:
     """{group: factor} by which each noise sigma should be multiplied so that its residuals are 1 sigma RMS,
     from the robust (loss-weighted) chi^2 per degree of freedom; {} when every factor is within
-    ``tolerance`` of 1. Factors are clipped to [1e-2, 1e2] (a wild factor means divergence, reported apart).
-    ``counts``: {group: number of independent observations} where it differs from the residual count
+    ``tolerance`` of 1. Factors are clipped to ``NOISE_FACTOR_CLIP`` (a wild factor means divergence, reported
+    apart). ``counts``: {group: number of independent observations} where it differs from the residual count
     (correlated asynchronous samples, ``calib.correspondences``).
 
     ``lower`` False (the default): a sigma is never brought below its configured value, ``scale[group]`` being
@@ -382,13 +486,13 @@ def noise_factors(stats, sigmas, tolerance: float = NOISE_FACTOR_TOLERANCE, coun
     scale = scale or {}
     for name in sigmas:
         st = stats.get(name)
-        if st is None or st.count * st.dim < 10:
+        if st is None or st.count * st.dim < MIN_NOISE_RESIDUALS:
             continue
         f = (2.0 * st.cost / ((counts or {}).get(name, st.count) * st.dim)) ** 0.5
         if not lower:
             f = max(f, 1.0 / scale.get(name, 1.0))
         if np.isfinite(f) and f > 0:
-            out[name] = float(np.clip(f, 1e-2, 1e2))
+            out[name] = float(np.clip(f, *NOISE_FACTOR_CLIP))
     if all(1.0 / tolerance <= f <= tolerance for f in out.values()):
         return {}
     return out
@@ -405,85 +509,358 @@ def _health_warnings(summaries, stats, sigmas, noise_scale=None, stages=None) ->
         label = f"stage {stages[k]}" + (" (after noise re-estimation)" if stages[k] in stages[:k] else "")
         if not s.success:
             out.append(f"{label} did not converge ({s.termination}: {s.message})")
-        elif s.final_cost > s.initial_cost * (1 + 1e-9):
+        elif s.final_cost > s.initial_cost * (1 + COST_RISE_TOLERANCE):
             out.append(f"{label} ended above its initial cost ({s.initial_cost:.6g} -> {s.final_cost:.6g})")
     for name, st in stats.items():
         if name not in sigmas:
             continue
-        rms = st.rms * noise_scale.get(name, 1.0)
+        f = noise_scale.get(name, 1.0)
+        rms = st.rms * f
         if rms > MAX_NORMALISED_RMS:
             out.append(f"{name}: residual RMS {rms:.3g} sigma (> {MAX_NORMALISED_RMS:g}): the solve diverged or the "
                        f"noise setting of this sensor is far too small; do not trust the result")
-        elif noise_scale.get(name, 1.0) > 3.0 or noise_scale.get(name, 1.0) < 1.0 / 3.0:
+        elif f > NOISE_FACTOR_WARN or f < 1.0 / NOISE_FACTOR_WARN:
             hint = ""
-            if name.startswith("gyro") and noise_scale[name] > 3.0:
+            if name.startswith("gyro") and f > NOISE_FACTOR_WARN:
                 # a smooth spline through fast motion leaves a misfit that looks like gyro noise
                 hint = ("; or the spline knots are too far apart for this motion (stages.batch.knot_dt_s=auto "
                         "chooses them from the gyro misfit)")
-            out.append(f"{name}: the configured noise is off by a factor {noise_scale[name]:.3g} (re-estimated from "
+            out.append(f"{name}: the configured noise is off by a factor {f:.3g} (re-estimated from "
                        f"the residuals); check this sensor's noise settings{hint}")
     return out
+
+
+def _covariance(sol, cfg: CameraImuConfig):
+    """The BatchCovariance of the solution with the configured method."""
+    return batch_covariance(sol, cfg.covariance, cfg.covariance_bin_s, cfg.covariance_bandwidth_s)
 
 
 def _weak_maps(sol, cfg: CameraImuConfig) -> tuple[dict, object]:
     """({"gyro_map <imu>" / "accel_map <imu>": reason} of the free IMU maps the solution does not determine,
     the BatchCovariance it was judged by, or None when the Hessian is singular)."""
-    from ekalibr_torch.calib.observability import covariance_blocks
-    from ekalibr_torch.optim import batch_covariance
-
     try:
-        bc = batch_covariance(sol, cfg.covariance, cfg.covariance_bin_s, cfg.covariance_bandwidth_s)
-    except Exception:  # noqa: BLE001 - a singular Hessian: reported by the final covariance, not here
+        bc = _covariance(sol, cfg)
+    except COVARIANCE_ERRORS:  # a singular Hessian: reported by the final covariance, not here
         return {}, None
     return weak_imu_maps(bc.reported.matrix, covariance_blocks(bc.reported), cfg.observability), bc
 
 
-def _imu_only_held(ref: str) -> set:
-    """What a batch without cameras holds at its initial value: gravity (the position spline absorbs any common
-    acceleration) and the reference IMU's biases and scale maps (absorbed by the splines); the other IMUs' biases
-    and maps are then estimated relative to the reference's."""
-    return {"gravity"} | {(k, ref) for k in ("bg", "ba", "mg", "ma", "Rga")}
+# --------------------------------------------------------------------------------------- batch stages
+def _batch_inputs(rig: RigData, cameras: dict, init: InitialState, cfg: CameraImuConfig, device, dtype,
+                  say) -> tuple[_BatchInputs, Tensor]:
+    """The inputs of every stage and the initial position knots (n, 3) (pipeline §5.9: camera-derived positions
+    and the reference accelerometer, rotation fixed)."""
+    est, res0 = init.estimate, init.result
+    ref = rig.reference_imu
+    imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
+    cam_names = sorted(rig.detections)
+    dev = resolve_device(device, "batch_optimize: device")
+    so3_spline = est.spline.to(dev)
+    grid = (so3_spline.t0_ns, so3_spline.dt_ns, so3_spline.order)
+    sig, data = {}, {}
+    for n in imu_names:
+        imu = rig.imus[n]
+        step = max(1, int(imu.rate_hz // cfg.imu_rate_hz))
+        t, g, a = imu.to_torch(dtype)
+        sl = slice(None, None, step)
+        data[n] = (t[sl].to(dev), g[sl].to(dev), a[sl].to(dev))
+        sig[f"gyro {n}"] = imu.gyro_noise_density * imu.rate_hz ** 0.5
+        sig[f"accel {n}"] = imu.accel_noise_density * imu.rate_hz ** 0.5
+    obs = {c: visual_correspondences(rig.detections[c], cfg.correspondences, cfg.async_step_s, dtype)
+           for c in cam_names}
+    # board-tracking gaps (eKalibr §5.7): observations and IMU factors only inside the segments
+    timeline, seg_t = segment_batch_inputs(rig.detections, res0.extrinsics, data, obs, cfg.segment_max_gap_s,
+                                           cfg.segment_min_length_s)
+    if seg_t is not None:
+        say(f"batch: {len(timeline.segments)} segments of board tracking, gaps "
+            + ", ".join(f"{n:.2f} s at {a:.2f} s" for a, n in timeline.gaps) + "; IMU factors inside the segments only")
+    bias_w, bias_dt = _bias_knots(rig, data, imu_names, cfg, dtype, say)
+    for c in cam_names:
+        sig[f"reprojection {c}"] = cfg.camera_sigma_px
+    # no camera (calib.multi_imu): gravity and the reference IMU's biases/maps are gauge freedoms of the splines
+    held = _imu_only_held(ref) if not cam_names else set()
+    inp = _BatchInputs(rig, cameras, cfg, ref, imu_names, cam_names, dev, dtype, grid, data, obs, sig,
+                       {f"reprojection {c}": o.effective_count for c, o in obs.items() if o.samples_per_circle != 1.0},
+                       timeline, seg_t, bias_w, bias_dt, held, not cam_names)
+    return inp, _init_position_knots(inp, init, so3_spline, say)
 
 
-def _apply_reference_priors(priors, cur: dict, ref: str, sensors: set, dtype, device=None) -> set:
-    """Priors relative to the reference IMU set the first sensor's parameter and fix it; returns the keys."""
-    from ekalibr_torch.calib.priors import check_priors
+def _init_position_knots(inp: _BatchInputs, init: InitialState, so3_spline, say) -> Tensor:
+    """Position knots (n, 3) fitted to the camera-derived positions p_w_br(t_c + dt) and the reference IMU's
+    accelerometer with the rotation spline fixed (pipeline §5.9)."""
+    est, res0 = init.estimate, init.result
+    t0_ns, dt_ns, order = inp.grid
+    so3_fixed = SO3Knots.from_spline(so3_spline, fixed=True)
+    pos0 = RnKnots(torch.zeros(so3_spline.num_knots, 3, dtype=inp.dtype, device=inp.device), t0_ns, dt_ns, order,
+                   name="pos_knots")
+    costs = []
+    for c in inp.cam_names:
+        ex = res0.extrinsics[c]
+        poses = est.poses.get(c) if est.poses else None
+        if poses is None:
+            poses = board_poses(inp.rig.detections[c], inp.cameras[c])
+        pdev = poses.p_w_c.device  # the board poses come from OpenCV (CPU): combine there, then move
+        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s, device=pdev),
+                                            torch.as_tensor(ex.p_br_s, device=pdev))
+        costs.append(PositionCost(torch.as_tensor(t_c).to(inp.device) + int(round(ex.dt_s_to_br * 1e9)), inp.on(p_c),
+                                  pos0, weight=POSITION_INIT_WEIGHT, name=f"position {c}"))
+    if inp.seg_t is not None:
+        costs += gap_bridges([pos0], inp.seg_t)
+    ref = inp.ref
+    t_r, _, a_r = inp.imu_data[ref]
+    costs.append(AccelCost(t_r, a_r - inp.on(res0.imus[ref].accel_bias), so3_fixed, pos0, inp.on(res0.gravity_w),
+                           weight=1.0 / inp.sig[f"accel {ref}"], name="accel init"))
+    costs.append(KnotRegularization(pos0, POSITION_INIT_REGULARIZATION))
+    sol = solve(Problem(costs), config=SolverConfig(**POSITION_INIT_SOLVER))
+    say(f"batch: position spline initialised ({sol.summary.brief()})")
+    return sol[pos0]
 
-    check_priors(priors, sensors, ref)
-    fixed = set()
-    for p in priors:
-        if p.second == ref:
-            key = (_PRIOR_KEY[p.kind], p.first)
-            cur[key] = torch.as_tensor(p.value, dtype=dtype, device=device)
-            fixed.add(key)
-    return fixed
+
+def _bias_knots(rig: RigData, data: dict, imu_names: list, cfg: CameraImuConfig, dtype, say) -> tuple[dict, dict]:
+    """Time-varying biases: ({imu: (N, K) interpolation of its K bias knots}, {imu: knot spacing s}) for the IMUs
+    with ``cfg.bias_knot_dt_s`` > 0 and random-walk densities; the others keep a constant bias (K = 1, eKalibr)."""
+    bias_w, bias_dt = {}, {}
+    for n in imu_names:
+        t_n = data[n][0]
+        r = rig.imus[n]
+        rw_ok = r.gyro_random_walk > 0 and r.accel_random_walk > 0
+        if cfg.bias_knot_dt_s > 0 and not rw_ok:
+            say(f"batch: {n} declares no bias random walk (gyro/accel_random_walk = 0); its biases stay constant")
+        if cfg.bias_knot_dt_s > 0 and rw_ok and t_n.numel() > 1:
+            t_first, t_last = int(t_n[0]), int(t_n[-1])
+            k = bias_knot_count(t_first, t_last, cfg.bias_knot_dt_s)
+            bias_w[n] = bias_interpolation(t_n, t_first, t_last, k).to(dtype)
+            bias_dt[n] = (t_last - t_first) * 1e-9 / (k - 1)
+    return bias_w, bias_dt
 
 
-def _prior_costs(priors, V: dict, ref: str) -> list:
-    """eKalibr's soft PR / PP / PT factors (weight 1e4) for priors between two non-reference sensors."""
-    from functools import partial
+def _initial_state(inp: _BatchInputs, res0: CalibrationResult, so3_knots: Tensor, pos_knots: Tensor) -> BatchState:
+    """The values the first stage starts from (the init's parameters, constant biases repeated per bias knot)."""
+    on = inp.on
+    imus, cams = {}, {}
+    for n in inp.imu_names:
+        e, ic = res0.extrinsics[n], res0.imus[n]
+        nk = inp.bias_w[n].shape[1] if n in inp.bias_w else 1
+        imus[n] = ImuBlock(on(e.R_br_s), on(e.p_br_s), on(float(e.dt_s_to_br)), on(ic.gyro_bias).repeat(nk),
+                           on(ic.accel_bias).repeat(nk), on(ic.gyro_map), on(ic.accel_map), on(ic.R_g_a))
+    for c in inp.cam_names:
+        e = res0.extrinsics[c]
+        cams[c] = CameraBlock(on(e.R_br_s), on(e.p_br_s), on(float(e.dt_s_to_br)))
+    return BatchState(so3_knots.detach().to(inp.dtype), pos_knots.detach(), on(res0.gravity_w), imus, cams)
 
-    from ekalibr_torch.calib import priors as pri
-    from ekalibr_torch.optim import AutoDiffCost
 
-    out = []
-    w = pri.PRIOR_WEIGHT
-    dev = next(iter(V.values())).init.device if V else None
-    for p in priors:
-        if p.second == ref:
-            continue
-        a, b = p.first, p.second
-        name = f"prior {p.kind} {a}->{b}"
-        if p.kind == "rotation":
-            fn = partial(pri.rotation_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
-            out.append(AutoDiffCost(fn, [V[("R", a)], V[("R", b)]], name=name))
-        elif p.kind == "position":
-            fn = partial(pri.position_prior_residual, prior=torch.as_tensor(p.value, dtype=torch.float64, device=dev), w=w)
-            out.append(AutoDiffCost(fn, [V[("R", b)], V[("p", a)], V[("p", b)]], name=name))
-        else:
-            fn = partial(pri.time_prior_residual, prior=torch.tensor(float(p.value), dtype=torch.float64, device=dev), w=w)
-            out.append(AutoDiffCost(fn, [V[("dt", a)], V[("dt", b)]], name=name))
-    return out
+def _stage_variables(inp: _BatchInputs, cur: BatchState, stage: int, frozen_maps: dict) -> BatchState:
+    """The optim variables of one stage, initialised at ``cur``: stage 0 frees the splines, gravity and the
+    cameras; 1 also the IMU extrinsics, offsets and biases; 2 also the IMU maps (and R_g_a when configured)."""
+    cfg, pad = inp.cfg, inp.cfg.time_offset_padding_s
+    t0_ns, dt_ns, order = inp.grid
+    imu_free, map_free = stage >= 1, stage >= 2
+    imus, cams = {}, {}
+    for n in inp.imu_names:
+        v, fix = cur.imus[n], n == inp.ref or not imu_free
+        imus[n] = ImuBlock(
+            SO3Var(v.R, fixed=fix, name=f"R_br_bi {n}"), VectorVar(v.p, fixed=fix, name=f"p_br_bi {n}"),
+            TimeOffsetVar(v.dt, fixed=fix or not cfg.optimize_time_offsets, padding=pad, name=f"dt_bi_to_br {n}"),
+            VectorVar(v.bg, fixed=not imu_free, name=f"gyro_bias {n}"),
+            VectorVar(v.ba, fixed=not imu_free, name=f"accel_bias {n}"),
+            VectorVar(v.mg, fixed=not map_free or f"gyro_map {n}" in frozen_maps, name=f"gyro_map {n}"),
+            VectorVar(v.ma, fixed=not map_free or f"accel_map {n}" in frozen_maps, name=f"accel_map {n}"),
+            SO3Var(v.Rga, fixed=not (map_free and cfg.estimate_gyro_rotation), name=f"R_g_a {n}"))
+    for c in inp.cam_names:
+        v = cur.cameras[c]
+        cams[c] = CameraBlock(SO3Var(v.R, name=f"R_br_cj {c}"), VectorVar(v.p, name=f"p_br_cj {c}"),
+                              TimeOffsetVar(v.dt, fixed=not cfg.optimize_time_offsets, padding=pad,
+                                            name=f"dt_cj_to_br {c}"))
+    V = BatchState(SO3Knots(cur.so3, t0_ns, dt_ns, order, name="so3_knots"),
+                   RnKnots(cur.pos, t0_ns, dt_ns, order, name="pos_knots"),
+                   S2Var(cur.gravity, fixed=inp.hold_gravity, name="gravity"), imus, cams)
+    for sensor, f in inp.held:
+        getattr(V.sensor(sensor), f).fixed = True
+    return V
+
+
+def _stage_costs(inp: _BatchInputs, V: BatchState, stage: int) -> tuple[list, dict]:
+    """(costs, {cost: noise group}) of one stage: gyro and accelerometer factors per IMU (+ bias random walks),
+    reprojection per camera, priors, knot regularisation and the segments' gap bridges."""
+    cfg, sig, dev = inp.cfg, inp.sig, inp.device
+    costs, groups = [], {}
+    for n in inp.imu_names:
+        t, g, a = inp.imu_data[n]
+        bw, b = inp.bias_w.get(n), V.imus[n]
+        gyro = GyroCost(t, g, V.so3, 1.0 / sig[f"gyro {n}"], b.bg, b.mg, b.Rga, b.R, b.dt, bias_weights=bw,
+                        name=f"gyro {n}")
+        accel = AccelCost(t, a, V.so3, V.pos, V.gravity, 1.0 / sig[f"accel {n}"], b.ba, b.ma, b.R, b.p, b.dt,
+                          bias_weights=bw, name=f"accel {n}")
+        costs += [gyro, accel]
+        groups[gyro], groups[accel] = f"gyro {n}", f"accel {n}"
+        if bw is not None and stage >= 1:
+            r = inp.rig.imus[n]
+            costs.append(BiasRandomWalk(b.bg, r.gyro_random_walk, inp.bias_dt[n], name=f"gyro bias walk {n}"))
+            costs.append(BiasRandomWalk(b.ba, r.accel_random_walk, inp.bias_dt[n], name=f"accel bias walk {n}"))
+    for c in inp.cam_names:
+        o, b = inp.obs[c], V.cameras[c]
+        wsc = o.weight_scale.to(dev) if torch.is_tensor(o.weight_scale) else o.weight_scale
+        cost = VisualProjectionCost(o.t_ns.to(dev), o.uv.to(dev), o.points_w.to(dev), V.so3, V.pos,
+                                    projector(inp.cameras[c]), b.R, b.p, b.dt,
+                                    weight=wsc / sig[f"reprojection {c}"], loss=HuberLoss(cfg.huber_px),
+                                    name=f"reprojection {c}")
+        costs.append(cost)
+        groups[cost] = f"reprojection {c}"
+    costs += _prior_costs(cfg.priors, V, inp.ref)
+    costs.append(KnotRegularization(V.so3, cfg.knot_regularization, name="so3 regularisation"))
+    costs.append(KnotRegularization(V.pos, cfg.knot_regularization, name="pos regularisation"))
+    if inp.seg_t is not None:
+        costs += gap_bridges([V.so3, V.pos], inp.seg_t)
+    return costs, groups
+
+
+def _solve_stage(inp: _BatchInputs, V: BatchState, stage: int, say, progress) -> tuple:
+    """(solution, {cost: noise group}) of one stage."""
+    costs, groups = _stage_costs(inp, V, stage)
+    max_it = inp.cfg.max_iterations
+    t_stage = time.perf_counter()
+
+    def tick(it, cost, accepted, sec):
+        say(f"  stage {stage} iteration {it}/{max_it}: cost {cost:.6g} "
+            f"({'accepted' if accepted else 'rejected'}, {sec:.2f} s; {time.perf_counter() - t_stage:.0f} s in stage)")
+
+    sol = solve(Problem(costs), config=SolverConfig(max_iterations=max_it, callback=tick if progress else None))
+    say(f"batch stage {stage}: {sol.summary.brief()}")
+    return sol, groups
+
+
+def _solution_state(sol, V: BatchState) -> BatchState:
+    """The values of every variable of ``V`` at the solution."""
+    def block(b):
+        return type(b)(**{f.name: sol[getattr(b, f.name)] for f in fields(b)})
+
+    return BatchState(sol[V.so3], sol[V.pos], sol[V.gravity], {n: block(b) for n, b in V.imus.items()},
+                      {c: block(b) for c, b in V.cameras.items()})
+
+
+@dataclass
+class _StageRun:
+    """The last stage's solve and what the schedule of stages did."""
+
+    sol: object
+    V: BatchState
+    groups: dict
+    cur: BatchState
+    summaries: list
+    schedule: list
+    rounds: int
+    noise_scale: dict
+    frozen_maps: dict
+    bcov: object  # the covariance the IMU maps were judged by (reused when nothing changed since), or None
+
+
+def _run_stages(inp: _BatchInputs, cur: BatchState, res0: CalibrationResult, say, progress) -> _StageRun:
+    """The cumulative stages, each started from the previous one's values; after the last stage the noise is
+    re-estimated (``cfg.noise_reestimation_rounds``) and weakly observed IMU maps are frozen at their prior, each
+    followed by the last stage again."""
+    cfg, sig = inp.cfg, inp.sig
+    noise_scale = {k: 1.0 for k in sig}  # cumulative re-estimation factors of each group's sigma
+    summaries, frozen_maps = [], {}
+    schedule = list(range(max(1, min(MAX_BATCH_STAGES, cfg.batch_stages))))
+    rounds, i_sched, maps_checked, bcov = 0, 0, False, None
+    sol = V = groups = None
+    while i_sched < len(schedule):
+        stage = schedule[i_sched]
+        i_sched += 1
+        V = _stage_variables(inp, cur, stage, frozen_maps)
+        sol, groups = _solve_stage(inp, V, stage, say, progress)
+        summaries.append(sol.summary)
+        cur = _solution_state(sol, V)
+        last = i_sched == len(schedule)
+        if last and rounds < cfg.noise_reestimation_rounds:
+            factors = noise_factors(group_statistics(sol, groups), sig, counts=inp.eff_counts,
+                                    lower=cfg.noise_reestimation_lower, scale=noise_scale)
+            if factors:
+                rounds += 1
+                for k, f in factors.items():
+                    sig[k] *= f
+                    noise_scale[k] *= f
+                # the last stage frees everything: re-solving it reaches the same point as restarting every stage
+                # from the init (checked on EuRoC imu_april: identical to 1e-3 mm), at a third of the cost
+                schedule.append(stage)
+                say(f"batch: noise re-estimated from the residuals (round {rounds}): "
+                    + ", ".join(f"{k} x{f:.3g}" for k, f in factors.items()) + f"; stage {stage} again")
+        if i_sched == len(schedule) and stage >= 2 and not maps_checked:
+            # weakly observed IMU scale/misalignment maps absorb rotation: freeze them at their prior
+            maps_checked = True
+            weak, bcov = _weak_maps(sol, cfg)
+            if weak:
+                bcov = None
+                frozen_maps.update(weak)
+                for k in weak:
+                    kind, n = k.split(" ", 1)
+                    setattr(cur.imus[n], _MAP_FIELD[kind], inp.on(getattr(res0.imus[n], kind)))
+                schedule.append(stage)
+                say("batch: IMU maps frozen at their prior (weakly observed; rotate and accelerate the rig "
+                    "about all axes to calibrate them): " + ", ".join(f"{k} ({r})" for k, r in weak.items())
+                    + f"; stage {stage} again")
+    return _StageRun(sol, V, groups, cur, summaries, schedule, rounds, noise_scale, frozen_maps, bcov)
+
+
+def _batch_result(inp: _BatchInputs, run: _StageRun, res0: CalibrationResult, bcov, bias_info,
+                  say) -> tuple[CalibrationResult, dict]:
+    """The CalibrationResult of the last stage (values, std devs, residual statistics, diagnostics) and the
+    residual series per group (physical units)."""
+    rig, cur, V, sig = inp.rig, run.cur, run.V, inp.sig
+    cov = None if bcov is None else bcov.reported
+    stats = group_statistics(run.sol, run.groups)
+    warnings = _health_warnings(run.summaries, stats, sig, run.noise_scale, run.schedule)
+    for w in warnings:
+        say(f"batch: WARNING: {w}")
+    ex, imus_out, cams_out = {}, {}, {}
+    for n in inp.imu_names:
+        b, v = cur.imus[n], V.imus[n]
+        ex[n] = Extrinsic(as_numpy(b.R), as_numpy(b.p), float(b.dt), *extrinsic_stddev(cov, v.R, v.p, v.dt))
+        r = rig.imus[n]
+        # a time-varying bias is reported by its time average (the knots are in the diagnostics)
+        imus_out[n] = ImuCalibration(as_numpy(b.bg).reshape(-1, 3).mean(0), as_numpy(b.ba).reshape(-1, 3).mean(0),
+                                     as_numpy(b.mg), as_numpy(b.ma), as_numpy(b.Rga), r.gyro_noise_density,
+                                     r.accel_noise_density, r.gyro_random_walk, r.accel_random_walk, r.rate_hz)
+    for c in inp.cam_names:
+        b, v = cur.cameras[c], V.cameras[c]
+        ex[c] = Extrinsic(as_numpy(b.R), as_numpy(b.p), float(b.dt), *extrinsic_stddev(cov, v.R, v.p, v.dt))
+        cams_out[c] = camera_calibration(inp.cameras[c])
+    diag = dict(res0.diagnostics)
+    diag["batch"] = [{"stage": run.schedule[k], "termination": s.termination, "iterations": s.iterations,
+                      "initial_cost": round(s.initial_cost, 3), "final_cost": round(s.final_cost, 3),
+                      "seconds": round(s.total_time, 3)} for k, s in enumerate(run.summaries)]
+    if warnings:
+        diag["warnings"] = warnings
+    if bias_info is not None:
+        diag["circle_centre_correction"] = bias_info
+    if run.rounds:
+        diag["noise_scale"] = {k: round(v, 4) for k, v in run.noise_scale.items()}
+    if cov is not None and V.gravity in cov.offsets:
+        # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
+        diag["gravity_std_deg"] = (as_numpy(cov.stddev(V.gravity)) * DEG).round(5).tolist()
+    if bcov is not None:
+        diag["covariance"] = bcov.as_dict()
+    if cov is not None:
+        diag["limits"] = [lim.as_dict() for lim in parameter_limits(cov.matrix, covariance_blocks(cov))]
+        verdicts = batch_verdicts(cov, res0, inp.cfg.observability)
+        for line in format_verdicts(verdicts):
+            say(f"batch: {line}")
+        if verdicts:
+            diag["unobservable"] = verdicts
+    if run.frozen_maps:
+        diag["frozen_imu_maps"] = run.frozen_maps
+    if inp.timeline is not None:
+        diag["timeline"] = inp.timeline.as_dict()
+    diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel)
+                          for n in inp.imu_names}
+    if inp.bias_w:
+        diag["bias_knots"] = {n: {"knot_dt_s": round(inp.bias_dt[n], 6),
+                                  "gyro_bias": as_numpy(cur.imus[n].bg).reshape(-1, 3).round(7).tolist(),
+                                  "accel_bias": as_numpy(cur.imus[n].ba).reshape(-1, 3).round(6).tolist()}
+                              for n in inp.bias_w}
+    result = CalibrationResult(inp.ref, ex, cams_out, imus_out, as_numpy(cur.gravity),
+                               residual_summary(stats, sig, run.noise_scale, inp.eff_counts), diag)
+    return result, group_residuals(run.sol, run.groups, sig)
 
 
 def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraImuConfig | None = None,
@@ -500,13 +877,6 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     in scipy/LAPACK on the host (torch has no banded factorisation). The returned CalibrationResult holds
     numpy arrays, the extras' splines live on ``device``.
     """
-    from ekalibr_torch.align import board_poses
-    from ekalibr_torch.optim import (AccelCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization, PositionCost,
-                                     Problem, RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar, VectorVar,
-                                     VisualProjectionCost, batch_covariance, bias_interpolation, bias_knot_count,
-                                     residual_statistics, solve)
-    from ekalibr_torch.spline import RnSpline
-
     cfg = cfg or CameraImuConfig()
     _check_covariance(cfg)
     say = progress or (lambda m: None)
@@ -519,286 +889,25 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
         # slowly with the pose: their mm-level errors do not matter); the init itself is not sensitive to it
         rig, bias_info = debias_rig(rig, cameras, float(cfg.circle_radius_m), est.poses if est.poses else None)
         say("batch: circle-centre correction " + ", ".join(f"{c} {i['rms_px']:.3f} px RMS" for c, i in bias_info.items()))
-    ref = rig.reference_imu
-    imu_names = [ref] + sorted(n for n in rig.imus if n != ref)
-    cam_names = sorted(rig.detections)
-    from ekalibr_torch._device import resolve_device
-
-    dev = resolve_device(device, "batch_optimize: device")
-
-    def on(x):  # numpy / CPU values onto the problem's device and dtype
-        return torch.as_tensor(x, dtype=dtype, device=dev)
-
-    # no camera (calib.multi_imu): gravity and the reference IMU's biases/maps are gauge freedoms of the splines
-    held = _imu_only_held(ref) if not cam_names else set()
-    so3_spline = est.spline.to(dev)
-    t0_ns, dt_ns = so3_spline.t0_ns, so3_spline.dt_ns
-    # position spline initialisation (§5.9): camera-derived positions + reference accelerometer
-    so3_fixed = SO3Knots.from_spline(so3_spline, fixed=True)
-    pos0 = RnKnots(torch.zeros(so3_spline.num_knots, 3, dtype=dtype, device=dev), t0_ns, dt_ns, so3_spline.order,
-                   name="pos_knots")
-    g0 = on(res0.gravity_w)
-    pos_costs = []
-    sig = {}
-    for c in cam_names:
-        ex = res0.extrinsics[c]
-        poses = est.poses.get(c) if est.poses else None
-        if poses is None:
-            poses = board_poses(rig.detections[c], cameras[c])
-        pdev = poses.p_w_c.device  # the board poses come from OpenCV (CPU): combine there, then move
-        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s, device=pdev),
-                                            torch.as_tensor(ex.p_br_s, device=pdev))
-        pos_costs.append(PositionCost(torch.as_tensor(t_c).to(dev) + int(round(ex.dt_s_to_br * 1e9)), on(p_c), pos0, weight=10.0,
-                                      name=f"position {c}"))
-    imu = {n: rig.imus[n] for n in imu_names}
-    step = {n: max(1, int(imu[n].rate_hz // cfg.imu_rate_hz)) for n in imu_names}
-    data = {}
-    for n in imu_names:
-        t, g, a = imu[n].to_torch(dtype)
-        sl = slice(None, None, step[n])
-        data[n] = (t[sl].to(dev), g[sl].to(dev), a[sl].to(dev))
-        sig[f"gyro {n}"] = imu[n].gyro_noise_density * imu[n].rate_hz ** 0.5
-        sig[f"accel {n}"] = imu[n].accel_noise_density * imu[n].rate_hz ** 0.5
-    from ekalibr_torch.calib.correspondences import visual_correspondences
-    from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
-
-    obs = {c: visual_correspondences(rig.detections[c], cfg.correspondences, cfg.async_step_s, dtype)
-           for c in cam_names}
-    # board-tracking gaps (eKalibr §5.7): observations and IMU factors only inside the segments
-    timeline, seg_t = segment_batch_inputs(rig.detections, res0.extrinsics, data, obs, cfg.segment_max_gap_s,
-                                           cfg.segment_min_length_s)
-    eff_counts = {f"reprojection {c}": o.effective_count for c, o in obs.items() if o.samples_per_circle != 1.0}
-    if seg_t is not None:
-        say(f"batch: {len(timeline.segments)} segments of board tracking, gaps "
-            + ", ".join(f"{n:.2f} s at {a:.2f} s" for a, n in timeline.gaps) + "; IMU factors inside the segments only")
-        pos_costs += gap_bridges([pos0], seg_t)
-    t_r, _, a_r = data[ref]
-    ab_ref = on(res0.imus[ref].accel_bias)
-    pos_costs.append(AccelCost(t_r, a_r - ab_ref, so3_fixed, pos0, g0, weight=1.0 / sig[f"accel {ref}"], name="accel init"))
-    pos_costs.append(KnotRegularization(pos0, 1e-3))
-    # a linear least-squares problem (rotation fixed): Levenberg-Marquardt with (almost) no damping takes the
-    # exact Gauss-Newton step. The dogleg's relative regulariser (1e-8 diag H) is not negligible here: the
-    # accelerometer rows make diag H ~1e10 while the modes the accelerometer leaves open (offsets, detection
-    # gaps, the span between frames on fine knot grids) have eigenvalues ~1e2, so 20 dogleg iterations did not
-    # converge on EuRoC with 0.0125 s knots and left the board behind the camera.
-    sol = solve(Problem(pos_costs), config=SolverConfig(strategy="levenberg_marquardt", max_iterations=20,
-                                                        initial_trust_region_radius=1e12))
-    pos_knots = sol[pos0]
-    say(f"batch: position spline initialised ({sol.summary.brief()})")
-
-    # time-varying biases: K knots per IMU over its own samples (K = 1: constant, as eKalibr)
-    bias_w, bias_dt = {}, {}
-    for n in imu_names:
-        t_n = data[n][0]
-        r = rig.imus[n]
-        rw_ok = r.gyro_random_walk > 0 and r.accel_random_walk > 0
-        if cfg.bias_knot_dt_s > 0 and not rw_ok:
-            say(f"batch: {n} declares no bias random walk (gyro/accel_random_walk = 0); its biases stay constant")
-        if cfg.bias_knot_dt_s > 0 and rw_ok and t_n.numel() > 1:
-            t_first, t_last = int(t_n[0]), int(t_n[-1])
-            k = bias_knot_count(t_first, t_last, cfg.bias_knot_dt_s)
-            bias_w[n] = bias_interpolation(t_n, t_first, t_last, k).to(dtype)
-            bias_dt[n] = (t_last - t_first) * 1e-9 / (k - 1)
-    # current values of everything, carried across stages
-    cur = {"so3": so3_spline.knot_quaternions().detach().to(dtype), "pos": pos_knots.detach(), "g": g0}
-    for n in imu_names:
-        e, ic = res0.extrinsics[n], res0.imus[n]
-        cur[("R", n)] = on(e.R_br_s)
-        cur[("p", n)] = on(e.p_br_s)
-        cur[("dt", n)] = on(float(e.dt_s_to_br))
-        nk = bias_w[n].shape[1] if n in bias_w else 1
-        cur[("bg", n)] = on(ic.gyro_bias).repeat(nk)
-        cur[("ba", n)] = on(ic.accel_bias).repeat(nk)
-        cur[("mg", n)] = on(ic.gyro_map)
-        cur[("ma", n)] = on(ic.accel_map)
-        cur[("Rga", n)] = on(ic.R_g_a)
-    for c in cam_names:
-        e = res0.extrinsics[c]
-        cur[("R", c)] = on(e.R_br_s)
-        cur[("p", c)] = on(e.p_br_s)
-        cur[("dt", c)] = on(float(e.dt_s_to_br))
-    fixed_by_prior = _apply_reference_priors(cfg.priors, cur, ref, set(imu_names) | set(cam_names), dtype, dev)
+    inp, pos_knots = _batch_inputs(rig, cameras, init, cfg, device, dtype, say)
+    cur = _initial_state(inp, res0, est.spline.to(inp.device).knot_quaternions(), pos_knots)
+    fixed_by_prior = _apply_reference_priors(cfg.priors, cur, inp.ref, set(inp.imu_names) | set(inp.cam_names),
+                                             dtype, inp.device)
     if fixed_by_prior:
-        say(f"batch: held fixed by priors relative to {ref}: {sorted(f'{k[0]} {k[1]}' for k in fixed_by_prior)}")
-    pad = cfg.time_offset_padding_s
-    for c in cam_names:
-        sig[f"reprojection {c}"] = cfg.camera_sigma_px
-    noise_scale = {k: 1.0 for k in sig}  # cumulative re-estimation factors of each group's sigma
-    summaries = []
-    sol = None
-    n_stages = max(1, min(3, cfg.batch_stages))
-    schedule = list(range(n_stages))
-    rounds = 0
-    i_sched = 0
-    frozen_maps, maps_checked, bcov_checked = {}, False, None
-    while i_sched < len(schedule):
-        stage = schedule[i_sched]
-        i_sched += 1
-        imu_free = stage >= 1
-        map_free = stage >= 2
-        so3 = SO3Knots(cur["so3"], t0_ns, dt_ns, so3_spline.order, name="so3_knots")
-        pos = RnKnots(cur["pos"], t0_ns, dt_ns, so3_spline.order, name="pos_knots")
-        grav = S2Var(cur["g"], fixed="gravity" in held, name="gravity")
-        V = {}
-        for n in imu_names:
-            is_ref = n == ref
-            V[("R", n)] = SO3Var(cur[("R", n)], fixed=is_ref or not imu_free, name=f"R_br_bi {n}")
-            V[("p", n)] = VectorVar(cur[("p", n)], fixed=is_ref or not imu_free, name=f"p_br_bi {n}")
-            V[("dt", n)] = TimeOffsetVar(cur[("dt", n)], fixed=is_ref or not imu_free or not cfg.optimize_time_offsets,
-                                         padding=pad, name=f"dt_bi_to_br {n}")
-            V[("bg", n)] = VectorVar(cur[("bg", n)], fixed=not imu_free, name=f"gyro_bias {n}")
-            V[("ba", n)] = VectorVar(cur[("ba", n)], fixed=not imu_free, name=f"accel_bias {n}")
-            V[("mg", n)] = VectorVar(cur[("mg", n)], fixed=not map_free or f"gyro_map {n}" in frozen_maps,
-                                     name=f"gyro_map {n}")
-            V[("ma", n)] = VectorVar(cur[("ma", n)], fixed=not map_free or f"accel_map {n}" in frozen_maps,
-                                     name=f"accel_map {n}")
-            V[("Rga", n)] = SO3Var(cur[("Rga", n)], fixed=not (map_free and cfg.estimate_gyro_rotation),
-                                   name=f"R_g_a {n}")
-        for c in cam_names:
-            V[("R", c)] = SO3Var(cur[("R", c)], name=f"R_br_cj {c}")
-            V[("p", c)] = VectorVar(cur[("p", c)], name=f"p_br_cj {c}")
-            V[("dt", c)] = TimeOffsetVar(cur[("dt", c)], fixed=not cfg.optimize_time_offsets, padding=pad,
-                                         name=f"dt_cj_to_br {c}")
-        for key in fixed_by_prior | (held - {"gravity"}):
-            V[key].fixed = True
-        costs = []
-        for n in imu_names:
-            t, g, a = data[n]
-            bw = bias_w.get(n)
-            costs.append(GyroCost(t, g, so3, 1.0 / sig[f"gyro {n}"], V[("bg", n)], V[("mg", n)], V[("Rga", n)], V[("R", n)],
-                                  V[("dt", n)], bias_weights=bw, name=f"gyro {n}"))
-            costs.append(AccelCost(t, a, so3, pos, grav, 1.0 / sig[f"accel {n}"], V[("ba", n)], V[("ma", n)],
-                                   V[("R", n)], V[("p", n)], V[("dt", n)], bias_weights=bw, name=f"accel {n}"))
-            if bw is not None and imu_free:
-                r = rig.imus[n]
-                costs.append(BiasRandomWalk(V[("bg", n)], r.gyro_random_walk, bias_dt[n], name=f"gyro bias walk {n}"))
-                costs.append(BiasRandomWalk(V[("ba", n)], r.accel_random_walk, bias_dt[n], name=f"accel bias walk {n}"))
-        for c in cam_names:
-            o = obs[c]
-            wsc = o.weight_scale.to(dev) if torch.is_tensor(o.weight_scale) else o.weight_scale
-            costs.append(VisualProjectionCost(o.t_ns.to(dev), o.uv.to(dev), o.points_w.to(dev), so3, pos,
-                                              _projector(cameras[c]), V[("R", c)],
-                                              V[("p", c)], V[("dt", c)], weight=wsc / sig[f"reprojection {c}"],
-                                              loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}"))
-        costs += _prior_costs(cfg.priors, V, ref)
-        costs.append(KnotRegularization(so3, cfg.knot_regularization, name="so3 regularisation"))
-        costs.append(KnotRegularization(pos, cfg.knot_regularization, name="pos regularisation"))
-        if seg_t is not None:
-            costs += gap_bridges([so3, pos], seg_t)
-        problem = Problem(costs)
-        t_stage = time.perf_counter()
-
-        def tick(it, cost, accepted, sec, stage=stage):
-            say(f"  stage {stage} iteration {it}/{cfg.max_iterations}: cost {cost:.6g} "
-                f"({'accepted' if accepted else 'rejected'}, {sec:.2f} s; {time.perf_counter() - t_stage:.0f} s in stage)")
-
-        sol = solve(problem, config=SolverConfig(max_iterations=cfg.max_iterations, callback=tick if progress else None))
-        summaries.append(sol.summary)
-        say(f"batch stage {stage}: {sol.summary.brief()}")
-        cur["so3"], cur["pos"], cur["g"] = sol[so3], sol[pos], sol[grav]
-        for key, var in V.items():
-            cur[key] = sol[var]
-        if i_sched == len(schedule) and rounds < cfg.noise_reestimation_rounds:
-            factors = noise_factors(residual_statistics(sol), sig, counts=eff_counts,
-                                    lower=cfg.noise_reestimation_lower, scale=noise_scale)
-            if factors:
-                rounds += 1
-                for k, f in factors.items():
-                    sig[k] *= f
-                    noise_scale[k] *= f
-                # the last stage frees everything: re-solving it reaches the same point as restarting every stage
-                # from the init (checked on EuRoC imu_april: identical to 1e-3 mm), at a third of the cost
-                schedule.append(stage)
-                say(f"batch: noise re-estimated from the residuals (round {rounds}): "
-                    + ", ".join(f"{k} x{f:.3g}" for k, f in factors.items()) + f"; stage {stage} again")
-        if i_sched == len(schedule) and map_free and not maps_checked:
-            # weakly observed IMU scale/misalignment maps absorb rotation: freeze them at their prior
-            maps_checked = True
-            weak, bcov_checked = _weak_maps(sol, cfg)
-            if weak:
-                bcov_checked = None
-                frozen_maps.update(weak)
-                for k in weak:
-                    kind, n = k.split(" ", 1)
-                    cur[("mg" if kind == "gyro_map" else "ma", n)] = on(getattr(res0.imus[n], kind))
-                schedule.append(stage)
-                say("batch: IMU maps frozen at their prior (weakly observed; rotate and accelerate the rig "
-                    "about all axes to calibrate them): " + ", ".join(f"{k} ({r})" for k, r in weak.items())
-                    + f"; stage {stage} again")
+        say(f"batch: held fixed by priors relative to {inp.ref}: {sorted(f'{f} {n}' for n, f in fixed_by_prior)}")
+    inp.held |= fixed_by_prior
+    run = _run_stages(inp, cur, res0, say, progress)
     # uncertainty and statistics of the last stage
-    cov, bcov = None, None
+    bcov = None
     try:
-        bcov = bcov_checked or batch_covariance(sol, cfg.covariance, cfg.covariance_bin_s, cfg.covariance_bandwidth_s)
-        cov = bcov.reported
+        bcov = run.bcov or _covariance(run.sol, cfg)
         say("batch: " + bcov.summary())
-    except Exception as exc:  # reported, not fatal: the estimate itself is still valid
+    except COVARIANCE_ERRORS as exc:  # reported, not fatal: the estimate itself is still valid
         say(f"batch: covariance not available ({exc})")
-    stats = residual_statistics(sol)
-    warnings = _health_warnings(summaries, stats, sig, noise_scale, schedule)
-    for w in warnings:
-        say(f"batch: WARNING: {w}")
-    ex, imus_out, cams_out = {}, {}, {}
-    deg = 180.0 / np.pi
-
-    def std(var, scale=1.0):
-        if cov is None or var.fixed or var not in cov.offsets:
-            return None
-        return _np(cov.stddev(var)) * scale
-
-    for n in imu_names:
-        s_r, s_p, s_t = std(V[("R", n)], deg), std(V[("p", n)], 1e3), std(V[("dt", n)], 1e3)
-        ex[n] = Extrinsic(_np(cur[("R", n)]), _np(cur[("p", n)]), float(cur[("dt", n)]), s_r, s_p,
-                          None if s_t is None else float(s_t[0]))
-        r = rig.imus[n]
-        # a time-varying bias is reported by its time average (the knots are in the diagnostics)
-        imus_out[n] = ImuCalibration(_np(cur[("bg", n)]).reshape(-1, 3).mean(0), _np(cur[("ba", n)]).reshape(-1, 3).mean(0), _np(cur[("mg", n)]), _np(cur[("ma", n)]),
-                                     _np(cur[("Rga", n)]), r.gyro_noise_density, r.accel_noise_density, r.gyro_random_walk,
-                                     r.accel_random_walk, r.rate_hz)
-    for c in cam_names:
-        s_r, s_p, s_t = std(V[("R", c)], deg), std(V[("p", c)], 1e3), std(V[("dt", c)], 1e3)
-        ex[c] = Extrinsic(_np(cur[("R", c)]), _np(cur[("p", c)]), float(cur[("dt", c)]), s_r, s_p,
-                          None if s_t is None else float(s_t[0]))
-        cams_out[c] = camera_calibration(cameras[c])
-    diag = dict(res0.diagnostics)
-    diag["batch"] = [{"stage": schedule[k], "termination": s.termination, "iterations": s.iterations, "initial_cost": round(s.initial_cost, 3),
-                      "final_cost": round(s.final_cost, 3), "seconds": round(s.total_time, 3)} for k, s in enumerate(summaries)]
-    if warnings:
-        diag["warnings"] = warnings
-    if bias_info is not None:
-        diag["circle_centre_correction"] = bias_info
-    if rounds:
-        diag["noise_scale"] = {k: round(v, 4) for k, v in noise_scale.items()}
-    if cov is not None and grav in cov.offsets:
-        # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
-        diag["gravity_std_deg"] = (_np(cov.stddev(grav)) * deg).round(5).tolist()
-    if bcov is not None:
-        diag["covariance"] = bcov.as_dict()
-    if cov is not None:
-        diag["limits"] = [lim.as_dict() for lim in parameter_limits(cov.matrix, covariance_blocks(cov))]
-        verdicts = batch_verdicts(cov, res0, cfg.observability)
-        for line in format_verdicts(verdicts):
-            say(f"batch: {line}")
-        if verdicts:
-            diag["unobservable"] = verdicts
-    if frozen_maps:
-        diag["frozen_imu_maps"] = frozen_maps
-    if timeline is not None:
-        diag["timeline"] = timeline.as_dict()
-    diag["excitation"] = {n: imu_excitation(rig.imus[n].t_ns, rig.imus[n].gyro, rig.imus[n].accel) for n in imu_names}
-    if bias_w:
-        diag["bias_knots"] = {n: {"knot_dt_s": round(bias_dt[n], 6),
-                                  "gyro_bias": _np(cur[("bg", n)]).reshape(-1, 3).round(7).tolist(),
-                                  "accel_bias": _np(cur[("ba", n)]).reshape(-1, 3).round(6).tolist()} for n in bias_w}
-    result = CalibrationResult(ref, ex, cams_out, imus_out, _np(cur["g"]), _stats_dict(stats, sig, noise_scale, eff_counts), diag)
-    # residuals for plots, in physical units
-    residuals = {}
-    with torch.no_grad():
-        for cst in sol.problem.costs:
-            if cst.name in sig:
-                r = cst.residual(sol.values) * sig[cst.name]
-                residuals[cst.name] = (cst.t.cpu().numpy(), r.cpu().numpy())
-    extras = {"so3_spline": SO3Knots.to_spline(so3, cur["so3"]), "pos_spline": RnSpline(cur["pos"], t0_ns, dt_ns,
-                                                                                      so3_spline.order),
-              "residuals": residuals, "sigmas": {k: v for k, v in sig.items() if k in residuals},
-              "solution": sol, "covariance": bcov}
-    return BatchOutput(result, extras, summaries)
+    result, residuals = _batch_result(inp, run, res0, bcov, bias_info, say)
+    t0_ns, dt_ns, order = inp.grid
+    extras = {"so3_spline": SO3Knots.to_spline(run.V.so3, run.cur.so3),
+              "pos_spline": RnSpline(run.cur.pos, t0_ns, dt_ns, order),
+              "residuals": residuals, "sigmas": {k: v for k, v in inp.sig.items() if k in residuals},
+              "solution": run.sol, "covariance": bcov}
+    return BatchOutput(result, extras, run.summaries)

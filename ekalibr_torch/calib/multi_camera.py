@@ -35,13 +35,21 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ekalibr_torch.calib.camera_imu import camera_calibration
+from ekalibr_torch.align import board_poses
+from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, CameraBlock, as_numpy, camera_calibration,
+                                               extrinsic_stddev, group_residuals, group_statistics,
+                                               residual_summary)
 from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
 from ekalibr_torch.data import RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError
-from ekalibr_torch.lie import matrix_to_quat, so3_exp, so3_log
-from ekalibr_torch.optim import Cost
+from ekalibr_torch.lie import (matrix_to_quat, quat_conjugate, quat_log, quat_multiply, so3_exp, so3_log,
+                               so3_right_jacobian_inv)
+from ekalibr_torch.optim import (Cost, HuberLoss, KnotRegularization, Linearization, PositionCost, Problem, RnKnots,
+                                 SO3Cost, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar, VectorVar,
+                                 VisualProjectionCost, estimate_covariance, solve)
+from ekalibr_torch.sensors.models import projector
+from ekalibr_torch.spline import RnSpline, SO3Spline
 
 Tensor = torch.Tensor
 _NS = 1_000_000_000
@@ -353,8 +361,6 @@ class _GapBridge(Cost):
     """
 
     def __init__(self, knots, first: Tensor, weight: float, name: str):
-        from ekalibr_torch.optim import SO3Knots
-
         self.knots, self.first, self.name = knots, torch.as_tensor(first, dtype=torch.int64), name
         self.weight = float(weight)
         self.loss = None
@@ -372,9 +378,6 @@ class _GapBridge(Cost):
         return 2
 
     def linearize(self, values, jacobians: bool = True, cache=None):
-        from ekalibr_torch.lie import quat_conjugate, quat_log, quat_multiply, so3_right_jacobian_inv
-        from ekalibr_torch.optim import Linearization
-
         x = values[self.knots]
         a, b = x[self.first], x[self.first + 1]
         e = quat_log(quat_multiply(quat_conjugate(a), b)) if self._so3 else b - a
@@ -398,8 +401,6 @@ def _gap_pairs(t_ns: Tensor, grid: tuple[int, int, int], order: int, weak: float
     weight is below ``weak`` x the median knot weight (inside a gap, or at a gap's edge where only the tail of its
     basis meets data) is weak.
     """
-    from ekalibr_torch.spline import RnSpline
-
     t0, dt_ns, n = grid
     proto = RnSpline(torch.zeros(n, 1, dtype=torch.float64), t0, dt_ns, order)
     t = torch.unique(torch.as_tensor(t_ns, dtype=torch.int64))
@@ -427,10 +428,6 @@ def fit_pose_splines(t_ns: Tensor, R_w_b: Tensor, p_w_b: Tensor, grid: tuple[int
     Returns:
         (SO3Spline, RnSpline, SolveSummary).
     """
-    from ekalibr_torch.optim import KnotRegularization, PositionCost, Problem, RnKnots, SO3Cost, SO3Knots, solve
-    from ekalibr_torch.optim import SolverConfig
-    from ekalibr_torch.spline import RnSpline, SO3Spline
-
     t0, dt_ns, n = grid
     dtype = R_w_b.dtype
     proto = RnSpline(torch.zeros(n, 3, dtype=dtype), t0, dt_ns, order)
@@ -589,17 +586,6 @@ def _absolute_alignment(so3, pos, t_ns: Tensor, R_w_c: Tensor, p_w_c: Tensor) ->
 
 
 # ------------------------------------------------------------------------------------------------ helpers
-def _np(x) -> np.ndarray:
-    return x.detach().cpu().double().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
-
-
-def _projector(model):
-    """Detached projection p_c (M, 3) -> (uv (M, 2), valid (M,)) with the camera's fixed intrinsics."""
-    from ekalibr_torch.sensors.models import projector
-
-    return projector(model)
-
-
 def _poses_in_reference(poses, R_r_c: Tensor, p_r_c: Tensor, dt_s: float):
     """Camera poses mapped to the reference frame: (t on the r clock (int64 ns), R_w_r, p_w_r)."""
     R_w_r = poses.R_w_c @ R_r_c.T
@@ -626,6 +612,140 @@ def _gaps(segments) -> list[tuple[float, float]]:
     return [(b0 * 1e-9, (a1 - b0) * 1e-9) for (_, b0), (a1, _) in zip(segments[:-1], segments[1:])]
 
 
+# ------------------------------------------------------------------------------------------------ steps
+def _poses_and_segments(rig: RigData, cameras: dict, names: list, cfg: MultiCameraConfig, say) -> tuple[dict, dict]:
+    """({camera: PnP board poses}, {camera: its continuous segments [(a_ns, b_ns)]}) (step 2)."""
+    poses, segs = {}, {}
+    for c in names:
+        poses[c] = board_poses(rig.detections[c], cameras[c], min_points=cfg.min_pnp_points)
+        segs[c] = continuous_segments(poses[c].t_ns.numpy(), cfg.segment_max_gap_s, cfg.segment_min_length_s)
+        if not segs[c]:
+            t = poses[c].t_ns.numpy()
+            gaps = np.diff(t) * 1e-9
+            raise UnobservableError(
+                f"camera {c!r}: no continuous stretch of board observations longer than {cfg.segment_min_length_s} s "
+                f"(neighbouring poses < {cfg.segment_max_gap_s} s apart); it has {len(t)} board poses over "
+                f"{(t[-1] - t[0]) * 1e-9:.2f} s, largest gap {gaps.max() if gaps.size else 0.0:.3f} s. Record the "
+                "board continuously for longer (or relax segment_max_gap_s / segment_min_length_s)",
+                {"camera": c, "num_poses": len(t), "span_s": float((t[-1] - t[0]) * 1e-9)})
+        say(f"multi-camera: {c}: {len(poses[c])} board poses, {len(segs[c])} segment(s) "
+            f"{sum(b - a for a, b in segs[c]) * 1e-9:.2f} s")
+    return poses, segs
+
+
+def _handeye_extrinsics(poses: dict, segs: dict, ref: str, others: list, so3, pos, cfg: MultiCameraConfig,
+                        say) -> tuple[dict, dict]:
+    """({camera: CameraBlock(R_cr_cj, p_cr_cj, dt_cj_to_cr)}, {camera: hand-eye diagnostics}) of the other
+    cameras against the reference camera's splines (step 4)."""
+    pad = float(cfg.time_offset_padding_s)
+    pad_ns = int(round(pad * _NS))
+    step = int(cfg.handeye_pair_step)
+    out, handeye = {}, {}
+    for c in others:
+        pc = poses[c]
+        t = pc.t_ns.numpy()
+        i = np.arange(max(len(t) - step, 0))
+        j = i + step
+        own = _segment_id(t, segs[c])
+        in_ref = _segment_id(t, segs[ref], pad_ns)
+        ok = (own[i] >= 0) & (own[i] == own[j]) & (in_ref[i] >= 0) & (in_ref[i] == in_ref[j])
+        i, j = torch.as_tensor(i[ok]), torch.as_tensor(j[ok])
+        if int(i.shape[0]) < cfg.min_handeye_pairs:
+            raise UnobservableError(
+                f"camera {c!r}: only {int(i.shape[0])} hand-eye pose pairs (i, i+{step}) inside one of its own "
+                f"segments and one of the reference camera {ref!r}'s segments (need >= {cfg.min_handeye_pairs}); "
+                "the cameras must see the board at the same time for long enough",
+                {"camera": c, "num_pairs": int(i.shape[0])})
+        sel = torch.as_tensor(_inside(t, segs[ref], pad_ns))
+        R0, p0 = _absolute_alignment(so3, pos, pc.t_ns[sel], pc.R_w_c[sel], pc.p_w_c[sel])
+        Ra, Rb = pc.R_w_c[i], pc.R_w_c[j]
+        R_c_rel = Ra.transpose(-1, -2) @ Rb
+        p_c_rel = (Ra.transpose(-1, -2) @ (pc.p_w_c[j] - pc.p_w_c[i])[..., None])[..., 0]
+        R, p, dt, hd = handeye_se3(so3, pos, pc.t_ns[i], pc.t_ns[j], R_c_rel, p_c_rel, R0, p0, 0.0, (-pad, pad),
+                                   cfg.optimize_time_offsets, cfg.handeye_iterations)
+        hd["start_to_result_deg"] = float(so3_log(R0.T @ R).norm()) * 180 / np.pi
+        out[c] = CameraBlock(R, p, dt)
+        handeye[c] = hd
+        say(f"multi-camera: hand-eye {c}: {hd['num_pairs']} pairs, rms {hd['rms_rot_deg']:.3f} deg "
+            f"{hd['rms_trans_mm']:.2f} mm, dt {dt * 1e3:+.3f} ms")
+    return out, handeye
+
+
+def _extrinsics_from(initial: CalibrationResult, ref: str, others: list, dtype) -> dict:
+    """{camera: CameraBlock} of the other cameras from a previous estimate, relative to ``ref``."""
+    out = {}
+    rel = relative_to(initial, ref)
+    for c in others:
+        e = rel.extrinsics.get(c)
+        if e is None:
+            raise ConfigError(f"calibrate_multi_camera(initial=...): the initial estimate has no extrinsics for {c!r}")
+        out[c] = CameraBlock(torch.as_tensor(e.R_br_s, dtype=dtype), torch.as_tensor(e.p_br_s, dtype=dtype),
+                             float(e.dt_s_to_br))
+    return out
+
+
+def _refit_splines(poses: dict, segs: dict, names: list, ext: dict, hull: tuple[int, int], cfg: MultiCameraConfig,
+                   order: int):
+    """(SO3Spline, RnSpline, fit diagnostics, union of the segments on the reference clock): the splines refitted
+    to every camera's poses mapped into the reference frame with the current extrinsics (step 5)."""
+    t_all, R_all, p_all, mapped = [], [], [], []
+    for c in names:
+        pc, e = poses[c], ext[c]
+        keep = torch.as_tensor(_inside(pc.t_ns.numpy(), segs[c]))
+        t_r, R_r, p_r = _poses_in_reference(pc.select(keep), e.R, e.p, e.dt)
+        t_all.append(t_r)
+        R_all.append(R_r)
+        p_all.append(p_r)
+        shift = int(round(e.dt * _NS))
+        mapped += [(a + shift, b + shift) for a, b in segs[c]]
+    union = merge_segments(mapped, cfg.segment_max_gap_s)
+    order_t = torch.argsort(torch.cat(t_all), stable=True)
+    so3, pos, d1 = _rough_and_fine(torch.cat(t_all)[order_t], torch.cat(R_all)[order_t], torch.cat(p_all)[order_t],
+                                   union, hull, cfg, order)
+    return so3, pos, d1, union
+
+
+def _bundle_adjustment(rig: RigData, cameras: dict, names: list, ref: str, segs: dict, ext: dict, so3, pos,
+                       cfg: MultiCameraConfig, order: int, say):
+    """(solution, {camera: CameraBlock of variables}, {cost: group}, {group: sigma px}, {camera: observation
+    counts}, knot variables (so3, pos), number of gap-bridge knot pairs) of step 6: continuous-time reprojection
+    of every camera (reference fixed) + knot regularisation over both splines and the other cameras' R/p/dt."""
+    dtype = torch.float64
+    pad = float(cfg.time_offset_padding_s)
+    so3_v = SO3Knots.from_spline(so3, name="so3_knots")
+    pos_v = RnKnots.from_spline(pos, name="pos_knots")
+    V, costs, groups, sig, n_obs = {}, [], {}, {}, {}
+    for c in names:
+        is_ref = c == ref
+        e = ext[c]
+        V[c] = CameraBlock(SO3Var(e.R, fixed=is_ref, name=f"R_cr_cj {c}"), VectorVar(e.p, fixed=is_ref, name=f"p_cr_cj {c}"),
+                           None if is_ref else TimeOffsetVar(torch.tensor(e.dt, dtype=dtype),
+                                                             fixed=not cfg.optimize_time_offsets, padding=pad,
+                                                             name=f"dt_cj_to_cr {c}"))
+        _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
+        keep = torch.as_tensor(_inside(t_obs.numpy(), segs[c]))
+        cost = VisualProjectionCost(t_obs[keep], uv[keep], pts[keep], so3_v, pos_v, projector(cameras[c]),
+                                    V[c].R, V[c].p, V[c].dt, weight=1.0 / cfg.camera_sigma_px,
+                                    loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}")
+        n_obs[c] = {"used": cost.num_residuals, "outside_segments": int((~keep).sum()),
+                    "outside_spline": int(cost.num_dropped)}
+        costs.append(cost)
+        groups[cost] = cost.name
+        sig[cost.name] = cfg.camera_sigma_px
+    if cfg.knot_regularization > 0:
+        costs.append(KnotRegularization(so3_v, cfg.knot_regularization, name="so3 regularisation"))
+        costs.append(KnotRegularization(pos_v, cfg.knot_regularization, name="pos regularisation"))
+    # knots without observations (gaps between segments): tied to their neighbours
+    t_used = torch.cat([cst.t if c == ref else cst.t + int(round(ext[c].dt * _NS)) for c, cst in zip(names, costs)])
+    gaps = _gap_pairs(t_used, (so3_v.t0_ns, so3_v.dt_ns, so3_v.num_knots), order)
+    if cfg.gap_bridge_weight > 0 and gaps.numel():
+        costs += [_GapBridge(so3_v, gaps, cfg.gap_bridge_weight, "so3 gap bridge"),
+                  _GapBridge(pos_v, gaps, cfg.gap_bridge_weight, "pos gap bridge")]
+    sol = solve(Problem(costs), config=SolverConfig(max_iterations=cfg.max_iterations))
+    say(f"multi-camera: bundle adjustment: {sol.summary.brief()}")
+    return sol, V, groups, sig, n_obs, (so3_v, pos_v), int(gaps.numel())
+
+
 # ------------------------------------------------------------------------------------------------ main
 def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfig | None = None, progress=None,
                            initial: CalibrationResult | None = None) -> MultiCameraResult:
@@ -647,40 +767,18 @@ def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfi
         UnobservableError: a camera without a continuous segment (too little data / only short bursts), or
             without enough hand-eye pose pairs overlapping the reference camera's segments.
     """
-    from ekalibr_torch.align import board_poses
-    from ekalibr_torch.optim import (HuberLoss, KnotRegularization, Problem, RnKnots, SO3Knots, SO3Var,
-                                     SolverConfig, TimeOffsetVar, VectorVar, VisualProjectionCost,
-                                     estimate_covariance, residual_statistics, solve)
-
     cfg = config or MultiCameraConfig()
     say = progress or (lambda m: None)
     t_start = time.perf_counter()
     timings: dict = {}
     names = _check_inputs(rig, cameras, cfg)
     dtype = torch.float64
-    order = 4
-    pad = float(cfg.time_offset_padding_s)
-    pad_ns = int(round(pad * _NS))
+    order = 4  # cubic B-splines, as eKalibr
 
-    # ----------------------------------------------------------------------- poses and segments
-    poses, segs = {}, {}
-    for c in names:
-        poses[c] = board_poses(rig.detections[c], cameras[c], min_points=cfg.min_pnp_points)
-        segs[c] = continuous_segments(poses[c].t_ns.numpy(), cfg.segment_max_gap_s, cfg.segment_min_length_s)
-        if not segs[c]:
-            t = poses[c].t_ns.numpy()
-            gaps = np.diff(t) * 1e-9
-            raise UnobservableError(
-                f"camera {c!r}: no continuous stretch of board observations longer than {cfg.segment_min_length_s} s "
-                f"(neighbouring poses < {cfg.segment_max_gap_s} s apart); it has {len(t)} board poses over "
-                f"{(t[-1] - t[0]) * 1e-9:.2f} s, largest gap {gaps.max() if gaps.size else 0.0:.3f} s. Record the "
-                "board continuously for longer (or relax segment_max_gap_s / segment_min_length_s)",
-                {"camera": c, "num_poses": len(t), "span_s": float((t[-1] - t[0]) * 1e-9)})
-        say(f"multi-camera: {c}: {len(poses[c])} board poses, {len(segs[c])} segment(s) "
-            f"{sum(b - a for a, b in segs[c]) * 1e-9:.2f} s")
+    poses, segs = _poses_and_segments(rig, cameras, names, cfg, say)
     timings["poses_s"] = time.perf_counter() - t_start
 
-    # ----------------------------------------------------------------------- reference camera
+    # reference camera
     if initial is not None:
         ref = _reference_of(initial, names)
         _, total = choose_reference_camera(segs, ref)
@@ -696,17 +794,14 @@ def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfi
                                    "gaps_s": [(round(a, 4), round(g, 4)) for a, g in _gaps(s)]}
                                for c, s in segs.items()}}
 
-    # ----------------------------------------------------------------------- splines from the reference camera
-    # Every spline covers the reference camera's hull (its first to last segment), where its observations hold
-    # the end knots; the other cameras' observations within the offset padding of the ends are dropped by the
-    # costs, so a hull extended to them would leave end knots without data (see _span_grid).
+    # splines from the reference camera, then every other camera's extrinsics. Every spline covers the reference
+    # camera's hull (its first to last segment), where its observations hold the end knots; the other cameras'
+    # observations within the offset padding of the ends are dropped by the costs, so a hull extended to them
+    # would leave end knots without data (see _span_grid).
     t1 = time.perf_counter()
     hull = (segs[ref][0][0], segs[ref][-1][1])
     diag["spline_span_s"] = [round(hull[0] * 1e-9, 4), round(hull[1] * 1e-9, 4)]
-    R_cr_cj = {ref: torch.eye(3, dtype=dtype)}
-    p_cr_cj = {ref: torch.zeros(3, dtype=dtype)}
-    dt_cj_to_cr = {ref: 0.0}
-    handeye = {}
+    ext = {ref: CameraBlock(torch.eye(3, dtype=dtype), torch.zeros(3, dtype=dtype), 0.0)}
     if initial is None:
         pr = poses[ref]
         keep = torch.as_tensor(_inside(pr.t_ns.numpy(), segs[ref]))
@@ -714,59 +809,11 @@ def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfi
         diag["spline_init"] = d0
         say(f"multi-camera: splines from {ref!r}: {d0['fine_knots']} knots, pose fit rms {d0['pose_rms_deg']:.3f} deg "
             f"{d0['pose_rms_mm']:.2f} mm")
-        # ------------------------------------------------------------------- hand-eye of the other cameras
-        step = int(cfg.handeye_pair_step)
-        for c in others:
-            pc = poses[c]
-            t = pc.t_ns.numpy()
-            i = np.arange(max(len(t) - step, 0))
-            j = i + step
-            own = _segment_id(t, segs[c])
-            in_ref = _segment_id(t, segs[ref], pad_ns)
-            ok = (own[i] >= 0) & (own[i] == own[j]) & (in_ref[i] >= 0) & (in_ref[i] == in_ref[j])
-            i, j = torch.as_tensor(i[ok]), torch.as_tensor(j[ok])
-            if int(i.shape[0]) < cfg.min_handeye_pairs:
-                raise UnobservableError(
-                    f"camera {c!r}: only {int(i.shape[0])} hand-eye pose pairs (i, i+{step}) inside one of its own "
-                    f"segments and one of the reference camera {ref!r}'s segments (need >= {cfg.min_handeye_pairs}); "
-                    "the cameras must see the board at the same time for long enough",
-                    {"camera": c, "num_pairs": int(i.shape[0])})
-            sel = torch.as_tensor(_inside(t, segs[ref], pad_ns))
-            R0, p0 = _absolute_alignment(so3, pos, pc.t_ns[sel], pc.R_w_c[sel], pc.p_w_c[sel])
-            Ra, Rb = pc.R_w_c[i], pc.R_w_c[j]
-            R_c_rel = Ra.transpose(-1, -2) @ Rb
-            p_c_rel = (Ra.transpose(-1, -2) @ (pc.p_w_c[j] - pc.p_w_c[i])[..., None])[..., 0]
-            R, p, dt, hd = handeye_se3(so3, pos, pc.t_ns[i], pc.t_ns[j], R_c_rel, p_c_rel, R0, p0, 0.0, (-pad, pad),
-                                       cfg.optimize_time_offsets, cfg.handeye_iterations)
-            hd["start_to_result_deg"] = float(so3_log(R0.T @ R).norm()) * 180 / np.pi
-            R_cr_cj[c], p_cr_cj[c], dt_cj_to_cr[c] = R, p, dt
-            handeye[c] = hd
-            say(f"multi-camera: hand-eye {c}: {hd['num_pairs']} pairs, rms {hd['rms_rot_deg']:.3f} deg "
-                f"{hd['rms_trans_mm']:.2f} mm, dt {dt * 1e3:+.3f} ms")
-        diag["handeye"] = handeye
+        other_ext, diag["handeye"] = _handeye_extrinsics(poses, segs, ref, others, so3, pos, cfg, say)
     else:
-        for c in others:
-            e = relative_to(initial, ref).extrinsics.get(c)
-            if e is None:
-                raise ConfigError(f"calibrate_multi_camera(initial=...): the initial estimate has no extrinsics "
-                                  f"for {c!r}")
-            R_cr_cj[c], p_cr_cj[c] = torch.as_tensor(e.R_br_s, dtype=dtype), torch.as_tensor(e.p_br_s, dtype=dtype)
-            dt_cj_to_cr[c] = float(e.dt_s_to_br)
-    # ----------------------------------------------------------------------- splines from every camera
-    t_all, R_all, p_all, mapped = [], [], [], []
-    for c in names:
-        pc = poses[c]
-        keep = torch.as_tensor(_inside(pc.t_ns.numpy(), segs[c]))
-        t_r, R_r, p_r = _poses_in_reference(pc.select(keep), R_cr_cj[c], p_cr_cj[c], dt_cj_to_cr[c])
-        t_all.append(t_r)
-        R_all.append(R_r)
-        p_all.append(p_r)
-        shift = int(round(dt_cj_to_cr[c] * _NS))
-        mapped += [(a + shift, b + shift) for a, b in segs[c]]
-    union = merge_segments(mapped, cfg.segment_max_gap_s)
-    order_t = torch.argsort(torch.cat(t_all), stable=True)
-    so3, pos, d1 = _rough_and_fine(torch.cat(t_all)[order_t], torch.cat(R_all)[order_t], torch.cat(p_all)[order_t],
-                                   union, hull, cfg, order)
+        other_ext = _extrinsics_from(initial, ref, others, dtype)
+    ext.update(other_ext)
+    so3, pos, d1, union = _refit_splines(poses, segs, names, ext, hull, cfg, order)
     diag["spline_refit"] = d1
     diag["union_segments"] = {"count": len(union), "total_s": round(sum(b - a for a, b in union) * 1e-9, 4),
                               "gaps_s": [(round(a, 4), round(g, 4)) for a, g in _gaps(union)]}
@@ -775,96 +822,44 @@ def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfi
         f"{d1['pose_rms_mm']:.2f} mm ({timings['init_s']:.2f} s)")
     cams_out = {c: camera_calibration(cameras[c]) for c in names}
 
-    def make_result(R, p, dt, std=None, stats=None, extra_diag=None, cls=CalibrationResult, **kw):
+    def make_result(blocks, std=None, stats=None, extra_diag=None, cls=CalibrationResult, **kw):
         ex = {}
         for c in names:
-            s = (std or {}).get(c, (None, None, None))
-            ex[c] = Extrinsic(_np(R[c]), _np(p[c]), float(dt[c]), *s)
+            b = blocks[c]
+            ex[c] = Extrinsic(as_numpy(b.R), as_numpy(b.p), float(b.dt), *(std or {}).get(c, (None, None, None)))
         d = dict(diag)
         d.update(extra_diag or {})
         return cls(ref, ex, dict(cams_out), {}, None, stats or {}, d, **kw)
 
-    init_result = make_result(R_cr_cj, p_cr_cj, dt_cj_to_cr)
+    init_result = make_result(ext)
     extras = {"so3_spline": so3, "pos_spline": pos, "poses": poses, "segments": segs}
     if not cfg.bundle_adjustment:
         timings["total_s"] = time.perf_counter() - t_start
         diag["timings_s"] = {k: round(v, 3) for k, v in timings.items()}
-        return make_result(R_cr_cj, p_cr_cj, dt_cj_to_cr, cls=MultiCameraResult, initial=init_result, extras=extras)
+        return make_result(ext, cls=MultiCameraResult, initial=init_result, extras=extras)
 
-    # ----------------------------------------------------------------------- bundle adjustment
     t2 = time.perf_counter()
-    so3_v = SO3Knots.from_spline(so3, name="so3_knots")
-    pos_v = RnKnots.from_spline(pos, name="pos_knots")
-    V = {}
-    costs = []
-    sig = {}
-    n_obs = {}
-    for c in names:
-        is_ref = c == ref
-        V[("R", c)] = SO3Var(R_cr_cj[c], fixed=is_ref, name=f"R_cr_cj {c}")
-        V[("p", c)] = VectorVar(p_cr_cj[c], fixed=is_ref, name=f"p_cr_cj {c}")
-        V[("dt", c)] = None if is_ref else TimeOffsetVar(
-            torch.tensor(dt_cj_to_cr[c], dtype=dtype), fixed=not cfg.optimize_time_offsets, padding=pad,
-            name=f"dt_cj_to_cr {c}")
-        _, t_obs, _, uv, pts = rig.detections[c].flat(dtype)
-        keep = torch.as_tensor(_inside(t_obs.numpy(), segs[c]))
-        cost = VisualProjectionCost(t_obs[keep], uv[keep], pts[keep], so3_v, pos_v, _projector(cameras[c]),
-                                    V[("R", c)], V[("p", c)], V[("dt", c)], weight=1.0 / cfg.camera_sigma_px,
-                                    loss=HuberLoss(cfg.huber_px), name=f"reprojection {c}")
-        n_obs[c] = {"used": cost.num_residuals, "outside_segments": int((~keep).sum()),
-                    "outside_spline": int(cost.num_dropped)}
-        costs.append(cost)
-        sig[cost.name] = cfg.camera_sigma_px
-    if cfg.knot_regularization > 0:
-        costs.append(KnotRegularization(so3_v, cfg.knot_regularization, name="so3 regularisation"))
-        costs.append(KnotRegularization(pos_v, cfg.knot_regularization, name="pos regularisation"))
-    # knots without observations (gaps between segments): tied to their neighbours
-    t_used = torch.cat([cst.t if c == ref else cst.t + int(round(dt_cj_to_cr[c] * _NS))
-                        for c, cst in zip(names, costs)])
-    gaps = _gap_pairs(t_used, (so3_v.t0_ns, so3_v.dt_ns, so3_v.num_knots), order)
-    if cfg.gap_bridge_weight > 0 and gaps.numel():
-        costs += [_GapBridge(so3_v, gaps, cfg.gap_bridge_weight, "so3 gap bridge"),
-                  _GapBridge(pos_v, gaps, cfg.gap_bridge_weight, "pos gap bridge")]
-    sol = solve(Problem(costs), config=SolverConfig(max_iterations=cfg.max_iterations))
-    say(f"multi-camera: bundle adjustment: {sol.summary.brief()}")
-    R_cr_cj_ba = {c: sol[V[("R", c)]] for c in names}
-    p_cr_cj_ba = {c: sol[V[("p", c)]] for c in names}
-    dt_cj_to_cr_ba = {c: (0.0 if V[("dt", c)] is None else float(sol[V[("dt", c)]])) for c in names}
+    sol, V, groups, sig, n_obs, (so3_v, pos_v), n_gaps = _bundle_adjustment(rig, cameras, names, ref, segs, ext, so3,
+                                                                           pos, cfg, order, say)
+    ba = {c: CameraBlock(sol[V[c].R], sol[V[c].p], 0.0 if V[c].dt is None else float(sol[V[c].dt])) for c in names}
     cov = None
     try:
         cov = estimate_covariance(sol, scale_by_residual_variance=cfg.covariance_from_residuals)
-    except UnobservableError as exc:  # reported, not fatal: the estimate itself is still valid
+    except COVARIANCE_ERRORS as exc:  # reported, not fatal: the estimate itself is still valid
         say(f"multi-camera: covariance not available ({exc})")
-    deg = 180.0 / np.pi
-
-    def std(var, scale):
-        if cov is None or var is None or var.fixed or var not in cov.offsets:
-            return None
-        return _np(cov.stddev(var)) * scale
-
-    stds = {}
-    for c in others:
-        s_t = std(V[("dt", c)], 1e3)
-        stds[c] = (std(V[("R", c)], deg), std(V[("p", c)], 1e3), None if s_t is None else float(s_t[0]))
-    stats = {}
-    for n, s in residual_statistics(sol).items():
-        stats[n] = {"count": s.count, "rms": s.rms * sig.get(n, 1.0), "normalised_rms": s.rms,
-                    "chi2_per_dof": s.chi2_per_dof, "max_norm": s.max_norm}
-    residuals = {}
-    with torch.no_grad():
-        for cst in sol.problem.costs:
-            if cst.name in sig:
-                residuals[cst.name] = (cst.t.cpu().numpy(), (cst.residual(sol.values) * sig[cst.name]).cpu().numpy())
-    so3_f, pos_f = so3_v.to_spline(sol[so3_v]), pos_v.to_spline(sol[pos_v])
-    extras.update({"so3_spline": so3_f, "pos_spline": pos_f, "residuals": residuals, "sigmas": dict(sig)})
+    stds = {c: extrinsic_stddev(cov, V[c].R, V[c].p, V[c].dt) for c in others}
+    stats = residual_summary(group_statistics(sol, groups), sig)
+    residuals = group_residuals(sol, groups, sig)
+    extras.update({"so3_spline": so3_v.to_spline(sol[so3_v]), "pos_spline": pos_v.to_spline(sol[pos_v]),
+                   "residuals": residuals, "sigmas": dict(sig)})
     timings["batch_s"] = time.perf_counter() - t2
     timings["total_s"] = time.perf_counter() - t_start
     s = sol.summary
-    extra = {"observations": n_obs, "gap_bridge_knot_pairs": int(gaps.numel()),
+    extra = {"observations": n_obs, "gap_bridge_knot_pairs": n_gaps,
              "batch": {"termination": s.termination, "iterations": s.iterations,
                        "initial_cost": round(s.initial_cost, 3), "final_cost": round(s.final_cost, 3),
                        "seconds": round(s.total_time, 3)},
              "covariance_scale": None if cov is None else round(float(cov.scale), 6),
              "timings_s": {k: round(v, 3) for k, v in timings.items()}}
-    return make_result(R_cr_cj_ba, p_cr_cj_ba, dt_cj_to_cr_ba, stds, stats, extra, cls=MultiCameraResult,
-                       initial=init_result, extras=extras, summaries=[s])
+    return make_result(ba, stds, stats, extra, cls=MultiCameraResult, initial=init_result, extras=extras,
+                       summaries=[s])
