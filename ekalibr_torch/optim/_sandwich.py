@@ -119,8 +119,10 @@ def _seconds(t: Tensor) -> np.ndarray:
     return (t.double() * 1e-9).numpy() if t.dtype == torch.int64 else t.double().numpy()
 
 
-def _reduced_scores(problem, values, fac: Factorization, bin_s: float):
-    """(bin scores (n_bins, nb), bin centres [s] (n_bins,), model information of untimed costs (nb, nb))."""
+def _reduced_scores(problem, values, fac: Factorization, bin_s: float, factored: bool = True):
+    """(bin scores (n_bins, nb), bin centres [s] (n_bins,), model information of untimed costs (nb, nb)).
+    ``factored``: take the knot gradients of costs that offer them per group (``KnotFactor``: one camera frame
+    per group) rather than per residual (the same sums, grouped)."""
     import scipy.sparse as sp
 
     from ekalibr_torch.optim._generic_costs import KnotRegularization
@@ -140,7 +142,7 @@ def _reduced_scores(problem, values, fac: Factorization, bin_s: float):
         for c in problem.costs:
             if isinstance(c, KnotRegularization) or not c.num_residuals:
                 continue
-            lin = c.linearize(values)
+            lin = c.linearize(values, cache={"factored": factored})
             r = lin.residual
             _, sw = irls_weights(c.loss, r)
             w2 = (sw * sw)[:, None]  # score = J^T rho' r
@@ -159,8 +161,28 @@ def _reduced_scores(problem, values, fac: Factorization, bin_s: float):
                 local = np.zeros((n_bins, s_b.shape[1]))
                 np.add.at(local, b, s_b)
                 gb[:, bcols.cpu().numpy()] += local
+            if not nb:
+                continue
+            kf = lin.knot_factor
+            if kf is not None:
+                # factored knot Jacobians (KnotFactor): a group's residuals share one stamp, hence one bin; its knot
+                # gradient is M_g^T sum_n K_n^T (rho' r)_n
+                kv = sorted((v for v in c.knot_vars() if not v.fixed), key=lambda v: problem.knot_offset[v])
+                base = problem._knot_base(c, kv)
+                grp = kf.slots // kf.group_size
+                m_g = torch.cat([kf.M[v] for v in kv], dim=3).flatten(2)  # (G, q, L)
+                kr = torch.zeros(m_g.shape[0], kf.K.shape[-1], dtype=r.dtype, device=r.device)
+                kr.index_add_(0, grp, torch.einsum("nmq,nm->nq", kf.K, r * w2))
+                gk = torch.einsum("gql,gq->gl", m_g, kr).cpu().numpy()
+                b_g = np.zeros(m_g.shape[0], dtype=np.int64)
+                b_g[grp.cpu().numpy()] = b
+                col = kf.first_knot.cpu().numpy()[:, None] * problem.P + base.cpu().numpy()[None, :]
+                rows.append(np.repeat(b_g, base.shape[0]))
+                cols.append(col.reshape(-1))
+                vals.append(gk.reshape(-1))
+                continue
             jk, base = problem._knot_jacobian(c, lin)
-            if jk is None or not nb:
+            if jk is None:
                 continue
             m, pc, win, n = jk.shape
             # per-residual knot gradient (N, W, P_c), w-major like ``base``

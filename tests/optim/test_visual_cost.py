@@ -97,3 +97,24 @@ def test_factored_normal_equations_equal_dense_jacobian(setup, fixed):
     ne, _, _ = prob.linearize(vals)
     np.testing.assert_allclose(ne.dense().numpy(), (jw.T @ jw).numpy(), rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(ne.gradient().numpy(), (jw.T @ rw).numpy(), rtol=1e-10, atol=1e-9)
+
+
+def test_factored_sandwich_scores_equal_per_residual_scores(setup):
+    """The sandwich covariance's binned scores from the per-frame knot factor equal the per-residual ones."""
+    from ekalibr_torch.optim import HuberLoss, KnotRegularization
+    from ekalibr_torch.optim._linear import Factorization
+    from ekalibr_torch.optim._sandwich import _reduced_scores
+
+    so3, pos, cam, R_br_c, p_br_c, t, pts, uv = setup
+    t = t[:10].repeat_interleave(4)[: t.shape[0]]
+    cost, vars_ = _cost((so3, pos, cam, R_br_c, p_br_c, t, pts, uv))
+    cost.loss = HuberLoss(1.0)
+    prob = Problem([cost, KnotRegularization(vars_[0], 1.0), KnotRegularization(vars_[1], 1.0)])
+    vals = Values({v: v.init for v in vars_})
+    fac = Factorization(prob.linearize(vals)[0])
+    g_f, c_f, i_f = _reduced_scores(prob, vals, fac, 0.1, factored=True)
+    g_r, c_r, i_r = _reduced_scores(prob, vals, fac, 0.1, factored=False)
+    assert g_f.shape == g_r.shape and g_f.shape[0] > 1
+    np.testing.assert_allclose(g_f, g_r, rtol=1e-9, atol=1e-9 * np.abs(g_r).max())
+    np.testing.assert_array_equal(c_f, c_r)
+    np.testing.assert_array_equal(i_f, i_r)
