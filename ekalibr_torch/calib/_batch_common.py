@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ekalibr_torch.calib.result import CameraCalibration
+from ekalibr_torch.data.result import CameraCalibration
 from ekalibr_torch.errors import UnobservableError
 from ekalibr_torch.optim import residual_statistics
 from ekalibr_torch.sensors.models import model_name
@@ -54,7 +54,7 @@ def stddev(cov, var, scale: float = 1.0) -> np.ndarray | None:
 
 def extrinsic_stddev(cov, R_var, p_var, dt_var) -> tuple:
     """(rotation deg (3,), position mm (3,), time offset ms) std devs of one sensor's extrinsics (None each where
-    unknown), the ``std_*`` fields of :class:`ekalibr_torch.calib.result.Extrinsic`."""
+    unknown), the ``std_*`` fields of :class:`ekalibr_torch.data.result.Extrinsic`."""
     s_t = stddev(cov, dt_var, 1e3)
     return stddev(cov, R_var, DEG), stddev(cov, p_var, 1e3), None if s_t is None else float(s_t[0])
 

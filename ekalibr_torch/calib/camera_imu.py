@@ -19,6 +19,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from ekalibr_torch._atomic import atomic_write_bytes
 from ekalibr_torch._device import resolve_device
 from ekalibr_torch.align import InitConfig, board_poses
 from ekalibr_torch.align import initialize as align_initialize
@@ -32,7 +33,7 @@ from ekalibr_torch.calib.correspondences import visual_correspondences
 from ekalibr_torch.calib.knot_spacing import select_knot_spacing
 from ekalibr_torch.calib.observability import covariance_blocks, imu_excitation, parameter_limits
 from ekalibr_torch.calib.priors import check_priors
-from ekalibr_torch.calib.result import CalibrationResult, Extrinsic, ImuCalibration
+from ekalibr_torch.data.result import CalibrationResult, Extrinsic, ImuCalibration
 from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
 from ekalibr_torch.calib.unobservable import ObservabilityBounds, batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
@@ -233,9 +234,6 @@ class InitialState:
 
 def save_initial_state(state: InitialState, folder) -> None:
     """Write the init stage's world-frame rotation spline (so3_spline.npz) next to its parameter file."""
-    # function-local: io imports calib.result (io.calib_files), so calib cannot import io at module level
-    from ekalibr_torch.io.atomic import atomic_write_bytes
-
     sp = state.estimate.spline
     buf = io.BytesIO()
     np.savez(buf, q_wxyz=sp.knot_quaternions().detach().cpu().numpy(), t0_ns=sp.t0_ns, dt_ns=sp.dt_ns, order=sp.order)

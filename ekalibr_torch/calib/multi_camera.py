@@ -39,7 +39,7 @@ from ekalibr_torch.align import board_poses
 from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, CameraBlock, as_numpy, camera_calibration,
                                                extrinsic_stddev, group_residuals, group_statistics,
                                                residual_summary)
-from ekalibr_torch.calib.result import CalibrationResult, Extrinsic
+from ekalibr_torch.data.result import CalibrationResult, Extrinsic
 from ekalibr_torch.data import RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.errors import ConfigError, UnobservableError

@@ -13,10 +13,11 @@ from dataclasses import dataclass
 import torch
 
 from ekalibr_torch.errors import ShapeError
-from ekalibr_torch.optim import _soa as soa
+from ekalibr_torch.lie import _soa as soa
 from ekalibr_torch.optim._costs import KnotFactor, Linearization, _SplineCost, _weight, frame_slots
 from ekalibr_torch.optim._variables import RnKnots, SO3Knots, SO3Var, TimeOffsetVar, Values, VectorVar
-from ekalibr_torch.optim.spline_jacobians import rn_local_basis, so3_local_soa
+from ekalibr_torch.spline import rn_local_weights
+from ekalibr_torch.spline.jacobians import so3_local_soa
 
 Tensor = torch.Tensor
 
@@ -115,7 +116,7 @@ class VisualProjectionCost(_SplineCost):
                                              jacobians=jacobians,
                                              pairs=self._pairs(values, self.so3, s_f, jacobians, cache),
                                              need_rotation=True)
-        b0_f = rn_local_basis(u_f, k, self.pos.dt_s, 0).T  # (k, F)
+        b0_f = rn_local_weights(u_f, k, self.pos.dt_s, 0).T  # (k, F)
         # per point (N): gathered from its frame
         s = s_f[fi]
         rot_f = rot
@@ -156,7 +157,7 @@ class VisualProjectionCost(_SplineCost):
         if not self.p_br_c.fixed:
             lin.border_jac[self.p_br_c] = -jy
         if to_free:
-            b1 = rn_local_basis(u_f, k, self.pos.dt_s, 1).T
+            b1 = rn_local_weights(u_f, k, self.pos.dt_s, 1).T
             vel = (pl * b1).sum(1)[:, fi]
             dydt = -soa.cross(om[:, fi], y) - soa.mv(rt, vel)  # d/dtau of R^T (P - p)
             lin.border_jac[self.time_offset] = (jy * dydt.T[:, None, :]).sum(-1, keepdim=True)
