@@ -17,6 +17,7 @@ Residual definitions follow ekalibr_torch.sensors.imu (eKalibr factors G and A, 
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from dataclasses import dataclass, field
 
 import torch
@@ -201,6 +202,28 @@ def _weight(w, n: int, like: Tensor, what: str) -> Tensor:
     return w
 
 
+_KEPT_TIMES: dict = {}  # id(t) -> (weakref to t, {(t_min_s, t_max_s, id(offset var)): (var ref, keep, t[keep])})
+
+
+def _kept_times(t: Tensor, keep: Tensor, key: tuple) -> Tensor:
+    """t[keep], one tensor object for every cost built from the same stamps ``t`` with the same grid span and
+    time-offset variable (``key``): the gyro and accelerometer costs of one IMU then share their SO(3) spline
+    evaluation (``_SplineCost._so3_shared`` matches queries by the identity of ``t``)."""
+    entry = _KEPT_TIMES.get(id(t))
+    if entry is None or entry[0]() is not t:
+        tid = id(t)
+        entry = (weakref.ref(t, lambda _r: _KEPT_TIMES.pop(tid, None)), {})
+        _KEPT_TIMES[tid] = entry
+    per_t = entry[1]
+    k = (key[0], key[1], id(key[2]))
+    hit = per_t.get(k)
+    if hit is not None and hit[0]() is key[2] and torch.equal(hit[1], keep):
+        return hit[2]
+    kept = t[keep]
+    per_t[k] = (weakref.ref(key[2]) if key[2] is not None else (lambda: None), keep, kept)
+    return kept
+
+
 class _SplineCost(Cost):
     """Shared machinery: time mapping onto a knot grid, validity filtering by the offset bounds."""
 
@@ -221,7 +244,7 @@ class _SplineCost(Cost):
         t, keep = self._setup_time(self.t, self.so3, self.time_offset, n)
         self.weight = _weight(self.weight, n, meas, self.name)
         if not bool(keep.all()):
-            t = t[keep]
+            t = _kept_times(t, keep, (self.so3.t_min_s, self.so3.t_max_s, self.time_offset))
             setattr(self, field, meas[keep])
             if self.weight.ndim:
                 self.weight = self.weight[keep]

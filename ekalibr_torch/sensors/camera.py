@@ -108,24 +108,37 @@ def _front_and_normalise(p_c: Tensor) -> tuple[Tensor, Tensor]:
     return in_front, xy
 
 
-def _radtan_with_jacobian(xy: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
-    """Distorted normalised point (...,2) and its 2x2 Jacobian w.r.t. xy (...,2,2), hand-written for Newton."""
+def _radtan_parts(xy: Tensor, dist: Tensor):
+    """(x, y, r2, radial, (j00, j01, j11)) of the radtan map at xy (...,2): its symmetric 2x2 Jacobian entries."""
     x, y = xy.unbind(-1)
     k1, k2, p1, p2, k3 = dist.unbind(-1)
     r2 = x * x + y * y
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
     d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r^2
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
     j00 = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
     j11 = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
     j01 = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y
+    return x, y, r2, radial, (j00, j01, j11)
+
+
+def _radtan_with_jacobian(xy: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
+    """Distorted normalised point (...,2) and its 2x2 Jacobian w.r.t. xy (...,2,2), hand-written for Newton."""
+    x, y, r2, radial, (j00, j01, j11) = _radtan_parts(xy, dist)
+    _, _, p1, p2, _ = dist.unbind(-1)
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
     jac = torch.stack([j00, j01, j01, j11], dim=-1).reshape(j00.shape + (2, 2))
     return torch.stack([xd, yd], dim=-1), jac
 
 
 def _radtan_monotonic(xy: Tensor, dist: Tensor) -> Tensor:
     """Validity rule of the radtan model (module docstring); no gradient flows through it."""
+    return _radtan_monotonic_jacobian(xy, dist)[0]
+
+
+def _radtan_monotonic_jacobian(xy: Tensor, dist: Tensor):
+    """(validity of :func:`_radtan_monotonic`, the Jacobian entries (j00, j01, j11) at xy where valid, at 0
+    elsewhere) -- the projection's Jacobian reuses the entries the validity rule needs."""
     xy, dist = xy.detach(), dist.detach()
     k1, k2, _, _, k3 = dist.unbind(-1)
     s = (xy * xy).sum(-1)
@@ -144,9 +157,9 @@ def _radtan_monotonic(xy: Tensor, dist: Tensor) -> Tensor:
         root = torch.where(has, num / torch.where(has, den, torch.ones_like(den)), -torch.ones_like(den))
         inside = has & (root > 0) & (root < s)
         ok = ok & (~inside | (g(torch.where(inside, root, torch.zeros_like(root))) > 0))
-    _, jac = _radtan_with_jacobian(torch.where(ok[..., None], xy, torch.zeros_like(xy)), dist)
-    det = jac[..., 0, 0] * jac[..., 1, 1] - jac[..., 0, 1] * jac[..., 1, 0]
-    return ok & (det > 0)
+    _, _, _, _, (j00, j01, j11) = _radtan_parts(torch.where(ok[..., None], xy, torch.zeros_like(xy)), dist)
+    det = j00 * j11 - j01 * j01
+    return ok & (det > 0), (j00, j01, j11)
 
 
 def _kb4_poly(theta: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
@@ -210,14 +223,21 @@ def project_radtan(p_c: Tensor, intrinsics: Tensor, dist: Tensor) -> tuple[Tenso
     Raises:
         ShapeError: if a trailing dimension is wrong.
     """
+    uv, valid, _ = _project_radtan(p_c, intrinsics, dist)
+    return uv, valid
+
+
+def _project_radtan(p_c: Tensor, intrinsics: Tensor, dist: Tensor):
+    """(uv, valid, (xy, in_front, radtan Jacobian entries)) of :func:`project_radtan`."""
     _check_last("project_radtan.p_c", p_c, 3)
     _check_last("project_radtan.intrinsics", intrinsics, 4)
     _check_last("project_radtan.dist", dist, 5)
     in_front, xy = _front_and_normalise(p_c)
-    valid = in_front & _radtan_monotonic(xy, dist)
+    ok, entries = _radtan_monotonic_jacobian(xy, dist)
+    valid = in_front & ok
     xy = torch.where(valid[..., None], xy, torch.zeros_like(xy))
     uv = _kornia_affine(distort_radtan(xy, dist), intrinsics)
-    return uv, valid.expand(uv.shape[:-1])
+    return uv, valid.expand(uv.shape[:-1]), (xy, in_front, entries)
 
 
 def project_radtan_with_jacobian(p_c: Tensor, intrinsics: Tensor, dist: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -227,18 +247,18 @@ def project_radtan_with_jacobian(p_c: Tensor, intrinsics: Tensor, dist: Tensor) 
     diag(fx, fy) d distort / d xy d xy / d p_c, hand-written: the batch solver needs it for every observation
     in every iteration, and forward-mode AD through the kornia distortion cost ~40 % of the camera-IMU batch.
     """
-    uv, valid = project_radtan(p_c, intrinsics, dist)
-    in_front, xy = _front_and_normalise(p_c)
-    xy = torch.where(valid[..., None], xy, torch.zeros_like(xy))
-    _, jd = _radtan_with_jacobian(xy, dist)  # (..., 2, 2)
-    axis = torch.cat([torch.zeros_like(p_c[..., :2]), torch.ones_like(p_c[..., 2:])], dim=-1)
-    p_safe = torch.where(in_front[..., None], p_c, axis)
-    iz = 1.0 / p_safe[..., 2]
-    zero = torch.zeros_like(iz)
-    jxy = torch.stack([iz, zero, -xy[..., 0] * iz, zero, iz, -xy[..., 1] * iz], dim=-1).reshape(iz.shape + (2, 3))
+    uv, valid, (xy, in_front, (j00, j01, j11)) = _project_radtan(p_c, intrinsics, dist)
+    if torch.is_grad_enabled() and (p_c.requires_grad or dist.requires_grad):
+        _, _, _, _, (j00, j01, j11) = _radtan_parts(xy, dist)  # the validity rule's entries are detached
+    # d distort / d xy: the entries of the validity rule (equal to those at the masked xy where valid; the
+    # Jacobian is zeroed elsewhere) times d xy / d p_c = [[1/z, 0, -x/z], [0, 1/z, -y/z]], entry by entry
+    iz = 1.0 / torch.where(in_front, p_c[..., 2], torch.ones_like(p_c[..., 2]))
+    ax, ay = -xy[..., 0] * iz, -xy[..., 1] * iz
     f = intrinsics[..., :2]
-    jac = f[..., :, None] * (jd @ jxy)
-    return uv, valid, jac * valid[..., None, None].to(jac.dtype)
+    fx, fy = f[..., 0], f[..., 1]
+    jac = torch.stack([fx * (j00 * iz), fx * (j01 * iz), fx * (j00 * ax + j01 * ay),
+                       fy * (j01 * iz), fy * (j11 * iz), fy * (j01 * ax + j11 * ay)], dim=-1)
+    return uv, valid, jac.reshape(iz.shape + (2, 3)) * valid[..., None, None].to(jac.dtype)
 
 
 def project_kb4(p_c: Tensor, intrinsics: Tensor, dist: Tensor) -> tuple[Tensor, Tensor]:
