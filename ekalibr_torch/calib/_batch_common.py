@@ -59,10 +59,17 @@ def extrinsic_stddev(cov, R_var, p_var, dt_var) -> tuple:
     return stddev(cov, R_var, DEG), stddev(cov, p_var, 1e3), None if s_t is None else float(s_t[0])
 
 
-def group_statistics(solution, groups: dict) -> dict:
-    """{group: ResidualStats} of every cost of the solution (``optim.residual_statistics``), named by ``groups``
-    ({cost: group name}) where the cost is there, else by its own name."""
-    stats = residual_statistics(solution)
+def solution_residuals(solution) -> dict:
+    """{cost: (N, m) whitened residuals} of every cost at the solution (evaluated once, shared below)."""
+    with torch.no_grad():
+        return {c: c.residual(solution.values) for c in solution.problem.costs}
+
+
+def group_statistics(solution, groups: dict, residuals: dict | None = None) -> dict:
+    """{group: ResidualStats} of every cost of the solution (``optim.residual_statistics``, from ``residuals``
+    of :func:`solution_residuals` where given), named by ``groups`` ({cost: group name}) where the cost is there,
+    else by its own name."""
+    stats = residual_statistics(solution, residuals)
     return {groups.get(c, c.name): stats[c.name] for c in solution.problem.costs}
 
 
@@ -83,14 +90,16 @@ def residual_summary(stats: dict, sigmas: dict | None = None, noise_scale: dict 
     return out
 
 
-def group_residuals(solution, groups: dict, sigmas: dict) -> dict:
+def group_residuals(solution, groups: dict, sigmas: dict, residuals: dict | None = None) -> dict:
     """{group: (t (N,) stamps, residuals (N, m) in physical units)} at the solution, for plots; ``groups``
-    {cost: group name}, ``sigmas`` {group: sigma}."""
+    {cost: group name}, ``sigmas`` {group: sigma}, ``residuals`` as in :func:`group_statistics`."""
     out = {}
+    residuals = residuals or {}
     with torch.no_grad():
         for cst in solution.problem.costs:
             g = groups.get(cst)
             if g is not None:
-                r = cst.residual(solution.values) * sigmas[g]
+                r = residuals.get(cst)
+                r = (cst.residual(solution.values) if r is None else r) * sigmas[g]
                 out[g] = (cst.t.cpu().numpy(), r.cpu().numpy())
     return out

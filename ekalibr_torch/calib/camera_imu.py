@@ -26,7 +26,7 @@ from ekalibr_torch.align import initialize as align_initialize
 from ekalibr_torch.calib import priors as pri
 from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, DEG, CameraBlock, as_numpy, camera_calibration,
                                                 extrinsic_stddev, group_residuals, group_statistics,
-                                                residual_summary)
+                                                residual_summary, solution_residuals)
 from ekalibr_torch.calib.circle_bias import debias_detections
 from ekalibr_torch.calib.correspondences import MODES as CORRESPONDENCE_MODES
 from ekalibr_torch.calib.correspondences import visual_correspondences
@@ -750,6 +750,7 @@ class _StageRun:
     noise_scale: dict
     frozen_maps: dict
     bcov: object  # the covariance the IMU maps were judged by (reused when nothing changed since), or None
+    residuals: dict | None  # {cost: residual} at ``sol`` when already evaluated
 
 
 def _run_stages(inp: _BatchInputs, cur: BatchState, res0: CalibrationResult, say, progress) -> _StageRun:
@@ -763,6 +764,7 @@ def _run_stages(inp: _BatchInputs, cur: BatchState, res0: CalibrationResult, say
     rounds, i_sched, maps_checked, bcov = 0, 0, False, None
     sol = V = groups = None
     while i_sched < len(schedule):
+        residuals = None  # of this stage's solution, when evaluated
         stage = schedule[i_sched]
         i_sched += 1
         V = _stage_variables(inp, cur, stage, frozen_maps)
@@ -771,7 +773,8 @@ def _run_stages(inp: _BatchInputs, cur: BatchState, res0: CalibrationResult, say
         cur = _solution_state(sol, V)
         last = i_sched == len(schedule)
         if last and rounds < cfg.noise_reestimation_rounds:
-            factors = noise_factors(group_statistics(sol, groups), sig, counts=inp.eff_counts,
+            residuals = solution_residuals(sol)
+            factors = noise_factors(group_statistics(sol, groups, residuals), sig, counts=inp.eff_counts,
                                     lower=cfg.noise_reestimation_lower, scale=noise_scale)
             if factors:
                 rounds += 1
@@ -797,7 +800,7 @@ def _run_stages(inp: _BatchInputs, cur: BatchState, res0: CalibrationResult, say
                 say("batch: IMU maps frozen at their prior (weakly observed; rotate and accelerate the rig "
                     "about all axes to calibrate them): " + ", ".join(f"{k} ({r})" for k, r in weak.items())
                     + f"; stage {stage} again")
-    return _StageRun(sol, V, groups, cur, summaries, schedule, rounds, noise_scale, frozen_maps, bcov)
+    return _StageRun(sol, V, groups, cur, summaries, schedule, rounds, noise_scale, frozen_maps, bcov, residuals)
 
 
 def _batch_result(inp: _BatchInputs, run: _StageRun, res0: CalibrationResult, bcov, bias_info,
@@ -806,7 +809,8 @@ def _batch_result(inp: _BatchInputs, run: _StageRun, res0: CalibrationResult, bc
     residual series per group (physical units)."""
     rig, cur, V, sig = inp.rig, run.cur, run.V, inp.sig
     cov = None if bcov is None else bcov.reported
-    stats = group_statistics(run.sol, run.groups)
+    residuals = run.residuals if run.residuals is not None else solution_residuals(run.sol)
+    stats = group_statistics(run.sol, run.groups, residuals)
     warnings = _health_warnings(run.summaries, stats, sig, run.noise_scale, run.schedule)
     for w in warnings:
         say(f"batch: WARNING: {w}")
@@ -858,7 +862,7 @@ def _batch_result(inp: _BatchInputs, run: _StageRun, res0: CalibrationResult, bc
                               for n in inp.bias_w}
     result = CalibrationResult(inp.ref, ex, cams_out, imus_out, as_numpy(cur.gravity),
                                residual_summary(stats, sig, run.noise_scale, inp.eff_counts), diag)
-    return result, group_residuals(run.sol, run.groups, sig)
+    return result, group_residuals(run.sol, run.groups, sig, residuals)
 
 
 def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraImuConfig | None = None,

@@ -38,7 +38,7 @@ import torch
 from ekalibr_torch.align import board_poses
 from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, CameraBlock, as_numpy, camera_calibration,
                                                extrinsic_stddev, group_residuals, group_statistics,
-                                               residual_summary)
+                                               residual_summary, solution_residuals)
 from ekalibr_torch.data.result import CalibrationResult, Extrinsic
 from ekalibr_torch.data import RigData
 from ekalibr_torch.data.board import BoardType, CalibrationBoard
@@ -848,8 +848,9 @@ def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfi
     except COVARIANCE_ERRORS as exc:  # reported, not fatal: the estimate itself is still valid
         say(f"multi-camera: covariance not available ({exc})")
     stds = {c: extrinsic_stddev(cov, V[c].R, V[c].p, V[c].dt) for c in others}
-    stats = residual_summary(group_statistics(sol, groups), sig)
-    residuals = group_residuals(sol, groups, sig)
+    res = solution_residuals(sol)
+    stats = residual_summary(group_statistics(sol, groups, res), sig)
+    residuals = group_residuals(sol, groups, sig, res)
     extras.update({"so3_spline": so3_v.to_spline(sol[so3_v]), "pos_spline": pos_v.to_spline(sol[pos_v]),
                    "residuals": residuals, "sigmas": dict(sig)})
     timings["batch_s"] = time.perf_counter() - t2

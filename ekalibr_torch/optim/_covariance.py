@@ -101,12 +101,16 @@ class ResidualStats:
     max_norm: float
 
 
-def residual_statistics(solution) -> dict:
-    """{group name: :class:`ResidualStats`} at the solution."""
+def residual_statistics(solution, residuals: dict | None = None) -> dict:
+    """{group name: :class:`ResidualStats`} at the solution; ``residuals``: {cost: (N, m) residual} already
+    evaluated there (the others are evaluated)."""
     out = {}
+    residuals = residuals or {}
     with torch.no_grad():
         for c in solution.problem.costs:
-            r = c.residual(solution.values)
+            r = residuals.get(c)
+            if r is None:
+                r = c.residual(solution.values)
             rho, _ = irls_weights(c.loss, r)
             n, m = r.shape
             sq = float((r * r).sum())

@@ -204,8 +204,10 @@ class Problem:
         return torch.cat(rows_r), torch.cat(rows_j)
 
     # ------------------------------------------------------------------------------------ linearisation
-    def linearize(self, values: Values, check: bool = False) -> tuple[NormalEquations, float, dict]:
-        """Normal equations (IRLS-weighted J^T J, J^T r) and the cost at ``values``."""
+    def linearize(self, values: Values, check: bool = False,
+                  keep: dict | None = None) -> tuple[NormalEquations, float, dict]:
+        """Normal equations (IRLS-weighted J^T J, J^T r) and the cost at ``values``. ``keep``: a dict that
+        receives every cost's Linearization ({cost: lin}, e.g. for the covariance's scores)."""
         dt, dev = self.dtype, self.device
         nk, nb = self.nk, self.nb
         ab = torch.zeros(self.bw, max(nk, 0), dtype=dt, device=dev)
@@ -222,6 +224,8 @@ class Problem:
         cache = {"requests": self._so3_requests, "factored": True}
         for c in self.costs:
             lin = c.linearize(values, cache=cache)
+            if keep is not None:
+                keep[c] = lin
             r = lin.residual
             if check:
                 _check_finite(c, r)
@@ -302,6 +306,8 @@ class Problem:
         base = self._knot_base(c, kv)
         K = kf.K if sw is None else kf.K * sw[:, None, None]
         n, m, q = K.shape
+        if n == 0:
+            return
         mats = [kf.M[v] for v in kv]  # each (G, q, W, p)
         M = (mats[0] if len(mats) == 1 else torch.cat(mats, dim=3))
         g = M.shape[0]

@@ -119,10 +119,12 @@ def _seconds(t: Tensor) -> np.ndarray:
     return (t.double() * 1e-9).numpy() if t.dtype == torch.int64 else t.double().numpy()
 
 
-def _reduced_scores(problem, values, fac: Factorization, bin_s: float, factored: bool = True):
+def _reduced_scores(problem, values, fac: Factorization, bin_s: float, factored: bool = True,
+                    lins: dict | None = None):
     """(bin scores (n_bins, nb), bin centres [s] (n_bins,), model information of untimed costs (nb, nb)).
     ``factored``: take the knot gradients of costs that offer them per group (``KnotFactor``: one camera frame
-    per group) rather than per residual (the same sums, grouped)."""
+    per group) rather than per residual (the same sums, grouped). ``lins``: {cost: Linearization} at ``values``
+    from ``problem.linearize(values, keep=...)`` (else every cost is linearised again)."""
     import scipy.sparse as sp
 
     from ekalibr_torch.optim._generic_costs import KnotRegularization
@@ -142,7 +144,7 @@ def _reduced_scores(problem, values, fac: Factorization, bin_s: float, factored:
         for c in problem.costs:
             if isinstance(c, KnotRegularization) or not c.num_residuals:
                 continue
-            lin = c.linearize(values, cache={"factored": factored})
+            lin = lins[c] if lins is not None else c.linearize(values, cache={"factored": factored})
             r = lin.residual
             _, sw = irls_weights(c.loss, r)
             w2 = (sw * sw)[:, None]  # score = J^T rho' r
@@ -240,7 +242,8 @@ def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
     if not (bin_s > 0):
         raise ConfigError(f"batch covariance: bin_s must be > 0 s, got {bin_s}")
     problem = solution.problem
-    ne, _, _ = problem.linearize(solution.values)
+    lins: dict = {}
+    ne, _, _ = problem.linearize(solution.values, keep=lins)
     try:
         fac = Factorization(ne)
     except np.linalg.LinAlgError as exc:
@@ -253,7 +256,8 @@ def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
     if method == "hessian" or problem.nd or not problem.nb:
         # nuisance blocks would need their own elimination in the scores: plain covariance then
         return BatchCovariance(hess, hess, "hessian")
-    g, t_c, info = _reduced_scores(problem, solution.values, fac, bin_s)
+    g, t_c, info = _reduced_scores(problem, solution.values, fac, bin_s, lins=lins)
+    del lins
     # the binned scores are host numpy arrays (the factorisation is scipy's): the HAC meat is computed on the host
     g_t, t_t = torch.as_tensor(g, device="cpu"), torch.as_tensor(t_c, device="cpu")
     if bandwidth_s is None:
