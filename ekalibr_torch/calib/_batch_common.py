@@ -1,5 +1,5 @@
-"""What the camera-IMU and the multi-camera batches share: the per-camera variable record, numpy values, the
-camera record, 1-sigma std devs of the extrinsics, per-group residual statistics and residual series for plots.
+"""What the camera-IMU and the multi-camera batches share: the per-camera variable record, the camera record,
+1-sigma std devs of the extrinsics, per-group residual statistics and residual series for plots.
 
 Residual groups are matched to their noise sigma by cost *object* (``{cost: group}``), never by the cost's name,
 which :class:`ekalibr_torch.optim.Problem` renames when two costs share one.
@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ekalibr_torch._device import to_numpy
 from ekalibr_torch.data.result import CameraCalibration
 from ekalibr_torch.errors import UnobservableError
 from ekalibr_torch.optim import residual_statistics
@@ -33,15 +34,10 @@ class CameraBlock:
 COVARIANCE_ERRORS = (UnobservableError, np.linalg.LinAlgError, torch.linalg.LinAlgError)
 
 
-def as_numpy(x) -> np.ndarray:
-    """float64 numpy copy of a tensor / array / number."""
-    return x.detach().cpu().double().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
-
-
 def camera_calibration(model) -> CameraCalibration:
     """The CalibrationResult record of a camera model (size, intrinsics, distortion, model name)."""
-    return CameraCalibration(int(model.width), int(model.height), as_numpy(model.intrinsics),
-                             as_numpy(model.distortion), model_name(model))
+    return CameraCalibration(int(model.width), int(model.height), to_numpy(model.intrinsics),
+                             to_numpy(model.distortion), model_name(model))
 
 
 def stddev(cov, var, scale: float = 1.0) -> np.ndarray | None:
@@ -49,7 +45,7 @@ def stddev(cov, var, scale: float = 1.0) -> np.ndarray | None:
     (or absent) variable."""
     if cov is None or var is None or var.fixed or var not in cov.offsets:
         return None
-    return as_numpy(cov.stddev(var)) * scale
+    return to_numpy(cov.stddev(var)) * scale
 
 
 def extrinsic_stddev(cov, R_var, p_var, dt_var) -> tuple:

@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 from ekalibr_torch._atomic import atomic_write_bytes
-from ekalibr_torch._device import resolve_device
+from ekalibr_torch._device import resolve_device, to_numpy
 from ekalibr_torch.align import InitConfig, board_poses
 from ekalibr_torch.align import initialize as align_initialize
 from ekalibr_torch.calib import priors as pri
-from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, DEG, CameraBlock, as_numpy, camera_calibration,
+from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, DEG, CameraBlock, camera_calibration,
                                                 extrinsic_stddev, group_residuals, group_statistics,
                                                 residual_summary, solution_residuals)
 from ekalibr_torch.calib.circle_bias import debias_detections
@@ -245,18 +245,18 @@ def estimate_to_result(est, rig: RigData, cameras: dict) -> CalibrationResult:
     ref = rig.reference_imu
     ex, imus, cams = {}, {}, {}
     for n, s in rig.imus.items():
-        ex[n] = Extrinsic(as_numpy(est.R_br_bi.get(n, torch.eye(3))), as_numpy(est.p_br_bi.get(n, torch.zeros(3))),
+        ex[n] = Extrinsic(to_numpy(est.R_br_bi.get(n, torch.eye(3))), to_numpy(est.p_br_bi.get(n, torch.zeros(3))),
                           float(est.dt_bi_to_br.get(n, 0.0)))
-        imus[n] = ImuCalibration(gyro_bias=as_numpy(est.gyro_bias.get(n, torch.zeros(3))),
-                                 accel_bias=as_numpy(est.accel_bias.get(n, torch.zeros(3))),
+        imus[n] = ImuCalibration(gyro_bias=to_numpy(est.gyro_bias.get(n, torch.zeros(3))),
+                                 accel_bias=to_numpy(est.accel_bias.get(n, torch.zeros(3))),
                                  gyro_noise_density=s.gyro_noise_density, accel_noise_density=s.accel_noise_density,
                                  gyro_random_walk=s.gyro_random_walk, accel_random_walk=s.accel_random_walk,
                                  rate_hz=s.rate_hz)
     for c in rig.detections:
-        ex[c] = Extrinsic(as_numpy(est.R_br_cj[c]), as_numpy(est.p_br_cj.get(c, torch.zeros(3))), float(est.dt_cj_to_br[c]))
+        ex[c] = Extrinsic(to_numpy(est.R_br_cj[c]), to_numpy(est.p_br_cj.get(c, torch.zeros(3))), float(est.dt_cj_to_br[c]))
         if cameras.get(c) is not None:
             cams[c] = camera_calibration(cameras[c])
-    g = None if est.gravity_w is None else as_numpy(est.gravity_w)
+    g = None if est.gravity_w is None else to_numpy(est.gravity_w)
     diag = {"init": _summarise(est.diagnostics)}
     return CalibrationResult(ref, ex, cams, imus, g, {}, diag)
 
@@ -304,8 +304,8 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     if missing:
         raise ConfigError(f"initialize: cameras {missing} have no intrinsics (run the intrinsics stage or give them)")
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
-    icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, estimate_time_offsets=cfg.optimize_time_offsets,
-                      time_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
+    icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, optimize_time_offsets=cfg.optimize_time_offsets,
+                      time_offset_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
     est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
@@ -598,9 +598,9 @@ def _init_position_knots(inp: _BatchInputs, init: InitialState, so3_spline, say)
         if poses is None:
             poses = board_poses(inp.rig.detections[c], inp.cameras[c])
         pdev = poses.p_w_c.device  # the board poses come from OpenCV (CPU): combine there, then move
-        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_s, device=pdev),
-                                            torch.as_tensor(ex.p_br_s, device=pdev))
-        costs.append(PositionCost(torch.as_tensor(t_c).to(inp.device) + int(round(ex.dt_s_to_br * 1e9)), inp.on(p_c),
+        t_c, p_c = _camera_position_samples(poses, torch.as_tensor(ex.R_br_sensor, device=pdev),
+                                            torch.as_tensor(ex.p_br_sensor, device=pdev))
+        costs.append(PositionCost(torch.as_tensor(t_c).to(inp.device) + int(round(ex.dt_sensor_to_br * 1e9)), inp.on(p_c),
                                   pos0, weight=POSITION_INIT_WEIGHT, name=f"position {c}"))
     if inp.seg_t is not None:
         costs += gap_bridges([pos0], inp.seg_t)
@@ -639,11 +639,11 @@ def _initial_state(inp: _BatchInputs, res0: CalibrationResult, so3_knots: Tensor
     for n in inp.imu_names:
         e, ic = res0.extrinsics[n], res0.imus[n]
         nk = inp.bias_w[n].shape[1] if n in inp.bias_w else 1
-        imus[n] = ImuBlock(on(e.R_br_s), on(e.p_br_s), on(float(e.dt_s_to_br)), on(ic.gyro_bias).repeat(nk),
+        imus[n] = ImuBlock(on(e.R_br_sensor), on(e.p_br_sensor), on(float(e.dt_sensor_to_br)), on(ic.gyro_bias).repeat(nk),
                            on(ic.accel_bias).repeat(nk), on(ic.gyro_map), on(ic.accel_map), on(ic.R_g_a))
     for c in inp.cam_names:
         e = res0.extrinsics[c]
-        cams[c] = CameraBlock(on(e.R_br_s), on(e.p_br_s), on(float(e.dt_s_to_br)))
+        cams[c] = CameraBlock(on(e.R_br_sensor), on(e.p_br_sensor), on(float(e.dt_sensor_to_br)))
     return BatchState(so3_knots.detach().to(inp.dtype), pos_knots.detach(), on(res0.gravity_w), imus, cams)
 
 
@@ -817,15 +817,15 @@ def _batch_result(inp: _BatchInputs, run: _StageRun, res0: CalibrationResult, bc
     ex, imus_out, cams_out = {}, {}, {}
     for n in inp.imu_names:
         b, v = cur.imus[n], V.imus[n]
-        ex[n] = Extrinsic(as_numpy(b.R), as_numpy(b.p), float(b.dt), *extrinsic_stddev(cov, v.R, v.p, v.dt))
+        ex[n] = Extrinsic(to_numpy(b.R), to_numpy(b.p), float(b.dt), *extrinsic_stddev(cov, v.R, v.p, v.dt))
         r = rig.imus[n]
         # a time-varying bias is reported by its time average (the knots are in the diagnostics)
-        imus_out[n] = ImuCalibration(as_numpy(b.bg).reshape(-1, 3).mean(0), as_numpy(b.ba).reshape(-1, 3).mean(0),
-                                     as_numpy(b.mg), as_numpy(b.ma), as_numpy(b.Rga), r.gyro_noise_density,
+        imus_out[n] = ImuCalibration(to_numpy(b.bg).reshape(-1, 3).mean(0), to_numpy(b.ba).reshape(-1, 3).mean(0),
+                                     to_numpy(b.mg), to_numpy(b.ma), to_numpy(b.Rga), r.gyro_noise_density,
                                      r.accel_noise_density, r.gyro_random_walk, r.accel_random_walk, r.rate_hz)
     for c in inp.cam_names:
         b, v = cur.cameras[c], V.cameras[c]
-        ex[c] = Extrinsic(as_numpy(b.R), as_numpy(b.p), float(b.dt), *extrinsic_stddev(cov, v.R, v.p, v.dt))
+        ex[c] = Extrinsic(to_numpy(b.R), to_numpy(b.p), float(b.dt), *extrinsic_stddev(cov, v.R, v.p, v.dt))
         cams_out[c] = camera_calibration(inp.cameras[c])
     diag = dict(res0.diagnostics)
     diag["batch"] = [{"stage": run.schedule[k], "termination": s.termination, "iterations": s.iterations,
@@ -839,7 +839,7 @@ def _batch_result(inp: _BatchInputs, run: _StageRun, res0: CalibrationResult, bc
         diag["noise_scale"] = {k: round(v, 4) for k, v in run.noise_scale.items()}
     if cov is not None and V.gravity in cov.offsets:
         # the S2 tangent (x <- Exp(B d) x) is a rotation angle in rad: std of the direction, deg
-        diag["gravity_std_deg"] = (as_numpy(cov.stddev(V.gravity)) * DEG).round(5).tolist()
+        diag["gravity_std_deg"] = (to_numpy(cov.stddev(V.gravity)) * DEG).round(5).tolist()
     if bcov is not None:
         diag["covariance"] = bcov.as_dict()
     if cov is not None:
@@ -857,10 +857,10 @@ def _batch_result(inp: _BatchInputs, run: _StageRun, res0: CalibrationResult, bc
                           for n in inp.imu_names}
     if inp.bias_w:
         diag["bias_knots"] = {n: {"knot_dt_s": round(inp.bias_dt[n], 6),
-                                  "gyro_bias": as_numpy(cur.imus[n].bg).reshape(-1, 3).round(7).tolist(),
-                                  "accel_bias": as_numpy(cur.imus[n].ba).reshape(-1, 3).round(6).tolist()}
+                                  "gyro_bias": to_numpy(cur.imus[n].bg).reshape(-1, 3).round(7).tolist(),
+                                  "accel_bias": to_numpy(cur.imus[n].ba).reshape(-1, 3).round(6).tolist()}
                               for n in inp.bias_w}
-    result = CalibrationResult(inp.ref, ex, cams_out, imus_out, as_numpy(cur.gravity),
+    result = CalibrationResult(inp.ref, ex, cams_out, imus_out, to_numpy(cur.gravity),
                                residual_summary(stats, sig, run.noise_scale, inp.eff_counts), diag)
     return result, group_residuals(run.sol, run.groups, sig, residuals)
 

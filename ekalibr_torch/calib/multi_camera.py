@@ -35,8 +35,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ekalibr_torch._device import to_numpy
 from ekalibr_torch.align import board_poses
-from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, CameraBlock, as_numpy, camera_calibration,
+from ekalibr_torch.calib._batch_common import (COVARIANCE_ERRORS, CameraBlock, camera_calibration,
                                                extrinsic_stddev, group_residuals, group_statistics,
                                                residual_summary, solution_residuals)
 from ekalibr_torch.data.result import CalibrationResult, Extrinsic
@@ -186,8 +187,8 @@ class MultiCameraResult(CalibrationResult):
 def relative_to(result: CalibrationResult, reference: str) -> CalibrationResult:
     """The same calibration with every extrinsic re-expressed relative to sensor ``reference``.
 
-    R_ref_s = R_br_ref^T R_br_s, p_ref_s = R_br_ref^T (p_br_s - p_br_ref), dt_s_to_ref = dt_s_to_br -
-    dt_ref_to_br (since t_br = t_s + dt_s_to_br = t_ref + dt_ref_to_br). Std devs are dropped (they do not
+    R_ref_sensor = R_br_ref^T R_br_sensor, p_ref_sensor = R_br_ref^T (p_br_sensor - p_br_ref), dt_sensor_to_ref = dt_sensor_to_br -
+    dt_ref_to_br (since t_br = t_sensor + dt_sensor_to_br = t_ref + dt_ref_to_br). Std devs are dropped (they do not
     transform independently). Used to compare a camera-only result with a simulator truth given relative to
     an IMU.
     """
@@ -196,7 +197,7 @@ def relative_to(result: CalibrationResult, reference: str) -> CalibrationResult:
     e0 = result.extrinsics[reference]
     ex = {}
     for n, e in result.extrinsics.items():
-        ex[n] = Extrinsic(e0.R_br_s.T @ e.R_br_s, e0.R_br_s.T @ (e.p_br_s - e0.p_br_s), e.dt_s_to_br - e0.dt_s_to_br)
+        ex[n] = Extrinsic(e0.R_br_sensor.T @ e.R_br_sensor, e0.R_br_sensor.T @ (e.p_br_sensor - e0.p_br_sensor), e.dt_sensor_to_br - e0.dt_sensor_to_br)
     ex[reference] = Extrinsic()
     g = None if result.gravity_w is None else np.array(result.gravity_w)
     return CalibrationResult(reference, ex, dict(result.cameras), dict(result.imus), g, dict(result.residual_stats),
@@ -598,8 +599,8 @@ def _reference_of(result: CalibrationResult, names: list[str]) -> str:
     else result.reference if that is a camera."""
     for n in [result.reference] + names:
         e = result.extrinsics.get(n)
-        if n in names and e is not None and np.allclose(e.R_br_s, np.eye(3), atol=1e-12) and not e.p_br_s.any() \
-                and e.dt_s_to_br == 0:
+        if n in names and e is not None and np.allclose(e.R_br_sensor, np.eye(3), atol=1e-12) and not e.p_br_sensor.any() \
+                and e.dt_sensor_to_br == 0:
             return n
     if result.reference in names:
         return result.reference
@@ -679,8 +680,8 @@ def _extrinsics_from(initial: CalibrationResult, ref: str, others: list, dtype) 
         e = rel.extrinsics.get(c)
         if e is None:
             raise ConfigError(f"calibrate_multi_camera(initial=...): the initial estimate has no extrinsics for {c!r}")
-        out[c] = CameraBlock(torch.as_tensor(e.R_br_s, dtype=dtype), torch.as_tensor(e.p_br_s, dtype=dtype),
-                             float(e.dt_s_to_br))
+        out[c] = CameraBlock(torch.as_tensor(e.R_br_sensor, dtype=dtype), torch.as_tensor(e.p_br_sensor, dtype=dtype),
+                             float(e.dt_sensor_to_br))
     return out
 
 
@@ -826,7 +827,7 @@ def calibrate_multi_camera(rig: RigData, cameras: dict, config: MultiCameraConfi
         ex = {}
         for c in names:
             b = blocks[c]
-            ex[c] = Extrinsic(as_numpy(b.R), as_numpy(b.p), float(b.dt), *(std or {}).get(c, (None, None, None)))
+            ex[c] = Extrinsic(to_numpy(b.R), to_numpy(b.p), float(b.dt), *(std or {}).get(c, (None, None, None)))
         d = dict(diag)
         d.update(extra_diag or {})
         return cls(ref, ex, dict(cams_out), {}, None, stats or {}, d, **kw)

@@ -5,7 +5,7 @@ Entity tree (frame names follow docs/conventions.md):
     world/gravity                    gravity arrow at the board origin (static, scaled to 0.1 m per g)
     world/trajectory                 the reference-body path p_w_br(t) (static line strip)
     world/br                         T_w_br(t) on the ``time`` timeline
-    world/br/<sensor>                each sensor's extrinsic T_br_s (static); cameras carry a pinhole
+    world/br/<sensor>                each sensor's extrinsic T_br_sensor (static); cameras carry a pinhole
     cams/<camera>/detections         observed board points per observation time (2-D)
     cams/<camera>/frontend/...       with ``frontend``: the event front end's intermediate images per kept window,
                                      in the same 2-D space as the detections (``viz.frontend_log``):
@@ -28,12 +28,11 @@ import torch
 
 from ekalibr_torch._atomic import file_stem
 from ekalibr_torch.data.result import CalibrationResult
-from ekalibr_torch.lie import matrix_to_quat
+from ekalibr_torch.lie import matrix_to_quat, quat_wxyz_to_xyzw
 
 
 def _xyzw(r: np.ndarray) -> np.ndarray:
-    q = matrix_to_quat(torch.as_tensor(r, dtype=torch.float64)).numpy()
-    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+    return quat_wxyz_to_xyzw(matrix_to_quat(torch.as_tensor(r, dtype=torch.float64))).numpy()
 
 
 def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline=None, board_points=None,
@@ -71,7 +70,7 @@ def log_calibration(path, result: CalibrationResult, so3_spline=None, pos_spline
         rec.log("world/gravity", rr.Arrows3D(origins=[[0, 0, 0]], vectors=[g], colors=[255, 200, 0]), static=True)
     for name, ex in result.extrinsics.items():
         ent = f"world/br/{file_stem(name)}"
-        rec.log(ent, rr.Transform3D(translation=ex.p_br_s, quaternion=_xyzw(ex.R_br_s)), static=True)
+        rec.log(ent, rr.Transform3D(translation=ex.p_br_sensor, quaternion=_xyzw(ex.R_br_sensor)), static=True)
         rec.log(ent, rr.TransformAxes3D(0.03) if hasattr(rr, "TransformAxes3D") else rr.Points3D([[0, 0, 0]]), static=True)
         cam = result.cameras.get(name)
         if cam is not None:
