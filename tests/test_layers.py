@@ -9,7 +9,6 @@ import ast
 from functools import lru_cache
 from pathlib import Path
 
-import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ekalibr_torch"
 
@@ -31,8 +30,9 @@ LAYERS: dict[str, int] = {
     "pipeline": 7,
 }
 
-#: third-party packages only one unit may import (DESIGN.md: Hydra only in pipeline, rerun/matplotlib only in viz)
-ONLY_IN = {"hydra": {"pipeline"}, "omegaconf": {"pipeline"}, "rerun": {"viz"}, "matplotlib": {"viz"}}
+#: third-party packages only one unit may import (DESIGN.md: Hydra only in pipeline, rerun/matplotlib only in viz;
+#: no pypose anywhere: lie/ is the SO(3) library)
+ONLY_IN = {"hydra": {"pipeline"}, "omegaconf": {"pipeline"}, "rerun": {"viz"}, "matplotlib": {"viz"}, "pypose": set()}
 
 
 def _unit(module: str) -> str:
@@ -126,7 +126,7 @@ def test_no_import_goes_to_a_higher_layer():
     bad: dict = {}
     for src, targets in _graph().items():
         for dst, sites in targets.items():
-            if dst in LAYERS and LAYERS[dst] > LAYERS[src]:
+            if src in LAYERS and dst in LAYERS and LAYERS[dst] > LAYERS[src]:  # (no layer: the test above)
                 for m, line, name in sites:  # one line per statement ("from a import b" also lists a.b)
                     bad.setdefault((m, line), f"{m}:{line} imports {name} (layer {LAYERS[dst]} '{dst}' above "
                                               f"layer {LAYERS[src]} '{src}')")
@@ -140,20 +140,29 @@ def test_no_import_cycle_between_packages():
         f"{a}->{b} at {graph[a][b][0][0]}:{graph[a][b][0][1]}" for a, b in zip(cycle, cycle[1:])) + ")"
 
 
-def test_no_import_cycle_between_modules_of_a_package():
-    """Inside a package the module-level imports form no cycle either (an import-time cycle breaks whichever
-    module is imported first). Function-local imports are not counted here: they run once both modules are
-    loaded, and a few packages still use them to break a mutual dependency (docs/architecture.md lists them).
-    ``if TYPE_CHECKING:`` blocks are not module-level statements of their own, so they do not count either."""
+#: packages whose modules still need each other through function-local imports (docs/architecture.md): only
+#: their module-level imports are checked for cycles; every other package has no cycle at all
+FUNCTION_LOCAL_CYCLES_LEFT = {"calib", "pipeline"}
+
+
+def _module_edges(module_level_only) -> dict:
+    """{module: modules of the same package it imports} (re-exports of a package __init__ do not count)."""
     mods = _modules()
     edges: dict[str, set] = {}
     for module, path in mods.items():
         package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
-        for name, _ in _imports(module, path, module_level_only=True):
-            # a module of the same package (re-exports of its __init__ do not count)
+        for name, _ in _imports(module, path, module_level_only=module_level_only(module)):
             if name in mods and name != module and mods[name].name != "__init__.py" and name.rsplit(".", 1)[0] == package:
                 edges.setdefault(module, set()).add(name)
-    cycle = _find_cycle(edges)
+    return edges
+
+
+def test_no_import_cycle_between_modules_of_a_package():
+    """Inside a package the modules need each other without a cycle either, function-local imports included (a
+    cycle behind a function-local import is still two modules that cannot be understood one without the other).
+    The packages of FUNCTION_LOCAL_CYCLES_LEFT are checked at module level only (the top-level statements: an
+    import-time cycle breaks whichever module is imported first; ``if TYPE_CHECKING:`` blocks never run)."""
+    cycle = _find_cycle(_module_edges(lambda m: _unit(m) in FUNCTION_LOCAL_CYCLES_LEFT))
     assert cycle is None, "module import cycle " + " -> ".join(cycle)
 
 
@@ -178,3 +187,18 @@ def test_the_checker_sees_function_local_and_relative_imports_and_cycles(tmp_pat
     assert {"ekalibr_torch.calib", "ekalibr_torch.pipeline"} <= names
     assert _find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _find_cycle({"a": {"b", "c"}, "b": {"c"}}) is None
+
+
+def test_reading_and_drawing_results_does_not_load_the_solver():
+    """io (readers, result files, exports) and viz import without loading calib or optim (they once did, through
+    the result record's old home in calib): a subprocess, so modules other tests imported do not count."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ekalibr_torch.io, ekalibr_torch.io.calib_files, ekalibr_torch.io.export, ekalibr_torch.viz\n"
+            "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith('ekalibr_torch.')}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=PACKAGE.parent).stdout
+    loaded = set(ast.literal_eval(out.strip().splitlines()[-1]))
+    assert "io" in loaded and "viz" in loaded, loaded  # the probe itself works
+    assert not loaded & {"calib", "optim", "align", "pipeline"}, loaded

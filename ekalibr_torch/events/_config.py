@@ -1,6 +1,7 @@
 """Configuration and diagnostics of the event front end."""
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -65,7 +66,9 @@ class FrontEndConfig:
             eKalibr). The fits cost O(events); 64 costs ~0.003 px RMS on the synthetic tests.
         max_circle_fit_events: the same for the circle fits of every pair (they only propose grid candidates
             and start the ellipse refinement, which uses ``max_fit_events``).
-        fit_chunk: maximum number of circles per batched fit call (bounds memory).
+        fit_chunk: maximum number of circles per batched fit call (bounds memory). 1024 (64 events each: 4 MB
+            per Jacobian column set) keeps the LM's temporaries in cache: ~20% less CPU than 4096, same results
+            (the fits are independent per circle).
         window_batch: extraction windows whose normal flows, clusters and pair events are computed in one
             vectorised pass (their time surfaces stacked; same results as one window at a time, up to the RANSAC
             draws). 1: window by window. Memory ~ 1 MB per window.
@@ -104,7 +107,7 @@ class FrontEndConfig:
     seed: int = 0
     max_fit_events: int | None = 64
     max_circle_fit_events: int | None = 64
-    fit_chunk: int = 4096
+    fit_chunk: int = 1024
     window_batch: int = 16
     fit_threads: int | None = 1
     device: str | None = None
@@ -185,6 +188,15 @@ class WindowImages:
     window: int = -1
 
 
+class WindowStatus(enum.IntEnum):
+    """``FrontEndDiagnostics.window_status`` of an extraction window (stored as int8)."""
+
+    NO_GRID = 0  # no circle was kept in the window
+    COMPLETE = 1  # the full grid was recognised (grid finder or temporal prior)
+    TRACKED = 2  # an incomplete grid, tracked from complete neighbours (pipeline.md §2.9)
+    DROPPED = 3  # circles found, no full grid, and the tracker could not place them
+
+
 @dataclass
 class FrontEndDiagnostics:
     """What the front end did, for logs, reports and tests.
@@ -194,8 +206,8 @@ class FrontEndDiagnostics:
         num_accepted_events: events kept by the SAE refractory rule.
         window_t_ns: (W,) trigger times of the extraction windows.
         num_flows, num_clusters, num_pairs, num_circles: (W,) per-window counts.
-        window_status: (W,) int8: 0 no grid, 1 complete grid, 2 incomplete grid later tracked,
-            3 incomplete grid dropped (not trackable).
+        window_status: (W,) int8 ``WindowStatus``: 0 no grid, 1 complete grid, 2 incomplete grid later
+            tracked, 3 incomplete grid dropped (not trackable).
         num_complete, num_tracked, num_dropped: grid counts.
         num_grids_from_prior: complete grids recognised by the temporal prior instead of the OpenCV finder.
         edge_offset_px: the edge offset used by the radial ellipse refinement (estimated or configured); None
