@@ -17,6 +17,7 @@ Residual definitions follow ekalibr_torch.sensors.imu (eKalibr factors G and A, 
 from __future__ import annotations
 
 import dataclasses
+import weakref
 from dataclasses import dataclass, field
 
 import torch
@@ -48,11 +49,43 @@ class Linearization:
     border_jac: dict = field(default_factory=dict)
     block_jac: dict = field(default_factory=dict)  # {NuisanceBlocks: (N, m, block_dof)}
     block_index: dict = field(default_factory=dict)  # {NuisanceBlocks: (N,) block of each residual}
+    knot_factor: "KnotFactor | None" = None  # instead of knot_jac_soa, when the Problem asked for it
 
     @property
     def knot_jac(self) -> dict:
         """{knot var: (N, m, W, p)} (views of ``knot_jac_soa``)."""
         return {v: j.permute(3, 0, 2, 1) for v, j in self.knot_jac_soa.items()}
+
+
+@dataclass
+class KnotFactor:
+    """Knot Jacobians in factored form, for residuals whose knot dependence goes through a few per-group
+    quantities (the points of one camera frame share one pose): d r_n / d knots = K_n @ M_g(n).
+
+    K: (N, m, q) per residual. M: {knot var: (G, q, W, p)} per group. first_knot: (G,) first active knot of
+    each group. slots: (N,) place of each residual in the zero-padded (G, group_size) stack of its group
+    (:func:`frame_slots`). The Problem reduces
+    sum_n K_n^T K_n per group before multiplying by M (q x q instead of (W p) x (W p) per residual).
+    """
+
+    K: Tensor
+    M: dict
+    first_knot: Tensor
+    slots: Tensor
+    group_size: int
+
+
+def frame_slots(group: Tensor, num_groups: int) -> tuple[Tensor, int]:
+    """((N,) slot g * cmax + i of residual n, the i-th of its group g; cmax the largest group) of a (N,) group
+    index: the layout of the padded per-group stacks (G, cmax, ...)."""
+    n = group.shape[0]
+    counts = torch.bincount(group, minlength=num_groups)
+    cmax = int(counts.max()) if n else 0
+    order = torch.argsort(group, stable=True)
+    starts = torch.cumsum(counts, 0) - counts
+    slots = torch.empty(n, dtype=torch.long, device=group.device)
+    slots[order] = group[order] * cmax + torch.arange(n, device=group.device) - starts[group[order]]
+    return slots, cmax
 
 
 def _seconds(t: Tensor) -> Tensor:
@@ -169,6 +202,28 @@ def _weight(w, n: int, like: Tensor, what: str) -> Tensor:
     return w
 
 
+_KEPT_TIMES: dict = {}  # id(t) -> (weakref to t, {(t_min_s, t_max_s, id(offset var)): (var ref, keep, t[keep])})
+
+
+def _kept_times(t: Tensor, keep: Tensor, key: tuple) -> Tensor:
+    """t[keep], one tensor object for every cost built from the same stamps ``t`` with the same grid span and
+    time-offset variable (``key``): the gyro and accelerometer costs of one IMU then share their SO(3) spline
+    evaluation (``_SplineCost._so3_shared`` matches queries by the identity of ``t``)."""
+    entry = _KEPT_TIMES.get(id(t))
+    if entry is None or entry[0]() is not t:
+        tid = id(t)
+        entry = (weakref.ref(t, lambda _r: _KEPT_TIMES.pop(tid, None)), {})
+        _KEPT_TIMES[tid] = entry
+    per_t = entry[1]
+    k = (key[0], key[1], id(key[2]))
+    hit = per_t.get(k)
+    if hit is not None and hit[0]() is key[2] and torch.equal(hit[1], keep):
+        return hit[2]
+    kept = t[keep]
+    per_t[k] = (weakref.ref(key[2]) if key[2] is not None else (lambda: None), keep, kept)
+    return kept
+
+
 class _SplineCost(Cost):
     """Shared machinery: time mapping onto a knot grid, validity filtering by the offset bounds."""
 
@@ -189,7 +244,7 @@ class _SplineCost(Cost):
         t, keep = self._setup_time(self.t, self.so3, self.time_offset, n)
         self.weight = _weight(self.weight, n, meas, self.name)
         if not bool(keep.all()):
-            t = t[keep]
+            t = _kept_times(t, keep, (self.so3.t_min_s, self.so3.t_max_s, self.time_offset))
             setattr(self, field, meas[keep])
             if self.weight.ndim:
                 self.weight = self.weight[keep]

@@ -119,8 +119,12 @@ def _seconds(t: Tensor) -> np.ndarray:
     return (t.double() * 1e-9).numpy() if t.dtype == torch.int64 else t.double().numpy()
 
 
-def _reduced_scores(problem, values, fac: Factorization, bin_s: float):
-    """(bin scores (n_bins, nb), bin centres [s] (n_bins,), model information of untimed costs (nb, nb))."""
+def _reduced_scores(problem, values, fac: Factorization, bin_s: float, factored: bool = True,
+                    lins: dict | None = None):
+    """(bin scores (n_bins, nb), bin centres [s] (n_bins,), model information of untimed costs (nb, nb)).
+    ``factored``: take the knot gradients of costs that offer them per group (``KnotFactor``: one camera frame
+    per group) rather than per residual (the same sums, grouped). ``lins``: {cost: Linearization} at ``values``
+    from ``problem.linearize(values, keep=...)`` (else every cost is linearised again)."""
     import scipy.sparse as sp
 
     from ekalibr_torch.optim._generic_costs import KnotRegularization
@@ -140,7 +144,7 @@ def _reduced_scores(problem, values, fac: Factorization, bin_s: float):
         for c in problem.costs:
             if isinstance(c, KnotRegularization) or not c.num_residuals:
                 continue
-            lin = c.linearize(values)
+            lin = lins[c] if lins is not None else c.linearize(values, cache={"factored": factored})
             r = lin.residual
             _, sw = irls_weights(c.loss, r)
             w2 = (sw * sw)[:, None]  # score = J^T rho' r
@@ -159,8 +163,28 @@ def _reduced_scores(problem, values, fac: Factorization, bin_s: float):
                 local = np.zeros((n_bins, s_b.shape[1]))
                 np.add.at(local, b, s_b)
                 gb[:, bcols.cpu().numpy()] += local
+            if not nb:
+                continue
+            kf = lin.knot_factor
+            if kf is not None:
+                # factored knot Jacobians (KnotFactor): a group's residuals share one stamp, hence one bin; its knot
+                # gradient is M_g^T sum_n K_n^T (rho' r)_n
+                kv = sorted((v for v in c.knot_vars() if not v.fixed), key=lambda v: problem.knot_offset[v])
+                base = problem._knot_base(c, kv)
+                grp = kf.slots // kf.group_size
+                m_g = torch.cat([kf.M[v] for v in kv], dim=3).flatten(2)  # (G, q, L)
+                kr = torch.zeros(m_g.shape[0], kf.K.shape[-1], dtype=r.dtype, device=r.device)
+                kr.index_add_(0, grp, torch.einsum("nmq,nm->nq", kf.K, r * w2))
+                gk = torch.einsum("gql,gq->gl", m_g, kr).cpu().numpy()
+                b_g = np.zeros(m_g.shape[0], dtype=np.int64)
+                b_g[grp.cpu().numpy()] = b
+                col = kf.first_knot.cpu().numpy()[:, None] * problem.P + base.cpu().numpy()[None, :]
+                rows.append(np.repeat(b_g, base.shape[0]))
+                cols.append(col.reshape(-1))
+                vals.append(gk.reshape(-1))
+                continue
             jk, base = problem._knot_jacobian(c, lin)
-            if jk is None or not nb:
+            if jk is None:
                 continue
             m, pc, win, n = jk.shape
             # per-residual knot gradient (N, W, P_c), w-major like ``base``
@@ -218,7 +242,8 @@ def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
     if not (bin_s > 0):
         raise ConfigError(f"batch covariance: bin_s must be > 0 s, got {bin_s}")
     problem = solution.problem
-    ne, _, _ = problem.linearize(solution.values)
+    lins: dict = {}
+    ne, _, _ = problem.linearize(solution.values, keep=lins)
     try:
         fac = Factorization(ne)
     except np.linalg.LinAlgError as exc:
@@ -231,7 +256,8 @@ def batch_covariance(solution, method: str = "hac", bin_s: float = 0.1,
     if method == "hessian" or problem.nd or not problem.nb:
         # nuisance blocks would need their own elimination in the scores: plain covariance then
         return BatchCovariance(hess, hess, "hessian")
-    g, t_c, info = _reduced_scores(problem, solution.values, fac, bin_s)
+    g, t_c, info = _reduced_scores(problem, solution.values, fac, bin_s, lins=lins)
+    del lins
     # the binned scores are host numpy arrays (the factorisation is scipy's): the HAC meat is computed on the host
     g_t, t_t = torch.as_tensor(g, device="cpu"), torch.as_tensor(t_c, device="cpu")
     if bandwidth_s is None:
