@@ -2,7 +2,7 @@
 
 The repository keeps its Hydra config tree at the top level (``configs/``); a wheel or a non-editable install
 carries it as the package data ``ekalibr_torch/configs`` so the app finds it without a checkout
-(``ekalibr_torch.pipeline.app.config_dir`` looks in both places).
+(``ekalibr_torch.pipeline.config_tree.config_dir`` looks in both places).
 """
 from setuptools import find_packages, setup
 

@@ -142,7 +142,7 @@ def test_no_import_cycle_between_packages():
 
 #: packages whose modules still need each other through function-local imports (docs/architecture.md): only
 #: their module-level imports are checked for cycles; every other package has no cycle at all
-FUNCTION_LOCAL_CYCLES_LEFT = {"calib", "pipeline"}
+FUNCTION_LOCAL_CYCLES_LEFT: set = set()  # none left
 
 
 def _module_edges(module_level_only) -> dict:

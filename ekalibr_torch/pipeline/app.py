@@ -24,17 +24,7 @@ import sys
 from pathlib import Path
 
 from ekalibr_torch.errors import EkalibrError
-
-
-def config_dir() -> Path | None:
-    """The Hydra config tree: ``ekalibr_torch/configs`` in an installed wheel, ``<checkout>/configs`` in a source
-    tree (editable install or PYTHONPATH). None when neither exists."""
-    pkg = Path(__file__).resolve().parents[1]
-    for cand in (pkg / "configs", pkg.parent / "configs"):
-        if (cand / "config.yaml").is_file():
-            return cand
-    return None
-
+from ekalibr_torch.pipeline.config_tree import config_dir
 
 CONFIG_DIR = config_dir()
 

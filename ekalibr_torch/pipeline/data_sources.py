@@ -18,6 +18,8 @@ from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
 from ekalibr_torch.sensors import PinholeRadtan
 from ekalibr_torch.sensors.models import canonical_name, make_camera, model_name
+from ekalibr_torch.pipeline.board_config import board_from_config
+from ekalibr_torch.pipeline.config_tree import config_dir
 
 
 @dataclass
@@ -91,8 +93,6 @@ def _blinking_scenario(scenario) -> dict | None:
     else:
         path = Path(str(scenario))
         if not path.exists():
-            from ekalibr_torch.pipeline.app import config_dir
-
             root = config_dir()
             path = root / "sim" / f"{scenario}.yaml" if root is not None else path
         if not path.is_file():
@@ -219,34 +219,6 @@ def load_detections(cfg) -> LoadedData:
     rig = rig.rebased()
     where = f"detections folder {root}" + (f", window {begin:g} s + {dur:g} s" if begin > 0 or dur > 0 else "")
     return LoadedData(rig, cams, cfg.intrinsics == "file", None, None, where, extra={"load_log": log})
-
-
-def board_from_config(b, where: str = "data.board"):
-    """CalibrationBoard from a Kalibr ``target.yaml`` path (aprilgrid, checkerboard, circlegrid;
-    ``io.kalibr_target``) or a mapping {type, cols, rows, spacing, radius_rate, tag_spacing, marker_size,
-    dictionary} (eKalibr's CirclePattern: Type, Cols, Rows, SpacingMeters, RadiusRate); unknown keys are refused."""
-    from ekalibr_torch.data.board import CalibrationBoard
-
-    if b is None:
-        raise ConfigError(f"{where}: the calibration board is not given (a Kalibr target.yaml, or a mapping with "
-                          "type, cols, rows, spacing, radius_rate)")
-    if isinstance(b, (str, Path)):
-        from ekalibr_torch.io.kalibr_target import read_kalibr_target
-
-        if not Path(b).is_file():
-            raise ConfigError(f"{where}: {b} is not a file (expected a Kalibr target.yaml or a board mapping)")
-        return read_kalibr_target(b)
-    d = dict(b)
-    ints = {"cols", "rows"}
-    floats = {"spacing", "radius_rate", "tag_spacing", "marker_size"}
-    known = {"type", "dictionary"} | ints | floats
-    if set(d) - known:
-        raise ConfigError(f"{where}: unknown key(s) {sorted(set(d) - known)}; expected {sorted(known)}")
-    try:
-        return CalibrationBoard(**{k: (int(v) if k in ints else float(v) if k in floats else str(v))
-                                   for k, v in d.items()})
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from None
 
 
 def _match_names(truth_names, rig_names, where: str) -> dict:

@@ -100,7 +100,6 @@ def write_view_images(folder, images: list, det, found: list | None = None) -> N
     from pathlib import Path
 
     import cv2
-    import numpy as np
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)

@@ -50,7 +50,7 @@ def apply_kalibr_inputs(kcfg, data) -> list[str]:
     msgs = []
     rig = data.rig
     if kcfg.get("target"):
-        from ekalibr_torch.pipeline.data_sources import board_from_config
+        from ekalibr_torch.pipeline.board_config import board_from_config
 
         data.board = board_from_config(str(kcfg["target"]), "data.kalibr.target")
         msgs.append(f"data.kalibr.target: board {data.board} from {kcfg['target']}")

@@ -46,7 +46,6 @@ from ekalibr_torch.pipeline.data_sources import LoadedData, load_data
 from ekalibr_torch.pipeline.frontend_modes import run_event_frontend, split_frontend_config, write_view_images
 from ekalibr_torch.pipeline.input_checks import check_before_init, check_loaded, stage_error
 from ekalibr_torch.pipeline.progress import BatchProgress, WindowProgress, bar, set_quiet
-from ekalibr_torch.pipeline.validate_config import STAGES  # (frontend, intrinsics, init, batch)
 from ekalibr_torch.pipeline.validate_config import check_config
 from ekalibr_torch.sensors.models import from_calibration, models_per_camera
 

@@ -20,10 +20,9 @@ from numbers import Number
 from pathlib import Path
 
 from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.pipeline.config_tree import config_dir
 
 def _config_dir() -> Path:
-    from ekalibr_torch.pipeline.app import config_dir
-
     return config_dir() or Path(__file__).resolve().parents[2] / "configs"
 
 

@@ -36,12 +36,12 @@ def test_version_from_one_place():
 
 def test_config_dir_found_in_both_layouts(tmp_path, monkeypatch):
     """A source tree finds <checkout>/configs; an installed package finds ekalibr_torch/configs first."""
-    from ekalibr_torch.pipeline import app
+    from ekalibr_torch.pipeline import app, config_tree
 
     assert app.config_dir() == ROOT / "configs"
     fake_pkg = tmp_path / "site" / "ekalibr_torch"
     (fake_pkg / "pipeline").mkdir(parents=True)
     (fake_pkg / "configs").mkdir()
     (fake_pkg / "configs" / "config.yaml").write_text("seed: 0\n")
-    monkeypatch.setattr(app, "__file__", str(fake_pkg / "pipeline" / "app.py"))
-    assert app.config_dir() == fake_pkg / "configs"
+    monkeypatch.setattr(config_tree, "__file__", str(fake_pkg / "pipeline" / "config_tree.py"))
+    assert config_tree.config_dir() == fake_pkg / "configs"
