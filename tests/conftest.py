@@ -13,6 +13,19 @@ def shared_dir() -> Path:
     return SHARED
 
 
+@pytest.fixture(scope="session")
+def shared_subdir():
+    """``get(name)``: the folder ``../shared/data/<name>``; the calling test skips, naming it, when it is absent."""
+
+    def get(name: str) -> Path:
+        d = SHARED / "data" / name
+        if not d.exists():
+            pytest.skip(f"shared data folder {d} is absent")
+        return d
+
+    return get
+
+
 @pytest.fixture
 def bench_dir() -> Path:
     d = SHARED / "bench"

@@ -10,16 +10,6 @@ from ekalibr_torch.errors import ConfigError, DataFormatError
 from ekalibr_torch.frames import detect_grids, detect_points
 from ekalibr_torch.io.kalibr_target import kalibr_target_from_mapping, read_kalibr_target
 
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-
-
-def _data(sub: str) -> Path:
-    d = DATA / sub
-    if not d.exists():
-        pytest.skip(f"shared data folder {d} is absent")
-    return d
-
-
 def _euroc_cam0(path: Path):
     import yaml
 
@@ -28,9 +18,9 @@ def _euroc_cam0(path: Path):
     return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]]), np.array(d["distortion_coefficients"], float)
 
 
-def test_aprilgrid_real_euroc_image_kalibr_numbering_and_pnp():
+def test_aprilgrid_real_euroc_image_kalibr_numbering_and_pnp(shared_subdir):
     pytest.importorskip("aprilgrid", reason="the aprilgrid package (extra 'aprilgrid') is not installed")
-    yac, euroc = _data("yac-aprilgrid-images"), _data("euroc-imu-april")
+    yac, euroc = shared_subdir("yac-aprilgrid-images"), shared_subdir("euroc-imu-april")
     board = read_kalibr_target(yac / "target.yaml")
     published = np.loadtxt(euroc / "board_points.csv", delimiter=",", skiprows=1)
     # the board points of the target.yaml are the published ones, id by id (Kalibr's 4 * tag_id + corner)
@@ -52,9 +42,9 @@ def test_aprilgrid_real_euroc_image_kalibr_numbering_and_pnp():
     assert np.sqrt(np.mean(np.sum((proj2.reshape(-1, 2) - swapped) ** 2, axis=1))) > 5 * rms
 
 
-def test_aprilgrid_partial_view_keeps_ids():
+def test_aprilgrid_partial_view_keeps_ids(shared_subdir):
     pytest.importorskip("aprilgrid", reason="the aprilgrid package (extra 'aprilgrid') is not installed")
-    yac = _data("yac-aprilgrid-images")
+    yac = shared_subdir("yac-aprilgrid-images")
     board = read_kalibr_target(yac / "target.yaml")
     img = cv2.imread(str(yac / "cam0_1403709395937837056.png"), cv2.IMREAD_GRAYSCALE)
     full, _ = detect_points(img, board)

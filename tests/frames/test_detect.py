@@ -1,5 +1,4 @@
 """Frame-camera board detection (pipeline.md §2.10) on rendered and real images."""
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -7,16 +6,6 @@ import pytest
 
 from ekalibr_torch.data import BoardType, CalibrationBoard, Frames
 from ekalibr_torch.frames import detect_grids, detect_in_image
-
-DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-
-
-def _data(sub: str) -> Path:
-    d = DATA / sub
-    if not d.exists():
-        pytest.skip(f"shared data folder {d} is absent")
-    return d
-
 
 def _render_circles(board, H, size=(480, 640), ss=4):
     """Dark discs on a white board, supersampled; returns the image and the true centres."""
@@ -84,8 +73,8 @@ def _agree_with_cv2(files, board, cv2_detect):
     return found_ours, found_cv
 
 
-def test_opencv_sample_chessboards():
-    d = _data("opencv-samples-chessboard")
+def test_opencv_sample_chessboards(shared_subdir):
+    d = shared_subdir("opencv-samples-chessboard")
     board = CalibrationBoard(BoardType.CHESSBOARD, 9, 6, 0.025)
     files = sorted(d.glob("left*.jpg"))[:6]
 
@@ -100,8 +89,8 @@ def test_opencv_sample_chessboards():
     assert cv == len(files) and ours == len(files)
 
 
-def test_boofcv_chessboard_and_circle_grid():
-    d = _data("boofcv-data-calibration")
+def test_boofcv_chessboard_and_circle_grid(shared_subdir):
+    d = shared_subdir("boofcv-data-calibration")
     chess = CalibrationBoard(BoardType.CHESSBOARD, 4, 6, 0.03)
     files = sorted((d / "mono" / "Sony_DSC-HX5V_Chess").glob("*.jpg"))[:5]
     ours, cv = _agree_with_cv2(files, chess, lambda im: cv2.findChessboardCorners(im, (4, 6)))
@@ -117,13 +106,13 @@ def test_boofcv_chessboard_and_circle_grid():
     assert len(det) == ours and det.pixels.shape[1:] == (80, 2) and det.width == 640
 
 
-def test_boofcv_hexagonal_grid_is_refused_not_misdetected():
+def test_boofcv_hexagonal_grid_is_refused_not_misdetected(shared_subdir):
     """A dense hexagonal grid that OpenCV's grid finder cannot order (BoofCV-Data SOURCE.txt): the whole board
     is in view (the blob detector finds the number of circles its target file gives), and the detector says
     'not found', as plain cv2.findCirclesGrid does: never a wrong or a partial grid."""
     import yaml
 
-    d = _data("boofcv-data-calibration") / "mono" / "Sony_DSC-HX5V_CircleHexagonal"
+    d = shared_subdir("boofcv-data-calibration") / "mono" / "Sony_DSC-HX5V_CircleHexagonal"
     grid = yaml.safe_load((d / "calibration_target.yaml").read_text())[
         "boofcv.alg.fiducial.calib.ConfigCalibrationTarget"]["grid"]
     n_circles = grid["numRows"] * grid["numCols"] // 2  # hexagonal: every other site of the rows x cols lattice
