@@ -1,6 +1,7 @@
-"""Temporarily setting torch's intra-op thread count."""
+"""Thread counts: temporarily setting torch's intra-op thread count, and how many worker threads to use."""
 from __future__ import annotations
 
+import os
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -23,3 +24,16 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(old)
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one, else os.cpu_count())."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def resolve_threads(n: int | None) -> int:
+    """Worker threads for a setting ``n``: None -> ``available_cores()``, else ``n`` (>= 1)."""
+    return available_cores() if n is None else max(1, int(n))

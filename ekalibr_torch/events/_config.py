@@ -75,6 +75,10 @@ class FrontEndConfig:
         fit_threads: torch intra-op threads used during the batched fits (None: leave torch's setting). The
             default 1 is much faster for these small batched problems on small or shared CPUs.
         device: torch device of the batched fits (None: CPU).
+        threads: worker threads over window batches (normal flows, clusters, pairs: compiled kernels that release
+            the GIL). None (default): the cores available to the process (``ekalibr_torch._threads``). Results do
+            not depend on it (the sequential parts and the RANSAC draws run in batch order on the calling thread).
+            Callers running several front ends at once (one per camera) should divide the cores between them.
     """
 
     decay_s: float = 0.02
@@ -111,6 +115,7 @@ class FrontEndConfig:
     window_batch: int = 16
     fit_threads: int | None = 1
     device: str | None = None
+    threads: int | None = None
 
     def __post_init__(self) -> None:
         def positive(name):
@@ -153,6 +158,9 @@ class FrontEndConfig:
         if self.min_radius_px >= self.max_radius_px:
             raise ConfigError(f"FrontEndConfig: min_radius_px ({self.min_radius_px}) must be < max_radius_px "
                               f"({self.max_radius_px})")
+        if self.threads is not None and (isinstance(self.threads, bool) or int(self.threads) != self.threads
+                                         or self.threads < 1):
+            raise ConfigError(f"FrontEndConfig.threads must be None or an integer >= 1, got {self.threads!r}")
 
     @property
     def decay_ns(self) -> int:

@@ -14,11 +14,14 @@ leading and trailing arcs of a moving disc (``ekalibr_torch.events._fit``), esti
 from __future__ import annotations
 
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
+from ekalibr_torch._threads import resolve_threads
 from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
@@ -26,8 +29,8 @@ from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, Wi
 from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha
 from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
 from ekalibr_torch.events._grid import find_grid_in_points, match_to_prediction
-from ekalibr_torch.events._normal_flow import estimate_normal_flows
-from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, decayed_surface, refractory_mask,
+from ekalibr_torch.events._normal_flow import normal_flows_at_seeds, ransac_uniforms, select_seeds
+from ekalibr_torch.events._sae import (SurfaceOfActiveEvents, decayed_surface, refractory_mask, stack_time_surfaces,
                                       trigger_indices)
 from ekalibr_torch.events._tracking import track_incomplete
 
@@ -227,92 +230,142 @@ def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarr
     times) are stacked every ``_tile_period`` rows (blank rows between), so that normal flows, clustering and
     pair events run once per batch instead of once per window; pairing stays per window. Window k adds the
     accepted events in (trigger k-1, trigger k].
+
+    The sequential part (SAE updates, seed selection, the RANSAC draws of the seeded generator) runs here in
+    batch order; the rest of a batch (``_batch_pairs``: compiled nogil kernels, OpenCV) runs on ``threads``
+    worker threads. Results are collected in batch order, so they do not depend on the thread count.
     """
     timings = diag.timings_s
     W, H = int(events.width), int(events.height)
     G = trig.shape[0]
-    with _timed(timings, "sae"):
-        acc_idx = np.nonzero(acc)[0]
-        accepted = (events.x[acc_idx], events.y[acc_idx], events.t_ns[acc_idx], events.polarity[acc_idx])
-        acc_end = np.searchsorted(acc_idx, trig, side="right")
     sae = SurfaceOfActiveEvents(W, H)
     rng = np.random.default_rng(config.seed)
     period = _tile_period(H, config)
     keep_every = int(config.keep_images_every)  # images of every `keep_every`-th window only (0.5-1 MB each)
     nb = max(1, int(config.window_batch))
+    win = int(config.win_size_in_plane_fit)
+    min_count = max(int((2 * win + 1) ** 2 * config.ransac_inlier_ratio_thd), 3)
+    t_trig = events.t_ns[trig]
+    ends = trig + 1  # window k adds the events up to its trigger event, inclusive
     parts = _PairSetBuilder()
-    a0 = 0
-    for k0 in range(0, G, nb):
-        if progress is not None and k0 > 0:
-            progress(k0, G)
-        ks = range(k0, min(G, k0 + nb))
-        with _timed(timings, "sae"):
-            T_all, pol_all, t_nows, a0 = _stacked_time_surfaces(sae, accepted, a0, acc_end, events.t_ns[trig], ks,
-                                                                period)
-        with _timed(timings, "normal_flow"):
-            flows = estimate_normal_flows(T_all, 0, config.decay_ns, config.win_size_in_plane_fit,
-                                          config.ransac_max_iterations, config.ransac_inlier_ratio_thd,
-                                          config.event_to_plane_time_dist_thd_s, config.max_normal_flow_px_s, rng,
-                                          tile_period=period, tile_height=H)
-        with _timed(timings, "clusters"):
+    threads = resolve_threads(config.threads)
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    pending: deque = deque()
+
+    def collect(batch: _BatchResult) -> None:
+        k0, nk = batch.k0, batch.nk
+        diag.num_flows[k0:k0 + nk] = batch.num_flows
+        diag.num_clusters[k0:k0 + nk] = batch.num_clusters
+        diag.num_pairs[k0:k0 + nk] = batch.num_pairs
+        for k, im in batch.images:
+            img_pos[k] = len(diag.images)
+            diag.images.append(im)
+        parts.add(batch)
+        for stage, sec in batch.timings.items():
+            timings[stage] += sec
+
+    try:
+        e0 = 0
+        for k0 in range(0, G, nb):
+            if progress is not None and k0 > 0:
+                progress(k0, G)
+            ks = range(k0, min(G, k0 + nb))
+            with _timed(timings, "sae"):
+                T_all, pol_all, act_all = stack_time_surfaces(sae, events.x, events.y, events.t_ns, events.polarity,
+                                                              acc, e0, ends[k0:ks.stop], t_trig[k0:ks.stop], period,
+                                                              config.decay_ns)
+                e0 = int(ends[ks.stop - 1])
+            with _timed(timings, "normal_flow"):
+                seeds = select_seeds(act_all, win, min_count, period, H)
+                u = ransac_uniforms(rng, seeds.shape[0], win, config.ransac_max_iterations)
             keep_js = [j for j, k in enumerate(ks) if k % keep_every == 0] if diag.images is not None else []
-            # the label image is for visualisation only: built only for batches holding a kept window
-            cl = cluster_flows(flows, pol_all, config.cluster_dilate_size, config.valid_cluster_area_thd,
-                               label_image=bool(keep_js))
-            cl_win = (cl.center[:, 1] // period).astype(np.int64) if len(cl) else np.zeros(0, np.int64)
-            fl_win = flows.xy[:, 1] // period
-            pair_list = _pair_clusters_per_window(cl, cl_win, ks, config.circle_cluster_pair_dir_thd_deg, diag)
-            diag.num_flows[k0:k0 + len(ks)] = np.bincount(fl_win, minlength=len(ks))[:len(ks)]
-            parts.add_batch(flows, cl, pair_list, k0, period, W)
-        for j in keep_js:
-            img_pos[ks[j]] = len(diag.images)
-            diag.images.append(_window_images(flows, fl_win, cl, cl_win, T_all, pol_all, j, ks[j], t_nows[j],
-                                              period, H, config))
+            args = (T_all, pol_all, act_all, seeds, u, ks, t_trig[k0:ks.stop], keep_js, period, H, W, config)
+            if pool is None:
+                collect(_batch_pairs(*args))
+                continue
+            pending.append(pool.submit(_batch_pairs, *args))
+            while len(pending) > 2 * threads:  # bounded memory: ~1 MB per window in flight
+                collect(pending.popleft().result())
+        while pending:
+            collect(pending.popleft().result())
+    finally:
+        if pool is not None:
+            for f in pending:
+                f.cancel()
+            pool.shutdown(wait=True)
     return parts.build()
 
 
-def _stacked_time_surfaces(sae: SurfaceOfActiveEvents, accepted: tuple, a0: int, acc_end: np.ndarray,
-                           t_trig: np.ndarray, ks: range, period: int):
-    """Insert each window's accepted events into ``sae`` and stack the trigger-relative time surfaces.
+@dataclass
+class _BatchResult:
+    """What one window batch contributes (``_batch_pairs``)."""
 
-    Returns (T_all (nk * period, W) int64 ns relative to each window's trigger, ``NO_EVENT`` where empty,
-    pol_all (nk * period, W) bool, trigger times (nk,), index of the next accepted event).
-    """
-    ax, ay, at, ap = accepted
-    H, W = sae.height, sae.width
+    k0: int
+    nk: int
+    num_flows: np.ndarray  # (nk,)
+    num_clusters: np.ndarray
+    num_pairs: np.ndarray
+    images: list  # [(window index, WindowImages)]
+    pair_win: np.ndarray  # (Qb,) window of each pair (global index)
+    center0: np.ndarray  # (Qb, 2) initial circle of each pair, window pixels
+    radius0: np.ndarray  # (Qb,)
+    ev_pair: np.ndarray  # (Eb,) pair of each event, batch-local
+    ev_x: np.ndarray
+    ev_y: np.ndarray
+    ev_t: np.ndarray
+    ev_s: np.ndarray
+    timings: dict
+
+
+def _batch_pairs(T_all, pol_all, act_all, seeds, u, ks: range, t_nows, keep_js, period: int, H: int, W: int,
+                 config: FrontEndConfig) -> _BatchResult:
+    """Normal flows, clusters, per-window pairs and pair events of one window batch (runs on a worker thread)."""
+    timings = {"normal_flow": 0.0, "clusters": 0.0}
     nk = len(ks)
-    T_all = np.full((nk * period, W), NO_EVENT, np.int64)
-    pol_all = np.zeros((nk * period, W), bool)
-    t_nows = []
-    for j, k in enumerate(ks):
-        a1 = int(acc_end[k])
-        sae.update(ax[a0:a1], ay[a0:a1], at[a0:a1], ap[a0:a1])
-        a0 = a1
-        t_now = int(t_trig[k])
-        t_nows.append(t_now)
-        T, pol = sae.time_surface()
-        tile = T_all[j * period:j * period + H]
-        np.subtract(T, t_now, out=tile, where=T != NO_EVENT)
-        pol_all[j * period:j * period + H] = pol
-    return T_all, pol_all, t_nows, a0
+    with _timed(timings, "normal_flow"):
+        flows = normal_flows_at_seeds(T_all, act_all, seeds, u, 0, config.win_size_in_plane_fit,
+                                      config.ransac_inlier_ratio_thd, config.event_to_plane_time_dist_thd_s,
+                                      config.max_normal_flow_px_s)
+    with _timed(timings, "clusters"):
+        # the label image is for visualisation only: built only for batches holding a kept window
+        cl = cluster_flows(flows, pol_all, config.cluster_dilate_size, config.valid_cluster_area_thd,
+                           label_image=bool(keep_js))
+        cl_win = (cl.center[:, 1] // period).astype(np.int64) if len(cl) else np.zeros(0, np.int64)
+        fl_win = flows.xy[:, 1] // period
+        pair_list, n_cl, n_pr = _pair_clusters_per_window(cl, cl_win, nk, config.circle_cluster_pair_dir_thd_deg)
+        pairs = np.concatenate(pair_list) if pair_list else np.zeros((0, 2), np.int64)
+        pid, x, y, t, side = gather_pair_events(flows, cl, pairs, W)
+        pwin = np.repeat(np.arange(nk), [len(p_) for p_ in pair_list])
+        cc, cr = cl.center[pairs[:, 0]].copy(), cl.center[pairs[:, 1]].copy()
+        cc[:, 1] -= pwin * period
+        cr[:, 1] -= pwin * period
+    images = [(ks[j], _window_images(flows, fl_win, cl, cl_win, T_all, pol_all, j, ks[j], int(t_nows[j]), period, H,
+                                     config)) for j in keep_js]
+    # the initial circle of a pair (pipeline.md §2.7): centre midway between the two cluster centres, radius half
+    # their distance
+    return _BatchResult(ks.start, nk, np.bincount(fl_win, minlength=nk)[:nk], n_cl, n_pr, images, ks.start + pwin,
+                        0.5 * (cc + cr), 0.5 * np.linalg.norm(cc - cr, axis=1), pid,
+                        x.astype(np.float32),  # integer pixels: exact in float32, half the memory
+                        (y - pwin[pid] * period).astype(np.float32), t,
+                        (2 * side.astype(np.int8) - 1).astype(np.int8), timings)
 
 
-def _pair_clusters_per_window(cl: Clusters, cl_win: np.ndarray, ks: range, dir_thd_deg: float,
-                              diag: FrontEndDiagnostics) -> list[np.ndarray]:
-    """(chase, run) cluster pairs of each window of the batch (batch cluster ids); records the counts.
+def _pair_clusters_per_window(cl: Clusters, cl_win: np.ndarray, nk: int, dir_thd_deg: float
+                              ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """(chase, run) cluster pairs of each window of the batch (batch cluster ids), clusters and pairs per window.
 
     Per window: a batched version over the windows of a batch (padded distance blocks) was measured no faster
     (~90 clusters per window: the padding costs what the Python loop saves)."""
     pair_list = []
-    for j, k in enumerate(ks):
+    n_cl, n_pr = np.zeros(nk, np.int64), np.zeros(nk, np.int64)
+    for j in range(nk):
         idx = np.nonzero(cl_win == j)[0]
         sub = Clusters(cl.flow_cluster[:0], cl.center[idx], cl.direction[idx], cl.polarity[idx], cl.kind[idx],
                        cl.label_image[:0, :0])
         pr = match_clusters(sub, dir_thd_deg)
         pair_list.append(idx[pr])
-        diag.num_clusters[k] = idx.shape[0]
-        diag.num_pairs[k] = pr.shape[0]
-    return pair_list
+        n_cl[j], n_pr[j] = idx.shape[0], pr.shape[0]
+    return pair_list, n_cl, n_pr
 
 
 class _PairSetBuilder:
@@ -323,26 +376,18 @@ class _PairSetBuilder:
         self.evp, self.evx, self.evy, self.evt, self.evs = [], [], [], [], []
         self.n_pairs = 0
 
-    def add_batch(self, flows, cl: Clusters, pair_list: list[np.ndarray], k0: int, period: int, width: int) -> None:
-        pairs = np.concatenate(pair_list) if pair_list else np.zeros((0, 2), np.int64)
-        pid, x, y, t, side = gather_pair_events(flows, cl, pairs, width)
-        if not pairs.shape[0]:
+    def add(self, b: _BatchResult) -> None:
+        if not b.pair_win.shape[0]:
             return
-        pwin = np.repeat(np.arange(len(pair_list)), [len(p_) for p_ in pair_list])
-        cc, cr = cl.center[pairs[:, 0]].copy(), cl.center[pairs[:, 1]].copy()
-        cc[:, 1] -= pwin * period
-        cr[:, 1] -= pwin * period
-        # the initial circle of a pair (pipeline.md §2.7): centre midway between the two cluster centres,
-        # radius half their distance
-        self.win.append(k0 + pwin)
-        self.c0.append(0.5 * (cc + cr))
-        self.r0.append(0.5 * np.linalg.norm(cc - cr, axis=1))
-        self.evp.append(pid + self.n_pairs)
-        self.evx.append(x.astype(np.float32))  # integer pixels: exact in float32, half the memory
-        self.evy.append((y - pwin[pid] * period).astype(np.float32))
-        self.evt.append(t)
-        self.evs.append((2 * side.astype(np.int8) - 1).astype(np.int8))
-        self.n_pairs += pairs.shape[0]
+        self.win.append(b.pair_win)
+        self.c0.append(b.center0)
+        self.r0.append(b.radius0)
+        self.evp.append(b.ev_pair + self.n_pairs)
+        self.evx.append(b.ev_x)
+        self.evy.append(b.ev_y)
+        self.evt.append(b.ev_t)
+        self.evs.append(b.ev_s)
+        self.n_pairs += b.pair_win.shape[0]
 
     def build(self) -> _PairSet:
         def cat(lst, dt, shape=(0,)):

@@ -15,19 +15,18 @@ scan's in position (by at most a pixel) but have the same spacing and coverage; 
 deviation from eKalibr in this module. For eKalibr's 3x3 windows the passes run on the four parity sub-lattices.
 
 Speed: several windows are processed at once by stacking their (trigger-relative) time surfaces in one image
-(``tile_period``); RANSAC draws its minimal samples from a table of the valid triples of each 3x3 validity
-pattern; planes are fitted in window offsets, so the least-squares sums are two small matrix products (torch,
-single-threaded: numpy's OpenBLAS threads cost 20x more CPU on a busy machine for these shapes).
+(``tile_period``). Seed selection and the per-seed RANSAC + least-squares refit are compiled loops
+(``ekalibr_torch._jit``, nogil: the front end runs window batches on threads); RANSAC draws its minimal samples
+(3x3 windows) from a table of the valid triples of each validity pattern, with uniforms drawn by the caller's
+generator in one call (so that the draws do not depend on which thread runs the batch).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
-import torch
 
-from ekalibr_torch._threads import torch_threads
+from ekalibr_torch._jit import njit
 
 
 @dataclass
@@ -72,105 +71,70 @@ def active_mask(T: np.ndarray, t_now_ns: int, decay_ns: int) -> np.ndarray:
     return (T.view(np.uint64) - lo) <= np.uint64(int(decay_ns))
 
 
-def _nonzero_xy(mask: np.ndarray) -> np.ndarray:
-    """(S, 2) int64 (x, y) of the True pixels in raster order (np.flatnonzero is ~4x faster than np.nonzero)."""
-    i = np.flatnonzero(mask)
-    return np.stack([i % mask.shape[1], i // mask.shape[1]], 1).astype(np.int64)
-
-
 def select_seeds(active: np.ndarray, win: int, min_count: int, tile_period: int | None = None,
                  tile_height: int | None = None) -> np.ndarray:
-    """(S, 2) int64 (x, y) seed pixels: eligible pixels with pairwise Chebyshev distance > 2 win - 1.
+    """(S, 2) int64 (x, y) seed pixels, raster order: eligible pixels with pairwise Chebyshev distance > 2 win - 1.
+
+    Eligible: active, with >= ``min_count`` active pixels in its (2 win + 1)^2 window, at least max(win, 2 win - 1)
+    pixels from the border. The greedy suppression runs over the (nd + 1)^2 lattice parity classes in order
+    (py, px) = (0, 0), (0, 1), ..., each pixel of a class becoming a seed unless a seed of an earlier class lies
+    within Chebyshev distance nd = 2 win - 1 (pixels of one class never suppress each other).
 
     ``tile_period``/``tile_height``: ``active`` stacks images of ``tile_height`` rows every ``tile_period`` rows
     (the rows between are inactive); each image keeps its own border (as if processed alone). The period must
     be a multiple of 2 win and leave >= 2 win - 1 empty rows between images.
     """
+    a = np.ascontiguousarray(active, np.bool_)
+    tp = 0 if tile_period is None else int(tile_period)
+    th = 0 if tile_height is None else int(tile_height)
+    return _seeds_kernel(a, int(win), int(min_count), tp, th)
+
+
+@njit
+def _seeds_kernel(active, win, min_count, tile_period, tile_height):
     h, w = active.shape
     nd = max(2 * win - 1, 0)
     sub = max(win, nd)
-    a8 = active.astype(np.uint8)
-    k = 2 * win + 1
-    count = cv2.boxFilter(a8, cv2.CV_16U, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    eligible = active & (count >= min_count)
-    if sub > 0:
-        eligible[:sub, :] = False
-        eligible[-sub:, :] = False
-        eligible[:, :sub] = False
-        eligible[:, -sub:] = False
-        if tile_period is not None:
-            r = np.arange(h) % int(tile_period)
-            eligible[(r < sub) | (r >= int(tile_height) - sub), :] = False
-    if nd == 1:
-        return _seeds_nd1(eligible)
-    ys_e, xs_e = np.nonzero(eligible)
-    if nd == 0 or ys_e.shape[0] == 0:
-        return np.stack([xs_e, ys_e], 1).astype(np.int64)
+    eligible = np.zeros((h, w), np.bool_)
+    for y in range(sub, h - sub):
+        if tile_period > 0:
+            r = y % tile_period
+            if r < sub or r >= tile_height - sub:
+                continue
+        for x in range(sub, w - sub):
+            if not active[y, x]:
+                continue
+            c = 0
+            for yy in range(max(y - win, 0), min(y + win + 1, h)):
+                for xx in range(max(x - win, 0), min(x + win + 1, w)):
+                    c += active[yy, xx]
+            eligible[y, x] = c >= min_count
+    seeds = np.zeros((h, w), np.bool_)
     step = nd + 1
-    # work on the bounding box of the eligible pixels, aligned to the parity lattice (same classes)
-    y0, x0 = (int(ys_e.min()) // step) * step, (int(xs_e.min()) // step) * step
-    y1, x1 = int(ys_e.max()) + 1, int(xs_e.max()) + 1
-    elig = eligible[y0:y1, x0:x1]
-    seeds = np.zeros_like(elig)
-    blocked = np.zeros_like(elig)
-    kernel = np.ones((2 * nd + 1, 2 * nd + 1), np.uint8)
+    n = 0
     for py in range(step):
         for px in range(step):
-            cls = np.zeros_like(elig)
-            cls[py::step, px::step] = elig[py::step, px::step]
-            cls &= ~blocked
-            if not cls.any():
-                continue
-            seeds |= cls
-            blocked = cv2.dilate(seeds.view(np.uint8), kernel).view(bool)
-    ys, xs = np.nonzero(seeds)
-    return np.stack([xs + x0, ys + y0], 1).astype(np.int64)
-
-
-def _shift(a: np.ndarray, di: int, dj: int) -> np.ndarray:
-    """b[i, j] = a[i + di, j + dj], False outside."""
-    b = np.zeros_like(a)
-    h, w = a.shape
-    b[max(0, -di):h - max(0, di), max(0, -dj):w - max(0, dj)] = a[max(0, di):h + min(0, di), max(0, dj):w + min(0, dj)]
-    return b
-
-
-def _seeds_nd1(eligible: np.ndarray) -> np.ndarray:
-    """The 4 parity passes of ``select_seeds`` for Chebyshev spacing 2 (win = 1), on the 4 sub-lattices.
-
-    Class (py, px) holds the pixels (2 i + py, 2 j + px); passes run (0, 0), (0, 1), (1, 0), (1, 1) and a pixel is
-    blocked by a seed of an earlier class among its 8 neighbours, which sit at fixed sub-lattice shifts.
-    """
-    h, w = eligible.shape
-    E = np.zeros((h + h % 2, w + w % 2), bool)
-    E[:h, :w] = eligible
-    s00 = E[0::2, 0::2]
-    s01 = E[0::2, 1::2] & ~(s00 | _shift(s00, 0, 1))
-    s10 = E[1::2, 0::2] & ~(s00 | _shift(s00, 1, 0) | _shift(s01, 0, -1) | s01 | _shift(s01, 1, -1) | _shift(s01, 1, 0))
-    s11 = E[1::2, 1::2] & ~(s00 | _shift(s00, 0, 1) | _shift(s00, 1, 0) | _shift(s00, 1, 1) | s01 | _shift(s01, 1, 0)
-                            | s10 | _shift(s10, 0, 1))
-    seeds = np.zeros_like(E)
-    seeds[0::2, 0::2] = s00
-    seeds[0::2, 1::2] = s01
-    seeds[1::2, 0::2] = s10
-    seeds[1::2, 1::2] = s11
-    return _nonzero_xy(seeds[:h, :w])
-
-
-def _solve3(M: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched 3x3 solve by Cramer's rule (much faster than LAPACK for many tiny systems); (x, det)."""
-    a, bb, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
-    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
-    g, h, i = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
-    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
-    det = a * A + bb * B + c * C
-    inv = 1.0 / np.where(det != 0, det, 1.0)
-    D, E, F = -(bb * i - c * h), a * i - c * g, -(a * h - bb * g)
-    G, H, I = bb * f - c * e, -(a * f - c * d), a * e - bb * d
-    x0 = (A * b[:, 0] + D * b[:, 1] + G * b[:, 2]) * inv
-    x1 = (B * b[:, 0] + E * b[:, 1] + H * b[:, 2]) * inv
-    x2 = (C * b[:, 0] + F * b[:, 1] + I * b[:, 2]) * inv
-    return np.stack([x0, x1, x2], 1), det
+            for y in range(py, h, step):
+                for x in range(px, w, step):
+                    if not eligible[y, x]:
+                        continue
+                    free = True
+                    for yy in range(max(y - nd, 0), min(y + nd + 1, h)):
+                        for xx in range(max(x - nd, 0), min(x + nd + 1, w)):
+                            if seeds[yy, xx]:
+                                free = False
+                    if free:
+                        seeds[y, x] = True
+                        n += 1
+    out = np.empty((n, 2), np.int64)
+    i = 0
+    for y in range(h):
+        for x in range(w):
+            if seeds[y, x]:
+                out[i, 0] = x
+                out[i, 1] = y
+                i += 1
+    return out
 
 
 _TRIPLES: dict = {}
@@ -178,7 +142,7 @@ _TRIPLES: dict = {}
 
 def _triples(n_win: int) -> tuple[np.ndarray, np.ndarray]:
     """For every validity pattern of an n_win-pixel window (bit i = pixel i valid): the triples of valid
-    pixels, (2^n_win, C(n_win, 3), 3) int64, and their count (2^n_win,)."""
+    pixels, (2^n_win, C(n_win, 3), 3) int64, valid ones first in lexicographic order, and their count (2^n_win,)."""
     if n_win not in _TRIPLES:
         from itertools import combinations
 
@@ -187,25 +151,22 @@ def _triples(n_win: int) -> tuple[np.ndarray, np.ndarray]:
         ok = bits[:, combos].all(2)  # (2^n, C)
         order = np.argsort(~ok, axis=1, kind="stable")  # valid triples first, in lexicographic order
         tri = combos[order]
-        _TRIPLES[n_win] = (tri, ok.sum(1))
+        _TRIPLES[n_win] = (np.ascontiguousarray(tri), ok.sum(1).astype(np.int64))
     return _TRIPLES[n_win]
 
 
-def _plane_lstsq_offsets(ox: np.ndarray, oy: np.ndarray, t: np.ndarray, w: np.ndarray):
-    """Weighted LS plane t = -(A x + B y + C) per row, samples at the fixed window offsets (ox, oy) (n_win,):
-    the sums are two small matrix products. Returns (S, 3) (A, B, C) and a solvable flag."""
-    phi = np.stack([ox * ox, oy * oy, ox * oy, ox, oy, np.ones_like(ox)], 1)  # (n_win, 6)
-    # torch's single-threaded matmul: numpy's OpenBLAS spreads these (S, 9) x (9, 6) products over all cores,
-    # which costs 20x more CPU on a busy machine
-    with torch_threads(1):
-        wp = torch.from_numpy(np.ascontiguousarray(w)) @ torch.from_numpy(phi)
-        wt = torch.from_numpy(np.ascontiguousarray(w * t)) @ torch.from_numpy(np.ascontiguousarray(phi[:, 3:6]))
-    sxx, syy, sxy, sx, sy, sw = wp.numpy().T
-    sxt, syt, st = wt.numpy().T
-    M = np.stack([sxx, sxy, sx, sxy, syy, sy, sx, sy, sw], -1).reshape(-1, 3, 3)
-    rhs = -np.stack([sxt, syt, st], -1)
-    abc, det = _solve3(M, rhs)
-    return abc, np.abs(det) > 1e-9
+# at most this many window pixels use the triple table (3x3: 2^9 patterns x 84 triples); larger windows draw
+# n_win uniforms per seed and iteration and take the pixels of the three smallest
+_TABLE_MAX_WIN_PIXELS = 12
+
+
+def ransac_uniforms(rng: np.random.Generator, num_seeds: int, win: int, ransac_iters: int) -> np.ndarray:
+    """The uniforms RANSAC consumes for ``num_seeds`` seeds: (iters, S) for 3x3 windows (one triple index per
+    seed), (iters, S, n_win) for larger ones (random keys)."""
+    n_win = (2 * win + 1) ** 2
+    if n_win <= _TABLE_MAX_WIN_PIXELS:
+        return rng.random((int(ransac_iters), num_seeds))
+    return rng.random((int(ransac_iters), num_seeds, n_win))
 
 
 def estimate_normal_flows(T: np.ndarray, t_now_ns: int, decay_ns: int, win: int = 1, ransac_iters: int = 2,
@@ -218,65 +179,159 @@ def estimate_normal_flows(T: np.ndarray, t_now_ns: int, decay_ns: int, win: int 
     t_now_ns = 0) every ``tile_period`` rows, see ``select_seeds``.
     """
     rng = rng or np.random.default_rng(0)
-    h, w = T.shape
     if active is None:
         active = active_mask(T, t_now_ns, decay_ns)
+    n_win = (2 * win + 1) ** 2
+    seeds = select_seeds(active, win, max(int(n_win * inlier_ratio), 3), tile_period, tile_height)
+    u = ransac_uniforms(rng, seeds.shape[0], win, ransac_iters)
+    return normal_flows_at_seeds(T, active, seeds, u, t_now_ns, win, inlier_ratio, time_thd_s, max_flow_px_s)
+
+
+def normal_flows_at_seeds(T: np.ndarray, active: np.ndarray, seeds: np.ndarray, uniforms: np.ndarray,
+                          t_now_ns: int, win: int, inlier_ratio: float, time_thd_s: float,
+                          max_flow_px_s: float) -> NormalFlows:
+    """RANSAC plane fit + least-squares refit at every seed (``select_seeds``), with the draws ``uniforms``
+    (``ransac_uniforms``); the accepted flows. Planes are fitted in window offsets and trigger-relative seconds:
+    the gradient is the one in image coordinates and the 3x3 normal equations are well conditioned uncentred."""
+    n_win = (2 * win + 1) ** 2
+    if n_win <= _TABLE_MAX_WIN_PIXELS:
+        tri, n_tri = _triples(n_win)
+    else:
+        tri, n_tri = np.zeros((1, 1, 3), np.int64), np.zeros(1, np.int64)
+    T = np.ascontiguousarray(T, np.int64)
+    res = _flows_kernel(T, np.ascontiguousarray(active, np.bool_), np.ascontiguousarray(seeds, np.int64),
+                        np.ascontiguousarray(uniforms, np.float64), int(t_now_ns), int(win), float(inlier_ratio),
+                        float(time_thd_s), float(max_flow_px_s), tri, n_tri)
+    a, nf, wx, wy, tw, inl = res
+    xy = seeds[a]
+    t_seed = (T[xy[:, 1], xy[:, 0]] - int(t_now_ns)) * 1e-9
+    return NormalFlows(xy, t_seed, nf, wx, wy, tw, inl, int(seeds.shape[0]))
+
+
+@njit
+def _flows_kernel(T, active, seeds, u, t_now, win, inlier_ratio, time_thd, max_flow, tri, n_tri):
+    """Per seed: the window samples, RANSAC over ``u.shape[0]`` minimal samples, the LS refit (Cramer's rule)
+    on the best inlier set and the acceptance tests. Returns (accepted (S,), nf (A, 2), win_x, win_y, win_t,
+    inliers (A, n_win)) for the A accepted seeds."""
+    S = seeds.shape[0]
     k = 2 * win + 1
     n_win = k * k
-    min_count = max(int(n_win * inlier_ratio), 3)
-    seeds = select_seeds(active, win, min_count, tile_period, tile_height)
-    S = seeds.shape[0]
-    off = np.arange(-win, win + 1)
-    oy, ox = (o.ravel() for o in np.meshgrid(off, off, indexing="ij"))  # (n_win,) window offsets
-    wx = seeds[:, 0:1] + ox[None]
-    wy = seeds[:, 1:2] + oy[None]
-    flat = wy * w + wx
-    valid = active.reshape(-1)[flat]
-    tw = np.where(valid, (T.reshape(-1)[flat] - t_now_ns) * 1e-9, 0.0)
-    n = valid.sum(1)
-    # the plane is fitted in window offsets (ox, oy) and trigger-relative seconds: the gradient is the same as in
-    # image coordinates and the 3x3 normal equations are well conditioned without centring
-    oxf, oyf = ox.astype(np.float64), oy.astype(np.float64)
-
-    best_cnt = np.zeros(S, np.int64)
-    best_inl = np.zeros((S, n_win), bool)
-    rows = np.arange(S)[:, None]
-    small = n_win <= 12  # 3x3 windows (eKalibr's): a table of the valid triples of every validity pattern
-    if small:
-        tri, n_tri = _triples(n_win)
-        pattern = valid.astype(np.int64) @ (1 << np.arange(n_win, dtype=np.int64)) if S else np.zeros(0, np.int64)
-        cnt_p = n_tri[pattern]
-    for _ in range(int(ransac_iters)):
-        # a uniformly random triple of distinct valid window pixels
-        if small:
-            j = (rng.random(S) * cnt_p).astype(np.int64)
-            pick = tri[pattern, np.minimum(j, np.maximum(cnt_p - 1, 0))]
-        else:
-            keys = rng.random((S, n_win))
-            keys[~valid] = 2.0
-            pick = np.argpartition(keys, 2, axis=1)[:, :3]
-        px, py, pt = oxf[pick], oyf[pick], tw[rows, pick]  # (S, 3) minimal samples
-        # plane through 3 points: normal n = (P2 - P1) x (P3 - P1); t = t1 - (n_x (x - x1) + n_y (y - y1)) / n_t
-        ux, uy, ut = px[:, 1] - px[:, 0], py[:, 1] - py[:, 0], pt[:, 1] - pt[:, 0]
-        vx, vy, vt = px[:, 2] - px[:, 0], py[:, 2] - py[:, 0], pt[:, 2] - pt[:, 0]
-        nx, ny, nt = uy * vt - ut * vy, ut * vx - ux * vt, ux * vy - uy * vx
-        ok = np.abs(nt) > 0.25  # integer pixels: |n_t| = twice the triangle area >= 1 unless collinear
-        nt_s = np.where(ok, nt, 1.0)
-        A, B = nx / nt_s, ny / nt_s
-        c0 = pt[:, 0] + A * px[:, 0] + B * py[:, 0]
-        pred = c0[:, None] - (A[:, None] * oxf[None] + B[:, None] * oyf[None])
-        inl = valid & (np.abs(tw - pred) < time_thd_s) & ok[:, None]
-        cnt = inl.sum(1)
-        better = cnt > best_cnt
-        best_cnt = np.where(better, cnt, best_cnt)
-        best_inl[better] = inl[better]
-    accept = (best_cnt >= 3) & (best_cnt >= inlier_ratio * np.maximum(n, 1))
-    abc, ok = _plane_lstsq_offsets(oxf, oyf, tw, best_inl.astype(np.float64))
-    g = -abc[:, :2]  # dt/dx, dt/dy  [s/px]
-    g2 = (g * g).sum(1)
-    accept &= ok & (g2 > 0)
-    nf = g / np.where(g2 > 0, g2, 1.0)[:, None]
-    accept &= np.linalg.norm(nf, axis=1) <= max_flow_px_s
-    t_seed = (T[seeds[:, 1], seeds[:, 0]] - t_now_ns) * 1e-9 if S else np.zeros(0)
-    a = accept
-    return NormalFlows(seeds[a], t_seed[a], nf[a], wx[a], wy[a], tw[a], best_inl[a], int(S))
+    iters = u.shape[0]
+    table = u.ndim == 2
+    ox = np.empty(n_win, np.float64)
+    oy = np.empty(n_win, np.float64)
+    for i in range(n_win):  # row-major window offsets (dy outer)
+        oy[i] = i // k - win
+        ox[i] = i % k - win
+    accepted = np.zeros(S, np.bool_)
+    nf_all = np.empty((S, 2), np.float64)
+    tw_all = np.zeros((S, n_win), np.float64)
+    best_all = np.zeros((S, n_win), np.bool_)
+    valid = np.empty(n_win, np.bool_)
+    inl = np.empty(n_win, np.bool_)
+    pick = np.empty(3, np.int64)
+    keys = np.empty(n_win, np.float64)
+    for s in range(S):
+        x0, y0 = seeds[s, 0], seeds[s, 1]
+        nv = 0
+        pattern = 0
+        tw = tw_all[s]
+        for i in range(n_win):
+            yy, xx = y0 + np.int64(oy[i]), x0 + np.int64(ox[i])
+            v = active[yy, xx]
+            valid[i] = v
+            if v:
+                tw[i] = (T[yy, xx] - t_now) * 1e-9
+                nv += 1
+                pattern |= 1 << i
+        best_cnt = 0
+        best = best_all[s]
+        for it in range(iters):
+            if table:
+                cp = n_tri[pattern]
+                j = np.int64(u[it, s] * cp)
+                j = min(j, max(cp - 1, 0))
+                for q in range(3):
+                    pick[q] = tri[pattern, j, q]
+            else:
+                for i in range(n_win):
+                    keys[i] = u[it, s, i] if valid[i] else 2.0
+                order = np.argsort(keys)
+                for q in range(3):
+                    pick[q] = order[q]
+            p0, p1, p2 = pick[0], pick[1], pick[2]
+            ux, uy, ut = ox[p1] - ox[p0], oy[p1] - oy[p0], tw[p1] - tw[p0]
+            vx, vy, vt = ox[p2] - ox[p0], oy[p2] - oy[p0], tw[p2] - tw[p0]
+            nx, ny, nt = uy * vt - ut * vy, ut * vx - ux * vt, ux * vy - uy * vx
+            ok = abs(nt) > 0.25  # integer pixels: |n_t| = twice the triangle area >= 1 unless collinear
+            if not ok:
+                continue  # no inliers: never better
+            A, B = nx / nt, ny / nt
+            c0 = tw[p0] + A * ox[p0] + B * oy[p0]
+            cnt = 0
+            for i in range(n_win):
+                pred = c0 - (A * ox[i] + B * oy[i])
+                inl[i] = valid[i] and abs(tw[i] - pred) < time_thd
+                cnt += inl[i]
+            if cnt > best_cnt:
+                best_cnt = cnt
+                for i in range(n_win):
+                    best[i] = inl[i]
+        if not (best_cnt >= 3 and best_cnt >= inlier_ratio * max(nv, 1)):
+            continue
+        # weighted LS plane t = -(A x + B y + C) on the inliers: 3x3 normal equations, Cramer's rule
+        sxx = syy = sxy = sx = sy = sw = 0.0
+        sxt = syt = st = 0.0
+        for i in range(n_win):
+            if best[i]:
+                sxx += ox[i] * ox[i]
+                syy += oy[i] * oy[i]
+                sxy += ox[i] * oy[i]
+                sx += ox[i]
+                sy += oy[i]
+                sw += 1.0
+                sxt += tw[i] * ox[i]
+                syt += tw[i] * oy[i]
+                st += tw[i]
+        a, bb, c = sxx, sxy, sx
+        d, e, f = sxy, syy, sy
+        g, h, ii = sx, sy, sw
+        b0, b1, b2 = -sxt, -syt, -st
+        cA, cB, cC = e * ii - f * h, -(d * ii - f * g), d * h - e * g
+        det = a * cA + bb * cB + c * cC
+        if not abs(det) > 1e-9:
+            continue
+        inv = 1.0 / det
+        cD, cE = -(bb * ii - c * h), a * ii - c * g
+        cG, cH = bb * f - c * e, -(a * f - c * d)
+        gx = -((cA * b0 + cD * b1 + cG * b2) * inv)  # dt/dx, dt/dy [s/px]
+        gy = -((cB * b0 + cE * b1 + cH * b2) * inv)
+        g2 = gx * gx + gy * gy
+        if not g2 > 0:
+            continue
+        nfx, nfy = gx / g2, gy / g2
+        if not np.sqrt(nfx * nfx + nfy * nfy) <= max_flow:
+            continue
+        accepted[s] = True
+        nf_all[s, 0] = nfx
+        nf_all[s, 1] = nfy
+    n_acc = 0
+    for s in range(S):
+        n_acc += accepted[s]
+    nf = np.empty((n_acc, 2), np.float64)
+    wx = np.empty((n_acc, n_win), np.int64)
+    wy = np.empty((n_acc, n_win), np.int64)
+    tws = np.empty((n_acc, n_win), np.float64)
+    inls = np.empty((n_acc, n_win), np.bool_)
+    r = 0
+    for s in range(S):
+        if not accepted[s]:
+            continue
+        nf[r, 0], nf[r, 1] = nf_all[s, 0], nf_all[s, 1]
+        for i in range(n_win):
+            wx[r, i] = seeds[s, 0] + np.int64(ox[i])
+            wy[r, i] = seeds[s, 1] + np.int64(oy[i])
+            tws[r, i] = tw_all[s, i]
+            inls[r, i] = best_all[s, i]
+        r += 1
+    return accepted, nf, wx, wy, tws, inls

@@ -9,13 +9,14 @@ times (not accepted ones), the decision for an event depends only on the previou
 * previous event of the opposite polarity -> accept (it is the most recent of the two polarities);
 * previous event of the same polarity at t_prev -> accept iff t - t_prev > refractory.
 
-So a stable sort by pixel gives the exact result of the sequential filter in a few vectorised passes, with
-no approximation (ties in time keep the input order, as the sequential filter would). eKalibr initialises the
+(a sort-based vectorised form used that; the compiled per-event loop is simpler and ~10x faster). eKalibr initialises the
 maps to 0 (so events in the first 10 ms of a bag would be refused); we start from -inf, the intended behaviour.
 """
 from __future__ import annotations
 
 import numpy as np
+
+from ekalibr_torch._jit import njit
 
 NO_EVENT = np.iinfo(np.int64).min
 
@@ -31,7 +32,7 @@ def stable_argsort_u32(key: np.ndarray) -> np.ndarray:
 
 
 def refractory_mask(x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np.ndarray, width: int,
-                    refractory_ns: int, chunk: int = 1 << 16) -> np.ndarray:
+                    refractory_ns: int) -> np.ndarray:
     """Events accepted by the SAE refractory rule.
 
     Args:
@@ -40,81 +41,35 @@ def refractory_mask(x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np
         polarity: (N,) bool.
         width: image width (pixel index = y * width + x).
         refractory_ns: same-polarity refractory period, ns.
-        chunk: events per vectorised block (the state between blocks is eKalibr's per-pixel saeLatest maps;
-            blocks keep the sorts in cache: ~4x faster than one global sort on tens of millions of events).
 
     Returns:
         (N,) bool, True for events that update the SAE.
 
-    Inside a block, in pixel-sorted (stable: time-ordered) order, an event whose previous event at the pixel has
-    the same polarity is accepted iff it comes more than the refractory period after it (that previous event is
-    the latest of its polarity, and the other polarity did not fire since). Otherwise the latest raw times of
-    both polarities at that moment (from the block, or from the maps for the first event of a pixel in the
-    block) decide: accept when there is no earlier same-polarity event, when the other polarity fired strictly
-    more recently, or when the same-polarity event is older than the refractory period.
+    The sequential rule itself, compiled (``_refractory_kernel``): one pass with eKalibr's per-pixel latest-time
+    maps, ~10x faster than the sort-based vectorised form it replaces (0.05 vs 0.53 s for 14.7 M events).
     """
     n = t_ns.shape[0]
-    acc = np.zeros(n, bool)
     if n == 0:
-        return acc
+        return np.zeros(0, bool)
     npix = (int(y.max()) + 1) * int(width)
-    # pixel indices per block, in int32 when they fit (half the memory traffic of int64 on tens of millions)
-    pix_dtype = np.int32 if npix < 1 << 31 else np.int64
-    latest = np.full((2, npix), NO_EVENT, np.int64)  # eKalibr's saeLatest[p], raw event times
-    for c0 in range(0, n, int(chunk)):
-        sl = slice(c0, min(n, c0 + int(chunk)))
-        pix = y[sl].astype(pix_dtype) * pix_dtype(width) + x[sl].astype(pix_dtype)
-        acc[sl] = _refractory_block(pix, t_ns[sl], polarity[sl], refractory_ns, latest)
-    return acc
+    return _refractory_kernel(np.ascontiguousarray(x), np.ascontiguousarray(y), np.ascontiguousarray(t_ns, np.int64),
+                              np.ascontiguousarray(polarity, np.bool_), int(width), npix, int(refractory_ns))
 
 
-def _refractory_block(pix: np.ndarray, t_in: np.ndarray, pol: np.ndarray, refractory_ns: int,
-                      latest: np.ndarray) -> np.ndarray:
-    """One block of ``refractory_mask``; updates ``latest`` (2, npix) in place."""
-    n = t_in.shape[0]
-    order = stable_argsort_u32(pix)  # stable: time order inside a pixel
-    p, t, q = pix[order], t_in[order], pol[order]
-    qi = q.astype(np.int64)
-    same_pix = p[1:] == p[:-1]  # event i + 1 has the same pixel as event i
-    same_pol = q[1:] == q[:-1]
-    inner = same_pix & same_pol
-    acc_s = np.empty(n, bool)
-    acc_s[0] = True
-    acc_s[1:] = t[1:] - t[:-1] > refractory_ns  # (only kept where inner)
-    # the other events: the first of a pixel in the block, and polarity switches inside a pixel
-    other = np.ones(n, bool)
-    other[1:] = ~inner
-    oi = np.flatnonzero(other)
-    first_of_pix = np.ones(n, bool)
-    first_of_pix[1:] = ~same_pix
-    # latest same-polarity and opposite-polarity raw times before each of these events
-    lp = latest[qi[oi], p[oi]]  # from the maps (valid for the first event of a pixel)
-    lq = latest[1 - qi[oi], p[oi]]
-    sw = ~first_of_pix[oi]  # polarity switch inside a pixel: the previous event has the other polarity
-    if sw.any():
-        i = oi[sw]
-        lq_sw = t[i - 1]
-        # the latest same-polarity event: the end of the run two back if it lies in the same pixel, else the map
-        k = np.searchsorted(oi, i)  # rank among the "other" events: oi[k - 1] starts the opposite run
-        j = oi[k - 1] - 1
-        in_pix = (j >= 0) & (p[np.maximum(j, 0)] == p[i])
-        lp_sw = np.where(in_pix, t[np.maximum(j, 0)], latest[qi[i], p[i]])
-        lp[sw], lq[sw] = lp_sw, lq_sw
-    acc_s[oi] = (lp == NO_EVENT) | (t[oi] - lp > refractory_ns) | (lq > lp)
-    # maps after the block: the last raw time of each polarity at each pixel (the last occurrence in sorted order)
-    last = np.ones(n, bool)
-    last[:-1] = (p[1:] != p[:-1]) | (q[1:] != q[:-1])  # end of a (pixel, polarity) run
-    li = np.flatnonzero(last)
-    # runs alternate polarity inside a pixel: the last event of each polarity ends one of the pixel's last two runs
-    pl = p[li]
-    last_of_pix = np.ones(li.shape[0], bool)
-    last_of_pix[:-1] = pl[1:] != pl[:-1]
-    keep = last_of_pix.copy()
-    keep[:-1] |= last_of_pix[1:] & (pl[1:] == pl[:-1])
-    li = li[keep]
-    latest[qi[li], p[li]] = t[li]  # (pixel, polarity) pairs are now unique
-    acc = np.empty(n, bool)
-    acc[order] = acc_s
+@njit
+def _refractory_kernel(x, y, t, pol, width, npix, refractory_ns):
+    """The rule event by event; ``latest[2 pix + p]`` is eKalibr's saeLatest[p] (raw event times), interleaved
+    so that both polarities of a pixel share a cache line."""
+    n = t.shape[0]
+    acc = np.empty(n, np.bool_)
+    latest = np.full(2 * npix, NO_EVENT, np.int64)
+    for i in range(n):
+        p = 1 if pol[i] else 0
+        k = 2 * (np.int64(y[i]) * width + np.int64(x[i]))
+        lp = latest[k + p]
+        lq = latest[k + 1 - p]
+        acc[i] = lp == NO_EVENT or t[i] - lp > refractory_ns or lq > lp
+        latest[k + p] = t[i]
     return acc
 
 
@@ -169,6 +124,61 @@ class SurfaceOfActiveEvents:
         T = np.maximum(neg, pos).reshape(self.height, self.width)
         pol = (pos > neg).reshape(self.height, self.width)
         return T, pol
+
+
+def stack_time_surfaces(sae: SurfaceOfActiveEvents, x: np.ndarray, y: np.ndarray, t_ns: np.ndarray,
+                        polarity: np.ndarray, accepted: np.ndarray, e0: int, ends: np.ndarray, t_now_ns: np.ndarray,
+                        period: int, decay_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Insert the windows' accepted events into ``sae`` and stack their trigger-relative time surfaces.
+
+    Window j adds the events ``e0 <= i < ends[j]`` (event indices of the whole stream) with ``accepted[i]``, then
+    its surface T - t_now_ns[j] fills rows [j period, j period + H) (``NO_EVENT`` where no event, and in the
+    rows between images).
+
+    Returns:
+        T (nk period, W) int64 ns relative to each window's trigger, polarity (nk period, W) bool (sae+ > sae-),
+        active (nk period, W) bool (T in [-decay_ns, 0], ``active_mask``).
+    """
+    nk = ends.shape[0]
+    T = np.empty((nk * period, sae.width), np.int64)
+    pol = np.empty((nk * period, sae.width), np.bool_)
+    act = np.empty((nk * period, sae.width), np.bool_)
+    _stack_kernel(sae.sae, x, y, t_ns, polarity, accepted, int(e0), np.ascontiguousarray(ends, np.int64),
+                  np.ascontiguousarray(t_now_ns, np.int64), sae.height, sae.width, int(period), int(decay_ns),
+                  T, pol, act)
+    return T, pol, act
+
+
+@njit
+def _stack_kernel(sae, x, y, t, pol, acc, e0, ends, t_now, H, W, period, decay_ns, T_out, pol_out, act_out):
+    HW = H * W
+    i0 = e0
+    for j in range(ends.shape[0]):
+        for i in range(i0, ends[j]):
+            if acc[i]:
+                k = (HW if pol[i] else 0) + np.int64(y[i]) * W + np.int64(x[i])
+                if t[i] > sae.flat[k]:
+                    sae.flat[k] = t[i]
+        i0 = ends[j]
+        tn = t_now[j]
+        for r in range(period):
+            row = j * period + r
+            for c in range(W):
+                if r < H:
+                    neg, pos = sae.flat[r * W + c], sae.flat[HW + r * W + c]
+                    tt = max(neg, pos)
+                    if tt != NO_EVENT:
+                        d = tt - tn
+                        T_out[row, c] = d
+                        act_out[row, c] = -decay_ns <= d <= 0
+                    else:
+                        T_out[row, c] = NO_EVENT
+                        act_out[row, c] = False
+                    pol_out[row, c] = pos > neg
+                else:
+                    T_out[row, c] = NO_EVENT
+                    pol_out[row, c] = False
+                    act_out[row, c] = False
 
 
 def decayed_surface(T: np.ndarray, t_now_ns: int, decay_s: float) -> np.ndarray:
