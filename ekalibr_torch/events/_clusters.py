@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ekalibr_torch._jit import njit
 from ekalibr_torch.events._normal_flow import NormalFlows
 from ekalibr_torch.events._sae import stable_argsort_u32
 
@@ -176,110 +177,180 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     return Clusters(fc, center, direction, polarity, kind, lab_full)
 
 
-def pair_distances(cl: Clusters, cos_thd: float) -> np.ndarray:
-    """(K, K) distance of every (chase i, run j) role assignment passing the polarity and direction tests.
-
-    The "no third cluster centre inside the circle on the pair's diameter" test is not applied here (it
-    costs O(K^3)); ``match_clusters`` applies it lazily to the candidates it is about to pick (``_blocked``).
-    """
-    c, d, pol = cl.center, cl.direction, cl.polarity
-    diff = c[None, :, :] - c[:, None, :]  # [i, j] = run j - chase i
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    ok = (pol[:, None] != pol[None, :]) & (dist > 0)
-    ok &= (d @ d.T) >= cos_thd
-    inv = 1.0 / np.where(dist > 0, dist, 1.0)
-    ok &= np.einsum("ijk,ik->ij", diff, d) * inv >= cos_thd
-    ok &= np.einsum("ijk,jk->ij", diff, d) * inv >= cos_thd
-    return np.where(ok, dist, np.inf)
-
-
-def _blocked(c: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """True where another cluster centre lies inside the circle whose diameter is the segment c_i c_j."""
-    if i.shape[0] == 0:
-        return np.zeros(0, bool)
-    mid = 0.5 * (c[i] + c[j])
-    rad2 = 0.25 * ((c[i] - c[j]) ** 2).sum(1)
-    e = c[None, :, :] - mid[:, None, :]
-    dk2 = np.einsum("qkx,qkx->qk", e, e)
-    q = np.arange(i.shape[0])
-    dk2[q, i] = np.inf
-    dk2[q, j] = np.inf
-    return (dk2 < rad2[:, None]).any(1)
-
-
-def _greedy(cands: list[tuple[float, int, int]]) -> list[tuple[float, int, int]]:
-    used: set[int] = set()
-    out = []
-    for dist, i, j in sorted(cands):
-        if i in used or j in used:
-            continue
-        used.add(i)
-        used.add(j)
-        out.append((dist, i, j))
-    return out
-
-
-def _nearest(D: np.ndarray, rows: np.ndarray, cols_mask: np.ndarray, c: np.ndarray) -> list[tuple[float, int, int]]:
-    """For each row index, its nearest valid column among ``cols_mask``: (dist, row, col) triples.
-
-    Candidates blocked by a third cluster (``_blocked``) are removed from D (both role orders) and the next
-    nearest is tried, so the result equals an eager check of every pair.
-    """
-    if rows.shape[0] == 0:
-        return []
-    out: list[tuple[float, int, int]] = []
-    todo = rows
-    for _ in range(_MAX_BLOCKED_RETRIES):
-        sub = np.where(cols_mask[None, :], D[todo], np.inf)
-        j = np.argmin(sub, axis=1)
-        dist = sub[np.arange(todo.shape[0]), j]
-        fin = np.isfinite(dist)
-        todo, j, dist = todo[fin], j[fin], dist[fin]
-        bl = _blocked(c, todo, j)
-        D[todo[bl], j[bl]] = np.inf
-        D[j[bl], todo[bl]] = np.inf
-        out += list(zip(dist[~bl].tolist(), todo[~bl].tolist(), j[~bl].tolist()))
-        todo = todo[bl]
-        if todo.shape[0] == 0:
-            break
-    return out
-
-
 def match_clusters(cl: Clusters, dir_thd_deg: float = 30.0) -> np.ndarray:
     """(Q, 2) int64 pairs (chase cluster, run cluster), each cluster in at most one pair."""
     K = len(cl)
+    pairs, _ = match_clusters_per_window(cl, np.zeros(K, np.int64), 1, dir_thd_deg)
+    return pairs
+
+
+def match_clusters_per_window(cl: Clusters, cl_win: np.ndarray, num_windows: int, dir_thd_deg: float = 30.0
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """``match_clusters`` on the clusters of each window separately (``cl_win`` (K,): window of each cluster).
+
+    Returns (pairs (Q, 2) int64 cluster ids, window by window, each window's pairs in matching order;
+    pairs per window (num_windows,) int64).
+    """
+    K = len(cl)
+    order = np.argsort(cl_win, kind="stable")
+    bounds = np.searchsorted(cl_win[order], np.arange(num_windows + 1))
+    cos_thd = float(np.cos(np.deg2rad(dir_thd_deg)))
+    return _match_kernel(np.ascontiguousarray(cl.center, np.float64).reshape(K, 2),
+                         np.ascontiguousarray(cl.direction, np.float64).reshape(K, 2),
+                         np.ascontiguousarray(cl.polarity, np.bool_), np.ascontiguousarray(cl.kind, np.int8),
+                         order.astype(np.int64), bounds.astype(np.int64), cos_thd, _MAX_BLOCKED_RETRIES)
+
+
+@njit
+def _pair_distances(c, d, pol, cos_thd):
+    """(K, K) distance of every (chase i, run j) role assignment passing the polarity and direction tests (inf
+    elsewhere). The "no third cluster centre inside the circle on the pair's diameter" test costs O(K^3): it is
+    applied lazily to the candidates about to be picked (``_blocked``)."""
+    K = c.shape[0]
+    D = np.full((K, K), np.inf)
+    for i in range(K):
+        for j in range(K):
+            if pol[i] == pol[j]:
+                continue
+            dx, dy = c[j, 0] - c[i, 0], c[j, 1] - c[i, 1]
+            dist = np.sqrt(dx * dx + dy * dy)
+            if not dist > 0:
+                continue
+            if not d[i, 0] * d[j, 0] + d[i, 1] * d[j, 1] >= cos_thd:
+                continue
+            inv = 1.0 / dist
+            if (dx * d[i, 0] + dy * d[i, 1]) * inv >= cos_thd and (dx * d[j, 0] + dy * d[j, 1]) * inv >= cos_thd:
+                D[i, j] = dist
+    return D
+
+
+@njit
+def _blocked(c, i, j):
+    """True where another cluster centre lies strictly inside the circle whose diameter is the segment c_i c_j."""
+    mx, my = 0.5 * (c[i, 0] + c[j, 0]), 0.5 * (c[i, 1] + c[j, 1])
+    ex, ey = c[i, 0] - c[j, 0], c[i, 1] - c[j, 1]
+    rad2 = 0.25 * (ex * ex + ey * ey)
+    for k in range(c.shape[0]):
+        if k == i or k == j:
+            continue
+        fx, fy = c[k, 0] - mx, c[k, 1] - my
+        if fx * fx + fy * fy < rad2:
+            return True
+    return False
+
+
+@njit
+def _nearest(D, rows, cols_mask, c, max_retries, cd, ci, cj, n):
+    """For each row, its nearest valid column among ``cols_mask``, appended as candidate (dist, row, col) at
+    ``cd/ci/cj[n:]``; returns the new count. A candidate blocked by a third cluster is removed from D (both role
+    orders: the test is symmetric) and the next nearest is tried, at most ``max_retries`` times: the result
+    equals an eager check of every pair."""
+    K = D.shape[1]
+    for r in rows:
+        for _ in range(max_retries):
+            best, bj = np.inf, -1
+            for j in range(K):
+                if cols_mask[j] and D[r, j] < best:
+                    best, bj = D[r, j], j
+            if bj < 0:
+                break
+            if _blocked(c, r, bj):
+                D[r, bj] = np.inf
+                D[bj, r] = np.inf
+                continue
+            cd[n], ci[n], cj[n] = best, r, bj
+            n += 1
+            break
+    return n
+
+
+@njit
+def _greedy(cd, ci, cj, n, matched):
+    """Shortest-first one-to-one selection among the candidates [0, n) (ties by chase, then run id): the indices
+    of the chosen ones, in that order; sets ``matched``."""
+    order = np.arange(n)
+    for a in range(1, n):  # insertion sort by (dist, i, j): a few dozen candidates per window
+        v = order[a]
+        b = a - 1
+        while b >= 0:
+            u = order[b]
+            if cd[u] < cd[v] or (cd[u] == cd[v] and (ci[u] < ci[v] or (ci[u] == ci[v] and cj[u] <= cj[v]))):
+                break
+            order[b + 1] = u
+            b -= 1
+        order[b + 1] = v
+    matched[:] = False
+    out = np.empty(n, np.int64)
+    m = 0
+    for q in range(n):
+        u = order[q]
+        if matched[ci[u]] or matched[cj[u]]:
+            continue
+        matched[ci[u]] = True
+        matched[cj[u]] = True
+        out[m] = u
+        m += 1
+    return out[:m]
+
+
+@njit
+def _match_one(c, d, pol, kind, cos_thd, max_retries):
+    """The three pairing passes of one window (``match_clusters``): (Q, 2) local (chase, run) ids."""
+    K = c.shape[0]
     if K < 2:
         return np.zeros((0, 2), np.int64)
-    D = pair_distances(cl, float(np.cos(np.deg2rad(dir_thd_deg))))
+    D = _pair_distances(c, d, pol, cos_thd)
     DT = D.T  # a view: blocking updates are seen through both
-    c = cl.center
-    kind = cl.kind
+    cap = 3 * K + 1
+    cd, ci, cj = np.empty(cap), np.empty(cap, np.int64), np.empty(cap, np.int64)
+    matched = np.zeros(K, np.bool_)
+    is_run, is_chase, is_other = kind == RUN, kind == CHASE, kind == OTHER
     # pass 1: every CHASE to its nearest valid RUN
-    cands = _nearest(D, np.nonzero(kind == CHASE)[0], kind == RUN, c)
-    pairs = _greedy(cands)
+    n = _nearest(D, np.nonzero(is_chase)[0], is_run, c, max_retries, cd, ci, cj, 0)
+    sel = _greedy(cd, ci, cj, n, matched)
     # pass 2: unmatched RUN / CHASE with the nearest valid OTHER in the complementary role
-    matched = np.zeros(K, bool)
-    for _, a, b in pairs:
-        matched[a] = matched[b] = True
-    is_other = kind == OTHER
-    cands += _nearest(D, np.nonzero((kind == CHASE) & ~matched)[0], is_other, c)
-    cands += [(dd, j, i) for dd, i, j in _nearest(DT, np.nonzero((kind == RUN) & ~matched)[0], is_other, c)]
-    pairs = _greedy(cands)
+    n = _nearest(D, np.nonzero(is_chase & ~matched)[0], is_other, c, max_retries, cd, ci, cj, n)
+    n = _nearest(DT, np.nonzero(is_run & ~matched)[0], is_other, c, max_retries, cd, cj, ci, n)  # (other, run)
+    sel = _greedy(cd, ci, cj, n, matched)
     # pass 3: OTHER <-> OTHER, the better of the two role assignments
-    matched[:] = False
-    for _, a, b in pairs:
-        matched[a] = matched[b] = True
-    o = np.nonzero(is_other & ~matched)[0]
+    free = is_other & ~matched
+    o = np.nonzero(free)[0]
     if o.shape[0] >= 2:
-        free = np.zeros(K, bool)
-        free[o] = True
         Dsym = np.minimum(D, DT)
-        for dd, i, j in _nearest(Dsym, o, free, c):
-            cands.append((dd, i, j) if D[i, j] <= D[j, i] else (dd, j, i))
-        pairs = _greedy(cands)
-    if not pairs:
-        return np.zeros((0, 2), np.int64)
-    return np.asarray([(i, j) for _, i, j in pairs], np.int64)
+        n3 = _nearest(Dsym, o, free, c, max_retries, cd, ci, cj, n)
+        for q in range(n, n3):
+            i, j = ci[q], cj[q]
+            if not D[i, j] <= D[j, i]:
+                ci[q], cj[q] = j, i
+        n = n3
+        sel = _greedy(cd, ci, cj, n, matched)
+    out = np.empty((sel.shape[0], 2), np.int64)
+    for q in range(sel.shape[0]):
+        out[q, 0], out[q, 1] = ci[sel[q]], cj[sel[q]]
+    return out
+
+
+@njit
+def _match_kernel(center, direction, polarity, kind, order, bounds, cos_thd, max_retries):
+    nw = bounds.shape[0] - 1
+    counts = np.zeros(nw, np.int64)
+    parts = []
+    total = 0
+    for w in range(nw):
+        idx = order[bounds[w]:bounds[w + 1]]
+        pr = _match_one(center[idx], direction[idx], polarity[idx], kind[idx], cos_thd, max_retries)
+        counts[w] = pr.shape[0]
+        total += pr.shape[0]
+        g = np.empty_like(pr)
+        for q in range(pr.shape[0]):
+            g[q, 0], g[q, 1] = idx[pr[q, 0]], idx[pr[q, 1]]
+        parts.append(g)
+    out = np.empty((total, 2), np.int64)
+    m = 0
+    for g in parts:
+        out[m:m + g.shape[0]] = g
+        m += g.shape[0]
+    return out, counts
 
 
 def gather_pair_events(flows: NormalFlows, cl: Clusters, pairs: np.ndarray, width: int

@@ -24,7 +24,7 @@ import numpy as np
 from ekalibr_torch._threads import resolve_threads
 from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
+from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters_per_window
 from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages, WindowStatus
 from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha
 from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
@@ -332,10 +332,10 @@ def _batch_pairs(T_all, pol_all, act_all, seeds, u, ks: range, t_nows, keep_js, 
                            label_image=bool(keep_js))
         cl_win = (cl.center[:, 1] // period).astype(np.int64) if len(cl) else np.zeros(0, np.int64)
         fl_win = flows.xy[:, 1] // period
-        pair_list, n_cl, n_pr = _pair_clusters_per_window(cl, cl_win, nk, config.circle_cluster_pair_dir_thd_deg)
-        pairs = np.concatenate(pair_list) if pair_list else np.zeros((0, 2), np.int64)
+        n_cl = np.bincount(cl_win, minlength=nk)[:nk]
+        pairs, n_pr = match_clusters_per_window(cl, cl_win, nk, config.circle_cluster_pair_dir_thd_deg)
         pid, x, y, t, side = gather_pair_events(flows, cl, pairs, W)
-        pwin = np.repeat(np.arange(nk), [len(p_) for p_ in pair_list])
+        pwin = np.repeat(np.arange(nk), n_pr)
         cc, cr = cl.center[pairs[:, 0]].copy(), cl.center[pairs[:, 1]].copy()
         cc[:, 1] -= pwin * period
         cr[:, 1] -= pwin * period
@@ -348,24 +348,6 @@ def _batch_pairs(T_all, pol_all, act_all, seeds, u, ks: range, t_nows, keep_js, 
                         x.astype(np.float32),  # integer pixels: exact in float32, half the memory
                         (y - pwin[pid] * period).astype(np.float32), t,
                         (2 * side.astype(np.int8) - 1).astype(np.int8), timings)
-
-
-def _pair_clusters_per_window(cl: Clusters, cl_win: np.ndarray, nk: int, dir_thd_deg: float
-                              ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
-    """(chase, run) cluster pairs of each window of the batch (batch cluster ids), clusters and pairs per window.
-
-    Per window: a batched version over the windows of a batch (padded distance blocks) was measured no faster
-    (~90 clusters per window: the padding costs what the Python loop saves)."""
-    pair_list = []
-    n_cl, n_pr = np.zeros(nk, np.int64), np.zeros(nk, np.int64)
-    for j in range(nk):
-        idx = np.nonzero(cl_win == j)[0]
-        sub = Clusters(cl.flow_cluster[:0], cl.center[idx], cl.direction[idx], cl.polarity[idx], cl.kind[idx],
-                       cl.label_image[:0, :0])
-        pr = match_clusters(sub, dir_thd_deg)
-        pair_list.append(idx[pr])
-        n_cl[j], n_pr[j] = idx.shape[0], pr.shape[0]
-    return pair_list, n_cl, n_pr
 
 
 class _PairSetBuilder:

@@ -71,6 +71,12 @@ def active_mask(T: np.ndarray, t_now_ns: int, decay_ns: int) -> np.ndarray:
     return (T.view(np.uint64) - lo) <= np.uint64(int(decay_ns))
 
 
+def _nonzero_xy(mask: np.ndarray) -> np.ndarray:
+    """(S, 2) int64 (x, y) of the nonzero pixels in raster order (np.flatnonzero is ~4x faster than np.nonzero)."""
+    i = np.flatnonzero(mask)
+    return np.stack([i % mask.shape[1], i // mask.shape[1]], 1).astype(np.int64)
+
+
 def select_seeds(active: np.ndarray, win: int, min_count: int, tile_period: int | None = None,
                  tile_height: int | None = None) -> np.ndarray:
     """(S, 2) int64 (x, y) seed pixels, raster order: eligible pixels with pairwise Chebyshev distance > 2 win - 1.
@@ -84,57 +90,70 @@ def select_seeds(active: np.ndarray, win: int, min_count: int, tile_period: int 
     (the rows between are inactive); each image keeps its own border (as if processed alone). The period must
     be a multiple of 2 win and leave >= 2 win - 1 empty rows between images.
     """
-    a = np.ascontiguousarray(active, np.bool_)
+    a = np.ascontiguousarray(active, np.bool_).view(np.uint8)
     tp = 0 if tile_period is None else int(tile_period)
     th = 0 if tile_height is None else int(tile_height)
-    return _seeds_kernel(a, int(win), int(min_count), tp, th)
+    return _nonzero_xy(_seeds_kernel(a, int(win), int(min_count), tp, th))
 
 
 @njit
 def _seeds_kernel(active, win, min_count, tile_period, tile_height):
+    """Seed image (H, W) uint8 of ``select_seeds``; ``active`` as uint8."""
     h, w = active.shape
     nd = max(2 * win - 1, 0)
     sub = max(win, nd)
-    eligible = np.zeros((h, w), np.bool_)
+    # eligibility: separable box sums over the (2 win + 1)^2 window, branch-free inner loops
+    eligible = np.zeros((h, w), np.uint8)
+    vs = np.zeros(w, np.int32)
     for y in range(sub, h - sub):
         if tile_period > 0:
             r = y % tile_period
             if r < sub or r >= tile_height - sub:
                 continue
+        a, e = active[y], eligible[y]
+        if win == 1:  # eKalibr's 3x3 windows, unrolled (generic loops here cost ~8x more)
+            a0, a2 = active[y - 1], active[y + 1]
+            for x in range(w):
+                vs[x] = np.int32(a0[x]) + a[x] + a2[x]
+            for x in range(1, w - 1):
+                e[x] = a[x] & ((vs[x - 1] + vs[x] + vs[x + 1]) >= min_count)
+            continue
+        vs[:] = 0
+        for yy in range(y - win, y + win + 1):
+            ay = active[yy]
+            for x in range(w):
+                vs[x] += ay[x]
         for x in range(sub, w - sub):
-            if not active[y, x]:
-                continue
             c = 0
-            for yy in range(max(y - win, 0), min(y + win + 1, h)):
-                for xx in range(max(x - win, 0), min(x + win + 1, w)):
-                    c += active[yy, xx]
-            eligible[y, x] = c >= min_count
-    seeds = np.zeros((h, w), np.bool_)
+            for xx in range(x - win, x + win + 1):
+                c += vs[xx]
+            e[x] = a[x] & (c >= min_count)
+    # greedy suppression, class by class: a pixel checks the seeds (of earlier classes) within nd; eligible
+    # pixels lie >= sub >= nd from the border, so the neighbourhoods need no clipping
+    seeds = np.zeros((h, w), np.uint8)
     step = nd + 1
-    n = 0
     for py in range(step):
         for px in range(step):
             for y in range(py, h, step):
+                e = eligible[y]
+                if nd == 1:  # eKalibr's 3x3 windows: the 8 neighbours, unrolled
+                    s0, s1, s2 = seeds[max(y - 1, 0)], seeds[y], seeds[min(y + 1, h - 1)]
+                    for x in range(px, w, step):
+                        if e[x] and (s0[x - 1] | s0[x] | s0[x + 1] | s1[x - 1] | s1[x + 1] | s2[x - 1] | s2[x]
+                                     | s2[x + 1]) == 0:
+                            s1[x] = 1
+                    continue
                 for x in range(px, w, step):
-                    if not eligible[y, x]:
+                    if e[x] == 0:
                         continue
-                    free = True
-                    for yy in range(max(y - nd, 0), min(y + nd + 1, h)):
-                        for xx in range(max(x - nd, 0), min(x + nd + 1, w)):
-                            if seeds[yy, xx]:
-                                free = False
-                    if free:
-                        seeds[y, x] = True
-                        n += 1
-    out = np.empty((n, 2), np.int64)
-    i = 0
-    for y in range(h):
-        for x in range(w):
-            if seeds[y, x]:
-                out[i, 0] = x
-                out[i, 1] = y
-                i += 1
-    return out
+                    hit = 0
+                    for yy in range(y - nd, y + nd + 1):
+                        srow = seeds[yy]
+                        for xx in range(x - nd, x + nd + 1):
+                            hit |= srow[xx]
+                    if hit == 0:
+                        seeds[y, x] = 1
+    return seeds
 
 
 _TRIPLES: dict = {}
