@@ -27,7 +27,6 @@ import numpy as np
 
 from ekalibr_torch._jit import njit
 from ekalibr_torch.events._normal_flow import NormalFlows
-from ekalibr_torch.events._sae import stable_argsort_u32
 
 RUN, CHASE, OTHER = 0, 1, 2
 _SQ = np.sqrt(0.5)
@@ -79,6 +78,9 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
         dilate: ClusterDilateSize (square side, pixels).
         min_area: ValidClusterAreaThd (pixels).
         label_image: also build the full-size cluster label image (visualisation only).
+
+    Works on the bounding box of the inlier pixels (plus the dilation margin): most of the image is empty.
+    The masks and everything after the connected components (OpenCV) are compiled loops (``_cluster_kernel``).
     """
     h, w = polarity_map.shape
     S = len(flows)
@@ -86,95 +88,169 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
                      np.zeros(0, np.int8), np.full((h, w), -1, np.int32) if label_image else np.zeros((0, 0), np.int32))
     if S == 0:
         return empty
-    # work on the bounding box of the inlier pixels (plus the dilation margin): most of the image is empty
-    iy, ix = flows.win_y[flows.inliers], flows.win_x[flows.inliers]
-    m = dilate
-    y0, y1 = max(int(iy.min()) - m, 0), min(int(iy.max()) + m + 1, h)
-    x0, x1 = max(int(ix.min()) - m, 0), min(int(ix.max()) + m + 1, w)
-    union = np.zeros((y1 - y0, x1 - x0), bool)
-    union[iy - y0, ix - x0] = True
-    pol_crop = np.ascontiguousarray(polarity_map[y0:y1, x0:x1])
-    cw = x1 - x0
-    labs, offsets, offset = [], [], 0
-    for pol in (False, True):
-        mask = union & (pol_crop == pol)
-        lab, n = _components(mask, dilate)
-        labs.append(lab.reshape(-1))
-        offsets.append(offset)
-        offset += n - 1  # component 0 is background
-    if offset == 0:
+    wx, wy = np.ascontiguousarray(flows.win_x, np.int64), np.ascontiguousarray(flows.win_y, np.int64)
+    inl = np.ascontiguousarray(flows.inliers, np.bool_)
+    box, masks = _masks_kernel(wx, wy, inl, np.ascontiguousarray(polarity_map, np.bool_), int(dilate))
+    y0, y1, x0, x1 = box
+    labs, counts = [], []
+    for pol in range(2):
+        lab, n = _components(masks[pol], dilate)
+        labs.append(lab)
+        counts.append(n - 1)  # component 0 is background
+    if counts[0] + counts[1] == 0:
         return empty
-
-    def classes(flat: np.ndarray) -> np.ndarray:
-        """Class of union pixels (flat crop indices): polarity-0 components first, then polarity 1."""
-        pw = pol_crop.reshape(-1)[flat]
-        return np.where(pw, labs[1][flat] - 1 + offsets[1], labs[0][flat] - 1)
-
-    upix = np.flatnonzero(union)
-    ucls = classes(upix)
-    area = np.bincount(ucls, minlength=offset)
-    # each flow takes the class of its first inlier pixel whose class is large enough
-    wflat = (flows.win_y - y0) * cw + (flows.win_x - x0)
-    L = np.where(union.reshape(-1)[wflat], classes(wflat), -1)
-    good = flows.inliers & (L >= 0)
-    good &= area[np.where(L >= 0, L, 0)] >= min_area
-    first = np.argmax(good, axis=1)
-    has = good.any(1)
-    raw_cluster = np.where(has, L[np.arange(S), first], -1)
-    # compact ids
-    used = np.nonzero(np.bincount(raw_cluster[has], minlength=offset))[0]
-    remap = np.full(offset, -1, np.int64)
-    remap[used] = np.arange(used.shape[0])
-    flow_cluster = remap[raw_cluster[has]]
-    fc = np.full(S, -1, np.int64)
-    fc[has] = flow_cluster
-    K = used.shape[0]
-    if K == 0:
+    nf = np.ascontiguousarray(flows.nf, np.float64)
+    fc, center, direction, polarity, kind, lab_crop = _cluster_kernel(
+        wx, wy, inl, nf, labs[0], labs[1], masks, y0, x0, counts[0], counts[1], int(min_area), bool(label_image))
+    if center.shape[0] == 0:
         return empty
-    polarity = used >= offsets[1]
-
-    # descriptors: centre = mean of all inlier pixels of the cluster's flows, direction = count-weighted mean
-    sel = fc >= 0
-    ci = fc[sel]
-    inl = flows.inliers[sel]
-    wx_s, wy_s = flows.win_x[sel], flows.win_y[sel]
-    ninl = inl.sum(1).astype(np.float64)
-    sx = np.bincount(ci, (wx_s * inl).sum(1), K)
-    sy = np.bincount(ci, (wy_s * inl).sum(1), K)
-    cnt = np.bincount(ci, ninl, K)
-    center = np.stack([sx, sy], 1) / np.maximum(cnt, 1)[:, None]
-    dirs = flows.direction[sel]
-    dsum = np.stack([np.bincount(ci, ninl * dirs[:, 0], K), np.bincount(ci, ninl * dirs[:, 1], K)], 1)
-    dn = np.linalg.norm(dsum, axis=1, keepdims=True)
-    direction = dsum / np.where(dn > 0, dn, 1.0)
-
-    # RUN / CHASE / OTHER
-    d = direction[ci]
-    cr_flow = dirs[:, 0] * d[:, 1] - dirs[:, 1] * d[:, 0]
-    use_flow = np.abs(cr_flow) > 1e-6  # skip flows collinear with the cluster direction
-    row = (cr_flow < 0).astype(np.int64)
-    px = wx_s - center[ci, 0:1]
-    py = wy_s - center[ci, 1:2]
-    cr_pt = px * d[:, 1:2] - py * d[:, 0:1]
-    use_pt = inl & use_flow[:, None] & (cr_pt != 0)
-    col = (cr_pt < 0).astype(np.int64)
-    bins = (ci[:, None] * 4 + row[:, None] * 2 + col)[use_pt]
-    M = np.bincount(bins, minlength=4 * K).reshape(K, 2, 2).astype(np.float64)
-    fro = np.sqrt((M * M).sum((1, 2)))
-    Mn = M / np.where(fro > 0, fro, 1.0)[:, None, None]
-    sim = 1.0 - np.linalg.norm((Mn[:, None] - _TEMPLATES[None]).reshape(K, 3, 4), axis=2) / np.linalg.norm(
-        _TEMPLATES.reshape(3, 4), axis=1)[None]
-    kind = np.argmax(sim, axis=1).astype(np.int8)
-    kind[fro == 0] = OTHER
-
     if label_image:
         lab_full = np.full((h, w), -1, np.int32)
-        lab_crop = np.full((y1 - y0) * cw, -1, np.int32)
-        lab_crop[upix] = remap[ucls]
-        lab_full[y0:y1, x0:x1] = lab_crop.reshape(y1 - y0, cw)
+        lab_full[y0:y1, x0:x1] = lab_crop
     else:
         lab_full = np.zeros((0, 0), np.int32)
     return Clusters(fc, center, direction, polarity, kind, lab_full)
+
+
+@njit
+def _masks_kernel(wx, wy, inl, polarity_map, margin):
+    """Bounding box (y0, y1, x0, x1) of the inlier pixels plus ``margin`` (clipped to the image) and the inlier
+    pixels of each polarity in it, (2, y1 - y0, x1 - x0) uint8 (0/1)."""
+    h, w = polarity_map.shape
+    S, n = inl.shape
+    ymin, ymax, xmin, xmax = h, -1, w, -1
+    for s in range(S):
+        for i in range(n):
+            if inl[s, i]:
+                ymin, ymax = min(ymin, wy[s, i]), max(ymax, wy[s, i])
+                xmin, xmax = min(xmin, wx[s, i]), max(xmax, wx[s, i])
+    y0, y1 = max(ymin - margin, 0), min(ymax + margin + 1, h)
+    x0, x1 = max(xmin - margin, 0), min(xmax + margin + 1, w)
+    masks = np.zeros((2, max(y1 - y0, 0), max(x1 - x0, 0)), np.uint8)
+    for s in range(S):
+        for i in range(n):
+            if inl[s, i]:
+                yy, xx = wy[s, i], wx[s, i]
+                masks[1 if polarity_map[yy, xx] else 0, yy - y0, xx - x0] = 1
+    return (y0, y1, x0, x1), masks
+
+
+@njit
+def _cluster_kernel(wx, wy, inl, nf, lab0, lab1, masks, y0, x0, n0, n1, min_area, label_image):
+    """Everything of ``cluster_flows`` after the connected components: classes (polarity-0 components first),
+    areas, the cluster of each flow (the class of its first inlier pixel whose class is large enough), compact
+    ids, descriptors (centre: mean inlier pixel; direction: inlier-count weighted mean flow direction) and the
+    RUN / CHASE / OTHER classification, with the arithmetic of the vectorised form it replaces, in its order."""
+    S, n = inl.shape
+    ch, cw = masks.shape[1], masks.shape[2]
+    ncls = n0 + n1
+    cls_img = np.full((ch, cw), -1, np.int64)  # class of every inlier pixel (its own polarity's component)
+    area = np.zeros(ncls, np.int64)
+    for yy in range(ch):
+        for xx in range(cw):
+            if masks[1, yy, xx]:
+                c = lab1[yy, xx] - 1 + n0
+            elif masks[0, yy, xx]:
+                c = lab0[yy, xx] - 1
+            else:
+                continue
+            cls_img[yy, xx] = c
+            area[c] += 1
+    raw = np.full(S, -1, np.int64)
+    used = np.zeros(ncls, np.bool_)
+    for s in range(S):
+        for i in range(n):
+            if inl[s, i]:
+                c = cls_img[wy[s, i] - y0, wx[s, i] - x0]
+                if c >= 0 and area[c] >= min_area:
+                    raw[s] = c
+                    used[c] = True
+                    break
+    remap = np.full(ncls, -1, np.int64)
+    K = 0
+    for c in range(ncls):
+        if used[c]:
+            remap[c] = K
+            K += 1
+    fc = np.full(S, -1, np.int64)
+    polarity = np.zeros(K, np.bool_)
+    for c in range(ncls):
+        if used[c]:
+            polarity[remap[c]] = c >= n0
+    # descriptors (sums in flow order)
+    sx, sy, cnt = np.zeros(K), np.zeros(K), np.zeros(K)
+    dsx, dsy = np.zeros(K), np.zeros(K)
+    dirs = np.zeros((S, 2))
+    for s in range(S):
+        if raw[s] < 0:
+            continue
+        k = remap[raw[s]]
+        fc[s] = k
+        ix, iy, m = 0, 0, 0
+        for i in range(n):
+            if inl[s, i]:
+                ix += wx[s, i]
+                iy += wy[s, i]
+                m += 1
+        nn = np.sqrt(nf[s, 0] * nf[s, 0] + nf[s, 1] * nf[s, 1])
+        nn = nn if nn > 0 else 1.0
+        dirs[s, 0], dirs[s, 1] = nf[s, 0] / nn, nf[s, 1] / nn
+        sx[k] += ix
+        sy[k] += iy
+        cnt[k] += m
+        dsx[k] += m * dirs[s, 0]
+        dsy[k] += m * dirs[s, 1]
+    center = np.empty((K, 2))
+    direction = np.empty((K, 2))
+    for k in range(K):
+        cc = max(cnt[k], 1.0)
+        center[k, 0], center[k, 1] = sx[k] / cc, sy[k] / cc
+        dn = np.sqrt(dsx[k] * dsx[k] + dsy[k] * dsy[k])
+        dn = dn if dn > 0 else 1.0
+        direction[k, 0], direction[k, 1] = dsx[k] / dn, dsy[k] / dn
+    # RUN / CHASE / OTHER: the 2x2 side-count matrix of each cluster against the templates
+    M = np.zeros((K, 2, 2))
+    for s in range(S):
+        k = fc[s]
+        if k < 0:
+            continue
+        dx, dy = direction[k, 0], direction[k, 1]
+        cr_flow = dirs[s, 0] * dy - dirs[s, 1] * dx
+        if not abs(cr_flow) > 1e-6:  # skip flows collinear with the cluster direction
+            continue
+        row = 1 if cr_flow < 0 else 0
+        for i in range(n):
+            if not inl[s, i]:
+                continue
+            cr_pt = (wx[s, i] - center[k, 0]) * dy - (wy[s, i] - center[k, 1]) * dx
+            if cr_pt != 0:
+                M[k, row, 1 if cr_pt < 0 else 0] += 1.0
+    kind = np.empty(K, np.int8)
+    for k in range(K):
+        fro = np.sqrt(M[k, 0, 0] * M[k, 0, 0] + M[k, 0, 1] * M[k, 0, 1] + M[k, 1, 0] * M[k, 1, 0]
+                      + M[k, 1, 1] * M[k, 1, 1])
+        if fro == 0:
+            kind[k] = OTHER
+            continue
+        best, bt = -np.inf, 0
+        for t in range(3):
+            e2, l2 = 0.0, 0.0
+            for a in range(2):
+                for b in range(2):
+                    e = M[k, a, b] / fro - _TEMPLATES[t, a, b]
+                    e2 += e * e
+                    l2 += _TEMPLATES[t, a, b] * _TEMPLATES[t, a, b]
+            sim = 1.0 - np.sqrt(e2) / np.sqrt(l2)
+            if sim > best:
+                best, bt = sim, t
+        kind[k] = bt
+    lab = np.full((ch if label_image else 0, cw if label_image else 0), -1, np.int32)
+    if label_image:
+        for yy in range(ch):
+            for xx in range(cw):
+                if cls_img[yy, xx] >= 0:
+                    lab[yy, xx] = remap[cls_img[yy, xx]]
+    return fc, center, direction, polarity, kind, lab
 
 
 def match_clusters(cl: Clusters, dir_thd_deg: float = 30.0) -> np.ndarray:
@@ -357,6 +433,10 @@ def gather_pair_events(flows: NormalFlows, cl: Clusters, pairs: np.ndarray, widt
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixel-unique (x, y, t) samples of every pair, trimmed to a common start (pipeline.md §2.6, end).
 
+    Each pixel is used once, first come first served in (pair, side, flow, window slot) order; both clusters of
+    a pair are then trimmed to start at the later of their first timestamps; samples are time-ordered (stable)
+    inside each pair.
+
     Returns:
         pair_id (E,), x (E,), y (E,), t_s (E,) (relative to the trigger), side (E,) (0 chase, 1 run).
     """
@@ -364,46 +444,88 @@ def gather_pair_events(flows: NormalFlows, cl: Clusters, pairs: np.ndarray, widt
     if Q == 0 or len(flows) == 0:
         z = np.zeros(0)
         return z.astype(np.int64), z, z, z, z.astype(np.int8)
-    # role of each cluster: (pair, side)
-    K = len(cl)
+    return _gather_kernel(np.ascontiguousarray(flows.win_x, np.int64), np.ascontiguousarray(flows.win_y, np.int64),
+                          np.ascontiguousarray(flows.win_t, np.float64), np.ascontiguousarray(flows.inliers, np.bool_),
+                          np.ascontiguousarray(cl.flow_cluster, np.int64), np.ascontiguousarray(pairs, np.int64),
+                          len(cl), int(width))
+
+
+@njit
+def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
+    S, n = inl.shape
+    Q = pairs.shape[0]
     pair_of = np.full(K, -1, np.int64)
-    side_of = np.zeros(K, np.int8)
-    pair_of[pairs[:, 0]] = np.arange(Q)
-    pair_of[pairs[:, 1]] = np.arange(Q)
-    side_of[pairs[:, 1]] = 1
-    fpair = np.where(cl.flow_cluster >= 0, pair_of[np.maximum(cl.flow_cluster, 0)], -1)
-    fsel = np.nonzero(fpair >= 0)[0]
-    inl = flows.inliers[fsel]
-    fi, wi = np.nonzero(inl)  # flow (row of fsel) and window slot of every inlier sample, flow order
-    f_idx = fsel[fi]
-    P = fpair[f_idx]
-    Sd = side_of[cl.flow_cluster[f_idx]]
-    # each pixel used once, first come first served in (pair, side) order (stable: flow order inside)
-    order = stable_argsort_u32(P * 2 + Sd)
-    f_idx, wi, P, Sd = f_idx[order], wi[order], P[order], Sd[order]
-    X = flows.win_x[f_idx, wi]
-    Y = flows.win_y[f_idx, wi]
-    key = Y * width + X
-    o = stable_argsort_u32(key)
-    ks = key[o]
-    run_start = np.ones(o.shape[0], bool)
-    run_start[1:] = ks[1:] != ks[:-1]
-    first = np.sort(o[run_start])  # first occurrence of every pixel, in (pair, side) order
-    f_idx, wi, P, Sd, X, Y = f_idx[first], wi[first], P[first], Sd[first], X[first], Y[first]
-    T = flows.win_t[f_idx, wi]
-    # trim both clusters of a pair to start at the later of their first timestamps ((pair, side) segments are
-    # contiguous: segment minima by reduceat)
-    ps_key = P * 2 + Sd
-    seg = np.flatnonzero(np.r_[True, ps_key[1:] != ps_key[:-1]])
-    tmin = np.full((Q, 2), -np.inf)  # a side without samples does not constrain the start
-    tmin[P[seg], Sd[seg].astype(np.int64)] = np.minimum.reduceat(T, seg)
-    start = tmin.max(1)
-    keep = np.flatnonzero(T >= start[P])
-    P, Sd, X, Y, T = P[keep], Sd[keep], X[keep], Y[keep], T[keep]
-    # time order inside each pair (pairs are contiguous and ascending): one stable sort on pair + scaled time
-    if T.shape[0]:
-        lo, span = float(T.min()), float(T.max() - T.min()) + 1.0
-        order = np.argsort(P + (T - lo) / (span * 1.0001), kind="stable")
-    else:
-        order = np.zeros(0, np.int64)
-    return (P[order], X[order].astype(np.float64), Y[order].astype(np.float64), T[order], Sd[order])
+    side_of = np.zeros(K, np.int64)
+    for q in range(Q):
+        pair_of[pairs[q, 0]] = q
+        pair_of[pairs[q, 1]] = q
+        side_of[pairs[q, 1]] = 1
+    # samples bucketed by (pair, side), flow order then slot order inside a bucket (a stable counting sort)
+    bstart = np.zeros(2 * Q + 1, np.int64)
+    ymax = 0
+    for s in range(S):
+        c = flow_cluster[s]
+        if c < 0 or pair_of[c] < 0:
+            continue
+        b = 2 * pair_of[c] + side_of[c]
+        for i in range(n):
+            if inl[s, i]:
+                bstart[b + 1] += 1
+                ymax = max(ymax, wy[s, i])
+    for b in range(2 * Q):
+        bstart[b + 1] += bstart[b]
+    m = bstart[2 * Q]
+    fill = bstart[:-1].copy()
+    smp_f, smp_i = np.empty(m, np.int64), np.empty(m, np.int64)
+    for s in range(S):
+        c = flow_cluster[s]
+        if c < 0 or pair_of[c] < 0:
+            continue
+        b = 2 * pair_of[c] + side_of[c]
+        for i in range(n):
+            if inl[s, i]:
+                smp_f[fill[b]], smp_i[fill[b]] = s, i
+                fill[b] += 1
+    # first come first served per pixel; first time of each (pair, side)
+    seen = np.zeros((ymax + 1) * width, np.bool_)
+    keep = np.zeros(m, np.bool_)
+    tmin = np.full(2 * Q, np.inf)
+    has = np.zeros(2 * Q, np.bool_)
+    for b in range(2 * Q):
+        for r in range(bstart[b], bstart[b + 1]):
+            s, i = smp_f[r], smp_i[r]
+            key = wy[s, i] * width + wx[s, i]
+            if seen[key]:
+                continue
+            seen[key] = True
+            keep[r] = True
+            has[b] = True
+            tmin[b] = min(tmin[b], wt[s, i])
+    # trim both sides of a pair to the later first time (a side without samples does not constrain it)
+    out_n = 0
+    for q in range(Q):
+        start = -np.inf
+        for b in (2 * q, 2 * q + 1):
+            if has[b]:
+                start = max(start, tmin[b])
+        for b in (2 * q, 2 * q + 1):
+            for r in range(bstart[b], bstart[b + 1]):
+                if keep[r] and not wt[smp_f[r], smp_i[r]] >= start:
+                    keep[r] = False
+                out_n += keep[r]
+    P = np.empty(out_n, np.int64)
+    X, Y, T = np.empty(out_n), np.empty(out_n), np.empty(out_n)
+    Sd = np.empty(out_n, np.int8)
+    o = 0
+    for q in range(Q):
+        o0 = o
+        for b in (2 * q, 2 * q + 1):
+            for r in range(bstart[b], bstart[b + 1]):
+                if keep[r]:
+                    s, i = smp_f[r], smp_i[r]
+                    P[o], X[o], Y[o], T[o], Sd[o] = q, wx[s, i], wy[s, i], wt[s, i], b - 2 * q
+                    o += 1
+        # time order inside the pair (stable: ties keep the (side, flow, slot) order)
+        idx = np.argsort(T[o0:o], kind="mergesort")
+        X[o0:o], Y[o0:o], T[o0:o], Sd[o0:o] = X[o0:o][idx], Y[o0:o][idx], T[o0:o][idx], Sd[o0:o][idx]
+    return P, X, Y, T, Sd

@@ -21,16 +21,6 @@ from ekalibr_torch._jit import njit
 NO_EVENT = np.iinfo(np.int64).min
 
 
-def stable_argsort_u32(key: np.ndarray) -> np.ndarray:
-    """Stable argsort of non-negative integer keys < 2^32 by two 16-bit radix passes (numpy sorts 16-bit
-    integers with radix sort: ~3x faster than its stable sort of int64 keys on millions of events)."""
-    k = np.asarray(key)
-    if k.shape[0] and int(k.max()) < 1 << 16:
-        return np.argsort(k.astype(np.uint16), kind="stable")
-    o = np.argsort((k & 0xFFFF).astype(np.uint16), kind="stable")
-    return o[np.argsort((k[o] >> 16).astype(np.uint16), kind="stable")]
-
-
 def refractory_mask(x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np.ndarray, width: int,
                     refractory_ns: int) -> np.ndarray:
     """Events accepted by the SAE refractory rule.
