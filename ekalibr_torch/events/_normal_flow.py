@@ -180,12 +180,11 @@ _TABLE_MAX_WIN_PIXELS = 12
 
 
 def ransac_uniforms(rng: np.random.Generator, num_seeds: int, win: int, ransac_iters: int) -> np.ndarray:
-    """The uniforms RANSAC consumes for ``num_seeds`` seeds: (iters, S) for 3x3 windows (one triple index per
-    seed), (iters, S, n_win) for larger ones (random keys)."""
+    """The uniforms RANSAC consumes for ``num_seeds`` seeds: (iters, S, 1) for 3x3 windows (one triple index per
+    seed and iteration), (iters, S, n_win) for larger ones (random keys)."""
     n_win = (2 * win + 1) ** 2
-    if n_win <= _TABLE_MAX_WIN_PIXELS:
-        return rng.random((int(ransac_iters), num_seeds))
-    return rng.random((int(ransac_iters), num_seeds, n_win))
+    # always 3-d (iters, S, 1 or n_win): one compiled specialisation of the kernel
+    return rng.random((int(ransac_iters), num_seeds, 1 if n_win <= _TABLE_MAX_WIN_PIXELS else n_win))
 
 
 def estimate_normal_flows(T: np.ndarray, t_now_ns: int, decay_ns: int, win: int = 1, ransac_iters: int = 2,
@@ -236,7 +235,7 @@ def _flows_kernel(T, active, seeds, u, t_now, win, inlier_ratio, time_thd, max_f
     k = 2 * win + 1
     n_win = k * k
     iters = u.shape[0]
-    table = u.ndim == 2
+    table = u.shape[2] == 1 and tri.shape[0] > 1
     ox = np.empty(n_win, np.float64)
     oy = np.empty(n_win, np.float64)
     for i in range(n_win):  # row-major window offsets (dy outer)
@@ -268,16 +267,20 @@ def _flows_kernel(T, active, seeds, u, t_now, win, inlier_ratio, time_thd, max_f
         for it in range(iters):
             if table:
                 cp = n_tri[pattern]
-                j = np.int64(u[it, s] * cp)
+                j = np.int64(u[it, s, 0] * cp)
                 j = min(j, max(cp - 1, 0))
                 for q in range(3):
                     pick[q] = tri[pattern, j, q]
             else:
                 for i in range(n_win):
                     keys[i] = u[it, s, i] if valid[i] else 2.0
-                order = np.argsort(keys)
-                for q in range(3):
-                    pick[q] = order[q]
+                for q in range(3):  # the three smallest keys, ascending (a selection: no sort to compile)
+                    bi = 0
+                    for i in range(1, n_win):
+                        if keys[i] < keys[bi]:
+                            bi = i
+                    pick[q] = bi
+                    keys[bi] = np.inf
             p0, p1, p2 = pick[0], pick[1], pick[2]
             ux, uy, ut = ox[p1] - ox[p0], oy[p1] - oy[p0], tw[p1] - tw[p0]
             vx, vy, vt = ox[p2] - ox[p0], oy[p2] - oy[p0], tw[p2] - tw[p0]

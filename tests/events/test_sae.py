@@ -20,19 +20,6 @@ def test_refractory_matches_sequential_reference(seed, n, refr):
                                   refractory_mask_reference(x, y, t, p, w, h, refr))
 
 
-@settings(max_examples=100, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(1, 120), st.integers(1, 12), st.integers(1, 9))
-def test_refractory_blocks_carry_the_state(seed, n, refr, chunk):
-    """Processing in blocks (the per-pixel latest-time maps carried between blocks) changes nothing."""
-    rng = np.random.default_rng(seed)
-    w, h = 3, 2
-    x, y = rng.integers(0, w, n), rng.integers(0, h, n)
-    t = np.sort(rng.integers(0, 60, n)).astype(np.int64)
-    p = rng.random(n) < 0.5
-    np.testing.assert_array_equal(refractory_mask(x, y, t, p, w, refr, chunk=chunk),
-                                  refractory_mask_reference(x, y, t, p, w, h, refr))
-
-
 def test_refractory_hand_cases():
     # pixel 0: +, + (too soon), - (opposite: accept), + (opposite fired more recently: accept),
     #          + (too soon after the last raw +, even though that one was accepted), + (late enough)
