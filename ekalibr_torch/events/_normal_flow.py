@@ -235,7 +235,7 @@ def _flows_kernel(T, active, seeds, u, t_now, win, inlier_ratio, time_thd, max_f
     k = 2 * win + 1
     n_win = k * k
     iters = u.shape[0]
-    table = u.shape[2] == 1 and tri.shape[0] > 1
+    table = n_win <= _TABLE_MAX_WIN_PIXELS
     ox = np.empty(n_win, np.float64)
     oy = np.empty(n_win, np.float64)
     for i in range(n_win):  # row-major window offsets (dy outer)
