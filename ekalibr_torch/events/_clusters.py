@@ -144,25 +144,22 @@ def _cluster_kernel(wx, wy, inl, nf, lab0, lab1, masks, y0, x0, n0, n1, min_area
     S, n = inl.shape
     ch, cw = masks.shape[1], masks.shape[2]
     ncls = n0 + n1
-    cls_img = np.full((ch, cw), -1, np.int64)  # class of every inlier pixel (its own polarity's component)
+    # class of an inlier pixel: its component in the mask of its own polarity (polarity-0 classes first)
     area = np.zeros(ncls, np.int64)
     for yy in range(ch):
         for xx in range(cw):
             if masks[1, yy, xx]:
-                c = lab1[yy, xx] - 1 + n0
+                area[lab1[yy, xx] - 1 + n0] += 1
             elif masks[0, yy, xx]:
-                c = lab0[yy, xx] - 1
-            else:
-                continue
-            cls_img[yy, xx] = c
-            area[c] += 1
+                area[lab0[yy, xx] - 1] += 1
     raw = np.full(S, -1, np.int64)
     used = np.zeros(ncls, np.bool_)
     for s in range(S):
         for i in range(n):
             if inl[s, i]:
-                c = cls_img[wy[s, i] - y0, wx[s, i] - x0]
-                if c >= 0 and area[c] >= min_area:
+                yy, xx = wy[s, i] - y0, wx[s, i] - x0
+                c = lab1[yy, xx] - 1 + n0 if masks[1, yy, xx] else lab0[yy, xx] - 1
+                if area[c] >= min_area:
                     raw[s] = c
                     used[c] = True
                     break
@@ -248,8 +245,10 @@ def _cluster_kernel(wx, wy, inl, nf, lab0, lab1, masks, y0, x0, n0, n1, min_area
     if label_image:
         for yy in range(ch):
             for xx in range(cw):
-                if cls_img[yy, xx] >= 0:
-                    lab[yy, xx] = remap[cls_img[yy, xx]]
+                if masks[1, yy, xx]:
+                    lab[yy, xx] = remap[lab1[yy, xx] - 1 + n0]
+                elif masks[0, yy, xx]:
+                    lab[yy, xx] = remap[lab0[yy, xx] - 1]
     return fc, center, direction, polarity, kind, lab
 
 
@@ -476,7 +475,7 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
         bstart[b + 1] += bstart[b]
     m = bstart[2 * Q]
     fill = bstart[:-1].copy()
-    smp_f, smp_i = np.empty(m, np.int64), np.empty(m, np.int64)
+    smp_f, smp_i, smp_b = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64)
     for s in range(S):
         c = flow_cluster[s]
         if c < 0 or pair_of[c] < 0:
@@ -484,7 +483,7 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
         b = 2 * pair_of[c] + side_of[c]
         for i in range(n):
             if inl[s, i]:
-                smp_f[fill[b]], smp_i[fill[b]] = s, i
+                smp_f[fill[b]], smp_i[fill[b]], smp_b[fill[b]] = s, i, b
                 fill[b] += 1
     # first come first served per pixel; first time of each (pair, side)
     seen = np.zeros((ymax + 1) * width, np.bool_)
@@ -513,19 +512,43 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
                 if keep[r] and not wt[smp_f[r], smp_i[r]] >= start:
                     keep[r] = False
                 out_n += keep[r]
+    # output: pair by pair (buckets are in pair order), each pair's samples in time order, stable (ties keep the
+    # (side, flow, slot) order)
     P = np.empty(out_n, np.int64)
     X, Y, T = np.empty(out_n), np.empty(out_n), np.empty(out_n)
     Sd = np.empty(out_n, np.int8)
+    seg = np.empty(m, np.int64)
+    tseg = np.empty(m)
     o = 0
     for q in range(Q):
-        o0 = o
+        ns = 0
         for b in (2 * q, 2 * q + 1):
             for r in range(bstart[b], bstart[b + 1]):
                 if keep[r]:
-                    s, i = smp_f[r], smp_i[r]
-                    P[o], X[o], Y[o], T[o], Sd[o] = q, wx[s, i], wy[s, i], wt[s, i], b - 2 * q
-                    o += 1
-        # time order inside the pair (stable: ties keep the (side, flow, slot) order)
-        idx = np.argsort(T[o0:o], kind="mergesort")
-        X[o0:o], Y[o0:o], T[o0:o], Sd[o0:o] = X[o0:o][idx], Y[o0:o][idx], T[o0:o][idx], Sd[o0:o][idx]
+                    seg[ns] = r
+                    tseg[ns] = wt[smp_f[r], smp_i[r]]
+                    ns += 1
+        idx = _stable_argsort(tseg[:ns])
+        for a in range(ns):
+            r = seg[idx[a]]
+            s, i = smp_f[r], smp_i[r]
+            P[o], X[o], Y[o], T[o], Sd[o] = q, wx[s, i], wy[s, i], tseg[idx[a]], smp_b[r] - 2 * q
+            o += 1
     return P, X, Y, T, Sd
+
+
+@njit
+def _stable_argsort(v):
+    """Stable argsort of a short float array: quicksort, then each run of equal values put back in index order
+    (numba's mergesort is ~10x slower on these sizes)."""
+    idx = np.argsort(v)
+    n = v.shape[0]
+    a = 0
+    while a < n:
+        b = a + 1
+        while b < n and v[idx[b]] == v[idx[a]]:
+            b += 1
+        if b - a > 1:
+            idx[a:b] = np.sort(idx[a:b])
+        a = b
+    return idx

@@ -71,12 +71,6 @@ def active_mask(T: np.ndarray, t_now_ns: int, decay_ns: int) -> np.ndarray:
     return (T.view(np.uint64) - lo) <= np.uint64(int(decay_ns))
 
 
-def _nonzero_xy(mask: np.ndarray) -> np.ndarray:
-    """(S, 2) int64 (x, y) of the nonzero pixels in raster order (np.flatnonzero is ~4x faster than np.nonzero)."""
-    i = np.flatnonzero(mask)
-    return np.stack([i % mask.shape[1], i // mask.shape[1]], 1).astype(np.int64)
-
-
 def select_seeds(active: np.ndarray, win: int, min_count: int, tile_period: int | None = None,
                  tile_height: int | None = None) -> np.ndarray:
     """(S, 2) int64 (x, y) seed pixels, raster order: eligible pixels with pairwise Chebyshev distance > 2 win - 1.
@@ -93,12 +87,12 @@ def select_seeds(active: np.ndarray, win: int, min_count: int, tile_period: int 
     a = np.ascontiguousarray(active, np.bool_).view(np.uint8)
     tp = 0 if tile_period is None else int(tile_period)
     th = 0 if tile_height is None else int(tile_height)
-    return _nonzero_xy(_seeds_kernel(a, int(win), int(min_count), tp, th))
+    return _seeds_kernel(a, int(win), int(min_count), tp, th)
 
 
 @njit
 def _seeds_kernel(active, win, min_count, tile_period, tile_height):
-    """Seed image (H, W) uint8 of ``select_seeds``; ``active`` as uint8."""
+    """``select_seeds`` on ``active`` as uint8."""
     h, w = active.shape
     nd = max(2 * win - 1, 0)
     sub = max(win, nd)
@@ -153,7 +147,19 @@ def _seeds_kernel(active, win, min_count, tile_period, tile_height):
                             hit |= srow[xx]
                     if hit == 0:
                         seeds[y, x] = 1
-    return seeds
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            n += seeds[y, x]
+    out = np.empty((n, 2), np.int64)
+    i = 0
+    for y in range(h):
+        srow = seeds[y]
+        for x in range(w):
+            if srow[x]:
+                out[i, 0], out[i, 1] = x, y
+                i += 1
+    return out
 
 
 _TRIPLES: dict = {}
