@@ -15,12 +15,14 @@ Prints events/s and CPU per 20 ms window, then one JSON line:
   --min-speed px/s), num_complete / num_tracked (complete and tracked-incomplete grids), center_rms_px (valid
   points against the true ellipse centres), center_bias_along_motion_px (mean error along the true centre
   velocity), wrong_grids (observations with a point more than 0.3 grid pitch from its true centre),
-  edge_offset_px (the front end's estimate), and for the simulator the intrinsics calibrated from the extracted
+  edge_offset_px (the front end's estimate), threads (FrontEndConfig.threads, resolved), warmup_s (the first
+  call, on 0.2 s of events: includes compiling the numba kernels when their cache is cold), and for the simulator the intrinsics calibrated from the extracted
   grids (ekalibr_torch.calib.intrinsics.calibrate_intrinsics) against the truth: fx_err_pct, fy_err_pct,
   cx_err_px, cy_err_px (absolute errors; issue 6 acceptance on the 30 s scenario: 0.3 %, 1 px).
 
 Usage: python scripts/bench_frontend.py [--duration 30] [--source auto|sim|synthetic] [--seed 1]
                                        [--sim-angular-rate R] [--min-speed 100] [--cache DIR] [--ratio 0.6]
+                                       [--threads N]
 A shorter --duration simulates a different (shorter) recording, not the first seconds of the 30 s one.
 """
 from __future__ import annotations
@@ -36,6 +38,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ekalibr_torch._threads import resolve_threads
 from ekalibr_torch.data import GridDetections
 from ekalibr_torch.events import FrontEndConfig, extract_grids
 
@@ -124,6 +127,8 @@ def main() -> None:
     ap.add_argument("--edge-offset", type=float, default=None, help="FrontEndConfig.edge_offset_px (default: estimated)")
     ap.add_argument("--cache", type=Path, default=None, help="folder caching the simulated stream between runs")
     ap.add_argument("--no-intrinsics", action="store_true", help="skip the intrinsic calibration")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="FrontEndConfig.threads (default: the cores available to the process)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -148,9 +153,17 @@ def main() -> None:
         kw["ransac_inlier_ratio_thd"] = args.ratio
     if args.edge_offset is not None:
         kw["edge_offset_px"] = args.edge_offset
+    if args.threads is not None:
+        kw["threads"] = args.threads
     config = FrontEndConfig(**kw)
-    # warm-up on the first 0.2 s (first-call costs of torch/OpenCV are not part of the steady-state rate)
+    threads = resolve_threads(config.threads)
+    # warm-up on the first 0.2 s: first-call costs (torch/OpenCV initialisation, loading the compiled kernels, or
+    # compiling them when numba's cache is cold: NUMBA_CACHE_DIR=<empty folder> measures that) are not part of the
+    # steady-state rate
+    t_warm = time.perf_counter()
     extract_grids(events.slice_time(int(events.t_ns[0]), int(events.t_ns[0]) + 200_000_000), board, config)
+    t_warm = time.perf_counter() - t_warm
+    print(f"warm-up (first call on 0.2 s of events, kernels loaded or compiled): {t_warm:.1f} s; {threads} threads")
     wall0, cpu0 = time.perf_counter(), time.process_time()
     det, diag = extract_grids(events, board, config)
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -214,6 +227,8 @@ def main() -> None:
         "wrong_grids": wrong,
         "edge_offset_px": None if diag.edge_offset_px is None else round(diag.edge_offset_px, 4),
         **intr,
+        "threads": threads,
+        "warmup_s": round(t_warm, 2),
         "source": source,
         "duration_s": args.duration,
     }
