@@ -276,15 +276,19 @@ def match_clusters_per_window(cl: Clusters, cl_win: np.ndarray, num_windows: int
                          order.astype(np.int64), bounds.astype(np.int64), cos_thd, _MAX_BLOCKED_RETRIES)
 
 
+# The kernels below are plain loops over preallocated arrays (no array expressions, fancy indexing, sorts or
+# lists): numba compiles those several times faster, which is what a fresh install pays once.
+
+
 @njit
-def _pair_distances(c, d, pol, cos_thd):
-    """(K, K) distance of every (chase i, run j) role assignment passing the polarity and direction tests (inf
+def _pair_distances(c, d, pol, cos_thd, D):
+    """D (K, K): distance of every (chase i, run j) role assignment passing the polarity and direction tests (inf
     elsewhere). The "no third cluster centre inside the circle on the pair's diameter" test costs O(K^3): it is
     applied lazily to the candidates about to be picked (``_blocked``)."""
     K = c.shape[0]
-    D = np.full((K, K), np.inf)
     for i in range(K):
         for j in range(K):
+            D[i, j] = np.inf
             if pol[i] == pol[j]:
                 continue
             dx, dy = c[j, 0] - c[i, 0], c[j, 1] - c[i, 1]
@@ -296,7 +300,6 @@ def _pair_distances(c, d, pol, cos_thd):
             inv = 1.0 / dist
             if (dx * d[i, 0] + dy * d[i, 1]) * inv >= cos_thd and (dx * d[j, 0] + dy * d[j, 1]) * inv >= cos_thd:
                 D[i, j] = dist
-    return D
 
 
 @njit
@@ -315,35 +318,45 @@ def _blocked(c, i, j):
 
 
 @njit
-def _nearest(D, rows, cols_mask, c, max_retries, cd, ci, cj, n):
-    """For each row, its nearest valid column among ``cols_mask``, appended as candidate (dist, row, col) at
-    ``cd/ci/cj[n:]``; returns the new count. A candidate blocked by a third cluster is removed from D (both role
-    orders: the test is symmetric) and the next nearest is tried, at most ``max_retries`` times: the result
-    equals an eager check of every pair."""
-    K = D.shape[1]
-    for r in rows:
+def _nearest(D, transposed, role, row_kind, col_kind, matched, c, max_retries, cd, ci, cj, n, swap):
+    """For each row r (clusters of kind ``row_kind``, unmatched when ``matched`` is given), its nearest valid
+    column among the clusters of kind ``col_kind`` (and unmatched), appended as candidate (dist, row, col) at
+    ``cd/ci/cj[n:]`` (``swap``: stored as (col, row)); returns the new count. ``transposed``: read D[col, row].
+    A candidate blocked by a third cluster is removed from D (both role orders: the test is symmetric) and the
+    next nearest is tried, at most ``max_retries`` times: the result equals an eager check of every pair."""
+    K = D.shape[0]
+    for r in range(K):
+        if role[r] != row_kind or matched[r]:
+            continue
         for _ in range(max_retries):
             best, bj = np.inf, -1
             for j in range(K):
-                if cols_mask[j] and D[r, j] < best:
-                    best, bj = D[r, j], j
+                if role[j] == col_kind and not matched[j]:
+                    v = D[j, r] if transposed else D[r, j]
+                    if v < best:
+                        best, bj = v, j
             if bj < 0:
                 break
             if _blocked(c, r, bj):
                 D[r, bj] = np.inf
                 D[bj, r] = np.inf
                 continue
-            cd[n], ci[n], cj[n] = best, r, bj
+            cd[n] = best
+            if swap:
+                ci[n], cj[n] = bj, r
+            else:
+                ci[n], cj[n] = r, bj
             n += 1
             break
     return n
 
 
 @njit
-def _greedy(cd, ci, cj, n, matched):
-    """Shortest-first one-to-one selection among the candidates [0, n) (ties by chase, then run id): the indices
-    of the chosen ones, in that order; sets ``matched``."""
-    order = np.arange(n)
+def _greedy(cd, ci, cj, n, order, matched):
+    """Shortest-first one-to-one selection among the candidates [0, n) (ties by chase, then run id): writes the
+    chosen ones' indices, in that order, to ``order[:m]`` and returns m; sets ``matched``."""
+    for a in range(n):
+        order[a] = a
     for a in range(1, n):  # insertion sort by (dist, i, j): a few dozen candidates per window
         v = order[a]
         b = a - 1
@@ -354,8 +367,8 @@ def _greedy(cd, ci, cj, n, matched):
             order[b + 1] = u
             b -= 1
         order[b + 1] = v
-    matched[:] = False
-    out = np.empty(n, np.int64)
+    for k in range(matched.shape[0]):
+        matched[k] = False
     m = 0
     for q in range(n):
         u = order[q]
@@ -363,69 +376,77 @@ def _greedy(cd, ci, cj, n, matched):
             continue
         matched[ci[u]] = True
         matched[cj[u]] = True
-        out[m] = u
+        order[m] = u
         m += 1
-    return out[:m]
+    return m
 
 
 @njit
-def _match_one(c, d, pol, kind, cos_thd, max_retries):
-    """The three pairing passes of one window (``match_clusters``): (Q, 2) local (chase, run) ids."""
+def _match_one(c, d, pol, kind, cos_thd, max_retries, D, Dsym, cd, ci, cj, order, matched, nomatch, role):
+    """The three pairing passes of one window (``match_clusters``) on its K clusters (buffers sized >= K); the
+    chosen pairs are candidates ``order[:m]`` of (ci, cj); returns m."""
     K = c.shape[0]
     if K < 2:
-        return np.zeros((0, 2), np.int64)
-    D = _pair_distances(c, d, pol, cos_thd)
-    DT = D.T  # a view: blocking updates are seen through both
-    cap = 3 * K + 1
-    cd, ci, cj = np.empty(cap), np.empty(cap, np.int64), np.empty(cap, np.int64)
-    matched = np.zeros(K, np.bool_)
-    is_run, is_chase, is_other = kind == RUN, kind == CHASE, kind == OTHER
+        return 0
+    _pair_distances(c, d, pol, cos_thd, D)
+    for k in range(K):
+        nomatch[k] = False
+        matched[k] = False
+        role[k] = kind[k]
     # pass 1: every CHASE to its nearest valid RUN
-    n = _nearest(D, np.nonzero(is_chase)[0], is_run, c, max_retries, cd, ci, cj, 0)
-    sel = _greedy(cd, ci, cj, n, matched)
-    # pass 2: unmatched RUN / CHASE with the nearest valid OTHER in the complementary role
-    n = _nearest(D, np.nonzero(is_chase & ~matched)[0], is_other, c, max_retries, cd, ci, cj, n)
-    n = _nearest(DT, np.nonzero(is_run & ~matched)[0], is_other, c, max_retries, cd, cj, ci, n)  # (other, run)
-    sel = _greedy(cd, ci, cj, n, matched)
+    n = _nearest(D, False, role, CHASE, RUN, nomatch, c, max_retries, cd, ci, cj, 0, False)
+    _greedy(cd, ci, cj, n, order, matched)
+    # pass 2: unmatched RUN / CHASE with the nearest valid OTHER in the complementary role (the OTHERs need not
+    # be unmatched: they are in no pair yet)
+    n = _nearest(D, False, role, CHASE, OTHER, matched, c, max_retries, cd, ci, cj, n, False)
+    n = _nearest(D, True, role, RUN, OTHER, matched, c, max_retries, cd, ci, cj, n, True)  # (other, run)
+    m = _greedy(cd, ci, cj, n, order, matched)
     # pass 3: OTHER <-> OTHER, the better of the two role assignments
-    free = is_other & ~matched
-    o = np.nonzero(free)[0]
-    if o.shape[0] >= 2:
-        Dsym = np.minimum(D, DT)
-        n3 = _nearest(Dsym, o, free, c, max_retries, cd, ci, cj, n)
+    n_free = 0
+    for k in range(K):
+        n_free += role[k] == OTHER and not matched[k]
+    if n_free >= 2:
+        for i in range(K):
+            for j in range(K):
+                Dsym[i, j] = min(D[i, j], D[j, i])
+        n3 = _nearest(Dsym, False, role, OTHER, OTHER, matched, c, max_retries, cd, ci, cj, n, False)
         for q in range(n, n3):
             i, j = ci[q], cj[q]
             if not D[i, j] <= D[j, i]:
                 ci[q], cj[q] = j, i
-        n = n3
-        sel = _greedy(cd, ci, cj, n, matched)
-    out = np.empty((sel.shape[0], 2), np.int64)
-    for q in range(sel.shape[0]):
-        out[q, 0], out[q, 1] = ci[sel[q]], cj[sel[q]]
-    return out
+        m = _greedy(cd, ci, cj, n3, order, matched)
+    return m
 
 
 @njit
 def _match_kernel(center, direction, polarity, kind, order, bounds, cos_thd, max_retries):
     nw = bounds.shape[0] - 1
+    kmax = 2
+    for w in range(nw):
+        kmax = max(kmax, bounds[w + 1] - bounds[w])
+    D, Dsym = np.empty((kmax, kmax)), np.empty((kmax, kmax))
+    c, d = np.empty((kmax, 2)), np.empty((kmax, 2))
+    pol, kd = np.empty(kmax, np.bool_), np.empty(kmax, np.int8)
+    cap = 3 * kmax + 1
+    cd, ci, cj, sel = np.empty(cap), np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
+    matched, nomatch, role = np.empty(kmax, np.bool_), np.empty(kmax, np.bool_), np.empty(kmax, np.int8)
+    out = np.empty((order.shape[0] // 2 + 1, 2), np.int64)
     counts = np.zeros(nw, np.int64)
-    parts = []
     total = 0
     for w in range(nw):
-        idx = order[bounds[w]:bounds[w + 1]]
-        pr = _match_one(center[idx], direction[idx], polarity[idx], kind[idx], cos_thd, max_retries)
-        counts[w] = pr.shape[0]
-        total += pr.shape[0]
-        g = np.empty_like(pr)
-        for q in range(pr.shape[0]):
-            g[q, 0], g[q, 1] = idx[pr[q, 0]], idx[pr[q, 1]]
-        parts.append(g)
-    out = np.empty((total, 2), np.int64)
-    m = 0
-    for g in parts:
-        out[m:m + g.shape[0]] = g
-        m += g.shape[0]
-    return out, counts
+        b0, K = bounds[w], bounds[w + 1] - bounds[w]
+        for k in range(K):
+            g = order[b0 + k]
+            c[k, 0], c[k, 1] = center[g, 0], center[g, 1]
+            d[k, 0], d[k, 1] = direction[g, 0], direction[g, 1]
+            pol[k], kd[k] = polarity[g], kind[g]
+        m = _match_one(c[:K], d[:K], pol[:K], kd[:K], cos_thd, max_retries, D[:K, :K], Dsym[:K, :K], cd, ci, cj,
+                       sel, matched[:K], nomatch[:K], role[:K])
+        for q in range(m):
+            out[total, 0], out[total, 1] = order[b0 + ci[sel[q]]], order[b0 + cj[sel[q]]]
+            total += 1
+        counts[w] = m
+    return out[:total], counts
 
 
 def gather_pair_events(flows: NormalFlows, cl: Clusters, pairs: np.ndarray, width: int
@@ -504,14 +525,13 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
     out_n = 0
     for q in range(Q):
         start = -np.inf
-        for b in (2 * q, 2 * q + 1):
+        for b in range(2 * q, 2 * q + 2):
             if has[b]:
                 start = max(start, tmin[b])
-        for b in (2 * q, 2 * q + 1):
-            for r in range(bstart[b], bstart[b + 1]):
-                if keep[r] and not wt[smp_f[r], smp_i[r]] >= start:
-                    keep[r] = False
-                out_n += keep[r]
+        for r in range(bstart[2 * q], bstart[2 * q + 2]):
+            if keep[r] and not wt[smp_f[r], smp_i[r]] >= start:
+                keep[r] = False
+            out_n += keep[r]
     # output: pair by pair (buckets are in pair order), each pair's samples in time order, stable (ties keep the
     # (side, flow, slot) order)
     P = np.empty(out_n, np.int64)
@@ -519,16 +539,16 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
     Sd = np.empty(out_n, np.int8)
     seg = np.empty(m, np.int64)
     tseg = np.empty(m)
+    idx, tmp = np.empty(m, np.int64), np.empty(m, np.int64)
     o = 0
     for q in range(Q):
         ns = 0
-        for b in (2 * q, 2 * q + 1):
-            for r in range(bstart[b], bstart[b + 1]):
-                if keep[r]:
-                    seg[ns] = r
-                    tseg[ns] = wt[smp_f[r], smp_i[r]]
-                    ns += 1
-        idx = _stable_argsort(tseg[:ns])
+        for r in range(bstart[2 * q], bstart[2 * q + 2]):
+            if keep[r]:
+                seg[ns] = r
+                tseg[ns] = wt[smp_f[r], smp_i[r]]
+                ns += 1
+        _stable_argsort(tseg[:ns], idx[:ns], tmp[:ns])
         for a in range(ns):
             r = seg[idx[a]]
             s, i = smp_f[r], smp_i[r]
@@ -538,17 +558,33 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
 
 
 @njit
-def _stable_argsort(v):
-    """Stable argsort of a short float array: quicksort, then each run of equal values put back in index order
-    (numba's mergesort is ~10x slower on these sizes)."""
-    idx = np.argsort(v)
+def _stable_argsort(v, idx, tmp):
+    """Stable argsort of ``v`` into ``idx`` (same length; ``tmp`` a scratch buffer as long): bottom-up merge
+    sort, written out (numba's own sorts cost seconds of compilation)."""
     n = v.shape[0]
-    a = 0
-    while a < n:
-        b = a + 1
-        while b < n and v[idx[b]] == v[idx[a]]:
-            b += 1
-        if b - a > 1:
-            idx[a:b] = np.sort(idx[a:b])
-        a = b
-    return idx
+    for a in range(n):
+        idx[a] = a
+    width = 1
+    while width < n:
+        for lo in range(0, n, 2 * width):
+            mid, hi = min(lo + width, n), min(lo + 2 * width, n)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if v[idx[j]] < v[idx[i]]:
+                    tmp[k] = idx[j]
+                    j += 1
+                else:
+                    tmp[k] = idx[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                tmp[k] = idx[i]
+                i += 1
+                k += 1
+            while j < hi:
+                tmp[k] = idx[j]
+                j += 1
+                k += 1
+        for a in range(n):
+            idx[a] = tmp[a]
+        width *= 2
