@@ -73,10 +73,7 @@ def _empty_detections(events: EventStream, board: CalibrationBoard) -> GridDetec
 
 def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray | None, config: FrontEndConfig,
                    width_out: int, iterations: int, **fit_kw):
-    """Run ``fit`` on the pairs ``groups_sel`` (global ids), chunked and sorted by event count.
-
-    The chunks run on ``config.threads`` threads (torch releases the GIL inside its ops); the chunking does not
-    depend on the thread count, so neither do the results."""
+    """Run ``fit`` on the pairs ``groups_sel`` (global ids), chunked and sorted by event count."""
     out = np.full((groups_sel.shape[0], width_out), np.nan)
     if groups_sel.shape[0] == 0:
         return out
@@ -86,15 +83,11 @@ def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray 
     cap = config.max_fit_events if extra is not None else config.max_circle_fit_events
     used = counts if cap is None else np.minimum(counts, int(cap))
     order = np.argsort(used, kind="stable")
-    chunks = []
     i = 0
     while i < order.shape[0]:
         nmax = max(int(used[order[min(i + config.fit_chunk, order.shape[0]) - 1]]), 1)
         n = max(1, min(config.fit_chunk, _FIT_CHUNK_SAMPLES // nmax))
-        chunks.append(order[i:i + n])
-        i += n
-
-    def run(idx: np.ndarray) -> None:
+        idx = order[i:i + n]
         g = groups_sel[idx]
         lens = used[idx]
         local = np.repeat(np.arange(g.shape[0]), lens)
@@ -102,26 +95,19 @@ def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray 
         # evenly spaced subsample (in time order) when a circle has more than ``cap`` events
         ev = starts[g][local] + (pos * counts[idx][local]) // np.maximum(lens[local], 1)
         mask, (x, y, t, sd) = pad_groups(local, g.shape[0], ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev], ps.ev_s[ev])
-        if extra is None:
-            res = fit(x, y, t, mask, ps.center0[g], ps.radius0[g], config.point_to_circle_dist_thd_px,
-                      iterations, device=config.device)
-        else:
-            kw = dict(fit_kw)
-            if "side" in kw:
-                kw["side"] = sd
-            huber = (config.ellipse_huber_px if kw.get("model", "radial") == "radial"
-                     else config.point_to_circle_dist_thd_px)
-            res = fit(x, y, t, mask, extra[idx], huber, iterations, device=config.device, **kw)
+        with torch_threads(config.fit_threads):
+            if extra is None:
+                res = fit(x, y, t, mask, ps.center0[g], ps.radius0[g], config.point_to_circle_dist_thd_px,
+                          iterations, device=config.device)
+            else:
+                kw = dict(fit_kw)
+                if "side" in kw:
+                    kw["side"] = sd
+                huber = (config.ellipse_huber_px if kw.get("model", "radial") == "radial"
+                         else config.point_to_circle_dist_thd_px)
+                res = fit(x, y, t, mask, extra[idx], huber, iterations, device=config.device, **kw)
         out[idx] = res
-
-    threads = min(resolve_threads(config.threads), len(chunks))
-    with torch_threads(config.fit_threads):
-        if threads <= 1:
-            for idx in chunks:
-                run(idx)
-        else:
-            with ThreadPoolExecutor(threads) as pool:
-                list(pool.map(run, chunks))  # list(): re-raises a worker's exception here
+        i += n
     return out
 
 
