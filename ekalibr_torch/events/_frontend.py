@@ -8,7 +8,10 @@ batched time-varying circle fits -> radius and overlap filters -> grid recogniti
 refinement of every grid circle -> ``GridDetections`` with centre, centre velocity and event span per point.
 
 Windows go through normal flows, clustering and pair events in batches of ``window_batch`` (their time surfaces
-stacked in one image); pairing runs per window. The ellipse refinement models the edge offset between the
+stacked in one image); pairing runs per window. Those per-event and per-pixel loops are compiled (numba, nogil)
+and the batches run on ``FrontEndConfig.threads`` worker threads; the sequential parts (refractory rule, SAE
+updates, seed selection, RANSAC draws) run in batch order on the calling thread, so results do not depend on
+the thread count. The ellipse refinement models the edge offset between the
 leading and trailing arcs of a moving disc (``ekalibr_torch.events._fit``), estimated once per stream.
 """
 from __future__ import annotations
