@@ -281,11 +281,10 @@ def match_clusters_per_window(cl: Clusters, cl_win: np.ndarray, num_windows: int
 
 
 @njit
-def _pair_distances(c, d, pol, cos_thd, D):
-    """D (K, K): distance of every (chase i, run j) role assignment passing the polarity and direction tests (inf
+def _pair_distances(c, d, pol, K, cos_thd, D):
+    """D[:K, :K]: distance of every (chase i, run j) role assignment passing the polarity and direction tests (inf
     elsewhere). The "no third cluster centre inside the circle on the pair's diameter" test costs O(K^3): it is
     applied lazily to the candidates about to be picked (``_blocked``)."""
-    K = c.shape[0]
     for i in range(K):
         for j in range(K):
             D[i, j] = np.inf
@@ -303,12 +302,12 @@ def _pair_distances(c, d, pol, cos_thd, D):
 
 
 @njit
-def _blocked(c, i, j):
+def _blocked(c, K, i, j):
     """True where another cluster centre lies strictly inside the circle whose diameter is the segment c_i c_j."""
     mx, my = 0.5 * (c[i, 0] + c[j, 0]), 0.5 * (c[i, 1] + c[j, 1])
     ex, ey = c[i, 0] - c[j, 0], c[i, 1] - c[j, 1]
     rad2 = 0.25 * (ex * ex + ey * ey)
-    for k in range(c.shape[0]):
+    for k in range(K):
         if k == i or k == j:
             continue
         fx, fy = c[k, 0] - mx, c[k, 1] - my
@@ -318,13 +317,12 @@ def _blocked(c, i, j):
 
 
 @njit
-def _nearest(D, transposed, role, row_kind, col_kind, matched, c, max_retries, cd, ci, cj, n, swap):
+def _nearest(D, K, transposed, role, row_kind, col_kind, matched, c, max_retries, cd, ci, cj, n, swap):
     """For each row r (clusters of kind ``row_kind``, unmatched when ``matched`` is given), its nearest valid
     column among the clusters of kind ``col_kind`` (and unmatched), appended as candidate (dist, row, col) at
     ``cd/ci/cj[n:]`` (``swap``: stored as (col, row)); returns the new count. ``transposed``: read D[col, row].
     A candidate blocked by a third cluster is removed from D (both role orders: the test is symmetric) and the
     next nearest is tried, at most ``max_retries`` times: the result equals an eager check of every pair."""
-    K = D.shape[0]
     for r in range(K):
         if role[r] != row_kind or matched[r]:
             continue
@@ -337,7 +335,7 @@ def _nearest(D, transposed, role, row_kind, col_kind, matched, c, max_retries, c
                         best, bj = v, j
             if bj < 0:
                 break
-            if _blocked(c, r, bj):
+            if _blocked(c, K, r, bj):
                 D[r, bj] = np.inf
                 D[bj, r] = np.inf
                 continue
@@ -352,7 +350,7 @@ def _nearest(D, transposed, role, row_kind, col_kind, matched, c, max_retries, c
 
 
 @njit
-def _greedy(cd, ci, cj, n, order, matched):
+def _greedy(cd, ci, cj, n, order, matched, K):
     """Shortest-first one-to-one selection among the candidates [0, n) (ties by chase, then run id): writes the
     chosen ones' indices, in that order, to ``order[:m]`` and returns m; sets ``matched``."""
     for a in range(n):
@@ -367,7 +365,7 @@ def _greedy(cd, ci, cj, n, order, matched):
             order[b + 1] = u
             b -= 1
         order[b + 1] = v
-    for k in range(matched.shape[0]):
+    for k in range(K):
         matched[k] = False
     m = 0
     for q in range(n):
@@ -382,39 +380,47 @@ def _greedy(cd, ci, cj, n, order, matched):
 
 
 @njit
-def _match_one(c, d, pol, kind, cos_thd, max_retries, D, Dsym, cd, ci, cj, order, matched, nomatch, role):
-    """The three pairing passes of one window (``match_clusters``) on its K clusters (buffers sized >= K); the
+def _match_one(c, d, pol, kind, K, cos_thd, max_retries, D, Dsym, cd, ci, cj, order, matched, nomatch, role):
+    """The three pairing passes of one window (``match_clusters``) on its K clusters (the first K rows of the
+    buffers: whole buffers are passed, not slices, so that every kernel compiles for one array layout); the
     chosen pairs are candidates ``order[:m]`` of (ci, cj); returns m."""
-    K = c.shape[0]
     if K < 2:
         return 0
-    _pair_distances(c, d, pol, cos_thd, D)
+    _pair_distances(c, d, pol, K, cos_thd, D)
     for k in range(K):
         nomatch[k] = False
         matched[k] = False
         role[k] = kind[k]
-    # pass 1: every CHASE to its nearest valid RUN
-    n = _nearest(D, False, role, CHASE, RUN, nomatch, c, max_retries, cd, ci, cj, 0, False)
-    _greedy(cd, ci, cj, n, order, matched)
-    # pass 2: unmatched RUN / CHASE with the nearest valid OTHER in the complementary role (the OTHERs need not
-    # be unmatched: they are in no pair yet)
-    n = _nearest(D, False, role, CHASE, OTHER, matched, c, max_retries, cd, ci, cj, n, False)
-    n = _nearest(D, True, role, RUN, OTHER, matched, c, max_retries, cd, ci, cj, n, True)  # (other, run)
-    m = _greedy(cd, ci, cj, n, order, matched)
-    # pass 3: OTHER <-> OTHER, the better of the two role assignments
-    n_free = 0
-    for k in range(K):
-        n_free += role[k] == OTHER and not matched[k]
-    if n_free >= 2:
-        for i in range(K):
-            for j in range(K):
-                Dsym[i, j] = min(D[i, j], D[j, i])
-        n3 = _nearest(Dsym, False, role, OTHER, OTHER, matched, c, max_retries, cd, ci, cj, n, False)
-        for q in range(n, n3):
-            i, j = ci[q], cj[q]
-            if not D[i, j] <= D[j, i]:
-                ci[q], cj[q] = j, i
-        m = _greedy(cd, ci, cj, n3, order, matched)
+        for j in range(K):
+            Dsym[k, j] = np.inf
+    # the passes (one call site each for _nearest and _greedy: numba re-optimises callees at every call site)
+    #   0: every CHASE to its nearest valid RUN; greedy
+    #   1, 2: unmatched CHASE / RUN with the nearest valid OTHER in the complementary role (the OTHERs are in no
+    #         pair yet); greedy
+    #   3: OTHER <-> OTHER (symmetric distances; the better of the two role assignments); greedy
+    n, m = 0, 0
+    for step in range(4):
+        if step == 3:
+            n_free = 0
+            for k in range(K):
+                n_free += role[k] == OTHER and not matched[k]
+            if n_free < 2:
+                break
+            for i in range(K):
+                for j in range(K):
+                    Dsym[i, j] = min(D[i, j], D[j, i])
+        rk = CHASE if step <= 1 else (RUN if step == 2 else OTHER)
+        ck = RUN if step == 0 else OTHER
+        n0 = n
+        n = _nearest(Dsym if step == 3 else D, K, step == 2, role, rk, ck, nomatch if step == 0 else matched, c,
+                     max_retries, cd, ci, cj, n, step == 2)
+        if step == 3:
+            for q in range(n0, n):
+                i, j = ci[q], cj[q]
+                if not D[i, j] <= D[j, i]:
+                    ci[q], cj[q] = j, i
+        if step != 1:
+            m = _greedy(cd, ci, cj, n, order, matched, K)
     return m
 
 
@@ -440,8 +446,7 @@ def _match_kernel(center, direction, polarity, kind, order, bounds, cos_thd, max
             c[k, 0], c[k, 1] = center[g, 0], center[g, 1]
             d[k, 0], d[k, 1] = direction[g, 0], direction[g, 1]
             pol[k], kd[k] = polarity[g], kind[g]
-        m = _match_one(c[:K], d[:K], pol[:K], kd[:K], cos_thd, max_retries, D[:K, :K], Dsym[:K, :K], cd, ci, cj,
-                       sel, matched[:K], nomatch[:K], role[:K])
+        m = _match_one(c, d, pol, kd, K, cos_thd, max_retries, D, Dsym, cd, ci, cj, sel, matched, nomatch, role)
         for q in range(m):
             out[total, 0], out[total, 1] = order[b0 + ci[sel[q]]], order[b0 + cj[sel[q]]]
             total += 1
@@ -548,7 +553,7 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
                 seg[ns] = r
                 tseg[ns] = wt[smp_f[r], smp_i[r]]
                 ns += 1
-        _stable_argsort(tseg[:ns], idx[:ns], tmp[:ns])
+        _stable_argsort(tseg, ns, idx, tmp)
         for a in range(ns):
             r = seg[idx[a]]
             s, i = smp_f[r], smp_i[r]
@@ -558,10 +563,9 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
 
 
 @njit
-def _stable_argsort(v, idx, tmp):
-    """Stable argsort of ``v`` into ``idx`` (same length; ``tmp`` a scratch buffer as long): bottom-up merge
-    sort, written out (numba's own sorts cost seconds of compilation)."""
-    n = v.shape[0]
+def _stable_argsort(v, n, idx, tmp):
+    """Stable argsort of ``v[:n]`` into ``idx[:n]`` (``tmp``: scratch, >= n): bottom-up merge sort, written out
+    (numba's own sorts cost seconds of compilation)."""
     for a in range(n):
         idx[a] = a
     width = 1
