@@ -1,8 +1,11 @@
 """Batched robust space-time fits: time-varying circles (pipeline.md §2.7) and ellipses (§2.8).
 
-Every candidate is fitted at once: events are padded into a (B, N) layout with a mask, and a
-Levenberg-Marquardt loop with iteratively reweighted Huber weights runs on all B problems in torch float64
-(per-problem damping, accept/reject per problem). Jacobians are analytic.
+Two implementations of one solver: Levenberg-Marquardt with iteratively reweighted Huber weights and analytic
+Jacobians (per-problem damping, accept/reject, stopping rules). On the CPU (``device`` None or "cpu") the
+circle and radial-ellipse fits run in the compiled per-problem kernels of ``_fit_kernels`` on grouped (ragged)
+samples; on another torch device, and for the algebraic ellipse model, every candidate is fitted at once in torch
+float64: events are padded into a (B, N) layout with a mask (``robust_lm``). The torch solver is the reference the
+kernels are tested against.
 
 Time is measured from a per-problem reference stamp (the window's trigger time) and scaled by
 ``TIME_SCALE_S`` (10 ms) inside the solver for conditioning; the returned slopes are per second.
@@ -30,17 +33,20 @@ model with a per-side offset e = (a + b) / 2 (and radius R + (a - b) / 2) puts t
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable
 
 import numpy as np
 import torch
 
-from ekalibr_torch._threads import torch_threads  # noqa: F401  (re-exported for the front end)
+from ekalibr_torch.events import _fit_kernels as _k
+from ekalibr_torch._threads import torch_threads
 
 TIME_SCALE_S = 0.01
 # Levenberg-Marquardt damping: multiplied by 0.3 after an accepted step, by 4 after a rejected one, kept in
-# [1e-9, 1e9]; a problem whose damping reaches 1e4 found no descent direction and stops
-_LM_DAMP_DOWN, _LM_DAMP_UP, _LM_DAMP_MIN, _LM_DAMP_MAX, _LM_DAMP_STOP = 0.3, 4.0, 1e-9, 1e9, 1e4
+# [1e-9, 1e9]; a problem whose damping reaches 1e4 found no descent direction and stops (shared with the kernels)
+_LM_DAMP_DOWN, _LM_DAMP_UP, _LM_DAMP_MIN, _LM_DAMP_MAX, _LM_DAMP_STOP = (_k.LM_DAMP_DOWN, _k.LM_DAMP_UP, _k.LM_DAMP_MIN,
+                                                                        _k.LM_DAMP_MAX, _k.LM_DAMP_STOP)
 
 
 def pad_groups(group: np.ndarray, num_groups: int, *arrays: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -66,8 +72,8 @@ def _huber_cost(r: torch.Tensor, mask: torch.Tensor, a: float) -> torch.Tensor:
 
 
 def robust_lm(p0: torch.Tensor, fn: Callable[..., tuple[torch.Tensor, torch.Tensor]], data: tuple[torch.Tensor, ...],
-              mask: torch.Tensor, huber: float, iterations: int, lam0: float = 1e-3,
-              step_tol: float | torch.Tensor = 1e-4, rel_tol: float = 1e-6) -> torch.Tensor:
+              mask: torch.Tensor, huber: float, iterations: int, lam0: float = _k.LM_LAMBDA0,
+              step_tol: float | torch.Tensor = 1e-4, rel_tol: float = _k.LM_REL_TOL) -> torch.Tensor:
     """Batched LM with Huber IRLS weights; converged problems drop out of the working set.
 
     Args:
@@ -178,9 +184,9 @@ def _circle_fn(p, x, y, t, jacobian=True):
     return res, J
 
 
-def fit_circles(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, center0: np.ndarray,
-                radius0: np.ndarray, huber_px: float = 2.0, iterations: int = 30, device=None) -> np.ndarray:
-    """Time-varying circles of padded event sets.
+def _fit_circles_torch(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, center0: np.ndarray,
+                       radius0: np.ndarray, huber_px: float = 2.0, iterations: int = 30, device=None) -> np.ndarray:
+    """Time-varying circles of padded event sets (``fit_circles``) with the batched torch solver.
 
     Args:
         x, y, t_s, mask: (B, N) padded samples (t_s seconds from each problem's reference time).
@@ -200,7 +206,7 @@ def fit_circles(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray,
     p0[:, 0:2] = torch.as_tensor(center0, dtype=dt, device=device)
     p0[:, 2] = torch.as_tensor(np.sqrt(np.maximum(radius0, 1e-3)), dtype=dt, device=device)
     # stop at 1e-3 px on the centre, 1e-3 px per 10 ms on its velocity, ~1e-3 px on the radius
-    tol = torch.tensor([1e-3, 1e-3, 1e-4, 1e-3, 1e-3, 1e-4], dtype=dt)
+    tol = torch.as_tensor(_k.CIRCLE_STEP_TOL)
     p = robust_lm(p0, _circle_fn, (X, Y, T), M, huber_px ** 2, iterations, step_tol=tol)
     p[:, 3:6] /= TIME_SCALE_S
     return p.cpu().numpy()
@@ -347,11 +353,11 @@ def _radial_to_output(p: torch.Tensor, qscale: torch.Tensor, e: torch.Tensor) ->
     return out
 
 
-def fit_ellipses(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, circles: np.ndarray,
-                 huber_px: float = 2.0, iterations: int = 50, device=None, side: np.ndarray | None = None,
-                 edge_offset: np.ndarray | float | None = 0.0, model: str = "radial",
-                 grazing_px: float | None = None) -> np.ndarray:
-    """Time-varying ellipses initialised from fitted circles (rows of ``fit_circles``).
+def _fit_ellipses_torch(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, circles: np.ndarray,
+                        huber_px: float = 2.0, iterations: int = 50, device=None, side: np.ndarray | None = None,
+                        edge_offset: np.ndarray | float | None = 0.0, model: str = "radial",
+                        grazing_px: float | None = None) -> np.ndarray:
+    """Time-varying ellipses initialised from fitted circles (``fit_ellipses``) with the batched torch solver.
 
     Args:
         x, y, t_s, mask: (B, N) padded samples (t_s seconds from each problem's reference time).
@@ -412,8 +418,7 @@ def fit_ellipses(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray
     p0[:, 7] = 2.0 * C[:, 5] * TIME_SCALE_S / C[:, 2]  # r = m^2: dr / r = 2 dm / m
     if side is not None and grazing_px is not None:
         M = M * ~_grazing(p0, X, Y, T, S, C[:, 2] ** 2, float(grazing_px))
-    tol = [1e-3, 1e-3, 1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 1e-4] + ([1e-3] if free_e else [])
-    tol = torch.tensor(tol, dtype=dt, device=device)
+    tol = torch.as_tensor(_k.RADIAL_STEP_TOL[:p0.shape[1]], device=device)
 
     def fn(q, xx, yy, tt, ss, ee, kk, jacobian=True):
         return _ellipse_radial_fn(q, xx, yy, tt, ss, ee, kk, jacobian)
@@ -423,3 +428,180 @@ def fit_ellipses(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray
     out = _radial_to_output(p, qscale, e_out)
     out[:, 4:8] /= TIME_SCALE_S
     return out.cpu().numpy()
+
+
+def _on_cpu(device) -> bool:
+    return device is None or torch.device(device).type == "cpu"
+
+
+def _ragged_from_mask(mask: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+    """(start (B + 1,), [samples (E,) float64 ...]) of the masked entries of (B, N) arrays, row by row."""
+    m = np.asarray(mask, bool)
+    start = np.concatenate([[0], np.cumsum(m.sum(1))]).astype(np.int64)
+    return start, [np.ascontiguousarray(np.asarray(a, np.float64)[m]) for a in arrays]
+
+
+def _run_ranges(kernel, B: int, threads: int | None) -> None:
+    """``kernel(b0, b1)`` over [0, B): one call, or contiguous ranges on ``threads`` threads (kernels release the
+    GIL and write disjoint rows)."""
+    n = max(1, min(int(threads or 1), B))
+    if n == 1:
+        kernel(0, B)
+        return
+    edges = np.linspace(0, B, n + 1).round().astype(np.int64)
+    with ThreadPoolExecutor(n) as ex:
+        list(ex.map(lambda i: kernel(int(edges[i]), int(edges[i + 1])), range(n)))
+
+
+def _padded_chunks(start: np.ndarray, chunk: int, max_samples: int, *samples: np.ndarray):
+    """Grouped samples as padded chunks for the torch solver: yields (problem indices (b,), mask (b, N), padded
+    samples [(b, N) ...]) for chunks of at most ``chunk`` problems and ``max_samples`` padded samples, problems
+    sorted by size (less padding)."""
+    B = start.shape[0] - 1
+    counts = np.diff(start)
+    order = np.argsort(counts, kind="stable")
+    i = 0
+    while i < B:
+        nmax = max(int(counts[order[min(i + chunk, B) - 1]]), 1)
+        idx = order[i:i + max(1, min(chunk, max_samples // nmax))]
+        lens = counts[idx]
+        local = np.repeat(np.arange(idx.shape[0]), lens)
+        ev = start[idx][local] + np.arange(local.shape[0]) - np.repeat(np.cumsum(lens) - lens, lens)
+        mask, padded = pad_groups(local, idx.shape[0], *(s[ev] for s in samples))
+        yield idx, mask, padded
+        i += idx.shape[0]
+
+
+# padded samples per torch fit call: bounds one LM call's (B, N, P) Jacobian to ~150 MB (P <= 9, float64)
+_TORCH_CHUNK_SAMPLES = 2_000_000
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def fit_circles_grouped(start: np.ndarray, x: np.ndarray, y: np.ndarray, t_s: np.ndarray, center0: np.ndarray,
+                        radius0: np.ndarray, huber_px: float = 2.0, iterations: int = 30, device=None,
+                        threads: int | None = 1, chunk: int = 1024) -> np.ndarray:
+    """Time-varying circles of grouped event sets: problem b owns the samples ``start[b]:start[b + 1]``.
+
+    Args:
+        start: (B + 1,) int64 sample offsets, ascending; x, y, t_s: (E,) samples (t_s seconds from each
+            problem's reference time); center0, radius0, huber_px, iterations: as ``fit_circles``.
+        device: None / "cpu": the compiled kernels, on ``threads`` threads; another torch device: the batched
+            torch solver in padded chunks of at most ``chunk`` problems.
+
+    Returns:
+        (B, 6) rows as ``fit_circles``.
+    """
+    start = np.ascontiguousarray(start, dtype=np.int64)
+    B = start.shape[0] - 1
+    if not _on_cpu(device):
+        out = np.full((B, 6), np.nan)
+        for idx, mask, (px, py, pt) in _padded_chunks(start, chunk, _TORCH_CHUNK_SAMPLES, x, y, t_s):
+            out[idx] = _fit_circles_torch(px, py, pt, mask, center0[idx], radius0[idx], huber_px, iterations, device)
+        return out
+    out = np.empty((B, 6))
+    xs, ys, ts, c0, r0 = _f64(x), _f64(y), _f64(t_s), _f64(center0).reshape(B, 2), _f64(radius0).reshape(B)
+    _run_ranges(lambda b0, b1: _k.fit_circles_kernel(start, xs, ys, ts, c0, r0, float(huber_px), int(iterations),
+                                                     TIME_SCALE_S, _k.CIRCLE_STEP_TOL, b0, b1, out), B, threads)
+    return out
+
+
+def fit_circles(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, center0: np.ndarray,
+                radius0: np.ndarray, huber_px: float = 2.0, iterations: int = 30, device=None) -> np.ndarray:
+    """Time-varying circles of padded event sets.
+
+    Args:
+        x, y, t_s, mask: (B, N) padded samples (t_s seconds from each problem's reference time).
+        center0: (B, 2) initial centres; radius0: (B,) initial radii (px).
+        huber_px: PointToCircleDistThd; the residual is in px^2 so the Huber scale is huber_px^2.
+        iterations: maximum LM iterations.
+        device: None / "cpu" (compiled kernels) or a torch device (batched torch solver).
+
+    Returns:
+        (B, 6) rows (cx, cy, r_root, vx, vy, r_root_rate) at the reference time; velocities per second,
+        radius r(t) = (r_root + r_root_rate t)^2.
+    """
+    if not _on_cpu(device):
+        return _fit_circles_torch(x, y, t_s, mask, center0, radius0, huber_px, iterations, device)
+    start, (xs, ys, ts) = _ragged_from_mask(mask, x, y, t_s)
+    return fit_circles_grouped(start, xs, ys, ts, center0, radius0, huber_px, iterations)
+
+
+def fit_ellipses_grouped(start: np.ndarray, x: np.ndarray, y: np.ndarray, t_s: np.ndarray, circles: np.ndarray,
+                         huber_px: float = 2.0, iterations: int = 50, device=None, side: np.ndarray | None = None,
+                         edge_offset: np.ndarray | float | None = 0.0, model: str = "radial",
+                         grazing_px: float | None = None, threads: int | None = 1, chunk: int = 1024) -> np.ndarray:
+    """Time-varying ellipses of grouped event sets (problem b: samples ``start[b]:start[b + 1]``).
+
+    Args: as ``fit_ellipses`` with (E,) samples (``side`` too) and (B + 1,) ``start``; device, threads, chunk as
+    ``fit_circles_grouped`` (the algebraic model always runs on the torch solver).
+
+    Returns:
+        (B, 10) rows as ``fit_ellipses``.
+    """
+    if model not in ("radial", "algebraic"):
+        raise ValueError(f"fit_ellipses: unknown model {model!r}")
+    start = np.ascontiguousarray(start, dtype=np.int64)
+    B = start.shape[0] - 1
+    e_all = np.broadcast_to(np.asarray(0.0 if edge_offset is None else edge_offset, dtype=np.float64), (B,))
+    if model == "algebraic" or not _on_cpu(device):
+        out = np.full((B, 10), np.nan)
+        samples = (x, y, t_s) if side is None else (x, y, t_s, side)
+        for idx, mask, padded in _padded_chunks(start, chunk, _TORCH_CHUNK_SAMPLES, *samples):
+            e_idx = None if edge_offset is None else e_all[idx]
+            out[idx] = _fit_ellipses_torch(*padded[:3], mask, circles[idx], huber_px, iterations, device,
+                                           side=padded[3] if side is not None else None, edge_offset=e_idx,
+                                           model=model, grazing_px=grazing_px)
+        return out
+    if B == 0:
+        return np.zeros((0, 10))
+    free_e = side is not None and edge_offset is None
+    p = np.empty((B, 9 if free_e else 8))
+    qscale = np.empty(B)
+    xs, ys, ts = _f64(x), _f64(y), _f64(t_s)
+    ss = np.zeros_like(xs) if side is None else _f64(side)
+    C, E = _f64(circles).reshape(B, 6), np.array(e_all, dtype=np.float64)  # writable: one kernel signature
+    graze = side is not None and grazing_px is not None
+    gpx = float(grazing_px) if graze else 0.0
+    _run_ranges(lambda b0, b1: _k.fit_radial_ellipses_kernel(
+        start, xs, ys, ts, ss, C, E, graze, gpx, float(huber_px), int(iterations), TIME_SCALE_S,
+        _k.RADIAL_STEP_TOL[:p.shape[1]].copy(), b0, b1, p, qscale), B, threads)
+    pt = torch.from_numpy(p)
+    out = _radial_to_output(pt, torch.from_numpy(qscale)[:, None], pt[:, 8] if free_e else torch.from_numpy(E))
+    out[:, 4:8] /= TIME_SCALE_S
+    return out.numpy()
+
+
+def fit_ellipses(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, circles: np.ndarray,
+                 huber_px: float = 2.0, iterations: int = 50, device=None, side: np.ndarray | None = None,
+                 edge_offset: np.ndarray | float | None = 0.0, model: str = "radial",
+                 grazing_px: float | None = None) -> np.ndarray:
+    """Time-varying ellipses initialised from fitted circles (rows of ``fit_circles``).
+
+    Args:
+        x, y, t_s, mask: (B, N) padded samples (t_s seconds from each problem's reference time).
+        circles: (B, 6) rows of ``fit_circles``.
+        huber_px: Huber scale: px for the radial model, PointToCircleDistThd (scale thd^4) for the algebraic one.
+        iterations: maximum LM iterations.
+        device: None / "cpu" (compiled kernels; the algebraic model: the torch solver) or a torch device.
+        side: (B, N) +1 (RUN cluster: leading edge) / -1 (CHASE: trailing edge) per sample (radial model; None:
+            all 0, no edge offset).
+        edge_offset: e in px, fixed: scalar or (B,); None: estimated per ellipse (radial model).
+        model: "radial" (default) or "algebraic" (eKalibr's residual, no edge offset).
+        grazing_px: with ``side``, leave out the trailing-edge samples farther than radius - grazing_px from the
+            line of the centre's motion (pixels the disc only grazed; see ``_grazing``). None: keep all.
+
+    Returns:
+        (B, 10) rows (cx, cy, mx, my, vx, vy, mx_rate, my_rate, theta, e) at the reference time (rates per
+        second); semi-axes r_x = m_x(t)^2, r_y = m_y(t)^2 along the axes rotated by -theta (for the radial
+        model: at t = 0, both scaled by s(t) = 1 + k t, i.e. m_rate = m k / 2); e = the edge offset (px).
+    """
+    if model == "algebraic" or not _on_cpu(device):
+        return _fit_ellipses_torch(x, y, t_s, mask, circles, huber_px, iterations, device, side, edge_offset, model,
+                                   grazing_px)
+    samples = (x, y, t_s) if side is None else (x, y, t_s, side)
+    start, ragged = _ragged_from_mask(mask, *samples)
+    return fit_ellipses_grouped(start, *ragged[:3], circles, huber_px, iterations, side=ragged[3] if side is not None
+                                else None, edge_offset=edge_offset, model=model, grazing_px=grazing_px)

@@ -24,7 +24,8 @@ from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
 from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages, WindowStatus
 from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha
-from ekalibr_torch.events._fit import fit_circles, fit_ellipses, pad_groups, torch_threads
+from ekalibr_torch._threads import torch_threads
+from ekalibr_torch.events._fit import fit_circles_grouped, fit_ellipses_grouped
 from ekalibr_torch.events._grid import find_grid_in_points, match_to_prediction
 from ekalibr_torch.events._normal_flow import estimate_normal_flows
 from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, decayed_surface, refractory_mask,
@@ -34,8 +35,6 @@ from ekalibr_torch.events._tracking import track_incomplete
 # A time-varying circle has 6 parameters (centre, centre velocity, root radius and its rate): a pair with fewer
 # events leaves its fit underdetermined (our threshold; eKalibr hands Ceres whatever the pair has)
 MIN_CIRCLE_FIT_EVENTS = 6
-# padded samples per batched fit call: bounds one LM call's (B, N, P) Jacobian to ~150 MB (P <= 9, float64)
-_FIT_CHUNK_SAMPLES = 2_000_000
 # columns of the fit results: fit_circles (cx, cy, r_root, vx, vy, r_root_rate), fit_ellipses (..., e)
 _CIRCLE_COLS, _ELLIPSE_COLS, _ELLIPSE_EDGE_COL = 6, 10, 9
 # a refined ellipse whose centre lies more than max(2 px, r / 2) from its circle's diverged (the circle is kept):
@@ -68,44 +67,33 @@ def _empty_detections(events: EventStream, board: CalibrationBoard) -> GridDetec
                           np.zeros((0, 2), np.int64))
 
 
-def _fit_in_chunks(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray | None, config: FrontEndConfig,
+def _fit_pairs(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray | None, config: FrontEndConfig,
                    width_out: int, iterations: int, **fit_kw):
-    """Run ``fit`` on the pairs ``groups_sel`` (global ids), chunked and sorted by event count."""
-    out = np.full((groups_sel.shape[0], width_out), np.nan)
+    """Run the grouped ``fit`` (``fit_circles_grouped`` / ``fit_ellipses_grouped``) on the pairs ``groups_sel``
+    (global ids), at most ``max_fit_events`` / ``max_circle_fit_events`` events per pair."""
     if groups_sel.shape[0] == 0:
-        return out
+        return np.full((0, width_out), np.nan)
     all_counts = np.bincount(ps.ev_pair, minlength=ps.window.shape[0])
     starts = np.concatenate([[0], np.cumsum(all_counts)])
     counts = all_counts[groups_sel]
     cap = config.max_fit_events if extra is not None else config.max_circle_fit_events
     used = counts if cap is None else np.minimum(counts, int(cap))
-    order = np.argsort(used, kind="stable")
-    i = 0
-    while i < order.shape[0]:
-        nmax = max(int(used[order[min(i + config.fit_chunk, order.shape[0]) - 1]]), 1)
-        n = max(1, min(config.fit_chunk, _FIT_CHUNK_SAMPLES // nmax))
-        idx = order[i:i + n]
-        g = groups_sel[idx]
-        lens = used[idx]
-        local = np.repeat(np.arange(g.shape[0]), lens)
-        pos = np.arange(local.shape[0]) - np.repeat(np.cumsum(lens) - lens, lens)
-        # evenly spaced subsample (in time order) when a circle has more than ``cap`` events
-        ev = starts[g][local] + (pos * counts[idx][local]) // np.maximum(lens[local], 1)
-        mask, (x, y, t, sd) = pad_groups(local, g.shape[0], ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev], ps.ev_s[ev])
-        with torch_threads(config.fit_threads):
-            if extra is None:
-                res = fit(x, y, t, mask, ps.center0[g], ps.radius0[g], config.point_to_circle_dist_thd_px,
-                          iterations, device=config.device)
-            else:
-                kw = dict(fit_kw)
-                if "side" in kw:
-                    kw["side"] = sd
-                huber = (config.ellipse_huber_px if kw.get("model", "radial") == "radial"
-                         else config.point_to_circle_dist_thd_px)
-                res = fit(x, y, t, mask, extra[idx], huber, iterations, device=config.device, **kw)
-        out[idx] = res
-        i += n
-    return out
+    local = np.repeat(np.arange(groups_sel.shape[0]), used)
+    start = np.concatenate([[0], np.cumsum(used)])
+    pos = np.arange(local.shape[0]) - start[local]
+    # evenly spaced subsample (in time order) when a circle has more than ``cap`` events
+    ev = starts[groups_sel][local] + (pos * counts[local]) // np.maximum(used[local], 1)
+    common = dict(device=config.device, threads=config.fit_threads, chunk=config.fit_chunk)
+    with torch_threads(config.fit_threads):
+        if extra is None:
+            return fit(start, ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev], ps.center0[groups_sel], ps.radius0[groups_sel],
+                       config.point_to_circle_dist_thd_px, iterations, **common)
+        kw = dict(fit_kw)
+        if "side" in kw:
+            kw["side"] = ps.ev_s[ev]
+        huber = (config.ellipse_huber_px if kw.get("model", "radial") == "radial"
+                 else config.point_to_circle_dist_thd_px)
+        return fit(start, ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev], extra, huber, iterations, **common, **kw)
 
 
 def _estimate_edge_offset(uq: np.ndarray, ps: _PairSet, circles: np.ndarray, config: FrontEndConfig) -> float:
@@ -113,7 +101,7 @@ def _estimate_edge_offset(uq: np.ndarray, ps: _PairSet, circles: np.ndarray, con
     ellipses evenly spread over the stream (e is a property of the sensor and the board contrast)."""
     n = min(uq.shape[0], int(config.edge_offset_circles))
     sub = uq[np.linspace(0, uq.shape[0] - 1, n).round().astype(np.int64)] if n < uq.shape[0] else uq
-    ell = _fit_in_chunks(fit_ellipses, sub, ps, circles[sub], config, _ELLIPSE_COLS, config.ellipse_fit_iterations,
+    ell = _fit_pairs(fit_ellipses_grouped, sub, ps, circles[sub], config, _ELLIPSE_COLS, config.ellipse_fit_iterations,
                          side=True, edge_offset=None, model="radial", grazing_px=config.edge_offset_grazing_px)
     e = ell[:, _ELLIPSE_EDGE_COL]
     e = e[np.isfinite(e)]
@@ -387,7 +375,7 @@ def _fit_pair_circles(ps: _PairSet, config: FrontEndConfig) -> _PairCircles:
     Q = ps.window.shape[0]
     counts = np.bincount(ps.ev_pair, minlength=Q)
     fit_ok = counts >= MIN_CIRCLE_FIT_EVENTS
-    circ = _fit_in_chunks(fit_circles, np.nonzero(fit_ok)[0], ps, None, config, _CIRCLE_COLS,
+    circ = _fit_pairs(fit_circles_grouped, np.nonzero(fit_ok)[0], ps, None, config, _CIRCLE_COLS,
                           config.circle_fit_iterations)
     circles = np.full((Q, _CIRCLE_COLS), np.nan)
     circles[fit_ok] = circ
@@ -506,7 +494,7 @@ def _refine_grid_ellipses(uq: np.ndarray, ps: _PairSet, circ: _PairCircles, conf
         diag.edge_offset_px = float(e)
         ell_kw = dict(side=True, edge_offset=float(e))
     ell_kw["model"] = config.ellipse_model
-    ell = _fit_in_chunks(fit_ellipses, uq, ps, circ.circles[uq], config, _ELLIPSE_COLS, config.ellipse_fit_iterations,
+    ell = _fit_pairs(fit_ellipses_grouped, uq, ps, circ.circles[uq], config, _ELLIPSE_COLS, config.ellipse_fit_iterations,
                          **ell_kw)
     shift = np.linalg.norm(ell[:, 0:2] - circ.circles[uq, 0:2], axis=1)
     # a diverged refinement (non-finite, or centre moved too far from its circle) keeps the circle

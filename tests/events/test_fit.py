@@ -3,7 +3,8 @@ import numpy as np
 import torch
 
 from ekalibr_torch.events import fit_circles, fit_ellipses
-from ekalibr_torch.events._fit import _circle_fn, _ellipse_fn, _ellipse_radial_fn, pad_groups
+from ekalibr_torch.events._fit import (_circle_fn, _ellipse_fn, _ellipse_radial_fn, _fit_circles_torch, _fit_ellipses_torch,
+                                      pad_groups)
 
 
 def _moving_circles(rng, B, n=120, noise=0.05, outliers=0.05, aspect=1.0, theta=0.0):
@@ -124,19 +125,19 @@ def test_pad_groups_layout():
 
 
 def test_batched_fits_equal_one_problem_at_a_time():
-    """Problems converge after different numbers of LM iterations: freezing the converged ones and compacting the
-    working set must leave every problem's result as if it had been fitted alone."""
+    """(Batched torch solver) Problems converge after different numbers of LM iterations: freezing the converged
+    ones and compacting the working set must leave every problem's result as if it had been fitted alone."""
     rng = np.random.default_rng(5)
     B = 24
     c0, v, r, x, y, t = _moving_circles(rng, B, n=64, outliers=0.1)
     mask = np.ones_like(x, bool)
     init = c0 + rng.normal(0, rng.uniform(0.1, 3.0, (B, 1)), c0.shape)  # spread of iteration counts
-    batch = fit_circles(x, y, t, mask, init, r * 0.8)
-    alone = np.concatenate([fit_circles(x[b:b + 1], y[b:b + 1], t[b:b + 1], mask[b:b + 1], init[b:b + 1],
+    batch = _fit_circles_torch(x, y, t, mask, init, r * 0.8)
+    alone = np.concatenate([_fit_circles_torch(x[b:b + 1], y[b:b + 1], t[b:b + 1], mask[b:b + 1], init[b:b + 1],
                                         r[b:b + 1] * 0.8) for b in range(B)])
     np.testing.assert_allclose(batch, alone, rtol=0, atol=1e-9)
     side = np.where(rng.random(x.shape) < 0.5, 1.0, -1.0)
-    ell = fit_ellipses(x, y, t, mask, batch, side=side, edge_offset=None)
-    ell_alone = np.concatenate([fit_ellipses(x[b:b + 1], y[b:b + 1], t[b:b + 1], mask[b:b + 1], batch[b:b + 1],
+    ell = _fit_ellipses_torch(x, y, t, mask, batch, side=side, edge_offset=None)
+    ell_alone = np.concatenate([_fit_ellipses_torch(x[b:b + 1], y[b:b + 1], t[b:b + 1], mask[b:b + 1], batch[b:b + 1],
                                              side=side[b:b + 1], edge_offset=None) for b in range(B)])
     np.testing.assert_allclose(ell, ell_alone, rtol=0, atol=1e-9)
