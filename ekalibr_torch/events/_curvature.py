@@ -18,16 +18,48 @@ from __future__ import annotations
 
 import numpy as np
 
+from ekalibr_torch._jit import njit
 
-def line_end_alpha(ev_pair: np.ndarray, ev_t: np.ndarray, num_pairs: int) -> tuple[np.ndarray, np.ndarray]:
+
+@njit
+def _time_sums(ev_pair, t, num_pairs, out):
+    """out[:, q] = (count, min, max, sum t, sum t^2, sum t^3) of the samples of pair q, accumulated in sample
+    order (as np.bincount, so the sums are the same to the bit)."""
+    out[0, :] = 0.0
+    out[1, :] = np.inf
+    out[2, :] = -np.inf
+    out[3:, :] = 0.0
+    for i in range(ev_pair.shape[0]):
+        q = ev_pair[i]
+        ti = t[i]
+        t2 = ti * ti
+        out[0, q] += 1.0
+        out[1, q] = min(out[1, q], ti)
+        out[2, q] = max(out[2, q], ti)
+        out[3, q] += ti
+        out[4, q] += t2
+        out[5, q] += t2 * ti
+
+
+def pair_time_stats(ev_pair: np.ndarray, ev_t: np.ndarray, num_pairs: int) -> np.ndarray:
+    """(6, Q) per pair of the events ``ev_t`` (seconds) grouped by ``ev_pair`` (any order, ids < Q): event
+    count, first and last time (inf / -inf without events), and the raw moments sum t, sum t^2, sum t^3."""
+    out = np.empty((6, int(num_pairs)))
+    _time_sums(np.ascontiguousarray(ev_pair, dtype=np.int64), np.ascontiguousarray(ev_t, dtype=np.float64),
+               int(num_pairs), out)
+    return out
+
+
+def line_end_alpha(ev_pair: np.ndarray, ev_t: np.ndarray, num_pairs: int,
+                   stats: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(alpha (Q,), mean event time (Q,)) per pair (circle) of the events ``ev_t`` (seconds from the window
-    stamp) grouped by ``ev_pair``; alpha = 0 (no correction) where fewer than 3 events or no time spread."""
-    n = np.bincount(ev_pair, minlength=num_pairs).astype(np.float64)
+    stamp) grouped by ``ev_pair``; alpha = 0 (no correction) where fewer than 3 events or no time spread.
+    ``stats``: ``pair_time_stats`` of the same events, when already computed."""
+    n, _, _, s1, s2, s3 = pair_time_stats(ev_pair, ev_t, num_pairs) if stats is None else stats
     nn = np.maximum(n, 1.0)
-    t = ev_t.astype(np.float64)
-    m1 = np.bincount(ev_pair, t, num_pairs) / nn
-    m2 = np.bincount(ev_pair, t * t, num_pairs) / nn
-    m3 = np.bincount(ev_pair, t * t * t, num_pairs) / nn
+    m1 = s1 / nn
+    m2 = s2 / nn
+    m3 = s3 / nn
     var = m2 - m1 * m1
     ok = (n >= 3) & (var > 1e-12 * np.maximum(m2, 1e-30))
     alpha = np.where(ok, m2 - m1 * (m3 - m1 * m2) / np.where(ok, var, 1.0), 0.0)

@@ -23,10 +23,10 @@ from ekalibr_torch.data import CalibrationBoard, EventStream, GridDetections
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
 from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages, WindowStatus
-from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha
+from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha, pair_time_stats
 from ekalibr_torch._threads import torch_threads
 from ekalibr_torch.events._fit import fit_circles_grouped, fit_ellipses_grouped
-from ekalibr_torch.events._grid import find_grid_in_points, match_to_prediction
+from ekalibr_torch.events._grid import drop_overlapping, find_grid_in_points, match_to_prediction
 from ekalibr_torch.events._normal_flow import estimate_normal_flows
 from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, decayed_surface, refractory_mask,
                                       trigger_indices)
@@ -368,6 +368,7 @@ class _PairCircles:
     t_hi: np.ndarray
     t_mean: np.ndarray  # (Q,) mean event time
     r_mean: np.ndarray  # (Q,) radius at the mean event time, px
+    time_stats: np.ndarray  # (6, Q) ``pair_time_stats`` of the pair events
 
 
 def _fit_pair_circles(ps: _PairSet, config: FrontEndConfig) -> _PairCircles:
@@ -379,30 +380,14 @@ def _fit_pair_circles(ps: _PairSet, config: FrontEndConfig) -> _PairCircles:
                           config.circle_fit_iterations)
     circles = np.full((Q, _CIRCLE_COLS), np.nan)
     circles[fit_ok] = circ
-    t_lo = np.full(Q, np.inf)
-    t_hi = np.full(Q, -np.inf)
-    np.minimum.at(t_lo, ps.ev_pair, ps.ev_t)
-    np.maximum.at(t_hi, ps.ev_pair, ps.ev_t)
-    t_mean = np.bincount(ps.ev_pair, ps.ev_t, Q) / np.maximum(counts, 1)
+    stats = pair_time_stats(ps.ev_pair, ps.ev_t, Q)
+    t_lo, t_hi = stats[1], stats[2]
+    t_mean = stats[3] / np.maximum(counts, 1)
     r_end = (circles[:, 2] + circles[:, 5] * t_hi) ** 2
     r_mean = (circles[:, 2] + circles[:, 5] * t_mean) ** 2
     good = (fit_ok & np.isfinite(circles).all(1) & (r_end >= config.min_radius_px) & (r_end <= config.max_radius_px)
             & (r_mean >= config.min_radius_px) & (r_mean <= config.max_radius_px))
-    return _PairCircles(circles, good, t_lo, t_hi, t_mean, r_mean)
-
-
-def _drop_overlapping(ids: np.ndarray, circ: _PairCircles) -> np.ndarray:
-    """eKalibr's overlap filter (§2.7): of two circles closer than the sum of their radii, drop the bigger."""
-    if ids.shape[0] <= 1:
-        return ids
-    c, r = circ.circles[ids, 0:2], circ.r_mean[ids]
-    d = np.linalg.norm(c[:, None] - c[None], axis=2)
-    ov = d < (r[:, None] + r[None, :])
-    np.fill_diagonal(ov, False)
-    rank = np.argsort(np.argsort(r, kind="stable"), kind="stable")
-    bigger = rank[None, :] > rank[:, None]  # [i, j]: j bigger than i
-    drop = (ov & bigger).any(0)
-    return ids[~drop]
+    return _PairCircles(circles, good, t_lo, t_hi, t_mean, r_mean, stats)
 
 
 def _recognise_grids(ps: _PairSet, circ: _PairCircles, board: CalibrationBoard, config: FrontEndConfig,
@@ -419,9 +404,10 @@ def _recognise_grids(ps: _PairSet, circ: _PairCircles, board: CalibrationBoard, 
     grid_ids = np.full((G, P), -1, np.int64)
     n_prior = 0
     win_bounds = np.searchsorted(ps.window, np.arange(G + 1))  # pairs are stored window by window
+    keep = drop_overlapping(circ.circles[:, 0:2], circ.r_mean, circ.good, win_bounds)
     for k in range(G):
         lo_k, hi_k = win_bounds[k], win_bounds[k + 1]
-        ids = _drop_overlapping(lo_k + np.nonzero(circ.good[lo_k:hi_k])[0], circ)
+        ids = lo_k + np.nonzero(keep[lo_k:hi_k])[0]
         win_circles.append(ids)
         diag.num_circles[k] = ids.shape[0]
         if ids.shape[0] >= P:
@@ -515,7 +501,7 @@ def _assemble_detections(events: EventStream, board: CalibrationBoard, config: F
     velocity = np.where(valid[..., None], vel[u0], 0.0)
     t_ns = diag.window_t_ns[sel]
     if config.curvature_correction:
-        alpha, _ = line_end_alpha(ps.ev_pair, ps.ev_t, ps.window.shape[0])
+        alpha, _ = line_end_alpha(ps.ev_pair, ps.ev_t, ps.window.shape[0], circ.time_stats)
         pixels, _ = correct_curvature((t_ns - t_ns[0]) * 1e-9, pixels, valid, velocity,
                                       np.where(valid, circ.t_mean[u0], 0.0), np.where(valid, alpha[u0], 0.0),
                                       max_gap_s=_CURVATURE_MAX_GAP_PERIODS * config.decay_s)

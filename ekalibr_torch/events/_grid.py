@@ -18,9 +18,12 @@ from window to window (OpenCV may flip a 180-degree-symmetric grid between indep
 """
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
+from ekalibr_torch._jit import njit
 from ekalibr_torch.data import BoardType, CalibrationBoard
 
 
@@ -56,6 +59,40 @@ def find_grid_in_points(points: np.ndarray, board: CalibrationBoard) -> np.ndarr
     return idx.astype(np.int64)
 
 
+@njit
+def _match_kernel(pred, points, ratio, idx):
+    """``match_to_prediction`` into ``idx`` (P,); returns whether the match is accepted. Nearest candidate as
+    np.argmin (the first minimum; the first NaN where there is one), the acceptance radius from the closest
+    pair of predictions."""
+    P, K = pred.shape[0], points.shape[0]
+    dmin = np.inf
+    for a in range(P):
+        for b in range(P):
+            if a != b:
+                dmin = min(dmin, math.sqrt((pred[a, 0] - pred[b, 0]) ** 2 + (pred[a, 1] - pred[b, 1]) ** 2))
+    radius = ratio * dmin
+    worst = -np.inf
+    for a in range(P):
+        best, bi = np.inf, 0
+        for j in range(K):
+            d = math.sqrt((pred[a, 0] - points[j, 0]) ** 2 + (pred[a, 1] - points[j, 1]) ** 2)
+            if math.isnan(d):
+                best, bi = d, j
+                break
+            if d < best:
+                best, bi = d, j
+        idx[a] = bi
+        worst = best if (math.isnan(best) or math.isnan(worst)) else max(worst, best)
+    if worst >= radius:
+        return False
+    taken = np.zeros(K, np.bool_)
+    for a in range(P):
+        if taken[idx[a]]:
+            return False
+        taken[idx[a]] = True
+    return True
+
+
 def match_to_prediction(pred: np.ndarray, points: np.ndarray, ratio: float = 0.25) -> np.ndarray | None:
     """Order candidates by nearest-neighbour match to predicted board-point positions.
 
@@ -71,11 +108,42 @@ def match_to_prediction(pred: np.ndarray, points: np.ndarray, ratio: float = 0.2
     P = pred.shape[0]
     if points.shape[0] < P or not np.all(np.isfinite(pred)):
         return None
-    dp = np.linalg.norm(pred[:, None] - pred[None], axis=2)
-    np.fill_diagonal(dp, np.inf)
-    radius = ratio * float(dp.min())
-    d = np.linalg.norm(pred[:, None] - points[None], axis=2)
-    idx = np.argmin(d, axis=1)
-    if d[np.arange(P), idx].max() >= radius or np.unique(idx).shape[0] != P:
-        return None
-    return idx.astype(np.int64)
+    idx = np.empty(P, np.int64)
+    ok = _match_kernel(np.ascontiguousarray(pred, dtype=np.float64), np.ascontiguousarray(points, dtype=np.float64),
+                       float(ratio), idx)
+    return idx if ok else None
+
+
+@njit
+def _overlap_kernel(centers, radii, good, bounds, keep):
+    for k in range(bounds.shape[0] - 1):
+        lo, hi = bounds[k], bounds[k + 1]
+        for j in range(lo, hi):
+            keep[j] = good[j]
+            if not good[j]:
+                continue
+            for i in range(lo, hi):
+                # j is the bigger of the two: larger radius, or equal radius and later (a stable sort's rank)
+                if i == j or not good[i] or not (radii[j] > radii[i] or (radii[j] == radii[i] and j > i)):
+                    continue
+                d = math.sqrt((centers[i, 0] - centers[j, 0]) ** 2 + (centers[i, 1] - centers[j, 1]) ** 2)
+                if d < radii[i] + radii[j]:
+                    keep[j] = False
+                    break
+
+
+def drop_overlapping(centers: np.ndarray, radii: np.ndarray, good: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """eKalibr's overlap filter (pipeline.md §2.7) of every window at once: of two circles of one window closer
+    than the sum of their radii, drop the bigger.
+
+    Args:
+        centers: (Q, 2) circle centres, px; radii: (Q,) px; good: (Q,) bool, the circles taking part.
+        bounds: (G + 1,) window k holds the circles bounds[k]:bounds[k + 1].
+
+    Returns:
+        keep (Q,) bool: good and not dropped.
+    """
+    keep = np.zeros(good.shape[0], np.bool_)
+    _overlap_kernel(np.ascontiguousarray(centers, dtype=np.float64), np.ascontiguousarray(radii, dtype=np.float64),
+                    np.ascontiguousarray(good, dtype=np.bool_), np.ascontiguousarray(bounds, dtype=np.int64), keep)
+    return keep

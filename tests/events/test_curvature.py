@@ -81,3 +81,21 @@ def test_correction_recovers_a_curved_trajectory():
     out4, got4 = correct_curvature(stamps, bad, valid, vel, t_mean, alpha, max_gap_s=1.5 * T)
     assert not got4[5, 0] and got4[5, 1] and got4[4, 0] and got4[6, 0]  # 4 and 6: from 3 and 7 only
     assert np.linalg.norm(out4[[4, 6], 0] - truth[[4, 6], 0], axis=1).max() < 0.2 * err0.max()
+
+
+def test_pair_time_stats_equal_numpy():
+    from ekalibr_torch.events._curvature import pair_time_stats
+
+    rng = np.random.default_rng(4)
+    pair = rng.integers(0, 50, 3000)
+    pair[pair == 7] = 8  # a pair without events
+    t = rng.uniform(-0.02, 0.0, 3000)
+    st = pair_time_stats(pair, t, 51)
+    np.testing.assert_array_equal(st[0], np.bincount(pair, minlength=51))
+    lo, hi = np.full(51, np.inf), np.full(51, -np.inf)
+    np.minimum.at(lo, pair, t)
+    np.maximum.at(hi, pair, t)
+    np.testing.assert_array_equal(st[1], lo)
+    np.testing.assert_array_equal(st[2], hi)
+    for k in (1, 2, 3):  # accumulated in sample order, as np.bincount: equal to the bit
+        np.testing.assert_array_equal(st[2 + k], np.bincount(pair, t ** k if k < 3 else t * t * t, 51))
