@@ -476,6 +476,27 @@ def _padded_chunks(start: np.ndarray, chunk: int, max_samples: int, *samples: np
 _TORCH_CHUNK_SAMPLES = 2_000_000
 
 
+def gather_groups(group_start: np.ndarray, sel: np.ndarray, cap: int | None, x: np.ndarray, y: np.ndarray,
+                  t: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Grouped samples of the groups ``sel`` for the ``*_grouped`` fits: at most ``cap`` per group (None: all),
+    evenly spaced in sample order.
+
+    Args:
+        group_start: (Q + 1,) int64 sample offsets of all groups; sel: (B,) groups wanted; x, y, t, s: (E,) samples.
+
+    Returns:
+        (start (B + 1,) int64, x, y, t, s (E',) float64).
+    """
+    sel = np.ascontiguousarray(sel, dtype=np.int64)
+    gs = np.ascontiguousarray(group_start, dtype=np.int64)
+    counts = gs[sel + 1] - gs[sel]
+    E = int((counts if cap is None else np.minimum(counts, int(cap))).sum())
+    start = np.empty(sel.shape[0] + 1, np.int64)
+    out = [np.empty(E) for _ in range(4)]
+    _k.gather_subsampled(gs, sel, -1 if cap is None else int(cap), x, y, t, s, start, *out)
+    return (start, *out)
+
+
 def _f64(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64)
 

@@ -374,3 +374,28 @@ def fit_radial_ellipses_kernel(start, x, y, t_s, side, circles, e_fixed, grazing
         out[b, :] = p
         qscale_out[b] = qscale
     return out
+
+
+@njit
+def gather_subsampled(group_start, sel, cap, x, y, t, s, start, xo, yo, to, so):
+    """Samples of the groups ``sel`` (group g: ``group_start[g]:group_start[g + 1]``) into float64 arrays, problem
+    b = group sel[b] in ``start[b]:start[b + 1]`` (``start`` (B + 1,) filled here): at most ``cap`` samples per
+    group (cap < 0: all), evenly spaced: sample pos of n -> group sample (pos * count) // n."""
+    B = sel.shape[0]
+    start[0] = 0
+    for b in range(B):
+        g = sel[b]
+        cnt = group_start[g + 1] - group_start[g]
+        n = cnt if cap < 0 else min(cnt, cap)
+        start[b + 1] = start[b] + n
+    for b in range(B):
+        g0 = group_start[sel[b]]
+        cnt = group_start[sel[b] + 1] - g0
+        n = start[b + 1] - start[b]
+        for pos in range(n):
+            i = g0 + (pos * cnt) // max(n, 1)
+            o = start[b] + pos
+            xo[o] = x[i]
+            yo[o] = y[i]
+            to[o] = t[i]
+            so[o] = s[i]

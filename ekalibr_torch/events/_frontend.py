@@ -25,7 +25,7 @@ from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_
 from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, WindowImages, WindowStatus
 from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha, pair_time_stats
 from ekalibr_torch._threads import torch_threads
-from ekalibr_torch.events._fit import fit_circles_grouped, fit_ellipses_grouped
+from ekalibr_torch.events._fit import fit_circles_grouped, fit_ellipses_grouped, gather_groups
 from ekalibr_torch.events._grid import drop_overlapping, find_grid_in_points, match_to_prediction
 from ekalibr_torch.events._normal_flow import estimate_normal_flows
 from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, decayed_surface, refractory_mask,
@@ -73,27 +73,20 @@ def _fit_pairs(fit, groups_sel: np.ndarray, ps: _PairSet, extra: np.ndarray | No
     (global ids), at most ``max_fit_events`` / ``max_circle_fit_events`` events per pair."""
     if groups_sel.shape[0] == 0:
         return np.full((0, width_out), np.nan)
-    all_counts = np.bincount(ps.ev_pair, minlength=ps.window.shape[0])
-    starts = np.concatenate([[0], np.cumsum(all_counts)])
-    counts = all_counts[groups_sel]
     cap = config.max_fit_events if extra is not None else config.max_circle_fit_events
-    used = counts if cap is None else np.minimum(counts, int(cap))
-    local = np.repeat(np.arange(groups_sel.shape[0]), used)
-    start = np.concatenate([[0], np.cumsum(used)])
-    pos = np.arange(local.shape[0]) - start[local]
-    # evenly spaced subsample (in time order) when a circle has more than ``cap`` events
-    ev = starts[groups_sel][local] + (pos * counts[local]) // np.maximum(used[local], 1)
+    starts = np.searchsorted(ps.ev_pair, np.arange(ps.window.shape[0] + 1))  # ev_pair is sorted
+    start, x, y, t, side = gather_groups(starts, groups_sel, cap, ps.ev_x, ps.ev_y, ps.ev_t, ps.ev_s)
     common = dict(device=config.device, threads=config.fit_threads, chunk=config.fit_chunk)
     with torch_threads(config.fit_threads):
         if extra is None:
-            return fit(start, ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev], ps.center0[groups_sel], ps.radius0[groups_sel],
+            return fit(start, x, y, t, ps.center0[groups_sel], ps.radius0[groups_sel],
                        config.point_to_circle_dist_thd_px, iterations, **common)
         kw = dict(fit_kw)
         if "side" in kw:
-            kw["side"] = ps.ev_s[ev]
+            kw["side"] = side
         huber = (config.ellipse_huber_px if kw.get("model", "radial") == "radial"
                  else config.point_to_circle_dist_thd_px)
-        return fit(start, ps.ev_x[ev], ps.ev_y[ev], ps.ev_t[ev], extra, huber, iterations, **common, **kw)
+        return fit(start, x, y, t, extra, huber, iterations, **common, **kw)
 
 
 def _estimate_edge_offset(uq: np.ndarray, ps: _PairSet, circles: np.ndarray, config: FrontEndConfig) -> float:
