@@ -38,8 +38,9 @@ _FM = {"reassoc"}
 
 
 @njit(fastmath=_FM)
-def _residuals(model, p, x, y, t, side, e_fixed, qscale, n, r):
-    """Residuals r[:n] of one problem's samples at ``p`` (as ``_fit._circle_fn`` / ``_fit._ellipse_radial_fn``)."""
+def _residuals_jacobian(model, p, x, y, t, side, e_fixed, qscale, n, r, J):
+    """Residuals r[:n] of one problem's samples at ``p`` and their Jacobian rows J[:, :n] (parameter-major), as
+    ``_fit._circle_fn`` / ``_fit._ellipse_radial_fn``."""
     if model == CIRCLE:
         bx, by, bm, ax, ay, am = p[0], p[1], p[2], p[3], p[4], p[5]
         for i in range(n):
@@ -48,27 +49,6 @@ def _residuals(model, p, x, y, t, side, e_fixed, qscale, n, r):
             m = bm + am * t[i]
             rr = m * m
             r[i] = dx * dx + dy * dy - rr * rr
-        return
-    e = p[8] if p.shape[0] > 8 else e_fixed
-    bx, by, ax, ay, k = p[0], p[1], p[2], p[3], p[7]
-    qa, qb, qc = p[4] * qscale, p[5] * qscale, p[6] * qscale
-    for i in range(n):
-        vx = x[i] - (bx + ax * t[i])
-        vy = y[i] - (by + ay * t[i])
-        w = max(vx * (qa * vx + qb * vy) + vy * (qb * vx + qc * vy), 1e-12)
-        nn = max(math.sqrt(vx * vx + vy * vy), 1e-9)
-        r[i] = nn - nn * ((1.0 + k * t[i]) / math.sqrt(w)) - side[i] * e
-
-
-@njit(fastmath=_FM)
-def _jacobian(model, p, x, y, t, side, qscale, n, J):
-    """Jacobian rows J[:, :n] (parameter-major) of the residuals at ``p``."""
-    if model == CIRCLE:
-        bx, by, bm, ax, ay, am = p[0], p[1], p[2], p[3], p[4], p[5]
-        for i in range(n):
-            dx = x[i] - (bx + ax * t[i])
-            dy = y[i] - (by + ay * t[i])
-            m = bm + am * t[i]
             j0 = dx * -2.0
             j1 = dy * -2.0
             j2 = m * m * m * -4.0
@@ -79,9 +59,10 @@ def _jacobian(model, p, x, y, t, side, qscale, n, J):
             J[4, i] = j1 * t[i]
             J[5, i] = j2 * t[i]
         return
+    free_e = p.shape[0] > 8
+    e = p[8] if free_e else e_fixed
     bx, by, ax, ay, k = p[0], p[1], p[2], p[3], p[7]
     qa, qb, qc = p[4] * qscale, p[5] * qscale, p[6] * qscale
-    free_e = p.shape[0] > 8
     for i in range(n):
         vx = x[i] - (bx + ax * t[i])
         vy = y[i] - (by + ay * t[i])
@@ -90,7 +71,8 @@ def _jacobian(model, p, x, y, t, side, qscale, n, J):
         w = max(vx * qvx + vy * qvy, 1e-12)
         nn = max(math.sqrt(vx * vx + vy * vy), 1e-9)
         rho = math.sqrt(w)
-        sr = (1.0 + k * t[i]) / rho
+        sr = (1.0 + k * t[i]) / rho  # s / rho: 1 / (radius along v)
+        r[i] = nn - nn * sr - side[i] * e
         a = (1.0 - sr) / nn  # d res / d v = v (1 - s / rho) / n + s n Q v / rho^3
         g = nn * sr / w
         gx = a * vx + g * qvx
@@ -176,10 +158,10 @@ def _solve(A, b, out):
 
 
 @njit
-def _robust_lm(model, p, x, y, t, side, m, n, e_fixed, qscale, huber, iterations, step_tol, r, r_new, J, wJ):
+def _robust_lm(model, p, x, y, t, side, m, n, e_fixed, qscale, huber, iterations, step_tol, r, r_new, J, J_new, wJ):
     """One problem's LM (``_fit.robust_lm`` per row) on its n samples: ``p`` is updated in place.
 
-    r, r_new: (>= n,) and J, wJ: (P, >= n) work arrays."""
+    r, r_new: (>= n,) and J, J_new, wJ: (P, >= n) work arrays."""
     P = p.shape[0]
     H = np.empty((P, P))
     g = np.empty(P)
@@ -187,14 +169,15 @@ def _robust_lm(model, p, x, y, t, side, m, n, e_fixed, qscale, huber, iterations
     rhs = np.empty(P)
     step = np.empty(P)
     p_new = np.empty(P)
-    _residuals(model, p, x, y, t, side, e_fixed, qscale, n, r)
+    # residuals and Jacobian at the candidate at once (as the torch solver): most steps are accepted, and then the
+    # Jacobian is the next iteration's
+    _residuals_jacobian(model, p, x, y, t, side, e_fixed, qscale, n, r, J)
     cost = _huber_cost(r, m, n, huber)
     lam = LM_LAMBDA0
     floor = 0.0
     need_h = True
     for _ in range(iterations):
         if need_h:
-            _jacobian(model, p, x, y, t, side, qscale, n, J)
             _normal_equations(r, m, J, n, huber, wJ, H, g)
             dmax = 0.0
             for a in range(P):
@@ -210,14 +193,15 @@ def _robust_lm(model, p, x, y, t, side, m, n, e_fixed, qscale, huber, iterations
             s = -step[a]
             step[a] = s if math.isfinite(s) else 0.0
             p_new[a] = p[a] + step[a]
-        _residuals(model, p_new, x, y, t, side, e_fixed, qscale, n, r_new)
+        _residuals_jacobian(model, p_new, x, y, t, side, e_fixed, qscale, n, r_new, J_new)
         cost_new = _huber_cost(r_new, m, n, huber)
         better = cost_new < cost and math.isfinite(cost_new)
         rel = (cost - cost_new) / max(cost, 1e-300)
         if better:
             p[:] = p_new
             cost = cost_new
-            r[:n] = r_new[:n]
+            r, r_new = r_new, r
+            J, J_new = J_new, J
             lam = lam * LM_DAMP_DOWN
         else:
             lam = lam * LM_DAMP_UP
@@ -252,7 +236,7 @@ def fit_circles_kernel(start, x, y, t_s, center0, radius0, huber_px, iterations,
     side = np.zeros(nmax)
     m = np.ones(nmax)
     r, r_new = np.empty(nmax), np.empty(nmax)
-    J, wJ = np.empty((6, nmax)), np.empty((6, nmax))
+    J, J_new, wJ = np.empty((6, nmax)), np.empty((6, nmax)), np.empty((6, nmax))
     p = np.empty(6)
     huber = huber_px * huber_px
     for b in range(b0, b1):
@@ -266,7 +250,7 @@ def fit_circles_kernel(start, x, y, t_s, center0, radius0, huber_px, iterations,
         p[3] = 0.0
         p[4] = 0.0
         p[5] = 0.0
-        _robust_lm(CIRCLE, p, x[i0:i1], y[i0:i1], t, side, m, n, 0.0, 1.0, huber, iterations, tol, r, r_new, J, wJ)
+        _robust_lm(CIRCLE, p, x[i0:i1], y[i0:i1], t, side, m, n, 0.0, 1.0, huber, iterations, tol, r, r_new, J, J_new, wJ)
         for a in range(3):
             out[b, a] = p[a]
             out[b, 3 + a] = p[3 + a] / time_scale
@@ -327,7 +311,7 @@ def fit_radial_ellipses_kernel(start, x, y, t_s, side, circles, e_fixed, grazing
     t = np.empty(nmax)
     m = np.ones(nmax)
     r, r_new = np.empty(nmax), np.empty(nmax)
-    J, wJ = np.empty((P, nmax)), np.empty((P, nmax))
+    J, J_new, wJ = np.empty((P, nmax)), np.empty((P, nmax)), np.empty((P, nmax))
     p = np.empty(P)
     C = np.empty(6)
     qabc = np.empty(3)
@@ -370,7 +354,7 @@ def fit_radial_ellipses_kernel(start, x, y, t_s, side, circles, e_fixed, grazing
                 m[i] = 0.0 if (sb[i] < 0 and lateral > radius - grazing_px) else 1.0
         else:
             m[:n] = 1.0
-        _robust_lm(RADIAL, p, xb, yb, t, sb, m, n, e_fixed[b], qscale, huber_px, iterations, tol, r, r_new, J, wJ)
+        _robust_lm(RADIAL, p, xb, yb, t, sb, m, n, e_fixed[b], qscale, huber_px, iterations, tol, r, r_new, J, J_new, wJ)
         out[b, :] = p
         qscale_out[b] = qscale
     return out

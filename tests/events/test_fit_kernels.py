@@ -42,8 +42,7 @@ def test_residuals_and_jacobians_equal_the_torch_functions():
             ref_r, ref_J = F._ellipse_radial_fn(torch.as_tensor(p)[None], X, Y, T, S, torch.full((1, 1), 0.3, dtype=torch.float64),
                                                 torch.full((1, 1), 0.04, dtype=torch.float64))
         r, J = np.empty(n), np.empty((P, n))
-        K._residuals(model, p, x, y, t, side, 0.3, 0.04, n, r)
-        K._jacobian(model, p, x, y, t, side, 0.04, n, J)
+        K._residuals_jacobian(model, p, x, y, t, side, 0.3, 0.04, n, r, J)
         np.testing.assert_allclose(r, ref_r[0].numpy(), rtol=1e-13, atol=1e-12)
         np.testing.assert_allclose(J, ref_J[0].numpy(), rtol=1e-13, atol=1e-12)
 
