@@ -66,15 +66,18 @@ class FrontEndConfig:
             eKalibr). The fits cost O(events); 64 costs ~0.003 px RMS on the synthetic tests.
         max_circle_fit_events: the same for the circle fits of every pair (they only propose grid candidates
             and start the ellipse refinement, which uses ``max_fit_events``).
-        fit_chunk: maximum number of circles per batched fit call (bounds memory). 1024 (64 events each: 4 MB
-            per Jacobian column set) keeps the LM's temporaries in cache: ~20% less CPU than 4096, same results
-            (the fits are independent per circle).
+        fit_chunk: maximum number of circles per batched torch fit call (a device other than the CPU; bounds
+            memory). 1024 (64 events each: 4 MB per Jacobian column set) keeps the LM's temporaries in cache: ~20%
+            less CPU than 4096, same results (the fits are independent per circle). The CPU kernels need no chunks.
         window_batch: extraction windows whose normal flows, clusters and pair events are computed in one
             vectorised pass (their time surfaces stacked; same results as one window at a time, up to the RANSAC
             draws). 1: window by window. Memory ~ 1 MB per window.
-        fit_threads: torch intra-op threads used during the batched fits (None: leave torch's setting). The
-            default 1 is much faster for these small batched problems on small or shared CPUs.
-        device: torch device of the batched fits (None: CPU).
+        fit_threads: threads of the circle and ellipse fits: on the CPU the compiled per-circle kernels split the
+            circles over this many threads (results do not depend on it); on a torch device (and for the algebraic
+            ellipse model) torch's intra-op threads (None: leave torch's setting; 1 is much faster for these small
+            batched problems on small or shared CPUs).
+        device: None / "cpu": the fits run in the compiled kernels (``events._fit_kernels``); a torch device
+            (e.g. "cuda"): in the batched torch solver on that device.
     """
 
     decay_s: float = 0.02
