@@ -186,17 +186,7 @@ def _circle_fn(p, x, y, t, jacobian=True):
 
 def _fit_circles_torch(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.ndarray, center0: np.ndarray,
                        radius0: np.ndarray, huber_px: float = 2.0, iterations: int = 30, device=None) -> np.ndarray:
-    """Time-varying circles of padded event sets (``fit_circles``) with the batched torch solver.
-
-    Args:
-        x, y, t_s, mask: (B, N) padded samples (t_s seconds from each problem's reference time).
-        center0: (B, 2) initial centres; radius0: (B,) initial radii (px).
-        huber_px: PointToCircleDistThd; the residual is in px^2 so the Huber scale is huber_px^2.
-
-    Returns:
-        (B, 6) rows (cx, cy, r_root, vx, vy, r_root_rate) at the reference time; velocities per second,
-        radius r(t) = (r_root + r_root_rate t)^2.
-    """
+    """``fit_circles`` (same arguments and rows) with the batched torch solver, on ``device``."""
     dt = torch.float64
     X = torch.as_tensor(x, dtype=dt, device=device)
     Y = torch.as_tensor(y, dtype=dt, device=device)
@@ -357,25 +347,7 @@ def _fit_ellipses_torch(x: np.ndarray, y: np.ndarray, t_s: np.ndarray, mask: np.
                         huber_px: float = 2.0, iterations: int = 50, device=None, side: np.ndarray | None = None,
                         edge_offset: np.ndarray | float | None = 0.0, model: str = "radial",
                         grazing_px: float | None = None) -> np.ndarray:
-    """Time-varying ellipses initialised from fitted circles (``fit_ellipses``) with the batched torch solver.
-
-    Args:
-        x, y, t_s, mask: (B, N) padded samples (t_s seconds from each problem's reference time).
-        circles: (B, 6) rows of ``fit_circles``.
-        huber_px: Huber scale: px for the radial model, PointToCircleDistThd (scale thd^4) for the algebraic one.
-        iterations: maximum LM iterations.
-        side: (B, N) +1 (RUN cluster: leading edge) / -1 (CHASE: trailing edge) per sample (radial model; None:
-            all 0, no edge offset).
-        edge_offset: e in px, fixed: scalar or (B,); None: estimated per ellipse (radial model).
-        model: "radial" (default) or "algebraic" (eKalibr's residual, no edge offset).
-        grazing_px: with ``side``, leave out the trailing-edge samples farther than radius - grazing_px from the
-            line of the centre's motion (pixels the disc only grazed; see ``_grazing``). None: keep all.
-
-    Returns:
-        (B, 10) rows (cx, cy, mx, my, vx, vy, mx_rate, my_rate, theta, e) at the reference time (rates per
-        second); semi-axes r_x = m_x(t)^2, r_y = m_y(t)^2 along the axes rotated by -theta (for the radial
-        model: at t = 0, both scaled by s(t) = 1 + k t, i.e. m_rate = m k / 2); e = the edge offset (px).
-    """
+    """``fit_ellipses`` (same arguments and rows) with the batched torch solver, on ``device``."""
     dt = torch.float64
     X = torch.as_tensor(x, dtype=dt, device=device)
     Y = torch.as_tensor(y, dtype=dt, device=device)
