@@ -40,7 +40,6 @@ import numpy as np
 import torch
 
 from ekalibr_torch.events import _fit_kernels as _k
-from ekalibr_torch._threads import torch_threads
 
 TIME_SCALE_S = 0.01
 # Levenberg-Marquardt damping: multiplied by 0.3 after an accepted step, by 4 after a rejected one, kept in

@@ -7,8 +7,10 @@ samples ``start[b]:start[b + 1]``. The normal equations (P x P, P <= 9) are accu
 (B, P, N) Jacobian is ever stored, and nothing is dispatched per iteration.
 
 Why a second implementation of the maths: the batched torch solver runs on any torch device (the front end's
-``device``) and is the reference these kernels are tested against; on the CPU the kernels are ~10x faster
-(torch spends most of its time dispatching small ops on a few hundred (B, 64) tensors).
+``device``) and is the reference these kernels are tested against; on the CPU the kernels are several times
+faster, with the same results to ~1e-12 px (measured on 10 s of the default simulated stream, one thread, CPU
+time: circle fits of 19k pairs 0.60 -> 0.11 s, ellipse refinement of 17k grid circles 1.09 -> 0.20 s; torch
+spent most of its time dispatching small ops on (1024, 64) tensors).
 
 Models: ``CIRCLE`` (6 parameters, residual px^2) and ``RADIAL`` ellipse (8 parameters with the edge offset
 fixed, 9 with it free; residual px). Kernels release the GIL: disjoint problem ranges may run on threads.

@@ -119,3 +119,17 @@ def test_empty_and_degenerate_problems_do_not_crash():
     assert np.isfinite(circ[1]).all()  # underdetermined: the two solvers' rounding differs, both stay finite
     np.testing.assert_allclose(circ[1, 0:2], ref[1, 0:2], atol=1e-5)
     assert F.fit_ellipses_grouped(np.zeros(1, np.int64), x[:0], x[:0], x[:0], np.zeros((0, 6))).shape == (0, 10)
+
+
+def test_grouped_torch_path_in_chunks_equals_kernels(monkeypatch):
+    """The path a torch device takes (padded chunks sorted by size) gives the kernels' rows, in input order."""
+    rng = np.random.default_rng(5)
+    c0, v, r, x, y, t, side, mask = _samples(rng, 30, e=0.25)
+    start, (xs, ys, ts, ss) = F._ragged_from_mask(mask, x, y, t, side)
+    circ = F.fit_circles_grouped(start, xs, ys, ts, c0, r)
+    ell = F.fit_ellipses_grouped(start, xs, ys, ts, circ, 0.1, 10, side=ss, edge_offset=None)
+    monkeypatch.setattr(F, "_on_cpu", lambda device: False)
+    circ_t = F.fit_circles_grouped(start, xs, ys, ts, c0, r, chunk=7)
+    ell_t = F.fit_ellipses_grouped(start, xs, ys, ts, circ, 0.1, 10, side=ss, edge_offset=None, chunk=7)
+    np.testing.assert_allclose(circ_t, circ, rtol=1e-9, atol=1e-7)
+    np.testing.assert_allclose(ell_t, ell, rtol=1e-9, atol=1e-7)
