@@ -486,16 +486,17 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
         pair_of[pairs[q, 1]] = q
         side_of[pairs[q, 1]] = 1
     # samples bucketed by (pair, side), flow order then slot order inside a bucket (a stable counting sort)
+    fb = np.full(S, -1, np.int64)  # bucket of each flow
     bstart = np.zeros(2 * Q + 1, np.int64)
     ymax = 0
     for s in range(S):
         c = flow_cluster[s]
         if c < 0 or pair_of[c] < 0:
             continue
-        b = 2 * pair_of[c] + side_of[c]
+        fb[s] = 2 * pair_of[c] + side_of[c]
         for i in range(n):
             if inl[s, i]:
-                bstart[b + 1] += 1
+                bstart[fb[s] + 1] += 1
                 ymax = max(ymax, wy[s, i])
     for b in range(2 * Q):
         bstart[b + 1] += bstart[b]
@@ -503,11 +504,8 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
     fill = bstart[:-1].copy()
     smp_f, smp_i, smp_b = np.empty(m, np.int64), np.empty(m, np.int64), np.empty(m, np.int64)
     for s in range(S):
-        c = flow_cluster[s]
-        if c < 0 or pair_of[c] < 0:
-            continue
-        b = 2 * pair_of[c] + side_of[c]
-        for i in range(n):
+        b = fb[s]
+        for i in range(n if b >= 0 else 0):
             if inl[s, i]:
                 smp_f[fill[b]], smp_i[fill[b]], smp_b[fill[b]] = s, i, b
                 fill[b] += 1

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ekalibr_torch._threads import torch_threads
-from ekalibr_torch.events._clusters import CHASE, OTHER, RUN, Clusters, _MAX_BLOCKED_RETRIES, _TEMPLATES
+from ekalibr_torch.events._clusters import CHASE, OTHER, RUN, Clusters, _MAX_BLOCKED_RETRIES, _TEMPLATES, _components
 from ekalibr_torch.events._normal_flow import NormalFlows, _triples, active_mask
 from ekalibr_torch.events._sae import NO_EVENT
 
@@ -141,15 +141,9 @@ def _plane_lstsq_offsets(ox: np.ndarray, oy: np.ndarray, t: np.ndarray, w: np.nd
     return abc, np.abs(det) > 1e-9
 
 
-def estimate_normal_flows_np(T: np.ndarray, t_now_ns: int, decay_ns: int, win: int = 1, ransac_iters: int = 2,
-                          inlier_ratio: float = 0.8, time_thd_s: float = 2e-3, max_flow_px_s: float = 4000.0,
-                          rng: np.random.Generator | None = None, active: np.ndarray | None = None,
-                          tile_period: int | None = None, tile_height: int | None = None) -> NormalFlows:
-    """Normal flows of the time surface T (int64 ns, ``NO_EVENT`` where empty) at trigger time t_now_ns.
-
-    Several windows can be processed at once by stacking their surfaces (relative to their own trigger times,
-    t_now_ns = 0) every ``tile_period`` rows, see ``select_seeds``.
-    """
+def estimate_normal_flows_np(T, t_now_ns, decay_ns, win=1, ransac_iters=2, inlier_ratio=0.8, time_thd_s=2e-3,
+                             max_flow_px_s=4000.0, rng=None, active=None, tile_period=None, tile_height=None):
+    """``estimate_normal_flows``, vectorised (one RANSAC iteration of all seeds at a time)."""
     rng = rng or np.random.default_rng(0)
     h, w = T.shape
     if active is None:
@@ -215,41 +209,8 @@ def estimate_normal_flows_np(T: np.ndarray, t_now_ns: int, decay_ns: int, win: i
     return NormalFlows(seeds[a], t_seed[a], nf[a], wx[a], wy[a], tw[a], best_inl[a], int(S))
 
 
-def _solve3(M: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched 3x3 solve by Cramer's rule (much faster than LAPACK for many tiny systems); (x, det)."""
-    a, bb, c = M[:, 0, 0], M[:, 0, 1], M[:, 0, 2]
-    d, e, f = M[:, 1, 0], M[:, 1, 1], M[:, 1, 2]
-    g, h, i = M[:, 2, 0], M[:, 2, 1], M[:, 2, 2]
-    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
-    det = a * A + bb * B + c * C
-    inv = 1.0 / np.where(det != 0, det, 1.0)
-    D, E, F = -(bb * i - c * h), a * i - c * g, -(a * h - bb * g)
-    G, H, I = bb * f - c * e, -(a * f - c * d), a * e - bb * d
-    x0 = (A * b[:, 0] + D * b[:, 1] + G * b[:, 2]) * inv
-    x1 = (B * b[:, 0] + E * b[:, 1] + H * b[:, 2]) * inv
-    x2 = (C * b[:, 0] + F * b[:, 1] + I * b[:, 2]) * inv
-    return np.stack([x0, x1, x2], 1), det
-
-
-def _components(mask: np.ndarray, dilate: int) -> tuple[np.ndarray, int]:
-    m8 = mask.astype(np.uint8)
-    if dilate > 1:
-        m8 = cv2.dilate(m8, np.ones((dilate, dilate), np.uint8))
-    n, lab = cv2.connectedComponents(m8, connectivity=8, ltype=cv2.CV_32S)
-    return lab, n
-
-
-def cluster_flows_np(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3, min_area: int = 10,
-                  label_image: bool = True) -> Clusters:
-    """Cluster normal flows by polarity and dilation-merged connectivity; classify each cluster.
-
-    Args:
-        flows: the window's normal flows.
-        polarity_map: (H, W) bool, True where the latest accepted event is positive.
-        dilate: ClusterDilateSize (square side, pixels).
-        min_area: ValidClusterAreaThd (pixels).
-        label_image: also build the full-size cluster label image (visualisation only).
-    """
+def cluster_flows_np(flows, polarity_map, dilate=3, min_area=10, label_image=True):
+    """``cluster_flows``, vectorised."""
     h, w = polarity_map.shape
     S = len(flows)
     empty = Clusters(np.full(S, -1, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool),
@@ -453,17 +414,9 @@ def match_clusters_np(cl: Clusters, dir_thd_deg: float = 30.0) -> np.ndarray:
     return np.asarray([(i, j) for _, i, j in pairs], np.int64)
 
 
-def gather_pair_events_np(flows: NormalFlows, cl: Clusters, pairs: np.ndarray, width: int
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Pixel-unique (x, y, t) samples of every pair, trimmed to a common start (pipeline.md §2.6, end).
-
-    Returns:
-        pair_id (E,), x (E,), y (E,), t_s (E,) (relative to the trigger), side (E,) (0 chase, 1 run).
-    """
+def gather_pair_events_np(flows, cl, pairs, width):
+    """``gather_pair_events``, vectorised (stable sorts by (pair, side) and by pixel); pairs and flows non-empty."""
     Q = pairs.shape[0]
-    if Q == 0 or len(flows) == 0:
-        z = np.zeros(0)
-        return z.astype(np.int64), z, z, z, z.astype(np.int8)
     # role of each cluster: (pair, side)
     K = len(cl)
     pair_of = np.full(K, -1, np.int64)
