@@ -68,6 +68,11 @@ def _components(mask: np.ndarray, dilate: int) -> tuple[np.ndarray, int]:
     return lab, n
 
 
+def _no_clusters(num_flows: int, h: int, w: int, label_image: bool) -> Clusters:
+    return Clusters(np.full(num_flows, -1, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool),
+                    np.zeros(0, np.int8), np.full((h, w), -1, np.int32) if label_image else np.zeros((0, 0), np.int32))
+
+
 def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3, min_area: int = 10,
                   label_image: bool = True) -> Clusters:
     """Cluster normal flows by polarity and dilation-merged connectivity; classify each cluster.
@@ -84,8 +89,7 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     """
     h, w = polarity_map.shape
     S = len(flows)
-    empty = Clusters(np.full(S, -1, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool),
-                     np.zeros(0, np.int8), np.full((h, w), -1, np.int32) if label_image else np.zeros((0, 0), np.int32))
+    empty = _no_clusters(S, h, w, label_image)
     if S == 0:
         return empty
     wx, wy = np.ascontiguousarray(flows.win_x, np.int64), np.ascontiguousarray(flows.win_y, np.int64)

@@ -8,9 +8,9 @@ import numpy as np
 import torch
 
 from ekalibr_torch._threads import torch_threads
-from ekalibr_torch.events._clusters import CHASE, OTHER, RUN, Clusters, _MAX_BLOCKED_RETRIES, _TEMPLATES, _components
+from ekalibr_torch.events._clusters import (CHASE, OTHER, RUN, _MAX_BLOCKED_RETRIES, _TEMPLATES, Clusters, _components,
+                                            _no_clusters)
 from ekalibr_torch.events._normal_flow import NormalFlows, _triples, active_mask
-from ekalibr_torch.events._sae import NO_EVENT
 
 
 def stable_argsort_u32(key: np.ndarray) -> np.ndarray:
@@ -213,8 +213,7 @@ def cluster_flows_np(flows, polarity_map, dilate=3, min_area=10, label_image=Tru
     """``cluster_flows``, vectorised."""
     h, w = polarity_map.shape
     S = len(flows)
-    empty = Clusters(np.full(S, -1, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool),
-                     np.zeros(0, np.int8), np.full((h, w), -1, np.int32) if label_image else np.zeros((0, 0), np.int32))
+    empty = _no_clusters(S, h, w, label_image)
     if S == 0:
         return empty
     # work on the bounding box of the inlier pixels (plus the dilation margin): most of the image is empty
