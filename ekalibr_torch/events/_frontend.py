@@ -253,15 +253,16 @@ def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarr
             if progress is not None and k0 > 0:
                 progress(k0, G)
             ks = range(k0, min(G, k0 + nb))
+            keep_js = [j for j, k in enumerate(ks) if k % keep_every == 0] if diag.images is not None else []
             with _timed(timings, "sae"):
+                # the whole surfaces only for the images; the kernels read them at active pixels only
                 T_all, pol_all, act_all = stack_time_surfaces(sae, events.x, events.y, events.t_ns, events.polarity,
                                                               acc, e0, ends[k0:ks.stop], t_trig[k0:ks.stop], period,
-                                                              config.decay_ns)
+                                                              config.decay_ns, full=bool(keep_js))
                 e0 = int(ends[ks.stop - 1])
             with _timed(timings, "normal_flow"):
                 seeds = select_seeds(act_all, win, min_count, period, H)
                 u = ransac_uniforms(rng, seeds.shape[0], win, config.ransac_max_iterations)
-            keep_js = [j for j, k in enumerate(ks) if k % keep_every == 0] if diag.images is not None else []
             args = (T_all, pol_all, act_all, seeds, u, ks, t_trig[k0:ks.stop], keep_js, period, H, W, config)
             if pool is None:
                 collect(_batch_pairs(*args))

@@ -118,12 +118,13 @@ class SurfaceOfActiveEvents:
 
 def stack_time_surfaces(sae: SurfaceOfActiveEvents, x: np.ndarray, y: np.ndarray, t_ns: np.ndarray,
                         polarity: np.ndarray, accepted: np.ndarray, e0: int, ends: np.ndarray, t_now_ns: np.ndarray,
-                        period: int, decay_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        period: int, decay_ns: int, full: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Insert the windows' accepted events into ``sae`` and stack their trigger-relative time surfaces.
 
     Window j adds the events ``e0 <= i < ends[j]`` (event indices of the whole stream) with ``accepted[i]``, then
     its surface T - t_now_ns[j] fills rows [j period, j period + H) (``NO_EVENT`` where no event, and in the
-    rows between images).
+    rows between images). ``full=False``: T and polarity are written at the active pixels only (undefined
+    elsewhere: what normal flows and clustering read), a third of the memory traffic.
 
     Returns:
         T (nk period, W) int64 ns relative to each window's trigger, polarity (nk period, W) bool (sae+ > sae-),
@@ -135,12 +136,12 @@ def stack_time_surfaces(sae: SurfaceOfActiveEvents, x: np.ndarray, y: np.ndarray
     act = np.empty((nk * period, sae.width), np.bool_)
     _stack_kernel(sae.sae, x, y, t_ns, polarity, accepted, int(e0), np.ascontiguousarray(ends, np.int64),
                   np.ascontiguousarray(t_now_ns, np.int64), sae.height, sae.width, int(period), int(decay_ns),
-                  T, pol, act)
+                  bool(full), T, pol, act)
     return T, pol, act
 
 
 @njit
-def _stack_kernel(sae, x, y, t, pol, acc, e0, ends, t_now, H, W, period, decay_ns, T_out, pol_out, act_out):
+def _stack_kernel(sae, x, y, t, pol, acc, e0, ends, t_now, H, W, period, decay_ns, full, T_out, pol_out, act_out):
     HW = H * W
     i0 = e0
     for j in range(ends.shape[0]):
@@ -157,18 +158,17 @@ def _stack_kernel(sae, x, y, t, pol, acc, e0, ends, t_now, H, W, period, decay_n
                 if r < H:
                     neg, pos = sae.flat[r * W + c], sae.flat[HW + r * W + c]
                     tt = max(neg, pos)
-                    if tt != NO_EVENT:
-                        d = tt - tn
-                        T_out[row, c] = d
-                        act_out[row, c] = -decay_ns <= d <= 0
-                    else:
-                        T_out[row, c] = NO_EVENT
-                        act_out[row, c] = False
-                    pol_out[row, c] = pos > neg
+                    d = tt - tn
+                    a = tt != NO_EVENT and -decay_ns <= d <= 0
+                    act_out[row, c] = a
+                    if a or full:
+                        T_out[row, c] = d if tt != NO_EVENT else NO_EVENT
+                        pol_out[row, c] = pos > neg
                 else:
-                    T_out[row, c] = NO_EVENT
-                    pol_out[row, c] = False
                     act_out[row, c] = False
+                    if full:
+                        T_out[row, c] = NO_EVENT
+                        pol_out[row, c] = False
 
 
 def decayed_surface(T: np.ndarray, t_now_ns: int, decay_s: float) -> np.ndarray:
