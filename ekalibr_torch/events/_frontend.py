@@ -16,6 +16,7 @@ leading and trailing arcs of a moving disc (``ekalibr_torch.events._fit``), esti
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -32,7 +33,8 @@ from ekalibr_torch.events._config import FrontEndConfig, FrontEndDiagnostics, Wi
 from ekalibr_torch.events._curvature import correct_curvature, line_end_alpha, pair_time_stats
 from ekalibr_torch.events._fit import fit_circles_grouped, fit_ellipses_grouped, gather_groups
 from ekalibr_torch.events._grid import drop_overlapping, find_grid_in_points, match_to_prediction
-from ekalibr_torch.events._normal_flow import normal_flows_at_seeds, ransac_uniforms, select_seeds
+from ekalibr_torch.events._normal_flow import (normal_flows_at_seeds, ransac_uniforms_at, select_seeds,
+                                              uniforms_per_seed)
 from ekalibr_torch.events._sae import (SurfaceOfActiveEvents, decayed_surface, refractory_mask, stack_time_surfaces,
                                       trigger_indices)
 from ekalibr_torch.events._tracking import track_incomplete
@@ -214,26 +216,25 @@ def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarr
     pair events run once per batch instead of once per window; pairing stays per window. Window k adds the
     accepted events in (trigger k-1, trigger k].
 
-    The sequential part (SAE updates, seed selection, the RANSAC draws of the seeded generator) runs here in
-    batch order; the rest of a batch (``_batch_pairs``: compiled nogil kernels, OpenCV) runs on ``threads``
-    worker threads. Results are collected in batch order, so they do not depend on the thread count.
+    The SAE updates (sequential) run here in batch order; the rest of a batch (``_batch_pairs``: compiled nogil
+    kernels, OpenCV) runs on ``threads`` worker threads. A batch's RANSAC draws are the seeded generator's
+    numbers after those of the earlier batches (``_DrawOffsets``); results are collected in batch order: they do
+    not depend on the thread count.
     """
     timings = diag.timings_s
     W, H = int(events.width), int(events.height)
     G = trig.shape[0]
     sae = SurfaceOfActiveEvents(W, H)
-    rng = np.random.default_rng(config.seed)
     period = _tile_period(H, config)
     keep_every = int(config.keep_images_every)  # images of every `keep_every`-th window only (0.5-1 MB each)
     nb = max(1, int(config.window_batch))
-    win = int(config.win_size_in_plane_fit)
-    min_count = max(int((2 * win + 1) ** 2 * config.ransac_inlier_ratio_thd), 3)
     t_trig = events.t_ns[trig]
     ends = trig + 1  # window k adds the events up to its trigger event, inclusive
     parts = _PairSetBuilder()
     threads = resolve_threads(config.threads)
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
     pending: deque = deque()
+    draws = _DrawOffsets()
 
     def collect(batch: _BatchResult) -> None:
         k0, nk = batch.k0, batch.nk
@@ -260,10 +261,7 @@ def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarr
                                                               acc, e0, ends[k0:ks.stop], t_trig[k0:ks.stop], period,
                                                               config.decay_ns, full=bool(keep_js))
                 e0 = int(ends[ks.stop - 1])
-            with _timed(timings, "normal_flow"):
-                seeds = select_seeds(act_all, win, min_count, period, H)
-                u = ransac_uniforms(rng, seeds.shape[0], win, config.ransac_max_iterations)
-            args = (T_all, pol_all, act_all, seeds, u, ks, t_trig[k0:ks.stop], keep_js, period, H, W, config)
+            args = (T_all, pol_all, act_all, draws, k0 // nb, ks, t_trig[k0:ks.stop], keep_js, period, H, W, config)
             if pool is None:
                 collect(_batch_pairs(*args))
                 continue
@@ -274,10 +272,41 @@ def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarr
             collect(pending.popleft().result())
     finally:
         if pool is not None:
+            draws.abort()  # a batch waiting for a failed or cancelled earlier one gives up
             for f in pending:
                 f.cancel()
             pool.shutdown(wait=True)
     return parts.build()
+
+
+class _DrawOffsets:
+    """Where each window batch's RANSAC uniforms start in the seeded generator's stream: after those of all
+    earlier batches, as if one generator drew batch after batch. Batch b learns its offset once batches < b have
+    taken theirs (they started earlier: the pool runs tasks in submission order)."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._next = 0  # the batch whose offset is known
+        self._offset = 0
+        self._aborted = False
+
+    def take(self, batch: int, num_draws: int) -> int:
+        """The offset of ``batch``, which consumes ``num_draws`` uniforms (waits for the earlier batches)."""
+        with self._cond:
+            while self._next != batch:
+                if self._aborted:
+                    raise RuntimeError("extract_grids: an earlier window batch failed")
+                self._cond.wait()
+            off = self._offset
+            self._offset += int(num_draws)
+            self._next += 1
+            self._cond.notify_all()
+            return off
+
+    def abort(self) -> None:
+        with self._cond:
+            self._aborted = True
+            self._cond.notify_all()
 
 
 @dataclass
@@ -301,12 +330,17 @@ class _BatchResult:
     timings: dict
 
 
-def _batch_pairs(T_all, pol_all, act_all, seeds, u, ks: range, t_nows, keep_js, period: int, H: int, W: int,
-                 config: FrontEndConfig) -> _BatchResult:
+def _batch_pairs(T_all, pol_all, act_all, draws: _DrawOffsets, batch: int, ks: range, t_nows, keep_js, period: int,
+                 H: int, W: int, config: FrontEndConfig) -> _BatchResult:
     """Normal flows, clusters, per-window pairs and pair events of one window batch (runs on a worker thread)."""
     timings = {"normal_flow": 0.0, "clusters": 0.0}
     nk = len(ks)
+    win, iters = int(config.win_size_in_plane_fit), int(config.ransac_max_iterations)
     with _timed(timings, "normal_flow"):
+        seeds = select_seeds(act_all, win, max(int((2 * win + 1) ** 2 * config.ransac_inlier_ratio_thd), 3), period,
+                             H)
+        off = draws.take(batch, iters * seeds.shape[0] * uniforms_per_seed(win))
+        u = ransac_uniforms_at(config.seed, off, seeds.shape[0], win, iters)
         flows = normal_flows_at_seeds(T_all, act_all, seeds, u, 0, config.win_size_in_plane_fit,
                                       config.ransac_inlier_ratio_thd, config.event_to_plane_time_dist_thd_s,
                                       config.max_normal_flow_px_s)

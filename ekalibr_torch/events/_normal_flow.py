@@ -187,10 +187,23 @@ _TABLE_MAX_WIN_PIXELS = 12
 
 def ransac_uniforms(rng: np.random.Generator, num_seeds: int, win: int, ransac_iters: int) -> np.ndarray:
     """The uniforms RANSAC consumes for ``num_seeds`` seeds: (iters, S, 1) for 3x3 windows (one triple index per
-    seed and iteration), (iters, S, n_win) for larger ones (random keys)."""
+    seed and iteration), (iters, S, n_win) for larger ones (random keys). Always 3-d: one kernel specialisation."""
+    return rng.random((int(ransac_iters), num_seeds, uniforms_per_seed(win)))
+
+
+def uniforms_per_seed(win: int) -> int:
+    """Uniforms per seed and RANSAC iteration (``ransac_uniforms``)."""
     n_win = (2 * win + 1) ** 2
-    # always 3-d (iters, S, 1 or n_win): one compiled specialisation of the kernel
-    return rng.random((int(ransac_iters), num_seeds, 1 if n_win <= _TABLE_MAX_WIN_PIXELS else n_win))
+    return 1 if n_win <= _TABLE_MAX_WIN_PIXELS else n_win
+
+
+def ransac_uniforms_at(seed: int, offset: int, num_seeds: int, win: int, ransac_iters: int) -> np.ndarray:
+    """``ransac_uniforms`` of ``np.random.default_rng(seed)`` after it has drawn ``offset`` uniforms (PCG64 jumps
+    ahead: each float64 uniform consumes one 64-bit output), so that window batches can draw on any thread and
+    still get the numbers one generator drawing batch after batch would give."""
+    bg = np.random.PCG64(seed)
+    bg.advance(int(offset))
+    return ransac_uniforms(np.random.Generator(bg), num_seeds, win, ransac_iters)
 
 
 def estimate_normal_flows(T: np.ndarray, t_now_ns: int, decay_ns: int, win: int = 1, ransac_iters: int = 2,
