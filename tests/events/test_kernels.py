@@ -8,7 +8,8 @@ from frontend_numpy_reference import (cluster_flows_np, estimate_normal_flows_np
 from ekalibr_torch.events import FrontEndConfig, extract_grids
 from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_events, match_clusters
 from ekalibr_torch.events._frontend import _tile_period
-from ekalibr_torch.events._normal_flow import active_mask, estimate_normal_flows, select_seeds
+from ekalibr_torch.events._normal_flow import (active_mask, estimate_normal_flows, ransac_uniforms, ransac_uniforms_at,
+                                              select_seeds)
 from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, refractory_mask, stack_time_surfaces,
                                        trigger_indices)
 from ekalibr_torch.sim import generate_sequence
@@ -138,6 +139,18 @@ def test_matching_random_clusters(seed):
     cl = Clusters(np.zeros(0, np.int64), rng.random((K, 2)) * 60, np.stack([np.cos(ang), np.sin(ang)], 1),
                   rng.random(K) < 0.5, rng.integers(0, 3, K).astype(np.int8), np.zeros((0, 0), np.int32))
     np.testing.assert_array_equal(match_clusters(cl, 40.0), match_clusters_np(cl, 40.0))
+
+
+@pytest.mark.parametrize("win", [1, 2])
+def test_batch_draws_continue_one_generator(win):
+    """Each batch's uniforms, drawn at its offset on any thread, are the ones of one generator drawing batch after
+    batch (what the front end did on one thread)."""
+    rng = np.random.default_rng(11)
+    sizes, off = [5, 0, 17, 3], 0
+    for S in sizes:
+        u = ransac_uniforms_at(11, off, S, win, 2)
+        np.testing.assert_array_equal(u, ransac_uniforms(rng, S, win, 2))
+        off += u.size
 
 
 def test_results_do_not_depend_on_the_thread_count(stream):
