@@ -96,6 +96,8 @@ def cluster_flows(flows: NormalFlows, polarity_map: np.ndarray, dilate: int = 3,
     inl = np.ascontiguousarray(flows.inliers, np.bool_)
     box, masks = _masks_kernel(wx, wy, inl, np.ascontiguousarray(polarity_map, np.bool_), int(dilate))
     y0, y1, x0, x1 = box
+    if y1 <= y0 or x1 <= x0:  # no inlier pixel at all
+        return empty
     labs, counts = [], []
     for pol in range(2):
         lab, n = _components(masks[pol], dilate)
