@@ -568,11 +568,20 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
 
 @njit
 def _stable_argsort(v, n, idx, tmp):
-    """Stable argsort of ``v[:n]`` into ``idx[:n]`` (``tmp``: scratch, >= n): bottom-up merge sort, written out
-    (numba's own sorts cost seconds of compilation)."""
+    """Stable argsort of ``v[:n]`` into ``idx[:n]`` (``tmp``: scratch, >= n): insertion sort of short runs, then
+    bottom-up merges, written out (numba's own sorts cost seconds of compilation and are not stable or slower)."""
     for a in range(n):
         idx[a] = a
-    width = 1
+    # insertion-sorted runs of 16 first (stable: strict comparison), then merges: ~3x fewer passes
+    for lo in range(0, n, 16):
+        for a in range(lo + 1, min(lo + 16, n)):
+            u = idx[a]
+            b = a - 1
+            while b >= lo and v[u] < v[idx[b]]:
+                idx[b + 1] = idx[b]
+                b -= 1
+            idx[b + 1] = u
+    width = 16
     while width < n:
         for lo in range(0, n, 2 * width):
             mid, hi = min(lo + width, n), min(lo + 2 * width, n)
