@@ -200,7 +200,7 @@ class Problem:
                     col = self.nuisance_offset[var] + lin.block_index[var] * d + ci
                     j[torch.arange(n, device=j.device), :, col] += jb[:, :, ci]
             rows_r.append(lin.residual.reshape(-1))
-            rows_j.append(j.reshape(n * m, -1))
+            rows_j.append(j.reshape(n * m, self.num_parameters))
         return torch.cat(rows_r), torch.cat(rows_j)
 
     # ------------------------------------------------------------------------------------ linearisation
@@ -233,6 +233,8 @@ class Problem:
             val = 0.5 * float(rho.sum())
             per[c.name] = val
             total += val
+            if r.shape[0] == 0:  # e.g. a camera without observations in this block: no rows, nothing to add
+                continue
             if c.loss is not None:
                 r = r * sw[:, None]
             jk, base = self._knot_jacobian(c, lin)

@@ -113,3 +113,39 @@ def test_factored_sandwich_scores_equal_per_residual_scores(setup):
     np.testing.assert_allclose(g_f, g_r, rtol=1e-9, atol=1e-9 * np.abs(g_r).max())
     np.testing.assert_array_equal(c_f, c_r)
     np.testing.assert_array_equal(i_f, i_r)
+
+
+def test_camera_without_observations_adds_no_rows(setup):
+    """A reprojection cost with no observation (a camera that saw no board in this block) contributes nothing:
+    the solve, the covariance and the sandwich scores equal those of the problem without it."""
+    from ekalibr_torch.optim import KnotRegularization, PositionCost, estimate_covariance, residual_statistics, solve
+    from ekalibr_torch.optim._linear import Factorization
+    from ekalibr_torch.optim._sandwich import _reduced_scores
+
+    so3, pos, cam, R_br_c, p_br_c, t, pts, uv = setup
+    empty, (vs, vp, rv, pv, tv) = _cost((so3, pos, cam, R_br_c, p_br_c, t[:0], pts[:0], uv[:0]))
+    assert empty.num_residuals == 0
+    t_ns = (t * 1e9).round().to(torch.int64)
+    others = [KnotRegularization(vs, 1.0), PositionCost(t_ns, pos.evaluate(t).detach() + 0.01, vp, weight=100.0),
+              KnotRegularization(vp, 1.0)]
+    with_empty, without = Problem([empty] + others), Problem(others)
+    vals = Values({v: v.init for v in (vs, vp, rv, pv, tv)})
+    ne_a, cost_a, per_a = with_empty.linearize(vals)
+    ne_b, cost_b, _ = without.linearize(vals)
+    assert per_a[empty.name] == 0.0 and cost_a == cost_b
+    assert with_empty.nk == without.nk and with_empty.nb == 7 and without.nb == 0
+    torch.testing.assert_close(ne_a.gradient()[: without.nk], ne_b.gradient(), rtol=0, atol=0)
+    assert not bool(ne_a.gradient()[without.nk:].any())
+    r, jac = with_empty.dense_jacobian(vals)
+    assert jac.shape == (without.num_residuals, with_empty.num_parameters)
+    # the camera's extrinsic sees no data: held fixed, the rest solves exactly as without the camera
+    for v in (rv, pv, tv):
+        v.fixed = True
+    sol_a, sol_b = solve(Problem([empty] + others)), solve(Problem(others))
+    torch.testing.assert_close(sol_a[vp], sol_b[vp], rtol=0, atol=1e-12)
+    assert residual_statistics(sol_a)[empty.name].count == 0
+    torch.testing.assert_close(estimate_covariance(sol_a).matrix, estimate_covariance(sol_b).matrix,
+                               rtol=1e-10, atol=0)
+    prob = sol_a.problem
+    g, _, _ = _reduced_scores(prob, sol_a.values, Factorization(prob.linearize(sol_a.values)[0]), 0.1, factored=True)
+    assert torch.isfinite(torch.as_tensor(g)).all()
