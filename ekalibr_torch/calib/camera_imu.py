@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import math
 import time
 from dataclasses import dataclass, field, fields
 from functools import partial
@@ -677,6 +678,24 @@ def _stage_variables(inp: _BatchInputs, cur: BatchState, stage: int, frozen_maps
     return V
 
 
+def _bias_walk_density(inp: _BatchInputs, n: str, kind: str) -> float | None:
+    """Random-walk density of the ``kind`` ("gyro" / "accel") bias knots of IMU ``n`` as the batch estimates
+    them (rad/s^2/sqrt(Hz) or m/s^3/sqrt(Hz)), or None when that bias is held (no walk factor).
+
+    With a camera every IMU's bias is its own, so its own density q_n. Without one (calib.multi_imu) the splines
+    absorb the reference IMU's bias, which is held, and the other IMUs' biases are estimated relative to it:
+    b_n - R_bn_br b_ref (gyro; the accelerometer's likewise), the difference of two independent random walks, whose
+    density is sqrt(q_n^2 + q_ref^2) (a rotation keeps an isotropic density).
+    """
+    fld = "bg" if kind == "gyro" else "ba"
+    if (n, fld) in inp.held:
+        return None
+    q = float(getattr(inp.rig.imus[n], f"{kind}_random_walk"))
+    if (inp.ref, fld) in inp.held and n != inp.ref:
+        q = math.hypot(q, float(getattr(inp.rig.imus[inp.ref], f"{kind}_random_walk")))
+    return q
+
+
 def _stage_costs(inp: _BatchInputs, V: BatchState, stage: int) -> tuple[list, dict]:
     """(costs, {cost: noise group}) of one stage: gyro and accelerometer factors per IMU (+ bias random walks),
     reprojection per camera, priors, knot regularisation and the segments' gap bridges."""
@@ -692,9 +711,10 @@ def _stage_costs(inp: _BatchInputs, V: BatchState, stage: int) -> tuple[list, di
         costs += [gyro, accel]
         groups[gyro], groups[accel] = f"gyro {n}", f"accel {n}"
         if bw is not None and stage >= 1:
-            r = inp.rig.imus[n]
-            costs.append(BiasRandomWalk(b.bg, r.gyro_random_walk, inp.bias_dt[n], name=f"gyro bias walk {n}"))
-            costs.append(BiasRandomWalk(b.ba, r.accel_random_walk, inp.bias_dt[n], name=f"accel bias walk {n}"))
+            for f, var in (("gyro", b.bg), ("accel", b.ba)):
+                q = _bias_walk_density(inp, n, f)
+                if q is not None:
+                    costs.append(BiasRandomWalk(var, q, inp.bias_dt[n], name=f"{f} bias walk {n}"))
     for c in inp.cam_names:
         o, b = inp.obs[c], V.cameras[c]
         wsc = o.weight_scale.to(dev) if torch.is_tensor(o.weight_scale) else o.weight_scale

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from ekalibr_torch.calib.camera_imu import CameraImuConfig
-from ekalibr_torch.calib.multi_imu import calibrate_multi_imu, initialize_multi_imu, reference_triad_rotation
+from ekalibr_torch.calib.multi_imu import (batch_multi_imu, calibrate_multi_imu, initialize_multi_imu,
+                                          reference_triad_rotation)
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, UnobservableError
 from ekalibr_torch.lie import so3_log
@@ -104,3 +105,40 @@ def test_reference_triad_rotation_is_the_rq_factor_and_second_order_in_angle_tim
     g = gap_deg(1.0, 1.0)
     assert 1e-4 < g < 0.05
     assert abs(gap_deg(0.5, 1.0) / g - 0.5) < 0.02 and abs(gap_deg(1.0, 0.5) / g - 0.5) < 0.02
+
+
+def test_relative_bias_walk_density_without_camera():
+    """Without a camera the reference IMU's biases are held (absorbed by the splines) and the other IMU's bias
+    knots estimate b_i - R^T b_ref, whose random walk has density sqrt(q_i^2 + q_ref^2): the walk factors the
+    IMU-only batch builds carry that density (a closed form, checked here against simulated walks), not q_i."""
+    import dataclasses
+    import math
+    from types import SimpleNamespace
+
+    from ekalibr_torch.calib.camera_imu import _bias_walk_density
+    from ekalibr_torch.optim import BiasRandomWalk
+
+    sim = _two_imu_rig(4.0)
+    imus = dict(sim.rig.imus)
+    imus["imu_right"] = dataclasses.replace(imus["imu_right"], gyro_random_walk=6e-5, accel_random_walk=1e-3)
+    rig = dataclasses.replace(sim.rig, imus=imus)
+    cfg = CameraImuConfig(knot_dt_s=0.05, bias_knot_dt_s=2.0, batch_stages=2, max_iterations=1)
+    out = batch_multi_imu(rig, initialize_multi_imu(rig, cfg), cfg)
+    walks = {c.name: c for c in out.extras["solution"].problem.costs if isinstance(c, BiasRandomWalk)}
+    assert set(walks) == {"gyro bias walk imu_right", "accel bias walk imu_right"}  # the reference's are held
+    q_ref = imus["imu_left"]
+    for kind, q_i in (("gyro", 6e-5), ("accel", 1e-3)):
+        q_rel = math.hypot(q_i, getattr(q_ref, f"{kind}_random_walk"))
+        assert walks[f"{kind} bias walk imu_right"].sigma_rw == pytest.approx(q_rel, rel=1e-12)
+    # the closed form against two independent simulated walks (density q, steps q sqrt(dt)) seen through R^T
+    gen = np.random.default_rng(0)
+    R = np.linalg.qr(gen.standard_normal((3, 3)))[0]
+    dt_b, n = 2.0, 20000
+    d_i = 6e-5 * np.sqrt(dt_b) * gen.standard_normal((n, 3))
+    d_ref = 2.66e-5 * np.sqrt(dt_b) * gen.standard_normal((n, 3))
+    rel = d_i - d_ref @ R  # increments of b_i - R^T b_ref (rows: R^T d)
+    assert rel.std() / np.sqrt(dt_b) == pytest.approx(math.hypot(6e-5, 2.66e-5), rel=0.02)
+    # with a camera every IMU's bias is its own: its own density
+    inp = SimpleNamespace(held=set(), ref="imu_left", rig=rig)
+    assert _bias_walk_density(inp, "imu_right", "gyro") == 6e-5
+    assert _bias_walk_density(inp, "imu_left", "accel") == q_ref.accel_random_walk
