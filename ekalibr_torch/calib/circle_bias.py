@@ -56,7 +56,7 @@ def ellipse_centre_offsets(camera, R_c_w: Tensor, t_c_w: Tensor, board_points: T
     if not radius > 0:
         raise InvalidValueError(f"ellipse_centre_offsets: radius must be > 0 m, got {radius}")
     dt = R_c_w.dtype
-    ang = torch.arange(n_boundary, dtype=dt) * (2 * math.pi / n_boundary)
+    ang = torch.arange(n_boundary, dtype=dt, device=R_c_w.device) * (2 * math.pi / n_boundary)
     ring = torch.stack([torch.cos(ang), torch.sin(ang), torch.zeros_like(ang)], -1) * radius  # (n, 3)
     pts = board_points.to(dt)[:, None, :] + ring[None]  # (P, n, 3)
     with torch.no_grad():

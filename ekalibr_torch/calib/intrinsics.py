@@ -30,6 +30,7 @@ import torch
 
 from ekalibr_torch.calib._intrinsics_ba import (BAProblem, BAState, BASummary, bartlett_meat, normal_equations,
                                                 reduced_information, residuals, solve_ba, view_scores)
+from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib._intrinsics_init import best_of_n_initial_guess, max_normal_angle_deg, pnp_poses
 from ekalibr_torch.data.result import CameraCalibration
 from ekalibr_torch.data import GridDetections
@@ -121,7 +122,8 @@ class IntrinsicsConfig:
 
 @dataclass
 class IntrinsicsResult:
-    """Output of :func:`calibrate_intrinsics`. G = number of input grids; tensors are float64 on the CPU.
+    """Output of :func:`calibrate_intrinsics`. G = number of input grids; tensors (and ``camera``) are float64
+    on the CPU, whatever device the bundle adjustment ran on (a host record, like the calibration results).
 
     Attributes:
         camera: the estimated (or the fixed, copied) camera model.
@@ -207,7 +209,8 @@ def _hac_covariance(prob: BAProblem, st: BAState, cfg: IntrinsicsConfig, S_inv: 
 
 
 def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radtan",
-                         config: IntrinsicsConfig | None = None, fixed: CameraModel | None = None) -> IntrinsicsResult:
+                         config: IntrinsicsConfig | None = None, fixed: CameraModel | None = None,
+                         device=None) -> IntrinsicsResult:
     """Calibrate one camera's intrinsics (or only its board poses) from board detections.
 
     Args:
@@ -216,18 +219,22 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
         model: "pinhole-radtan" (PinholeRadtan, OpenCV k1, k2, p1, p2, k3) or "pinhole-equi" (KannalaBrandt4).
         config: settings; ``IntrinsicsConfig()`` (eKalibr's defaults) when None.
         fixed: known intrinsics; when given they are held constant (not modified) and only the poses are solved.
+        device: where the bundle adjustment (residuals, Jacobians, Schur solves), the circle-centre correction
+            and the covariances run ("cpu", "cuda", "cuda:N"; None: CPU). The OpenCV initial guess and PnP run
+            on the host; the result is returned on the CPU.
 
     Returns:
         IntrinsicsResult.
 
     Raises:
-        ConfigError: unknown model, or ``fixed`` of another model / image size.
+        ConfigError: unknown model, ``fixed`` of another model / image size, or a device that is not there.
         UnobservableError: fewer than ``min_complete_grids`` complete grids, boards without tilt diversity,
             a focal length whose std exceeds ``max_relative_focal_std``, or no view with a PnP pose.
         ConvergenceError: every OpenCV initial-guess attempt failed.
     """
     cfg = IntrinsicsConfig() if config is None else config
     cls = _check_model(model, fixed, detections)
+    dev = resolve_device(device, f"calibrate_intrinsics[{detections.name}]: device")
     det = detections
     G = len(det)
     t0 = time.perf_counter()
@@ -272,11 +279,11 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
     # ---------------------------------------------------------------- bundle adjustment
     dt = torch.float64
     sub = det.select(used_idx)
-    prob = BAProblem(model, torch.as_tensor(sub.board_points, dtype=dt), torch.as_tensor(sub.pixels, dtype=dt),
-                     torch.as_tensor(sub.valid))
+    prob = BAProblem(model, torch.as_tensor(sub.board_points, dtype=dt, device=dev),
+                     torch.as_tensor(sub.pixels, dtype=dt, device=dev), torch.as_tensor(sub.valid, device=dev))
     theta0 = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.asarray(D, dtype=np.float64).reshape(-1)])
-    st = BAState(torch.as_tensor(R0[used_idx], dtype=dt), torch.as_tensor(p0[used_idx], dtype=dt),
-                 torch.as_tensor(theta0, dtype=dt))
+    st = BAState(torch.as_tensor(R0[used_idx], dtype=dt, device=dev),
+                 torch.as_tensor(p0[used_idx], dtype=dt, device=dev), torch.as_tensor(theta0, dtype=dt, device=dev))
     t1 = time.perf_counter()
     st, summ = solve_ba(prob, st, huber=cfg.huber_px, free_theta=fixed is None, max_iterations=cfg.max_iterations,
                         function_tolerance=cfg.function_tolerance, parameter_tolerance=cfg.parameter_tolerance,
@@ -286,8 +293,8 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
         from ekalibr_torch.calib.circle_bias import ellipse_centre_offsets
 
         th = st.theta.detach().cpu().numpy()
-        off = ellipse_centre_offsets(cls(det.width, det.height, *th[:4], th[4:], dtype=dt), st.R_c_w, st.p_c_w,
-                                     prob.points_w, float(cfg.circle_radius_m))
+        cam_dev = cls(det.width, det.height, *th[:4], th[4:], dtype=dt, device=dev)
+        off = ellipse_centre_offsets(cam_dev, st.R_c_w, st.p_c_w, prob.points_w, float(cfg.circle_radius_m))
         use = prob.mask & torch.isfinite(off).all(-1)
         prob = BAProblem(model, prob.points_w, torch.where(use[..., None], prob.pixels - off, prob.pixels),
                          prob.mask)
@@ -305,8 +312,10 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
     sq = torch.where(prob.mask, (r * r).sum(-1), torch.zeros_like(r[..., 0]))
     V = int(used_idx.size)
     cnt = prob.mask.sum(1).to(dt)
-    per_view = torch.full((G,), math.nan, dtype=dt)
-    per_view[torch.as_tensor(used_idx)] = (sq.sum(1) / cnt).sqrt()
+    host = torch.device("cpu")  # the result record lives on the host
+    idx_host = torch.as_tensor(used_idx, device=host)
+    per_view = torch.full((G,), math.nan, dtype=dt, device=host)
+    per_view[idx_host] = (sq.sum(1) / cnt).sqrt().to(host)
     n_pts = int(prob.mask.sum())
     rms = float((sq.sum() / n_pts).sqrt())
     diag["num_points"] = n_pts
@@ -338,28 +347,29 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
         diag["std_white"] = std.tolist()
         diag["covariance"] = "white"
         if cfg.covariance == "hac" and V >= cfg.hac_min_views:
-            cov, bw = _hac_covariance(prob, st, cfg, S_inv, torch.as_tensor(sub.t_ns))
+            cov, bw = _hac_covariance(prob, st, cfg, S_inv, torch.as_tensor(sub.t_ns, device=dev))
             std = torch.diagonal(cov).clamp_min(0).sqrt()
             diag["covariance"] = "hac"
             diag["hac_bandwidth_s"] = bw
-            diag["std_inflation"] = (std / torch.as_tensor(diag["std_white"], dtype=dt)).tolist()
+            diag["std_inflation"] = (std / torch.as_tensor(diag["std_white"], dtype=dt, device=dev)).tolist()
         th = st.theta.detach().cpu().numpy()
-        camera = cls(det.width, det.height, *th[:4], th[4:], dtype=dt)
-        std_i, std_d = std[:4].clone(), std[4:].clone()
+        camera = cls(det.width, det.height, *th[:4], th[4:], dtype=dt, device=host)
+        std_i, std_d, cov = std[:4].to(host), std[4:].to(host), cov.to(host)
     else:
         cov = None
         camera = fixed.copy()
-        std_i = torch.zeros(4, dtype=dt)
-        std_d = torch.zeros(cls.NUM_DIST, dtype=dt)
+        std_i = torch.zeros(4, dtype=dt, device=host)
+        std_d = torch.zeros(cls.NUM_DIST, dtype=dt, device=host)
 
-    R_all = torch.full((G, 3, 3), math.nan, dtype=dt)
-    p_all = torch.full((G, 3), math.nan, dtype=dt)
-    R_all[torch.as_tensor(used_idx)] = st.R_c_w
-    p_all[torch.as_tensor(used_idx)] = st.p_c_w
-    used = torch.zeros(G, dtype=torch.bool)
-    used[torch.as_tensor(used_idx)] = True
+    R_all = torch.full((G, 3, 3), math.nan, dtype=dt, device=host)
+    p_all = torch.full((G, 3), math.nan, dtype=dt, device=host)
+    R_all[idx_host] = st.R_c_w.to(host)
+    p_all[idx_host] = st.p_c_w.to(host)
+    used = torch.zeros(G, dtype=torch.bool, device=host)
+    used[idx_host] = True
     diag["time_total_s"] = time.perf_counter() - t0
     return IntrinsicsResult(camera=camera, model=model, std_intrinsics=std_i, std_distortion=std_d, covariance=cov,
-                            R_c_w=R_all, p_c_w=p_all, used=used, t_ns=torch.as_tensor(det.t_ns), rms_px=rms,
+                            R_c_w=R_all, p_c_w=p_all, used=used, t_ns=torch.as_tensor(det.t_ns, device=host),
+                            rms_px=rms,
                             per_view_rms_px=per_view, init_rms_px=float(init_rms), intrinsics_fixed=fixed is not None,
                             summary=summ, diagnostics=diag)

@@ -171,10 +171,11 @@ def _intrinsics_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> tup
             # imaged-ellipse centres -> circle centres after the BA: removes the fx/fy/k1 bias (docs/intrinsics.md)
             icfg = IntrinsicsConfig(circle_radius_m=float(board.spacing) / float(board.radius_rate))
         models = models_per_camera(cfg.data.get("camera_models"), list(data.rig.detections))
+        device = resolve_device(cfg.device, "device")  # the bundle adjustments run on the run's device
         ibar = bar("intrinsics", len(data.rig.detections), "camera")
         for name, det in data.rig.detections.items():
             ibar.set_postfix_str(name)
-            res = calibrate_intrinsics(det, model=models[name], config=icfg)
+            res = calibrate_intrinsics(det, model=models[name], config=icfg, device=device)
             ibar.update(1)
             cameras[name] = res.camera
             estimated.append(name)

@@ -486,3 +486,46 @@ def test_circle_centre_correction_removes_ellipse_bias():
     assert fixed.diagnostics["circle_correction"]["rms_px"] > 0.02
     # one correction pass (offsets from the biased first solution) leaves ~3 % of the bias (observed 0.18 -> 0.005 px)
     assert err_fixed < 0.06 * err_plain, (err_plain, err_fixed)
+
+
+# ---------------------------------------------------------------------------------------------- device
+_INTRINSICS_MODULES = ("ekalibr_torch/calib/intrinsics.py", "ekalibr_torch/calib/_intrinsics_ba.py",
+                       "ekalibr_torch/calib/circle_bias.py", "ekalibr_torch/optim/_sandwich.py",
+                       "ekalibr_torch/sensors/camera.py", "ekalibr_torch/lie/")
+
+
+def test_device_reaches_every_tensor_of_the_bundle_adjustment():
+    """``device`` is threaded through: with an explicit device the BA, the circle-centre correction and the HAC
+    covariance create no tensor without ``device=`` (each would stay on the CPU beside CUDA inputs), the result
+    equals the default one bit for bit and lives on the host; a missing or unknown device is a ConfigError."""
+    from ekalibr_torch.testing.device import UndevicedFactories
+
+    det, _, _ = synthetic_views(radtan_camera(), 32, NOISE_PX, seed=4, depth=(0.45, 0.9))
+    cfg = IntrinsicsConfig(init_attempts=2, grids_per_attempt=10, circle_radius_m=0.02, hac_min_views=30)
+    with UndevicedFactories(_INTRINSICS_MODULES) as rec:
+        on = calibrate_intrinsics(det, config=cfg, device="cpu")
+    assert not rec.calls, f"tensors created without device= in the intrinsics path: {sorted(set(rec.calls))}"
+    assert on.diagnostics["covariance"] == "hac" and "circle_correction" in on.diagnostics
+    ref = calibrate_intrinsics(det, config=cfg)
+    for name in ("std_intrinsics", "std_distortion", "covariance", "R_c_w", "p_c_w", "per_view_rms_px"):
+        a, b = getattr(on, name), getattr(ref, name)
+        assert a.device.type == "cpu"
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
+    assert on.camera.intrinsics.device.type == "cpu"
+    with pytest.raises(ConfigError, match="not a torch device"):
+        calibrate_intrinsics(det, config=cfg, device="gpu0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match=r"calibrate_intrinsics\[cam0\].*no usable CUDA"):
+            calibrate_intrinsics(det, config=cfg, device="cuda")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (no GPU on this machine)")
+def test_intrinsics_on_cuda_equal_cpu():
+    det, _, _ = synthetic_views(radtan_camera(), 32, NOISE_PX, seed=4, depth=(0.45, 0.9))
+    cfg = IntrinsicsConfig(init_attempts=2, grids_per_attempt=10, circle_radius_m=0.02)
+    a = calibrate_intrinsics(det, config=cfg, device="cpu")
+    b = calibrate_intrinsics(det, config=cfg, device="cuda")
+    assert b.std_intrinsics.device.type == "cpu"
+    torch.testing.assert_close(b.camera.intrinsics, a.camera.intrinsics, rtol=0, atol=1e-7)
+    torch.testing.assert_close(b.std_intrinsics, a.std_intrinsics, rtol=1e-6, atol=0)
+    assert abs(a.rms_px - b.rms_px) < 1e-9
