@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from ekalibr_torch._device import resolve_device
 from ekalibr_torch.errors import InvalidValueError, OutOfRangeError, ShapeError
 from ekalibr_torch.lie import so3_exp, so3_log
 from ekalibr_torch.sensors.camera import (KannalaBrandt4, PinholeRadtan, project_kb4, project_radtan,
@@ -63,7 +64,9 @@ class RefineConfig:
         optimize_rotation, optimize_dt, optimize_focal: which parameters are refined (focal: one log-scale
             factor on fx and fy).
         dtype: dtype of the per-event computation (the spline is evaluated in its own dtype).
-        device: device of the computation (None: the spline's device).
+        device: device of the per-event computation ("cpu", "cuda", "cuda:N"; None: the spline's device). The
+            spline is evaluated on its own device at the window nodes (a few thousand rotations per step) and
+            the rotations moved, differentiably, to this one.
         coverage_margin_s: a window is used only if the spline covers its nodes shifted by dt_init +- (this
             margin + |dt_init|) (room for dt to move during the optimisation).
         iwe_padding_px: the IWE canvas extends this many pixels beyond the image on each side; only events
@@ -277,7 +280,7 @@ class ContrastMaximization(nn.Module):
         if int(cfg.events_per_window) < 1:
             raise InvalidValueError(f"refine: config.events_per_window must be >= 1, got {cfg.events_per_window}")
         self.spline = spline
-        dev = torch.device(cfg.device) if cfg.device is not None else spline.q_ref.device
+        dev = resolve_device(cfg.device, "refine: config.device") if cfg.device is not None else spline.q_ref.device
         self.device_ = dev
         self._project, self._undistort = _camera_fns(camera)
         _check_scalar("dt_init", dt_init)
@@ -419,7 +422,10 @@ class ContrastMaximization(nn.Module):
         dtype = self.config.dtype
         G = self.G
         # spline queries in chunks below the size at which the spline kernels switch to torch.compile
-        R = torch.cat([self.spline.rotation(c, offset_s=dt) for c in torch.split(self.nodes_ns, _SPLINE_CHUNK)])
+        sdev = self.spline.q_ref.device  # the spline stays where it is (its knots may belong to an outer graph)
+        dt_s = dt.to(sdev)
+        R = torch.cat([self.spline.rotation(c, offset_s=dt_s)
+                       for c in torch.split(self.nodes_ns.to(sdev), _SPLINE_CHUNK)]).to(self.device_)
         R = R.view(self.n_windows, 2 * G + 1, 3, 3)
         R_ref = R[:, G]
         rel = R_ref.transpose(-1, -2)[:, None] @ R  # R_br(t_ref)^T R_br(t_k)

@@ -170,3 +170,45 @@ def test_cuda_matches_cpu(tiny):
     sp_c = _spline().cuda()
     cm_c = ContrastMaximization(ev, sp_c, cam, C, 0.004, _cfg(device="cuda"))
     assert abs(float(cm()) - float(cm_c().cpu())) < 1e-9 * abs(float(cm()))
+
+
+def test_device_is_threaded_through(tiny):
+    """``config.device`` reaches every per-event tensor (no factory without ``device=`` in refine/, the spline
+    and the camera code while building and evaluating), gives the default's loss and gradient, and a device
+    that is not there is a ConfigError before any work."""
+    from ekalibr_torch.errors import ConfigError
+    from ekalibr_torch.testing.device import UndevicedFactories
+
+    sp, cam, C, ev = tiny
+    mods = ("ekalibr_torch/refine/", "ekalibr_torch/spline/", "ekalibr_torch/sensors/camera.py")
+    with UndevicedFactories(mods) as rec:
+        cm = ContrastMaximization(ev, sp, cam, C, 0.004, _cfg(device="cpu"))
+        loss = cm()
+        loss.backward()
+    assert not rec.calls, f"tensors created without device= in refine: {sorted(set(rec.calls))}"
+    assert all(b.device.type == "cpu" for b in cm.buffers())
+    ref = ContrastMaximization(ev, sp, cam, C, 0.004, _cfg())
+    ref_loss = ref()
+    ref_loss.backward()
+    assert float(loss.detach()) == float(ref_loss.detach())
+    torch.testing.assert_close(cm.rot.grad, ref.rot.grad, rtol=0, atol=0)
+    with pytest.raises(ConfigError, match="not a torch device"):
+        ContrastMaximization(ev, sp, cam, C, 0.004, _cfg(device="gpu0"))
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="refine: config.device.*no usable CUDA"):
+            ContrastMaximization(ev, sp, cam, C, 0.004, _cfg(device="cuda"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_events_with_a_host_spline_match_cpu(tiny):
+    """Per-event work on CUDA, the spline left on the CPU (evaluated there, rotations moved): same loss and
+    gradient (also into the spline's knots, which stay in the caller's graph)."""
+    sp, cam, C, ev = tiny
+    cm = ContrastMaximization(ev, sp, cam, C, 0.004, _cfg())
+    cm_c = ContrastMaximization(ev, sp, cam, C, 0.004, _cfg(device="cuda"))
+    a, b = cm(), cm_c()
+    assert b.device.type == "cuda"
+    assert abs(float(a) - float(b.cpu())) < 1e-9 * abs(float(a))
+    (g_a,) = torch.autograd.grad(a, sp.delta)
+    (g_b,) = torch.autograd.grad(b, sp.delta)
+    torch.testing.assert_close(g_b, g_a, rtol=1e-6, atol=1e-9 * float(g_a.abs().max()))
