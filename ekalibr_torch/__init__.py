@@ -6,6 +6,7 @@ Subpackages (one concept each): ``lie`` (SO(3) maths), ``spline`` (uniform cumul
 solver), ``calib`` (calibration procedures), ``sim`` (ground-truth simulator), ``refine`` (targetless contrast maximisation), ``viz`` (rerun,
 matplotlib), ``pipeline`` (Hydra CLI), ``testing`` (numerical helpers for tests).
 """
+from ekalibr_torch._device import resolve_device
 from ekalibr_torch.errors import (
     ConfigError,
     ConvergenceError,
@@ -29,4 +30,5 @@ __all__ = [
     "ShapeError",
     "UnobservableError",
     "__version__",
+    "resolve_device",
 ]

@@ -21,7 +21,10 @@ spline, all on one knot grid):
 tested in tests/align/test_vmap_layers.py. ``smallest_eigenvector`` (and so ``solve_handeye_rotation``)
 still has no vmap rule (a custom autograd.Function).
 
-Run:  python examples/batched_alignment.py [--rigs 32] [--duration 6]   (one CPU thread)
+Run:  python examples/batched_alignment.py [--rigs 32] [--duration 6] [--device cpu|cuda]   (one CPU thread)
+
+``--device``: the rigs are simulated on the CPU and moved there; the splines, both layers (vmapped and looped)
+and the gradients run on it (a clear error where the device is not there).
 
 Frames / units as in train_imu_correction.py: br reference IMU, bi IMU under test; rad, s, m.
 """
@@ -40,6 +43,7 @@ from torch.func import vmap
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import train_imu_correction as tic  # noqa: E402  (the rig simulator of the training example)
 
+from ekalibr_torch import ConfigError, resolve_device  # noqa: E402
 from ekalibr_torch.align import InertialAlignment, align_imu_rotation  # noqa: E402
 from ekalibr_torch.lie import so3_log  # noqa: E402
 from ekalibr_torch.spline import SO3Spline  # noqa: E402
@@ -77,7 +81,7 @@ def stack_rigs(rigs: list, pad_s: float = 0.1) -> RigBatch:
                 not torch.equal(r.t_bi_ns, rigs[0].t_bi_ns):
             raise ValueError("stack_rigs: the rigs must share the spline grid and the sample stamps")
     t_ns = rigs[0].t_bi_ns
-    dt0 = torch.tensor([r.dt_init for r in rigs], dtype=F64)
+    dt0 = torch.tensor([r.dt_init for r in rigs], dtype=F64, device=t_ns.device)
     tq = t_ns.double()[None] * 1e-9 + dt0[:, None]
     window = ((tq >= s0.t_min_ns * 1e-9 + pad_s) & (tq < s0.t_max_ns * 1e-9 - pad_s)).to(F64)
     with torch.no_grad():
@@ -116,7 +120,7 @@ def common_inertial_layer(rigs: list, batch: RigBatch) -> InertialAlignment:
 def batched_lever_arms(layer: InertialAlignment, batch: RigBatch, accel_br: Tensor, accel_bi: Tensor,
                        R_br_bi: Tensor) -> Tensor:
     """vmap of ``layer`` over the rigs: p_br_bi (B, 3) of bi. accel_*: (B, N, 3), R_br_bi (B, 3, 3)."""
-    eye = torch.eye(3, dtype=F64)
+    eye = torch.eye(3, dtype=F64, device=batch.knots.device)
 
     def one(q, a_r, a_i, R):
         return layer(_spline(q, batch), [a_r, a_i], [eye, R]).p_br_bi[1]
@@ -125,30 +129,39 @@ def batched_lever_arms(layer: InertialAlignment, batch: RigBatch, accel_br: Tens
 
 
 def looped_lever_arms(layer: InertialAlignment, rigs: list, accel_bi: list, R_br_bi: Tensor) -> Tensor:
-    eye = torch.eye(3, dtype=F64)
+    eye = torch.eye(3, dtype=F64, device=R_br_bi.device)
     return torch.stack([layer(r.spline, [r.accel_br, accel_bi[i]], [eye, R_br_bi[i]]).p_br_bi[1]
                         for i, r in enumerate(rigs)])
 
 
-def run(n_rigs: int = 32, duration_s: float = 6.0, rate_hz: float = 100.0, verbose: bool = True) -> dict:
+def _now() -> float:
+    """Wall clock after the queued GPU work (CUDA kernels run asynchronously)."""
+    if torch.cuda.is_available():
+        torch.cuda.synchronize()
+    return time.perf_counter()
+
+
+def run(n_rigs: int = 32, duration_s: float = 6.0, rate_hz: float = 100.0, verbose: bool = True,
+        device: str = "cpu") -> dict:
     say = print if verbose else (lambda *a, **k: None)
-    t = time.perf_counter()
-    rigs = [tic.prepare(tic.simulate_rig(1000 + i, duration_s, rate_hz)) for i in range(n_rigs)]
+    dev = resolve_device(device, "--device")
+    t = _now()
+    rigs = [tic.prepare(tic.simulate_rig(1000 + i, duration_s, rate_hz, device=dev)) for i in range(n_rigs)]
     batch = stack_rigs(rigs)
-    say(f"{n_rigs} rigs, {duration_s:g} s at {rate_hz:g} Hz ({time.perf_counter() - t:.1f} s to simulate)")
+    say(f"{n_rigs} rigs, {duration_s:g} s at {rate_hz:g} Hz on {dev} ({_now() - t:.1f} s to simulate)")
     out = {}
     # --- 1. rotation extrinsics and time offsets: vmap vs the layer in a loop
     with torch.no_grad():  # warm-up of both paths (first calls load kernels)
         batched_rotation_and_offset(batch)
         looped_rotation_and_offset(rigs[:1])
-    t = time.perf_counter()
+    t = _now()
     with torch.no_grad():
         R_b, dt_b = batched_rotation_and_offset(batch)
-    out["seconds_vmap"] = time.perf_counter() - t
-    t = time.perf_counter()
+    out["seconds_vmap"] = _now() - t
+    t = _now()
     with torch.no_grad():
         R_l, dt_l = looped_rotation_and_offset(rigs)
-    out["seconds_loop"] = time.perf_counter() - t
+    out["seconds_loop"] = _now() - t
     out["max_rotation_diff_rad"] = float(so3_log(R_l.transpose(-1, -2) @ R_b).norm(dim=-1).max())
     out["max_dt_diff_s"] = float((dt_l - dt_b).abs().max())
     truth_R = torch.stack([r.R_br_bi for r in rigs])
@@ -160,15 +173,15 @@ def run(n_rigs: int = 32, duration_s: float = 6.0, rate_hz: float = 100.0, verbo
         f"the systematic error of train_imu_correction.py)")
     # gradients: one backward through the vmapped estimator vs one per rig through the layer
     g = batch.gyro.clone().requires_grad_(True)
-    t = time.perf_counter()
+    t = _now()
     R_b, dt_b = batched_rotation_and_offset(batch, g)
     (so3_log(truth_R.transpose(-1, -2) @ R_b).pow(2).sum() + dt_b.pow(2).sum()).backward()
-    out["seconds_vmap_grad"] = time.perf_counter() - t
+    out["seconds_vmap_grad"] = _now() - t
     gl = [r.gyro_bi.clone().requires_grad_(True) for r in rigs]
-    t = time.perf_counter()
+    t = _now()
     R_l, dt_l = looped_rotation_and_offset(rigs, gl)
     (so3_log(truth_R.transpose(-1, -2) @ R_l).pow(2).sum() + dt_l.pow(2).sum()).backward()
-    out["seconds_loop_grad"] = time.perf_counter() - t
+    out["seconds_loop_grad"] = _now() - t
     g_loop = torch.stack([x.grad for x in gl])
     out["grad_rel_diff"] = float((g.grad - g_loop).norm() / g_loop.norm())
     say(f"  forward + backward: vmap {out['seconds_vmap_grad'] * 1e3:.0f} ms, loop {out['seconds_loop_grad'] * 1e3:.0f}"
@@ -180,12 +193,12 @@ def run(n_rigs: int = 32, duration_s: float = 6.0, rate_hz: float = 100.0, verbo
     R_fix = R_l.detach()
     with torch.no_grad():
         batched_lever_arms(layer, batch, acc_br, acc_bi, R_fix)  # warm-up (first calls load kernels)
-        t = time.perf_counter()
+        t = _now()
         p_b = batched_lever_arms(layer, batch, acc_br, acc_bi, R_fix)
-        out["seconds_inertial_vmap"] = time.perf_counter() - t
-        t = time.perf_counter()
+        out["seconds_inertial_vmap"] = _now() - t
+        t = _now()
         p_l = looped_lever_arms(layer, rigs, list(acc_bi), R_fix)
-        out["seconds_inertial_loop"] = time.perf_counter() - t
+        out["seconds_inertial_loop"] = _now() - t
     out["max_lever_arm_diff_m"] = float((p_b - p_l).abs().max())
     out["rms_lever_arm_error_mm"] = 1e3 * float((p_b - torch.stack([r.p_br_bi for r in rigs])).norm(dim=-1)
                                                 .pow(2).mean().sqrt())
@@ -193,13 +206,13 @@ def run(n_rigs: int = 32, duration_s: float = 6.0, rate_hz: float = 100.0, verbo
         f"{out['seconds_inertial_loop'] * 1e3:.0f} ms; max difference {out['max_lever_arm_diff_m']:.2e} m; RMS "
         f"error vs truth {out['rms_lever_arm_error_mm']:.2f} mm")
     a_b = acc_bi.clone().requires_grad_(True)
-    t = time.perf_counter()
+    t = _now()
     batched_lever_arms(layer, batch, acc_br, a_b, R_fix).pow(2).sum().backward()
-    out["seconds_inertial_vmap_grad"] = time.perf_counter() - t
+    out["seconds_inertial_vmap_grad"] = _now() - t
     a_l = [a.clone().requires_grad_(True) for a in acc_bi]
-    t = time.perf_counter()
+    t = _now()
     looped_lever_arms(layer, rigs, a_l, R_fix).pow(2).sum().backward()
-    out["seconds_inertial_loop_grad"] = time.perf_counter() - t
+    out["seconds_inertial_loop_grad"] = _now() - t
     g_loop = torch.stack([x.grad for x in a_l])
     out["inertial_grad_rel_diff"] = float((a_b.grad - g_loop).norm() / g_loop.norm())
     say(f"  forward + backward: vmap {out['seconds_inertial_vmap_grad'] * 1e3:.0f} ms, loop "
@@ -214,9 +227,14 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--duration", type=float, default=6.0)
     p.add_argument("--rate", type=float, default=100.0)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
     a = p.parse_args(argv)
+    try:
+        resolve_device(a.device, "--device")
+    except ConfigError as exc:
+        p.error(str(exc))
     torch.set_num_threads(a.threads)
-    return run(a.rigs, a.duration, a.rate)
+    return run(a.rigs, a.duration, a.rate, device=a.device)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,10 @@ Run (one CPU thread):
 
     python examples/refine_end_to_end.py                 # full size
     python examples/refine_end_to_end.py --size small    # the reduced size of the tests
+    python examples/refine_end_to_end.py --device cuda   # on a GPU (a clear error where there is none)
+
+Device: the scene is simulated on the CPU (seeded CPU generators; OpenCV PnP of the board poses on the host)
+and moved to ``--device``; the inner solves, their implicit gradients, the downstream loss and L-BFGS run there.
 
 Frames: w = board, br = reference IMU, c = camera (time offset 0: a hardware-synchronised camera).
 Units: rad, m, s, px; int64 ns stamps.
@@ -43,7 +47,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from ekalibr_torch import optim
+from ekalibr_torch import ConfigError, optim, resolve_device
 from ekalibr_torch.align import board_poses
 from ekalibr_torch.data import GridDetections
 from ekalibr_torch.lie import so3_exp, so3_log
@@ -83,16 +87,29 @@ class Scene:
     pixel_sigma: float
     rate_hz: float
 
+    @property
+    def device(self) -> torch.device:
+        return self.gyro.device
+
+    def to(self, device) -> "Scene":
+        """The samples, the camera model and the truth on ``device`` (the detections stay numpy)."""
+        cam = PinholeRadtan(self.camera.width, self.camera.height, *self.camera.intrinsics.tolist(),
+                            self.camera.distortion.detach().cpu(), device=device)
+        cam.requires_grad_(False)
+        moved = {f: getattr(self, f).to(device) for f in ("t_imu_ns", "gyro", "accel", "R_br_c", "p_br_c",
+                                                          "gravity_w")}
+        return replace(self, camera=cam, **moved)
+
 
 def simulate_scene(seed: int = 0, duration_s: float = 8.0, imu_rate_hz: float = 100.0, cam_rate_hz: float = 20.0,
-                   pixel_sigma: float = 0.3, gap_s: float = 0.4, period_s: float = 1.0) -> Scene:
+                   pixel_sigma: float = 0.3, gap_s: float = 0.4, period_s: float = 1.0, device=None) -> Scene:
     """Smooth hand-held motion in front of a 6 x 6 board (0.08 m pitch, board frame z = 0) at ~0.9 m.
 
     The truth is a cubic SO3Spline / RnSpline pair (20 ms knots) of T_w_br; the IMU samples come from
     ``predict_gyro`` / ``predict_accel`` plus white noise, the detections from the camera model plus
     N(0, pixel_sigma^2) px. Frames with (t mod period_s) >= period_s - gap_s are not used for training: those of
     odd periods are the held-out set of the downstream loss, those of even periods the test set (used by
-    neither method, only to score them).
+    neither method, only to score them). Simulated on the CPU, returned on ``device`` (None: the CPU).
     """
     gen = torch.Generator().manual_seed(int(seed))
     knot_ns, order, t0_ns = 20_000_000, 4, -1_000_000_000
@@ -134,19 +151,20 @@ def simulate_scene(seed: int = 0, duration_s: float = 8.0, imu_rate_hz: float = 
     gap = np.mod(t_cam, period_s) >= period_s - gap_s
     odd = np.floor(t_cam / period_s).astype(np.int64) % 2 == 1
     enough = valid.sum(1) >= 8
-    return Scene(t_imu_ns, gyro, accel, camera, dets, ~gap & enough, gap & odd & enough, gap & ~odd & enough,
-                 R_br_c, p_br_c, gravity_w, pixel_sigma, imu_rate_hz)
+    scene = Scene(t_imu_ns, gyro, accel, camera, dets, ~gap & enough, gap & odd & enough, gap & ~odd & enough,
+                  R_br_c, p_br_c, gravity_w, pixel_sigma, imu_rate_hz)
+    return scene if device is None else scene.to(device)
 
 
 def subset(d: GridDetections, mask: np.ndarray) -> GridDetections:
     return GridDetections(d.t_ns[mask], d.pixels[mask], d.valid[mask], d.board_points, d.width, d.height, d.name)
 
 
-def flatten(d: GridDetections):
-    """(t_ns (M,) int64, uv (M, 2), points_w (M, 3)) of every valid observation."""
+def flatten(d: GridDetections, device=None):
+    """(t_ns (M,) int64, uv (M, 2), points_w (M, 3)) of every valid observation, on ``device``."""
     g, p = np.nonzero(d.valid)
-    return (torch.as_tensor(d.t_ns[g]), torch.as_tensor(d.pixels[g, p], dtype=F64),
-            torch.as_tensor(d.board_points[p], dtype=F64))
+    return (torch.as_tensor(d.t_ns[g], device=device), torch.as_tensor(d.pixels[g, p], dtype=F64, device=device),
+            torch.as_tensor(d.board_points[p], dtype=F64, device=device))
 
 
 # ----------------------------------------------------------------------------------------- the inner solve
@@ -162,13 +180,15 @@ class TrajectoryProblem:
     def __init__(self, scene: Scene, R_br_c0: Tensor, p_br_c0: Tensor, knot_dt_s: float = 0.05,
                  sigma_rot: float = 5e-4, sigma_pos: float = 5e-4):
         self.scene = scene
+        dev = scene.device
+        # OpenCV PnP on the host, refined on the camera's device and returned there
         self.poses = board_poses(subset(scene.detections, scene.train), scene.camera)
         self.t_pose_ns = self.poses.t_ns
         dt_ns = int(round(knot_dt_s * 1e9))
         t0 = int(scene.t_imu_ns[0])
         R_b, p_b = self.body_poses(R_br_c0, p_br_c0)
         t_end = int(scene.t_imu_ns[-1])
-        n_knots = SO3Spline.from_range(t0, t_end, dt_ns).num_knots  # the grid covers every IMU sample
+        n_knots = SO3Spline.from_range(t0, t_end, dt_ns, device=dev).num_knots  # the grid covers every IMU sample
         with torch.no_grad():
             rot = fit_so3_spline(self.t_pose_ns, R_b.detach(), t0, dt_ns, n_knots=n_knots)
             pos = fit_rn_spline(self.t_pose_ns, p_b.detach(), t0, dt_ns, n_knots=n_knots, reg=1e-6)
@@ -178,8 +198,8 @@ class TrajectoryProblem:
         self.pos = optim.RnKnots.from_spline(pos, name="p_w_br")
         g0 = -f_w.mean(0)
         self.gravity = optim.S2Var(9.81 * g0 / g0.norm())
-        self.bg = optim.VectorVar(torch.zeros(3, dtype=F64), name="gyro_bias")
-        self.ba = optim.VectorVar(torch.zeros(3, dtype=F64), name="accel_bias")
+        self.bg = optim.VectorVar(torch.zeros(3, dtype=F64, device=dev), name="gyro_bias")
+        self.ba = optim.VectorVar(torch.zeros(3, dtype=F64, device=dev), name="accel_bias")
         self.sigma_rot, self.sigma_pos = sigma_rot, sigma_pos
         self.warm: optim.Values | None = None
 
@@ -218,8 +238,10 @@ class HeldOutReprojection:
     at the trajectory ``so3``/``pos`` and the extrinsic passed in (plain autograd in both)."""
 
     def __init__(self, scene: Scene, so3: optim.SO3Knots, pos: optim.RnKnots, mask: np.ndarray | None = None):
-        t, uv, pw = flatten(subset(scene.detections, scene.held_out if mask is None else mask))
-        self.R_var, self.p_var = optim.SO3Var(name="R_br_c"), optim.VectorVar(torch.zeros(3, dtype=F64), name="p_br_c")
+        dev = scene.device
+        t, uv, pw = flatten(subset(scene.detections, scene.held_out if mask is None else mask), dev)
+        self.R_var = optim.SO3Var(torch.eye(3, dtype=F64, device=dev), name="R_br_c")
+        self.p_var = optim.VectorVar(torch.zeros(3, dtype=F64, device=dev), name="p_br_c")
         self.cost = optim.VisualProjectionCost(t, uv, pw, so3, pos, scene.camera.project, self.R_var, self.p_var,
                                                weight=1.0 / scene.pixel_sigma, name="held_out")
         self.so3, self.pos = so3, pos
@@ -266,6 +288,7 @@ class Config:
     seed: int = 0
     rot_error_deg: float = 2.0
     pos_error_m: float = 0.02
+    device: str = "cpu"
 
     @classmethod
     def full(cls) -> "Config":
@@ -294,8 +317,8 @@ class Report:
 
 def wrong_start(scene: Scene, cfg: Config) -> tuple[Tensor, Tensor]:
     """The truth moved by cfg.rot_error_deg about a fixed axis and cfg.pos_error_m along a fixed direction."""
-    axis = torch.tensor([1.0, -2.0, 0.5], dtype=F64)
-    d = torch.tensor([1.0, 1.0, -1.0], dtype=F64)
+    axis = torch.tensor([1.0, -2.0, 0.5], dtype=F64, device=scene.device)
+    d = torch.tensor([1.0, 1.0, -1.0], dtype=F64, device=scene.device)
     return (scene.R_br_c @ so3_exp(math.radians(cfg.rot_error_deg) * axis / axis.norm()),
             scene.p_br_c + cfg.pos_error_m * d / d.norm())
 
@@ -315,7 +338,7 @@ def batch_resolve(scene: Scene, inner: "TrajectoryProblem", R0: Tensor, p0: Tens
     """The reference: the batch solve with the extrinsic free (IMU factors + continuous-time reprojection of
     the training detections, Huber 3 px), from the wrong start and the trajectory solved at it (inner.warm).
     Returns (R_br_c, p_br_c, Solution)."""
-    t, uv, pw = flatten(subset(scene.detections, scene.train))
+    t, uv, pw = flatten(subset(scene.detections, scene.train), scene.device)
     R_var, p_var = optim.SO3Var(R0, name="R_br_c"), optim.VectorVar(p0, name="p_br_c")
     rate = scene.rate_hz
     costs = [optim.GyroCost(scene.t_imu_ns, scene.gyro, inner.so3, weight=1.0 / (SIGMA_G * math.sqrt(rate)),
@@ -335,7 +358,8 @@ def run(cfg: Config, verbose: bool = True) -> Report:
     """Simulate, refine end to end, re-run the batch solve, print the comparison."""
     tic = time.perf_counter()
     say = print if verbose else (lambda *a, **k: None)
-    scene = simulate_scene(cfg.seed, cfg.duration_s, cfg.imu_rate_hz, cfg.cam_rate_hz)
+    scene = simulate_scene(cfg.seed, cfg.duration_s, cfg.imu_rate_hz, cfg.cam_rate_hz,
+                           device=resolve_device(cfg.device, "--device"))
     R0, p0 = wrong_start(scene, cfg)
     inner = TrajectoryProblem(scene, R0, p0)
     held = HeldOutReprojection(scene, inner.so3, inner.pos)
@@ -350,7 +374,7 @@ def run(cfg: Config, verbose: bool = True) -> Report:
         sol0 = inner.solve(R0, p0, differentiable=False)  # warm start of both methods
     # --- end-to-end: L-BFGS on the held-out loss through the implicit gradients of the inner solve
     t_e2e = time.perf_counter()
-    x = torch.zeros(6, dtype=F64, requires_grad=True)
+    x = torch.zeros(6, dtype=F64, device=scene.device, requires_grad=True)
     opt = torch.optim.LBFGS([x], lr=1.0, max_iter=cfg.iterations, history_size=10, line_search_fn="strong_wolfe",
                             tolerance_grad=1e-10, tolerance_change=1e-14)
 
@@ -382,7 +406,7 @@ def run(cfg: Config, verbose: bool = True) -> Report:
                            ("batch re-solve", rep.batch, rep.seconds_batch)):
         say(f"{name:24s} {row['rotation_deg']:10.4f} {row['position_mm']:10.3f} {row['held_out_rms_px']:13.4f} "
             f"{row['test_rms_px']:9.4f} {sec:6.1f}")
-    say(f"total {rep.seconds:.1f} s (torch threads: {torch.get_num_threads()})")
+    say(f"total {rep.seconds:.1f} s on {scene.device} (torch threads: {torch.get_num_threads()})")
     return rep
 
 
@@ -392,11 +416,16 @@ def main(argv: list[str] | None = None) -> Report:
     p.add_argument("--iterations", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
     a = p.parse_args(argv)
+    try:
+        resolve_device(a.device, "--device")
+    except ConfigError as exc:
+        p.error(str(exc))
     torch.set_num_threads(a.threads)
     cfg = Config.full() if a.size == "full" else Config.small()
     over = {k: v for k, v in (("iterations", a.iterations), ("seed", a.seed)) if v is not None}
-    return run(replace(cfg, **over))
+    return run(replace(cfg, device=a.device, **over))
 
 
 if __name__ == "__main__":

@@ -31,6 +31,10 @@ Run (one CPU thread):
     python examples/train_imu_correction.py                 # full size
     python examples/train_imu_correction.py --size small    # the reduced size of the tests
     python examples/train_imu_correction.py --steps 40 --train-rigs 8
+    python examples/train_imu_correction.py --device cuda   # on a GPU (a clear error where there is none)
+
+Device: the rigs are simulated on the CPU (seeded CPU generators, so the data do not depend on the device) and
+then moved to ``--device``; the spline fit, both layers, the correction and the optimiser run there.
 
 Frames: w = the spline world (the reference IMU at its first knot), br = reference IMU, bi = IMU under
 test. Units: rad, m, s (printed as deg, mm, ms). t_br = t_bi + dt_bi_to_br.
@@ -46,6 +50,7 @@ from dataclasses import dataclass, field, replace
 import torch
 from torch import nn
 
+from ekalibr_torch import ConfigError, resolve_device
 from ekalibr_torch.align import InertialAlignment, align_imu_rotation, fit_gyro_spline
 from ekalibr_torch.lie import so3_exp, so3_log
 from ekalibr_torch.sensors import ImuIntrinsics, predict_accel, predict_gyro, upper_triangular
@@ -99,6 +104,13 @@ class Rig:
     dt_init: float = 0.0
     inertial: InertialAlignment | None = None
 
+    def to(self, device) -> "Rig":
+        """The samples and the truth on ``device`` (before :func:`prepare`: the spline and layer are made there)."""
+        if self.spline is not None:
+            raise ValueError("Rig.to: move the rig before prepare()")
+        return replace(self, **{f: getattr(self, f).to(device) for f in (
+            "t_br_ns", "gyro_br", "accel_br", "t_bi_ns", "gyro_bi", "accel_bi", "R_br_bi", "p_br_bi")})
+
 
 def _motion(gen: torch.Generator, t_s: Tensor, rot_amp: float = 0.5, pos_amp: float = 0.15):
     """Rotation vectors (n, 3) [rad] and positions (n, 3) [m]: sums of 3 sinusoids per axis, random phases
@@ -114,12 +126,13 @@ def _motion(gen: torch.Generator, t_s: Tensor, rot_amp: float = 0.5, pos_amp: fl
 
 
 def simulate_rig(seed: int, duration_s: float = 10.0, rate_hz: float = 200.0,
-                 error: ImuIntrinsics | None = None, noise: bool = True) -> Rig:
+                 error: ImuIntrinsics | None = None, noise: bool = True, device=None) -> Rig:
     """A random rig (extrinsic rotation uniform on SO(3), lever arm in a 12 cm cube, |dt| <= 10 ms) and
     its IMU samples from the library's IMU model (``predict_gyro`` / ``predict_accel``) plus white noise.
 
     The truth is a cubic SO3Spline / RnSpline pair with 20 ms knots; ``error`` (default
-    :func:`systematic_error`) is applied to the IMU under test only.
+    :func:`systematic_error`) is applied to the IMU under test only. Simulated on the CPU, returned on
+    ``device`` (None: the CPU).
     """
     gen = torch.Generator().manual_seed(int(seed))
     error = systematic_error() if error is None else error
@@ -144,7 +157,8 @@ def simulate_rig(seed: int, duration_s: float = 10.0, rate_hz: float = 200.0,
         accel_br = predict_accel(so3, pos_spline, t_br_ns, gravity_w) + white(sa)
         gyro_bi = predict_gyro(so3, t_bi_ns, R_br_bi, dt_bi_to_br, error) + white(sg)
         accel_bi = predict_accel(so3, pos_spline, t_bi_ns, gravity_w, R_br_bi, p_br_bi, dt_bi_to_br, error) + white(sa)
-    return Rig(t_br_ns, gyro_br, accel_br, t_bi_ns, gyro_bi, accel_bi, R_br_bi, p_br_bi, dt_bi_to_br)
+    rig = Rig(t_br_ns, gyro_br, accel_br, t_bi_ns, gyro_bi, accel_bi, R_br_bi, p_br_bi, dt_bi_to_br)
+    return rig if device is None else rig.to(device)
 
 
 def inertial_layer(rig: Rig, dt_bi_to_br: float, spline: SO3Spline) -> InertialAlignment:
@@ -175,12 +189,12 @@ class ImuCorrection(nn.Module):
     one Adam learning rate suits all of them. Inputs (N, 3) in the IMU's frame; outputs (N, 3).
     """
 
-    def __init__(self, dtype=F64):
+    def __init__(self, dtype=F64, device=None):
         super().__init__()
-        self.gyro_matrix = nn.Parameter(torch.zeros(3, 3, dtype=dtype))
-        self.gyro_bias = nn.Parameter(torch.zeros(3, dtype=dtype))
-        self.accel_matrix = nn.Parameter(torch.zeros(3, 3, dtype=dtype))
-        self.accel_bias = nn.Parameter(torch.zeros(3, dtype=dtype))
+        self.gyro_matrix = nn.Parameter(torch.zeros(3, 3, dtype=dtype, device=device))
+        self.gyro_bias = nn.Parameter(torch.zeros(3, dtype=dtype, device=device))
+        self.accel_matrix = nn.Parameter(torch.zeros(3, 3, dtype=dtype, device=device))
+        self.accel_bias = nn.Parameter(torch.zeros(3, dtype=dtype, device=device))
 
     def gyro(self, omega: Tensor) -> Tensor:
         return omega + 1e-2 * omega @ self.gyro_matrix.T - 1e-2 * self.gyro_bias
@@ -216,7 +230,7 @@ def calibrate(rig: Rig, correction: ImuCorrection | None, frozen: bool = True) -
     R, dt, _ = align_imu_rotation(rig.spline, rig.t_bi_ns, gyro, dt_init=rig.dt_init if frozen else None,
                                   ref_t_ns=rig.t_br_ns, ref_gyro=rig.gyro_br, iterations=GN_ITERATIONS)
     layer = rig.inertial if frozen else inertial_layer(rig, float(dt.detach()), rig.spline)
-    res = layer(rig.spline, [rig.accel_br, accel], [torch.eye(3, dtype=F64), R])
+    res = layer(rig.spline, [rig.accel_br, accel], [torch.eye(3, dtype=F64, device=R.device), R])
     return Estimate(R, dt, res.p_br_bi[1])
 
 
@@ -271,6 +285,7 @@ class Config:
     batch: int = 4
     lr: float = 0.1
     seed: int = 0
+    device: str = "cpu"
 
     @classmethod
     def full(cls) -> "Config":
@@ -300,7 +315,8 @@ class Report:
 
 def make_rigs(cfg: Config) -> tuple[list[Rig], list[Rig]]:
     """Training rigs (seeds seed*1000 + i) and held-out rigs (seeds seed*1000 + 500 + i)."""
-    mk = lambda s: prepare(simulate_rig(s, cfg.duration_s, cfg.rate_hz))  # noqa: E731
+    dev = resolve_device(cfg.device, "--device")
+    mk = lambda s: prepare(simulate_rig(s, cfg.duration_s, cfg.rate_hz, device=dev))  # noqa: E731
     train_rigs = [mk(cfg.seed * 1000 + i) for i in range(cfg.train_rigs)]
     test_rigs = [mk(cfg.seed * 1000 + 500 + i) for i in range(cfg.test_rigs)]
     return train_rigs, test_rigs
@@ -354,7 +370,7 @@ def train(cfg: Config, verbose: bool = True) -> Report:
     rep = Report()
     rep.errors_before = evaluate(test_rigs, None)
     rep.test_loss_before = mean_loss(test_rigs, None)
-    corr = ImuCorrection()
+    corr = ImuCorrection(device=resolve_device(cfg.device, "--device"))
     t_fit = time.perf_counter()
     rep.loss_curve = fit(corr, train_rigs, cfg)
     t_fit = time.perf_counter() - t_fit
@@ -373,7 +389,7 @@ def train(cfg: Config, verbose: bool = True) -> Report:
         say(f"  {k:<28s} {b:9.4f}  {a:9.4f}  {b / max(a, 1e-300):6.1f}x  [{unit}]")
     say(f"learned vs exact inverse of the systematic error: {correction_error(corr):.3g} "
         f"(identity: {correction_error(None):.3g}; relative Frobenius norm of the residual gyro/accel maps)")
-    say(f"total {rep.seconds:.1f} s (torch threads: {torch.get_num_threads()})")
+    say(f"total {rep.seconds:.1f} s on {cfg.device} (torch threads: {torch.get_num_threads()})")
     return rep
 
 
@@ -383,8 +399,8 @@ def correction_error(correction: ImuCorrection | None) -> float:
     e = systematic_error()
     eye = torch.eye(3, dtype=F64)
     with torch.no_grad():
-        g = eye if correction is None else eye + 1e-2 * correction.gyro_matrix
-        a = eye if correction is None else eye + 1e-2 * correction.accel_matrix
+        g = eye if correction is None else eye + 1e-2 * correction.gyro_matrix.cpu()
+        a = eye if correction is None else eye + 1e-2 * correction.accel_matrix.cpu()
         return float((g @ upper_triangular(e.gyro_map) @ e.R_g_a - eye).norm()
                      + (a @ upper_triangular(e.accel_map) - eye).norm())
 
@@ -398,12 +414,17 @@ def main(argv: list[str] | None = None) -> Report:
     p.add_argument("--test-rigs", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="cpu (default), cuda or cuda:N")
     a = p.parse_args(argv)
+    try:
+        resolve_device(a.device, "--device")
+    except ConfigError as exc:
+        p.error(str(exc))
     torch.set_num_threads(a.threads)
     cfg = Config.full() if a.size == "full" else Config.small()
     over = {k: v for k, v in (("steps", a.steps), ("train_rigs", a.train_rigs), ("test_rigs", a.test_rigs),
                               ("seed", a.seed), ("optimizer", a.optimizer)) if v is not None}
-    return train(replace(cfg, **over))
+    return train(replace(cfg, device=a.device, **over))
 
 
 if __name__ == "__main__":

@@ -85,6 +85,7 @@ def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms
     Args:
         detections: GridDetections of one camera. camera: a sensors.camera model (PinholeRadtan or
             KannalaBrandt4) with its intrinsics. max_rms_px: drop poses whose reprojection RMS exceeds it.
+    Returns the poses on the camera's device (where the batched refinement runs; OpenCV's PnP on the host).
     """
     import cv2
 
@@ -98,12 +99,13 @@ def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms
     if len(g_idx) < 2:
         raise UnobservableError(f"board_poses[{detections.name}]: only {len(g_idx)} usable board observations",
                                 {"num_poses": len(g_idx)})
-    gi = torch.as_tensor(np.array(g_idx))
-    obj = torch.as_tensor(detections.board_points, dtype=torch.float64)
-    uv = torch.as_tensor(detections.pixels[g_idx], dtype=torch.float64)
-    mask = torch.as_tensor(detections.valid[g_idx])
-    R, t, rms, hmat = refine_poses(camera, obj, uv, mask, torch.as_tensor(np.array(R0)),
-                                   torch.as_tensor(np.array(t0)), refine_iterations, return_hessian=True)
+    dev = camera.intrinsics.device
+    gi = torch.as_tensor(np.array(g_idx), device=dev)
+    obj = torch.as_tensor(detections.board_points, dtype=torch.float64, device=dev)
+    uv = torch.as_tensor(detections.pixels[g_idx], dtype=torch.float64, device=dev)
+    mask = torch.as_tensor(detections.valid[g_idx], device=dev)
+    R, t, rms, hmat = refine_poses(camera, obj, uv, mask, torch.as_tensor(np.array(R0), device=dev),
+                                   torch.as_tensor(np.array(t0), device=dev), refine_iterations, return_hessian=True)
     ok = rms <= max_rms_px
     R_w_c = R.transpose(-1, -2)[ok]
     p_w_c = -(R_w_c @ t[ok][..., None])[..., 0]
@@ -111,8 +113,8 @@ def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms
     if int(ok.sum()) < 2:
         raise UnobservableError(f"board_poses[{detections.name}]: only {int(ok.sum())} poses with reprojection RMS "
                                 f"<= {max_rms_px} px", {"num_poses": int(ok.sum())})
-    return CameraPoses(torch.as_tensor(detections.t_ns)[gi[ok]], R_w_c, p_w_c, detections.name, rms[ok], p_cov,
-                       R_cov)
+    return CameraPoses(torch.as_tensor(detections.t_ns, device=dev)[gi[ok]], R_w_c, p_w_c, detections.name, rms[ok],
+                       p_cov, R_cov)
 
 
 def _pose_covariances(R_c_w: Tensor, t_c_w: Tensor, hmat: Tensor, rms: Tensor, n_points: Tensor):
@@ -124,7 +126,7 @@ def _pose_covariances(R_c_w: Tensor, t_c_w: Tensor, hmat: Tensor, rms: Tensor, n
     """
     dof = (2 * n_points - 6).clamp_min(1).to(rms.dtype)
     sig2 = (rms ** 2 * n_points.to(rms.dtype) / dof).clamp_min(1e-12)
-    cov6 = torch.linalg.inv(hmat + 1e-12 * torch.eye(6, dtype=hmat.dtype)) * sig2[:, None, None]
+    cov6 = torch.linalg.inv(hmat + 1e-12 * torch.eye(6, dtype=hmat.dtype, device=hmat.device)) * sig2[:, None, None]
     rt = R_c_w.transpose(-1, -2)
     jac = torch.cat([-rt @ hat(t_c_w), -rt], dim=-1)  # (G, 3, 6)
     cov = jac @ cov6 @ jac.transpose(-1, -2)
@@ -180,14 +182,14 @@ def refine_poses(camera, obj: Tensor, uv: Tensor, mask: Tensor, R_c_w: Tensor, t
             r = (proj(pc) - uv) * w
             jp = []
             for a in range(3):
-                d = torch.zeros(3, dtype=obj.dtype)
+                d = torch.zeros(3, dtype=obj.dtype, device=obj.device)
                 d[a] = h * torch.clamp(pc[..., 2].abs().mean(), min=1e-3)
                 jp.append((proj(pc + d) - proj(pc)) / d[a])
             jpc = torch.stack(jp, dim=-1) * w[..., None]  # (G, P, 2, 3)
             jac = torch.cat([-jpc @ hat(rx), jpc], dim=-1)  # d p_c / d phi = -hat(R p_w)
             hmat = torch.einsum("gpki,gpkj->gij", jac, jac)
             gvec = torch.einsum("gpki,gpk->gi", jac, r)
-            dx = -torch.linalg.solve(hmat + 1e-9 * torch.eye(6, dtype=obj.dtype), gvec)
+            dx = -torch.linalg.solve(hmat + 1e-9 * torch.eye(6, dtype=obj.dtype, device=obj.device), gvec)
             R = so3_exp(dx[:, :3]) @ R
             t = t + dx[:, 3:]
             if float(dx.abs().max()) < 1e-10:

@@ -131,7 +131,7 @@ def fit_gyro_spline(t_ns: Tensor, gyro: Tensor, dt_ns: int = 50_000_000, t_start
         # starting knots: the integrated gyro at each knot's peak time (within O(dt^2) of the fit)
         t_s = (t_ns - t0).double() * 1e-9
         q_int = integrate_gyro(t_s, gyro)
-        kt = (spline.knot_times_ns() - t0).double().to(t_s.device) * 1e-9
+        kt = (spline.knot_times_ns(t_s.device) - t0).double() * 1e-9
         idx = torch.searchsorted(t_s.contiguous(), kt.contiguous()).clamp(0, t_s.shape[0] - 1)
         if init is not None and init.num_knots == spline.num_knots and init.t0_ns == spline.t0_ns:
             spline.set_knots(init.knot_quaternions().detach())

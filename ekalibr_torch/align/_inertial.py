@@ -95,7 +95,8 @@ class InertialAlignment(nn.Module):
         hi = min([t_range_s[1]] + [s[1] for s in spans])
         m = int(math.floor((hi - lo) / block_s + 1e-9)) if hi > lo else 0
         self.num_blocks = m
-        self.block_edges = lo + block_s * torch.arange(m + 1, dtype=torch.float64)
+        dev = torch.as_tensor(imu_t_ns[0]).device  # the layer's buffers follow the stamps' device
+        self.block_edges = lo + block_s * torch.arange(m + 1, dtype=torch.float64, device=dev)
         self.counting = {"num_imus": n, "num_blocks": m, "unknowns_eq16": 3 * (n + m) + 2,
                          "constraints_eq17": 3 * m * n, "min_blocks_eq18": min_blocks_eq18(n)}
         if n < 2:
@@ -171,8 +172,8 @@ class InertialAlignment(nn.Module):
         return InertialAlignmentResult(p_all, grav, vel, diag)
 
     def _observability(self, s, cond, As, diag, others):
-        lam = torch.tensor(cond["eigenvalues"])
-        std = torch.tensor(cond["std"])
+        lam = torch.tensor(cond["eigenvalues"], device="cpu")  # host diagnostics (Python numbers)
+        std = torch.tensor(cond["std"], device="cpu")
         worst = float(std.max()) if std.numel() else 0.0
         bad_rank = float(lam[0]) <= self.rcond * max(float(lam[-1]), 1e-300)
         if not (bad_rank or worst > self.max_position_std):

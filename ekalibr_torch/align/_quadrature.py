@@ -58,7 +58,7 @@ def quadrature_weights(t: Tensor, a: Tensor, b: Tensor, method: Quadrature = "cu
     n_int = int((j_hi - j_lo).max()) + 1 if a.numel() else 1
     big_l = min(n_int + 4, s_n)
     base = (j_lo - 2).clamp(0, s_n - big_l)
-    j = j_lo[:, None] + torch.arange(n_int)[None, :]  # (K, n_int) interval index
+    j = j_lo[:, None] + torch.arange(n_int, device=t.device)[None, :]  # (K, n_int) interval index
     live = j <= j_hi[:, None]
     j = j.clamp(max=s_n - 2)
     lo = torch.maximum(a[:, None], t[j])
@@ -69,9 +69,9 @@ def quadrature_weights(t: Tensor, a: Tensor, b: Tensor, method: Quadrature = "cu
         n0 = j
     else:
         n0 = (j - 1).clamp(0, s_n - 4)
-    nodes = n0[..., None] + torch.arange(npts)  # (K, n_int, npts)
+    nodes = n0[..., None] + torch.arange(npts, device=t.device)  # (K, n_int, npts)
     tn = t[nodes]
-    w0 = torch.zeros(a.shape[0], big_l, dtype=torch.float64)
+    w0 = torch.zeros(a.shape[0], big_l, dtype=torch.float64, device=t.device)
     w1 = torch.zeros_like(w0)
     for gx, gw in zip(_GL_X, _GL_W):
         x = mid + half * gx  # (K, n_int)
@@ -89,5 +89,5 @@ def quadrature_weights(t: Tensor, a: Tensor, b: Tensor, method: Quadrature = "cu
         local = nodes - base[:, None, None]
         w0.scatter_add_(1, local.reshape(a.shape[0], -1), c0.reshape(a.shape[0], -1))
         w1.scatter_add_(1, local.reshape(a.shape[0], -1), c1.reshape(a.shape[0], -1))
-    idx = base[:, None] + torch.arange(big_l)[None, :]
+    idx = base[:, None] + torch.arange(big_l, device=t.device)[None, :]
     return idx, w0, w1

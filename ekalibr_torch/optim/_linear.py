@@ -196,7 +196,7 @@ class Factorization:
             x = np.concatenate([xa, xb], axis=0)
         else:
             x = za
-        return torch.as_tensor(x, dtype=self.dtype).to(self.device)
+        return torch.as_tensor(x, dtype=self.dtype, device=self.device)
 
     def border_covariance(self) -> Tensor:
         """(H^-1)[border, border] = S^-1 (the marginal covariance of the border block; knots and nuisance

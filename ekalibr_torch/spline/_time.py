@@ -110,7 +110,8 @@ class UniformGrid:
     def dt_s(self) -> float:
         return self.dt_ns * 1e-9
 
-    def knot_times_ns(self) -> torch.Tensor:
-        """(n,) int64 time at which each knot's (non-cumulative) basis function peaks: t0 + (i - (k-2)/2) dt."""
-        i = torch.arange(self.num_knots, dtype=torch.int64)
+    def knot_times_ns(self, device=None) -> torch.Tensor:
+        """(n,) int64 time at which each knot's (non-cumulative) basis function peaks: t0 + (i - (k-2)/2) dt
+        (on ``device``, None: the CPU)."""
+        i = torch.arange(self.num_knots, dtype=torch.int64, device=device)
         return self.t0_ns + ((2 * i - (self.order - 2)) * self.dt_ns) // 2

@@ -163,7 +163,7 @@ def fit_so3_spline(t, r_samples: Tensor, t0_ns: int, dt_ns: int, n_knots: int | 
     spline = SO3Spline(q_init, t0_ns, dt_ns, order)
     # initial knots: the sample nearest to each knot's peak time
     t_s = t.double() * 1e-9 if t.dtype == torch.int64 else t.double()
-    kt = spline.knot_times_ns().double().to(t_s.device) * 1e-9
+    kt = spline.knot_times_ns(t_s.device).double() * 1e-9
     nearest = torch.searchsorted(t_s.contiguous(), kt.contiguous()).clamp(0, t_s.shape[0] - 1)
     spline.set_knots(r_samples[nearest])
     with torch.no_grad():

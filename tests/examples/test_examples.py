@@ -188,3 +188,72 @@ def test_batched_alignment_gradient_matches_central_differences(small_batch):
         x = sub0.clone().requires_grad_(True)
         (g,) = torch.autograd.grad(f(x), x)
         _assert_gradient_close(g, fd)
+
+
+# ------------------------------------------------------------------------------------------------ --device
+_ALL = ("ekalibr_torch/", "examples/")
+
+
+def test_examples_thread_the_device():
+    """After the (CPU, seeded) simulation every tensor the examples and the library make on their paths gets
+    the requested device (a factory call without ``device=`` would stay on the CPU beside CUDA inputs): spline
+    fits, both alignment layers vmapped and looped, the correction, the inner solves and their implicit
+    gradients; outputs and gradients are on the device."""
+    from ekalibr_torch.testing.device import UndevicedFactories
+
+    dev = torch.device("cpu")
+    rigs = [tic.simulate_rig(s, 4.0, 50.0, device=dev) for s in (1000, 1001)]
+    scene = e2e.simulate_scene(0, 3.0, 50.0, 15.0, device=dev)
+    with UndevicedFactories(_ALL) as rec:
+        prepared = [tic.prepare(r) for r in rigs]
+        corr = tic.ImuCorrection(device=dev)
+        tic.batch_loss(prepared, corr).backward()
+        batch = ba.stack_rigs(prepared)
+        R_b, dt_b = ba.batched_rotation_and_offset(batch)
+        layer = ba.common_inertial_layer(prepared, batch)
+        p_b = ba.batched_lever_arms(layer, batch, torch.stack([r.accel_br for r in prepared]),
+                                    torch.stack([r.accel_bi for r in prepared]), R_b)
+        R0, p0 = e2e.wrong_start(scene, e2e.Config.small())
+        inner = e2e.TrajectoryProblem(scene, R0, p0)
+        held = e2e.HeldOutReprojection(scene, inner.so3, inner.pos)
+        x = torch.zeros(6, dtype=F64, device=dev, requires_grad=True)
+        e2e.downstream_loss(x, R0, p0, inner, held).backward()
+    assert not rec.calls, f"tensors made without device= (they would not follow --device): {sorted(set(rec.calls))}"
+    for t in (corr.gyro_matrix.grad, R_b, dt_b, p_b, x.grad, inner.poses.R_w_c, prepared[0].spline.q_ref):
+        assert t.device == dev
+    assert torch.isfinite(x.grad).all() and float(corr.gyro_matrix.grad.abs().sum()) > 0
+    # the recorder does see a factory without a device in the examples (so the check above can fail)
+    with UndevicedFactories(_ALL) as rec2:
+        tic.ImuCorrection()
+    assert rec2.calls and rec2.calls[0][2] == "zeros"
+
+
+@pytest.mark.parametrize("example", [tic, ba, e2e], ids=["train_imu_correction", "batched_alignment",
+                                                          "refine_end_to_end"])
+def test_examples_refuse_a_device_that_is_not_there(example, capsys):
+    """--device gpu0 / --device cuda without a GPU: argparse's usage error (exit 2) naming --device, no traceback."""
+    bad = ["gpu0"] + ([] if torch.cuda.is_available() else ["cuda"])
+    for d in bad:
+        with pytest.raises(SystemExit) as exc:
+            example.main(["--device", d])
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert "--device" in err and repr(d) in err, err
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA (no GPU on this machine)")
+def test_examples_on_cuda_equal_cpu():
+    out = {d: ba.run(n_rigs=2, duration_s=4.0, rate_hz=50.0, verbose=False, device=d) for d in ("cpu", "cuda")}
+    assert out["cuda"]["max_rotation_diff_rad"] < 1e-10 and out["cuda"]["grad_rel_diff"] < 1e-9
+    assert abs(out["cuda"]["rms_rotation_error_deg"] - out["cpu"]["rms_rotation_error_deg"]) < 1e-9
+    assert abs(out["cuda"]["rms_lever_arm_error_mm"] - out["cpu"]["rms_lever_arm_error_mm"]) < 1e-6
+    from dataclasses import replace
+
+    small = replace(tic.Config.small(), train_rigs=2, test_rigs=1, steps=2)
+    a, b = tic.train(small, verbose=False), tic.train(replace(small, device="cuda"), verbose=False)
+    assert b.correction.gyro_bias.device.type == "cuda"
+    assert abs(a.train_loss_after - b.train_loss_after) < 1e-6 * a.train_loss_before
+    cfg = replace(e2e.Config.small(), iterations=2)
+    ra, rb = e2e.run(cfg, verbose=False), e2e.run(replace(cfg, device="cuda"), verbose=False)
+    assert abs(ra.end_to_end["rotation_deg"] - rb.end_to_end["rotation_deg"]) < 1e-6
+    assert abs(ra.batch["position_mm"] - rb.batch["position_mm"]) < 1e-6
