@@ -224,8 +224,8 @@ def make_pairs(t_ns: Tensor, step: int, min_dt_s: float = 1e-3, max_dt_s: float 
     """(Q, 2) index pairs (i, i + step) with min_dt <= t_e - t_s <= max_dt (eKalibr: step 5, [1 ms, 0.5 s])."""
     n = t_ns.shape[0]
     if n <= step:
-        return torch.zeros(0, 2, dtype=torch.int64)
-    i = torch.arange(n - step)
+        return torch.zeros(0, 2, dtype=torch.int64, device=t_ns.device)
+    i = torch.arange(n - step, device=t_ns.device)
     dt = (t_ns[step:] - t_ns[:-step]).double() * 1e-9
     ok = (dt >= min_dt_s) & (dt <= max_dt_s)
     return torch.stack([i[ok], i[ok] + step], dim=-1)
@@ -373,7 +373,7 @@ class _HandEyeProblem:
             R_c_rel, rp = self.R_c_rel, self.rp
             cs, ce = self.poses.R_cov[rp[:, 0]].to(R_c_rel.dtype), self.poses.R_cov[rp[:, 1]].to(R_c_rel.dtype)
             cov = cs + R_c_rel @ ce @ R_c_rel.transpose(-1, -2)
-            cov = m @ cov @ m.transpose(-1, -2) + spline_rotation_sigma ** 2 * torch.eye(3, dtype=cov.dtype)
+            cov = m @ cov @ m.transpose(-1, -2) + spline_rotation_sigma ** 2 * torch.eye(3, dtype=cov.dtype, device=cov.device)
             self.wmat = torch.linalg.inv(torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2))))
 
     def eval_at(self, dt_0):
@@ -406,7 +406,7 @@ class _HandEyeProblem:
         R_rel = R_s.transpose(-1, -2) @ R_e
         m = R0.T @ R_rel.transpose(-1, -2) @ R0
         jl = so3_left_jacobian_inv(r)
-        cols = [jl @ (m - torch.eye(3, dtype=m.dtype))]
+        cols = [jl @ (m - torch.eye(3, dtype=m.dtype, device=m.device))]
         if self.estimate_time_offset:
             u = (R_rel @ w_e[..., None])[..., 0] - w_s
             cols.append(-(jl @ m @ (R0.T @ u[..., None])))
@@ -417,8 +417,9 @@ class _HandEyeProblem:
 
     def gauss_newton(self, R_it: Tensor, dt0: float, iterations: int):
         """(R, dt, bias or None, iterations done) of Gauss-Newton from (R_it, dt0, 0), without gradients."""
-        dt_it = torch.tensor(dt0, dtype=torch.float64)
-        b_it = torch.zeros(3, dtype=torch.float64) if self.estimate_gyro_bias else None
+        dev = self.R_c_rel.device
+        dt_it = torch.tensor(dt0, dtype=torch.float64, device=dev)
+        b_it = torch.zeros(3, dtype=torch.float64, device=dev) if self.estimate_gyro_bias else None
         ib = self.ib
         it = 0
         for it in range(1, iterations + 1):
@@ -475,10 +476,10 @@ def _rotation_integral(spline: SO3Spline, ts: Tensor, te: Tensor, n_gauss: int =
     x, w = np.polynomial.legendre.leggauss(n_gauss)
     half = 0.5 * (te - ts)
     mid = 0.5 * (te + ts)
-    tq = (mid[:, None] + half[:, None] * torch.as_tensor(x)[None]).reshape(-1)
+    tq = (mid[:, None] + half[:, None] * torch.as_tensor(x, device=ts.device)[None]).reshape(-1)
     r_q = spline.rotation(tq).reshape(ts.shape[0], n_gauss, 3, 3)
     r_e = spline.rotation(te)
-    k = torch.einsum("pji,pgjk,g->pik", r_e, r_q, torch.as_tensor(w, dtype=r_q.dtype))
+    k = torch.einsum("pji,pgjk,g->pik", r_e, r_q, torch.as_tensor(w, dtype=r_q.dtype, device=r_q.device))
     return k * half[:, None, None]
 
 
@@ -536,8 +537,8 @@ def refine_world_spline(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, cams: lis
             else:
                 rg = spline.evaluate(t_g, derivatives=1).omega_b - g
                 rc, _ = rot_fn(spline)
-            w = torch.cat([torch.full((rg.shape[0],), 1.0 / sigma_gyro ** 2, dtype=g.dtype),
-                           torch.full((rc.shape[0],), 1.0 / sigma_rot ** 2, dtype=g.dtype)])
+            w = torch.cat([torch.full((rg.shape[0],), 1.0 / sigma_gyro ** 2, dtype=g.dtype, device=g.device),
+                           torch.full((rc.shape[0],), 1.0 / sigma_rot ** 2, dtype=g.dtype, device=g.device)])
             dx = solve_banded_normal_equations(torch.cat([jg, jc]), torch.cat([rg, rc]), torch.cat([sg, sc]),
                                                spline.num_knots, 3, weights=w, prior=1e-9)
             spline.delta.copy_(dx)

@@ -187,7 +187,7 @@ def angular_speed_on_grid(spline: SO3Spline, step_s: float = 0.002, pad_s: float
     """(t_s (G,), |omega_b| (G,)) of the spline on a uniform grid over its valid range."""
     t0 = spline.t_min_ns * 1e-9 + pad_s
     t1 = spline.t_max_ns * 1e-9 - pad_s - 1e-9
-    t = torch.arange(t0, t1, step_s, dtype=torch.float64)
+    t = torch.arange(t0, t1, step_s, dtype=torch.float64, device=spline.q_ref.device)
     with torch.no_grad():
         w = spline.evaluate(t, derivatives=1).omega_b
     return t, w.norm(dim=-1)

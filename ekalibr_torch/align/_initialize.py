@@ -16,6 +16,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Mapping
@@ -116,18 +117,28 @@ class InitialEstimate:
     diagnostics: dict = field(default_factory=dict)
 
 
-def _to_poses(name, obs, cameras, cfg: InitConfig) -> CameraPoses:
+def _poses_on(p: CameraPoses, device) -> CameraPoses:
+    """``p`` with its tensors on ``device``."""
+    moved = {f: getattr(p, f).to(device) for f in ("t_ns", "R_w_c", "p_w_c", "reprojection_rms", "p_cov", "R_cov")
+             if getattr(p, f) is not None}
+    return dataclasses.replace(p, **moved)
+
+
+def _to_poses(name, obs, cameras, cfg: InitConfig, device) -> CameraPoses:
     if isinstance(obs, CameraPoses):
-        return obs
+        return _poses_on(obs, device)
     if isinstance(obs, GridDetections):
         if cameras is None or name not in cameras:
             raise ConfigError(f"initialize: detections of {name!r} need its camera model (cameras[{name!r}])")
-        return board_poses(obs, cameras[name], cfg.min_pnp_points, cfg.pnp_max_rms_px)
+        cam = cameras[name]
+        if cam.intrinsics.device != device:  # PnP on the host, its batched refinement on the camera's device
+            cam = cam.copy().to(device)
+        return board_poses(obs, cam, cfg.min_pnp_points, cfg.pnp_max_rms_px)
     raise ConfigError(f"initialize: {name!r}: expected GridDetections or CameraPoses, got {type(obs).__name__}")
 
 
 def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, config: InitConfig | None = None,
-               cameras: Mapping | None = None) -> InitialEstimate:
+               cameras: Mapping | None = None, device=None) -> InitialEstimate:
     """Run the initialisation stages 1-6 (module docstring) and return every estimate with diagnostics.
 
     Args:
@@ -136,6 +147,8 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
         detections_or_poses: camera name -> GridDetections (needs ``cameras``) or CameraPoses; default
             ``rig_data.detections``.
         config: InitConfig. cameras: camera name -> camera model (PinholeRadtan / KannalaBrandt4).
+        device: torch device of the computation (None: the CPU). The samples and poses are moved there; the
+            cross-correlations (numpy FFT) and OpenCV's PnP run on the host. The estimate lives on it.
     Raises:
         UnobservableError: a degenerate stage (no/one-axis rotation, too few pairs or blocks), with numbers.
         ConfigError: missing reference IMU or camera models.
@@ -148,7 +161,8 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     tic = time.perf_counter()
     ref = rig_data.reference_imu
     names = [ref] + sorted(n for n in rig_data.imus if n != ref)
-    imu = {n: rig_data.imus[n].to_torch() for n in names}
+    dev = torch.device("cpu") if device is None else torch.device(device)
+    imu = {n: tuple(x.to(dev) for x in rig_data.imus[n].to_torch()) for n in names}
     # 1. gyro spline
     t_r, g_r, _ = imu[ref]
     gyro_cache: dict = {}
@@ -156,14 +170,14 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     diag["gyro_spline"] = d
     diag["timings_s"]["gyro_spline"] = time.perf_counter() - tic
     est = InitialEstimate(spline_b0)
-    est.R_br_bi[ref], est.dt_bi_to_br[ref] = torch.eye(3, dtype=torch.float64), 0.0
-    est.gyro_bias[ref] = torch.zeros(3, dtype=torch.float64)
+    est.R_br_bi[ref], est.dt_bi_to_br[ref] = torch.eye(3, dtype=torch.float64, device=dev), 0.0
+    est.gyro_bias[ref] = torch.zeros(3, dtype=torch.float64, device=dev)
     # 3. cameras (before the further IMUs when the reference gyro bias is estimated from them)
     tic = time.perf_counter()
     diag["camera_rotation"] = {}
     cam_names = sorted(obs)
     for c in cam_names:
-        est.poses[c] = _to_poses(c, obs[c], cameras, cfg)
+        est.poses[c] = _to_poses(c, obs[c], cameras, cfg, dev)
     diag["timings_s"]["pnp"] = time.perf_counter() - tic
     tic = time.perf_counter()
     cam_kw = dict(estimate_time_offset=cfg.optimize_time_offsets, pair_dt_s=cfg.pair_dt_s, max_lag_s=cfg.max_lag_s,
@@ -174,8 +188,8 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     n_pass = 2 if cam_kw["estimate_gyro_bias"] else 1
     g_ref = g_r
     for npass in range(n_pass):
-        info = torch.zeros(3, 3, dtype=torch.float64)
-        ib = torch.zeros(3, dtype=torch.float64)
+        info = torch.zeros(3, 3, dtype=torch.float64, device=dev)
+        ib = torch.zeros(3, dtype=torch.float64, device=dev)
         for c in cam_names:
             with torch.no_grad():
                 kw = dict(cam_kw)
@@ -208,7 +222,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
                                           max_lag_s=cfg.max_lag_s, pad_s=cfg.time_offset_padding_s, ref_t_ns=t_r,
                                           ref_gyro=g_ref, estimate_gyro_bias=cfg.estimate_gyro_bias)
         est.R_br_bi[n], est.dt_bi_to_br[n] = R, float(dt)
-        est.gyro_bias[n] = d.pop("gyro_bias", torch.zeros(3, dtype=torch.float64))
+        est.gyro_bias[n] = d.pop("gyro_bias", torch.zeros(3, dtype=torch.float64, device=dev))
         diag["imu_rotation"][n] = d
         diag["gyro_bias"][n] = est.gyro_bias[n].tolist()
     diag["timings_s"]["imu_rotation"] = time.perf_counter() - tic
@@ -216,7 +230,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     tic = time.perf_counter()
     spline = spline_b0
     if cam_names:
-        m = torch.zeros(3, 3, dtype=torch.float64)
+        m = torch.zeros(3, 3, dtype=torch.float64, device=dev)
         for c in cam_names:
             p = est.poses[c]
             t_s = p.t_ns.double() * 1e-9 + est.dt_cj_to_br[c]
@@ -243,7 +257,7 @@ def initialize(rig_data: RigData, detections_or_poses: Mapping | None = None, co
     sig_a = [rig_data.imus[n].accel_noise_density for n in names]
     # 5. inertial alignment
     tic = time.perf_counter()
-    p_init = {n: torch.zeros(3, dtype=torch.float64) for n in names}
+    p_init = {n: torch.zeros(3, dtype=torch.float64, device=dev) for n in names}
     if len(names) >= 2:
         try:
             ia = InertialAlignment([imu[n][0] for n in names], [est.dt_bi_to_br[n] for n in names],

@@ -122,7 +122,8 @@ class VisualInertialAlignment(nn.Module):
                 step = max(1, int(round(pair_dt_s / med)))
             pairs = make_pairs(t_ns, step, min_pair_dt_s, max_pair_dt_s)
             tau = t_ns.double() * 1e-9 + float(dt_cj_to_br[j])
-            ok = (tau[pairs[:, 0]] >= lo) & (tau[pairs[:, 1]] <= hi) if pairs.numel() else torch.zeros(0, dtype=torch.bool)
+            ok = ((tau[pairs[:, 0]] >= lo) & (tau[pairs[:, 1]] <= hi) if pairs.numel()
+                  else torch.zeros(0, dtype=torch.bool, device=t_ns.device))
             pairs = pairs[ok]
             chain = pairs[:, 0] % step
             pos = pairs[:, 0] // step
@@ -131,8 +132,8 @@ class VisualInertialAlignment(nn.Module):
             a, b = tau[pairs[:, 0]], tau[pairs[:, 1]]
             integ = nn.ModuleList(ImuIntervalIntegrals(ti, di, a, b, quadrature) for ti, di in zip(imu_t_ns, dt_bi_to_br))
             used = torch.unique(pairs.reshape(-1))  # only these poses are evaluated (all inside the window)
-            local = torch.zeros(t_ns.shape[0], dtype=torch.int64)
-            local[used] = torch.arange(used.shape[0])
+            local = torch.zeros(t_ns.shape[0], dtype=torch.int64, device=t_ns.device)
+            local[used] = torch.arange(used.shape[0], device=t_ns.device)
             self.cams.append({"step": step, "pairs": pairs, "local_pairs": local[pairs], "chain": chain + chain_offset,
                               "pos": pos, "tau_used": tau[used], "dt": b - a, "num_poses": int(t_ns.shape[0])})
             self.add_module(f"integrals_{j}", integ)

@@ -246,15 +246,15 @@ def estimate_to_result(est, rig: RigData, cameras: dict) -> CalibrationResult:
     ref = rig.reference_imu
     ex, imus, cams = {}, {}, {}
     for n, s in rig.imus.items():
-        ex[n] = Extrinsic(to_numpy(est.R_br_bi.get(n, torch.eye(3))), to_numpy(est.p_br_bi.get(n, torch.zeros(3))),
+        ex[n] = Extrinsic(to_numpy(est.R_br_bi.get(n, np.eye(3))), to_numpy(est.p_br_bi.get(n, np.zeros(3))),
                           float(est.dt_bi_to_br.get(n, 0.0)))
-        imus[n] = ImuCalibration(gyro_bias=to_numpy(est.gyro_bias.get(n, torch.zeros(3))),
-                                 accel_bias=to_numpy(est.accel_bias.get(n, torch.zeros(3))),
+        imus[n] = ImuCalibration(gyro_bias=to_numpy(est.gyro_bias.get(n, np.zeros(3))),
+                                 accel_bias=to_numpy(est.accel_bias.get(n, np.zeros(3))),
                                  gyro_noise_density=s.gyro_noise_density, accel_noise_density=s.accel_noise_density,
                                  gyro_random_walk=s.gyro_random_walk, accel_random_walk=s.accel_random_walk,
                                  rate_hz=s.rate_hz)
     for c in rig.detections:
-        ex[c] = Extrinsic(to_numpy(est.R_br_cj[c]), to_numpy(est.p_br_cj.get(c, torch.zeros(3))), float(est.dt_cj_to_br[c]))
+        ex[c] = Extrinsic(to_numpy(est.R_br_cj[c]), to_numpy(est.p_br_cj.get(c, np.zeros(3))), float(est.dt_cj_to_br[c]))
         if cameras.get(c) is not None:
             cams[c] = camera_calibration(cameras[c])
     g = None if est.gravity_w is None else to_numpy(est.gravity_w)
@@ -294,12 +294,13 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections; ``poses``: PnP board
     poses (align.CameraPoses) already computed for some cameras, used instead of their detections.
 
-    ``device`` is checked (a ConfigError for CUDA without a GPU) but the initialiser itself runs on the CPU:
-    it is a chain of small sequential solves (3x3 to ~100x100 systems, OpenCV PnP per frame) whose kernel
-    launches and host syncs would cost more than they compute on a GPU; its result is numbers (and a spline
-    that :func:`batch_optimize` moves to its device).
+    ``device`` (None: CPU; a ConfigError for CUDA without a GPU): where the gyro spline fit, the alignments and
+    the PnP pose refinement run (the cross-correlations and OpenCV's PnP stay on the host). The initialiser is
+    a chain of small sequential solves (3x3 to ~100x100 systems), so a GPU gains little here
+    (``scripts/bench_device.py`` prints both); the result is numbers, the estimate (spline, poses) lives on the
+    device, where :func:`batch_optimize` uses it.
     """
-    resolve_device(device, "initialize: device")
+    dev = resolve_device(device, "initialize: device")
     cfg = cfg or CameraImuConfig()
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
@@ -307,7 +308,7 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, optimize_time_offsets=cfg.optimize_time_offsets,
                       time_offset_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
-    est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras)
+    est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras, device=dev)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
         result.diagnostics = {"knot_spacing": choice, **(result.diagnostics or {})}

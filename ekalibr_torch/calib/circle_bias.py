@@ -84,11 +84,14 @@ def debias_detections(det: GridDetections, camera, radius: float, poses) -> tupl
     if not ok.any():
         return det, {"corrected": 0, "rms_px": 0.0, "max_px": 0.0}
     g = idx[ok]
-    R_w_c = poses.R_w_c[torch.as_tensor(ok)].to(torch.float64)
-    p_w_c = poses.p_w_c[torch.as_tensor(ok)].to(torch.float64)
+    cdev = camera.intrinsics.device  # computed where the camera model is (the poses may be elsewhere)
+    sel = torch.as_tensor(ok, device=poses.R_w_c.device)
+    R_w_c = poses.R_w_c[sel].to(device=cdev, dtype=torch.float64)
+    p_w_c = poses.p_w_c[sel].to(device=cdev, dtype=torch.float64)
     R_c_w = R_w_c.transpose(-1, -2)
     t_c_w = -(R_c_w @ p_w_c[..., None])[..., 0]
-    off = ellipse_centre_offsets(camera, R_c_w, t_c_w, torch.as_tensor(det.board_points), radius).numpy()
+    off = ellipse_centre_offsets(camera, R_c_w, t_c_w, torch.as_tensor(det.board_points, device=cdev),
+                                 radius).cpu().numpy()
     pixels = det.pixels.copy()
     valid = det.valid[g]
     sub = pixels[g]
