@@ -11,7 +11,8 @@ change what they solve:
   intrinsics  ``calib.intrinsics.calibrate_intrinsics(device=...)`` of camera 0 from the front end's grids: the
               bundle adjustment, the circle-centre correction and the HAC covariance on the device, the OpenCV
               initial guess and PnP on the host
-  init        ``calib.camera_imu.initialize(device=...)``
+  init        ``calib.camera_imu.initialize(device=...)``: gyro spline fit, hand-eye, inertial and visual-inertial
+              alignments and the PnP refinement on the device (cross-correlation and OpenCV PnP on the host)
   batch       ``calib.camera_imu.batch_optimize(device=...)``: residuals, Jacobians and the normal equations on
               the device; the banded Cholesky of the knot block runs in scipy/LAPACK on the host (torch has no
               banded factorisation and a dense one of the knot block is slower for these band widths)

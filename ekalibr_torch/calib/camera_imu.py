@@ -38,7 +38,7 @@ from ekalibr_torch.data.result import CalibrationResult, Extrinsic, ImuCalibrati
 from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
 from ekalibr_torch.calib.unobservable import ObservabilityBounds, batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
-from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
+from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError, UnobservableError
 from ekalibr_torch.optim import (AccelCost, AutoDiffCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization,
                                  PositionCost, Problem, RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar,
                                  VectorVar, VisualProjectionCost, batch_covariance, bias_interpolation,
@@ -723,6 +723,12 @@ def _stage_costs(inp: _BatchInputs, V: BatchState, stage: int) -> tuple[list, di
                                     projector(inp.cameras[c]), b.R, b.p, b.dt,
                                     weight=wsc / sig[f"reprojection {c}"], loss=HuberLoss(cfg.huber_px),
                                     name=f"reprojection {c}")
+        if cost.num_residuals == 0:  # its extrinsic and time offset would be solved from nothing
+            raise UnobservableError(
+                f"batch: camera {c!r} has no board observation inside the spline's time range "
+                f"[{V.so3.t_min_s:.3f}, {V.so3.t_max_s:.3f}) s (of the recording's segments); its "
+                f"extrinsic and time offset are unobservable: drop the camera or record it seeing the board",
+                {"camera": c, "num_observations": int(o.t_ns.shape[0])})
         costs.append(cost)
         groups[cost] = f"reprojection {c}"
     costs += _prior_costs(cfg.priors, V, inp.ref)

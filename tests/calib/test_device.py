@@ -8,9 +8,8 @@ import pytest
 import torch
 
 from ekalibr_torch._device import resolve_device
-from ekalibr_torch.calib.camera_imu import CameraImuConfig, batch_optimize, initialize
+from ekalibr_torch.calib.camera_imu import batch_optimize, initialize
 from ekalibr_torch.errors import ConfigError
-from ekalibr_torch.sim import default_scenario, simulate
 from ekalibr_torch.testing.device import UndevicedFactories
 
 _SOLVER_MODULES = ("ekalibr_torch/optim/", "ekalibr_torch/spline/", "ekalibr_torch/lie/",
@@ -18,14 +17,8 @@ _SOLVER_MODULES = ("ekalibr_torch/optim/", "ekalibr_torch/spline/", "ekalibr_tor
 
 
 @pytest.fixture(scope="module")
-def small():
-    sc = default_scenario(4.0)
-    sc.detection_noise_px = 0.2
-    res = simulate(sc, seed=3, render=False)
-    cams = {n: c.model for n, c in res.truth.cameras.items()}
-    cfg = CameraImuConfig(batch_stages=1, camera_sigma_px=0.2, circle_radius_m=sc.board.spacing / sc.board.radius_rate,
-                          max_iterations=2)
-    return res.rig, cams, cfg, initialize(res.rig, cams, cfg)
+def small(small_camera_imu):
+    return small_camera_imu
 
 
 def _moved_explicitly(path: str, line: int) -> bool:
