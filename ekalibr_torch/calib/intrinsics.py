@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib._intrinsics_ba import (BAProblem, BAState, BASummary, bartlett_meat, normal_equations,
                                                 reduced_information, residuals, solve_ba, view_scores)
-from ekalibr_torch._device import resolve_device
 from ekalibr_torch.calib._intrinsics_init import best_of_n_initial_guess, max_normal_angle_deg, pnp_poses
 from ekalibr_torch.data.result import CameraCalibration
 from ekalibr_torch.data import GridDetections
@@ -354,7 +354,7 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
             diag["std_inflation"] = (std / torch.as_tensor(diag["std_white"], dtype=dt, device=dev)).tolist()
         th = st.theta.detach().cpu().numpy()
         camera = cls(det.width, det.height, *th[:4], th[4:], dtype=dt, device=host)
-        std_i, std_d, cov = std[:4].to(host), std[4:].to(host), cov.to(host)
+        std_i, std_d, cov = std[:4].to(host, copy=True), std[4:].to(host, copy=True), cov.to(host)
     else:
         cov = None
         camera = fixed.copy()
