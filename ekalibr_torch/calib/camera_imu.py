@@ -908,6 +908,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     """
     cfg = cfg or CameraImuConfig()
     _check_covariance(cfg)
+    if dtype != torch.float64:  # measured: float32 fails inside the solver (float64 stamps and PnP inputs)
+        raise ConfigError(f"batch_optimize: dtype {dtype} is not supported; the batch runs in float64 only "
+                          "(dtype=float64, the default)")
     say = progress or (lambda m: None)
     est, res0 = init.estimate, init.result
     if est is None or getattr(est, "spline", None) is None:

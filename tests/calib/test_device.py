@@ -67,6 +67,8 @@ def test_unavailable_or_unknown_device_is_a_config_error(small):
     rig, cams, cfg, init = small
     with pytest.raises(ConfigError, match="not a torch device"):
         resolve_device("gpu0")
+    with pytest.raises(ConfigError, match="float64 only"):  # not an index_add_ dtype error from deep inside
+        batch_optimize(rig, cams, init, cfg, dtype=torch.float32)
     if not torch.cuda.is_available():
         with pytest.raises(ConfigError, match="no usable CUDA"):
             batch_optimize(rig, cams, init, cfg, device="cuda")
