@@ -6,8 +6,9 @@ of the textured scene (refinement); the same inputs for both devices. Each stage
 later stages start from the simulator's detections and intrinsics, so that a front-end difference does not
 change what they solve:
 
-  frontend    ``events.extract_grids`` on camera 0 (``FrontEndConfig.device``: the batched circle/ellipse fits;
-              SAE, normal flow and clustering are numba kernels on the host)
+  frontend    ``events.extract_grids`` on camera 0 (``FrontEndConfig.device``: on the CPU the circle/ellipse fits
+              are compiled per-circle kernels, on CUDA the batched torch solver; SAE, normal flow and clustering
+              are compiled kernels on the host either way)
   intrinsics  ``calib.intrinsics.calibrate_intrinsics(device=...)`` of camera 0 from the front end's grids: the
               bundle adjustment, the circle-centre correction and the HAC covariance on the device, the OpenCV
               initial guess and PnP on the host
