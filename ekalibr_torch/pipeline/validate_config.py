@@ -6,7 +6,7 @@
       to a yaml file is known without touching this module; a key whose default is null or ``{}`` is an open
       mapping (``data.topics``, ``data.imu_noise``, ``stages.frontend``, ...) and takes any sub-key;
     * values of the wrong type (``data.duration_s=abc``: a number expected because the default is one);
-    * values out of range (durations > 0 or >= 0, iteration counts >= 1, ``dtype`` float32/float64, ...);
+    * values out of range (durations > 0 or >= 0, iteration counts >= 1, ``dtype`` float64, ...);
     * paths that do not exist (``data.path``, ``resume_from``, a relative ``data.scenario``).
 Windows inside the recording are checked by the readers / ``RigData.window`` (they know the span).
 
@@ -31,8 +31,8 @@ CONFIG_DIR = _config_dir()
 _GROUPS = ("data", "stages", "output")
 #: the pipeline's stages, in order (pipeline.runner)
 STAGES = ("frontend", "intrinsics", "init", "batch")
-#: dtypes the calibration maths runs in
-DTYPES = ("float32", "float64")
+#: dtypes the calibration maths runs in (the batch is float64 only: float32 failed inside its solver)
+DTYPES = ("float64",)
 
 
 def _load_yaml(path: Path) -> dict:
