@@ -11,7 +11,7 @@ defaults:
 
 seed: 0                    # seed of the simulator and of every random draw
 device: cpu            # cpu | cuda
-dtype: float64             # precision of the calibration maths: float64 (the batch refuses float32)
+dtype: float64             # precision of the calibration maths (float64 only: the batch has no float32 path)
 resume_from: null      # a previous run directory: skipped stages load their result from it
 print_table: true      # print the parameter table (with errors vs truth when known) at the end
 quiet: false           # true: nothing on the console but errors (app.log in the run dir keeps everything)
