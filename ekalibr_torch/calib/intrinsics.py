@@ -357,7 +357,7 @@ def calibrate_intrinsics(detections: GridDetections, model: str = "pinhole-radta
         std_i, std_d, cov = std[:4].to(host, copy=True), std[4:].to(host, copy=True), cov.to(host)
     else:
         cov = None
-        camera = fixed.copy()
+        camera = fixed.copy().to(host)
         std_i = torch.zeros(4, dtype=dt, device=host)
         std_d = torch.zeros(cls.NUM_DIST, dtype=dt, device=host)
 
