@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ekalibr_torch._jit import njit
+from ekalibr_torch.errors import InvalidValueError
 
 
 @dataclass
@@ -231,6 +232,13 @@ def normal_flows_at_seeds(T: np.ndarray, active: np.ndarray, seeds: np.ndarray, 
     (``ransac_uniforms``); the accepted flows. Planes are fitted in window offsets and trigger-relative seconds:
     the gradient is the one in image coordinates and the 3x3 normal equations are well conditioned uncentred."""
     n_win = (2 * win + 1) ** 2
+    h, w = T.shape
+    if seeds.shape[0] and (seeds.min() < win or seeds[:, 0].max() >= w - win or seeds[:, 1].max() >= h - win):
+        raise InvalidValueError(f"normal_flows_at_seeds: seeds must lie >= {win} px from the border of the {w}x{h} "
+                                "surface (select_seeds)")
+    if uniforms.ndim != 3 or uniforms.shape[1:] != (seeds.shape[0], uniforms_per_seed(win)):
+        raise InvalidValueError(f"normal_flows_at_seeds: uniforms must be (iterations, {seeds.shape[0]}, "
+                                f"{uniforms_per_seed(win)}) (ransac_uniforms), got {uniforms.shape}")
     if n_win <= _TABLE_MAX_WIN_PIXELS:
         tri, n_tri = _triples(n_win)
     else:
