@@ -17,8 +17,8 @@ Prints events/s and CPU per 20 ms window, then one JSON line:
   velocity), wrong_grids (observations with a point more than 0.3 grid pitch from its true centre),
   edge_offset_px (the front end's estimate), threads (FrontEndConfig.threads, resolved), warmup_s (the first
   call, on 0.2 s of events: includes compiling the numba kernels when their cache is cold), and for the
-  simulator the intrinsics calibrated from the extracted grids (ekalibr_torch.calib.intrinsics.calibrate_intrinsics) against the truth: fx_err_pct, fy_err_pct,
-  cx_err_px, cy_err_px (absolute errors; issue 6 acceptance on the 30 s scenario: 0.3 %, 1 px).
+  simulator the intrinsics calibrated from the extracted grids (ekalibr_torch.calib.intrinsics
+  .calibrate_intrinsics) against the truth: fx_err_pct, fy_err_pct, cx_err_px, cy_err_px (absolute errors; issue 6 acceptance on the 30 s scenario: 0.3 %, 1 px).
 
 Usage: python scripts/bench_frontend.py [--duration 30] [--source auto|sim|synthetic] [--seed 1]
                                        [--sim-angular-rate R] [--min-speed 100] [--cache DIR] [--ratio 0.6]

@@ -35,7 +35,7 @@ from ekalibr_torch.events._fit import fit_circles_grouped, fit_ellipses_grouped,
 from ekalibr_torch.events._grid import drop_overlapping, find_grid_in_points, match_to_prediction
 from ekalibr_torch.events._normal_flow import (normal_flows_at_seeds, ransac_uniforms_at, select_seeds,
                                               uniforms_per_seed)
-from ekalibr_torch.events._sae import (SurfaceOfActiveEvents, decayed_surface, refractory_mask, stack_time_surfaces,
+from ekalibr_torch.events._sae import (RefractoryFilter, SurfaceOfActiveEvents, decayed_surface, stack_time_surfaces,
                                       trigger_indices)
 from ekalibr_torch.events._tracking import track_incomplete
 
@@ -139,15 +139,17 @@ def extract_grids(events: EventStream, board: CalibrationBoard, config: FrontEnd
         diag.messages.append(f"{events.name}: the event stream is empty; no extraction window")
         return _empty_detections(events, board), diag
     with _timed(diag.timings_s, "sae"):
-        acc, trig = _accepted_events_and_triggers(events, config, diag)
+        refractory, trig = _refractory_and_triggers(events, config, diag)
     G = trig.shape[0]
     if G == 0:
+        refractory.mask(events.x, events.y, events.t_ns, events.polarity)
+        diag.num_accepted_events = refractory.num_accepted
         diag.messages.append(
             f"{events.name}: the stream spans {(events.t_ns[-1] - events.t_ns[0]) * 1e-9:.3f} s, shorter than the "
             f"start delay {config.start_delay_s} s; no extraction window")
         return _empty_detections(events, board), diag
     img_pos: dict[int, int] = {}  # window index -> position in diag.images
-    ps = _pair_events_of_windows(events, acc, trig, config, diag, img_pos, progress)
+    ps = _pair_events_of_windows(events, refractory, trig, config, diag, img_pos, progress)
     with _timed(diag.timings_s, "circle_fit"):
         circ = _fit_pair_circles(ps, config)
     with _timed(diag.timings_s, "grid"):
@@ -180,13 +182,11 @@ def _timed(timings: dict[str, float], stage: str):
         timings[stage] += time.perf_counter() - tic
 
 
-def _accepted_events_and_triggers(events: EventStream, config: FrontEndConfig, diag: FrontEndDiagnostics
-                                  ) -> tuple[np.ndarray, np.ndarray]:
-    """SAE refractory mask (N,) bool and trigger event indices (G,) (pipeline.md §2.1-2.2); sets the
-    per-window diagnostics arrays."""
-    W = int(events.width)
-    acc = refractory_mask(events.x, events.y, events.t_ns, events.polarity, W, int(round(config.refractory_s * 1e9)))
-    diag.num_accepted_events = int(acc.sum())
+def _refractory_and_triggers(events: EventStream, config: FrontEndConfig, diag: FrontEndDiagnostics
+                             ) -> tuple[RefractoryFilter, np.ndarray]:
+    """The SAE refractory rule's state (applied while the windows' events are inserted) and the trigger event
+    indices (G,) (pipeline.md §2.1-2.2); sets the per-window diagnostics arrays."""
+    refractory = RefractoryFilter(int(events.width), int(events.height), int(round(config.refractory_s * 1e9)))
     trig = trigger_indices(events.t_ns, int(round(config.start_delay_s * 1e9)), config.decay_ns)
     G = trig.shape[0]
     diag.window_t_ns = events.t_ns[trig].copy()
@@ -195,7 +195,7 @@ def _accepted_events_and_triggers(events: EventStream, config: FrontEndConfig, d
     diag.num_pairs = np.zeros(G, np.int64)
     diag.num_circles = np.zeros(G, np.int64)
     diag.window_status = np.full(G, WindowStatus.NO_GRID, np.int8)
-    return acc, trig
+    return refractory, trig
 
 
 def _tile_period(height: int, config: FrontEndConfig) -> int:
@@ -207,14 +207,15 @@ def _tile_period(height: int, config: FrontEndConfig) -> int:
     return -(-(height + gap) // step) * step
 
 
-def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarray, config: FrontEndConfig,
-                            diag: FrontEndDiagnostics, img_pos: dict[int, int], progress) -> _PairSet:
+def _pair_events_of_windows(events: EventStream, refractory: RefractoryFilter, trig: np.ndarray,
+                            config: FrontEndConfig, diag: FrontEndDiagnostics, img_pos: dict[int, int],
+                            progress) -> _PairSet:
     """SAE -> normal flows -> clusters -> pairs -> pair events of every window (pipeline.md §2.2-2.6).
 
     Windows are processed in batches of ``window_batch``: their time surfaces (relative to their own trigger
     times) are stacked every ``_tile_period`` rows (blank rows between), so that normal flows, clustering and
     pair events run once per batch instead of once per window; pairing stays per window. Window k adds the
-    accepted events in (trigger k-1, trigger k].
+    events in (trigger k-1, trigger k] that the refractory rule accepts (applied while inserting them).
 
     The SAE updates (sequential) run here in batch order; the rest of a batch (``_batch_pairs``: compiled nogil
     kernels, OpenCV) runs on ``threads`` worker threads. A batch's RANSAC draws are the seeded generator's
@@ -258,8 +259,8 @@ def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarr
             with _timed(timings, "sae"):
                 # the whole surfaces only for the images; the kernels read them at active pixels only
                 T_all, pol_all, act_all = stack_time_surfaces(sae, events.x, events.y, events.t_ns, events.polarity,
-                                                              acc, e0, ends[k0:ks.stop], t_trig[k0:ks.stop], period,
-                                                              config.decay_ns, full=bool(keep_js))
+                                                              refractory, e0, ends[k0:ks.stop], t_trig[k0:ks.stop],
+                                                              period, config.decay_ns, full=bool(keep_js))
                 e0 = int(ends[ks.stop - 1])
             args = (T_all, pol_all, act_all, draws, k0 // nb, ks, t_trig[k0:ks.stop], keep_js, period, H, W, config)
             if pool is None:
@@ -270,6 +271,9 @@ def _pair_events_of_windows(events: EventStream, acc: np.ndarray, trig: np.ndarr
                 collect(pending.popleft().result())
         while pending:
             collect(pending.popleft().result())
+        with _timed(timings, "sae"):  # the events after the last trigger, for the accepted-event count
+            refractory.mask(events.x[e0:], events.y[e0:], events.t_ns[e0:], events.polarity[e0:])
+            diag.num_accepted_events = refractory.num_accepted
     finally:
         if pool is not None:
             draws.abort()  # a batch waiting for a failed or cancelled earlier one gives up

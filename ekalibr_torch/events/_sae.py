@@ -9,8 +9,9 @@ times (not accepted ones), the decision for an event depends only on the previou
 * previous event of the opposite polarity -> accept (it is the most recent of the two polarities);
 * previous event of the same polarity at t_prev -> accept iff t - t_prev > refractory.
 
-(a sort-based vectorised form used that; the compiled per-event loop is simpler and ~10x faster). eKalibr initialises the
-maps to 0 (so events in the first 10 ms of a bag would be refused); we start from -inf, the intended behaviour.
+(a sort-based vectorised form used that; the compiled per-event loop, ``RefractoryFilter``, is simpler and ~10x
+faster, and the front end applies it while inserting the events into the SAE). eKalibr initialises the maps to 0
+(so events in the first 10 ms of a bag would be refused); we start from -inf, the intended behaviour.
 """
 from __future__ import annotations
 
@@ -41,26 +42,48 @@ def refractory_mask(x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np
     n = t_ns.shape[0]
     if n == 0:
         return np.zeros(0, bool)
-    npix = (int(y.max()) + 1) * int(width)
-    return _refractory_kernel(np.ascontiguousarray(x), np.ascontiguousarray(y), np.ascontiguousarray(t_ns, np.int64),
-                              np.ascontiguousarray(polarity, np.bool_), int(width), npix, int(refractory_ns))
+    rf = RefractoryFilter(int(width), int(y.max()) + 1, refractory_ns)
+    return rf.mask(x, y, t_ns, polarity)
+
+
+class RefractoryFilter:
+    """The refractory rule's state (eKalibr's per-pixel saeLatest maps of raw event times), for applying the rule
+    to a stream in pieces: ``mask`` on consecutive blocks, or inside ``stack_time_surfaces`` while inserting."""
+
+    def __init__(self, width: int, height: int, refractory_ns: int):
+        self.width, self.refractory_ns = int(width), int(refractory_ns)
+        # latest[2 pix + p]: both polarities of a pixel share a cache line
+        self.latest = np.full(2 * int(width) * int(height), NO_EVENT, np.int64)
+        self.num_accepted = 0
+
+    def mask(self, x: np.ndarray, y: np.ndarray, t_ns: np.ndarray, polarity: np.ndarray) -> np.ndarray:
+        """(N,) bool accepted, for the next N events of the stream (time-sorted after the previous ones)."""
+        acc = np.empty(t_ns.shape[0], np.bool_)
+        self.num_accepted += _refractory_kernel(
+            np.ascontiguousarray(x), np.ascontiguousarray(y), np.ascontiguousarray(t_ns, np.int64),
+            np.ascontiguousarray(polarity, np.bool_), self.width, self.latest, self.refractory_ns, acc)
+        return acc
 
 
 @njit
-def _refractory_kernel(x, y, t, pol, width, npix, refractory_ns):
-    """The rule event by event; ``latest[2 pix + p]`` is eKalibr's saeLatest[p] (raw event times), interleaved
-    so that both polarities of a pixel share a cache line."""
-    n = t.shape[0]
-    acc = np.empty(n, np.bool_)
-    latest = np.full(2 * npix, NO_EVENT, np.int64)
-    for i in range(n):
-        p = 1 if pol[i] else 0
-        k = 2 * (np.int64(y[i]) * width + np.int64(x[i]))
-        lp = latest[k + p]
-        lq = latest[k + 1 - p]
-        acc[i] = lp == NO_EVENT or t[i] - lp > refractory_ns or lq > lp
-        latest[k + p] = t[i]
-    return acc
+def _refractory_step(latest, k, p, t, refractory_ns):
+    """The rule for one event at ``latest`` index k (2 pix) and polarity p: accepted?; records its time."""
+    lp = latest[k + p]
+    lq = latest[k + 1 - p]
+    latest[k + p] = t
+    return lp == NO_EVENT or t - lp > refractory_ns or lq > lp
+
+
+@njit
+def _refractory_kernel(x, y, t, pol, width, latest, refractory_ns, acc):
+    """The rule event by event into ``acc``; returns the number accepted."""
+    n_acc = 0
+    for i in range(t.shape[0]):
+        a = _refractory_step(latest, 2 * (np.int64(y[i]) * width + np.int64(x[i])), 1 if pol[i] else 0, t[i],
+                             refractory_ns)
+        acc[i] = a
+        n_acc += a
+    return n_acc
 
 
 def refractory_mask_reference(x, y, t_ns, polarity, width, height, refractory_ns) -> np.ndarray:
@@ -117,11 +140,13 @@ class SurfaceOfActiveEvents:
 
 
 def stack_time_surfaces(sae: SurfaceOfActiveEvents, x: np.ndarray, y: np.ndarray, t_ns: np.ndarray,
-                        polarity: np.ndarray, accepted: np.ndarray, e0: int, ends: np.ndarray, t_now_ns: np.ndarray,
+                        polarity: np.ndarray, accepted, e0: int, ends: np.ndarray, t_now_ns: np.ndarray,
                         period: int, decay_ns: int, full: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Insert the windows' accepted events into ``sae`` and stack their trigger-relative time surfaces.
 
-    Window j adds the events ``e0 <= i < ends[j]`` (event indices of the whole stream) with ``accepted[i]``, then
+    Window j adds the events ``e0 <= i < ends[j]`` (event indices of the whole stream) that ``accepted`` accepts:
+    a (N,) bool mask (``refractory_mask``), or a ``RefractoryFilter`` that applies the rule while inserting
+    (one pass over the events instead of two; it must have seen exactly the events before ``e0``). Then
     its surface T - t_now_ns[j] fills rows [j period, j period + H) (``NO_EVENT`` where no event, and in the
     rows between images). ``full=False``: T and polarity are written at the active pixels only (undefined
     elsewhere: what normal flows and clustering read), a third of the memory traffic.
@@ -134,20 +159,32 @@ def stack_time_surfaces(sae: SurfaceOfActiveEvents, x: np.ndarray, y: np.ndarray
     T = np.empty((nk * period, sae.width), np.int64)
     pol = np.empty((nk * period, sae.width), np.bool_)
     act = np.empty((nk * period, sae.width), np.bool_)
-    _stack_kernel(sae.sae, x, y, t_ns, polarity, accepted, int(e0), np.ascontiguousarray(ends, np.int64),
-                  np.ascontiguousarray(t_now_ns, np.int64), sae.height, sae.width, int(period), int(decay_ns),
-                  bool(full), T, pol, act)
+    inline = isinstance(accepted, RefractoryFilter)
+    acc = np.zeros(0, np.bool_) if inline else accepted
+    latest = accepted.latest if inline else np.zeros(0, np.int64)
+    refr = accepted.refractory_ns if inline else 0
+    n_acc = _stack_kernel(sae.sae, x, y, t_ns, polarity, acc, inline, latest, refr, int(e0),
+                          np.ascontiguousarray(ends, np.int64), np.ascontiguousarray(t_now_ns, np.int64), sae.height,
+                          sae.width, int(period), int(decay_ns), bool(full), T, pol, act)
+    if inline:
+        accepted.num_accepted += n_acc
     return T, pol, act
 
 
 @njit
-def _stack_kernel(sae, x, y, t, pol, acc, e0, ends, t_now, H, W, period, decay_ns, full, T_out, pol_out, act_out):
+def _stack_kernel(sae, x, y, t, pol, acc, inline, latest, refractory_ns, e0, ends, t_now, H, W, period, decay_ns, full,
+                  T_out, pol_out, act_out):
     HW = H * W
     i0 = e0
+    n_acc = 0
     for j in range(ends.shape[0]):
         for i in range(i0, ends[j]):
-            if acc[i]:
-                k = (HW if pol[i] else 0) + np.int64(y[i]) * W + np.int64(x[i])
+            pix = np.int64(y[i]) * W + np.int64(x[i])
+            p = 1 if pol[i] else 0
+            a = _refractory_step(latest, 2 * pix, p, t[i], refractory_ns) if inline else acc[i]
+            if a:
+                n_acc += 1
+                k = p * HW + pix
                 if t[i] > sae.flat[k]:
                     sae.flat[k] = t[i]
         i0 = ends[j]
@@ -169,6 +206,7 @@ def _stack_kernel(sae, x, y, t, pol, acc, e0, ends, t_now, H, W, period, decay_n
                     if full:
                         T_out[row, c] = NO_EVENT
                         pol_out[row, c] = False
+    return n_acc
 
 
 def decayed_surface(T: np.ndarray, t_now_ns: int, decay_s: float) -> np.ndarray:

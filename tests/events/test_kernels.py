@@ -10,8 +10,8 @@ from ekalibr_torch.events._clusters import Clusters, cluster_flows, gather_pair_
 from ekalibr_torch.events._frontend import _tile_period
 from ekalibr_torch.events._normal_flow import (active_mask, estimate_normal_flows, ransac_uniforms, ransac_uniforms_at,
                                               select_seeds)
-from ekalibr_torch.events._sae import (NO_EVENT, SurfaceOfActiveEvents, refractory_mask, stack_time_surfaces,
-                                       trigger_indices)
+from ekalibr_torch.events._sae import (NO_EVENT, RefractoryFilter, SurfaceOfActiveEvents, refractory_mask,
+                                       stack_time_surfaces, trigger_indices)
 from ekalibr_torch.sim import generate_sequence
 
 
@@ -52,6 +52,30 @@ def test_stacked_surfaces_match_the_sae(stream):
         np.testing.assert_array_equal(pol[j * period:j * period + H], pk)
         np.testing.assert_array_equal(act[j * period:j * period + H], active_mask(Tk, t_now, config.decay_ns))
         assert (T[j * period + H:(j + 1) * period] == NO_EVENT).all() and not act[j * period + H:(j + 1) * period].any()
+
+
+def test_refractory_rule_inside_the_stacking(stream):
+    """A RefractoryFilter applying the rule while the windows are stacked (in pieces) gives the surfaces of the
+    precomputed mask, and the same accepted-event count."""
+    ev, config = stream.events, FrontEndConfig()
+    refr = int(round(config.refractory_s * 1e9))
+    acc = refractory_mask(ev.x, ev.y, ev.t_ns, ev.polarity, ev.width, refr)
+    trig = trigger_indices(ev.t_ns, int(round(config.start_delay_s * 1e9)), config.decay_ns)
+    period = _tile_period(ev.height, config)
+    sae_a, sae_b = SurfaceOfActiveEvents(ev.width, ev.height), SurfaceOfActiveEvents(ev.width, ev.height)
+    rf = RefractoryFilter(ev.width, ev.height, refr)
+    e0 = 0
+    for ks in (slice(0, 3), slice(3, 4), slice(4, 9)):
+        a = stack_time_surfaces(sae_a, ev.x, ev.y, ev.t_ns, ev.polarity, acc, e0, trig[ks] + 1, ev.t_ns[trig[ks]],
+                                period, config.decay_ns)
+        b = stack_time_surfaces(sae_b, ev.x, ev.y, ev.t_ns, ev.polarity, rf, e0, trig[ks] + 1, ev.t_ns[trig[ks]],
+                                period, config.decay_ns)
+        for u, v in zip(a, b):
+            np.testing.assert_array_equal(u, v)
+        e0 = int(trig[ks][-1]) + 1
+    tail = rf.mask(ev.x[e0:], ev.y[e0:], ev.t_ns[e0:], ev.polarity[e0:])
+    np.testing.assert_array_equal(tail, acc[e0:])
+    assert rf.num_accepted == int(acc.sum())
 
 
 @pytest.mark.parametrize("win,tiled", [(1, False), (1, True), (2, False), (2, True)])
