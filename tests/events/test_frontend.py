@@ -208,7 +208,8 @@ def test_chessboard_refused_and_config_checked():
     for bad in (dict(decay_s=0.0), dict(ransac_inlier_ratio_thd=1.0), dict(cluster_dilate_size=0),
                 dict(circle_cluster_pair_dir_thd_deg=95.0), dict(min_radius_px=600.0), dict(ellipse_model="conic"),
                 dict(edge_offset_px=float("nan")), dict(ellipse_huber_px=0.0), dict(window_batch=0),
-                dict(edge_offset_circles=0), dict(keep_images_every=0), dict(keep_images_every=2.5)):
+                dict(edge_offset_circles=0), dict(keep_images_every=0), dict(keep_images_every=2.5), dict(threads=0),
+                dict(threads=1.5)):
         with pytest.raises(ConfigError):
             FrontEndConfig(**bad)
 
