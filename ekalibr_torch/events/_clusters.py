@@ -151,13 +151,19 @@ def _cluster_kernel(wx, wy, inl, nf, lab0, lab1, masks, y0, x0, n0, n1, min_area
     ch, cw = masks.shape[1], masks.shape[2]
     ncls = n0 + n1
     # class of an inlier pixel: its component in the mask of its own polarity (polarity-0 classes first)
+    # area: distinct inlier pixels per class, visited through the flows' windows (not the whole crop: ~8x fewer
+    # pixels); a counted pixel is marked 2 in its mask (masks are nonzero-tested from here on)
     area = np.zeros(ncls, np.int64)
-    for yy in range(ch):
-        for xx in range(cw):
-            if masks[1, yy, xx]:
-                area[lab1[yy, xx] - 1 + n0] += 1
-            elif masks[0, yy, xx]:
-                area[lab0[yy, xx] - 1] += 1
+    for s in range(S):
+        for i in range(n):
+            if inl[s, i]:
+                yy, xx = wy[s, i] - y0, wx[s, i] - x0
+                if masks[1, yy, xx] == 1:
+                    area[lab1[yy, xx] - 1 + n0] += 1
+                    masks[1, yy, xx] = 2
+                elif masks[0, yy, xx] == 1:
+                    area[lab0[yy, xx] - 1] += 1
+                    masks[0, yy, xx] = 2
     raw = np.full(S, -1, np.int64)
     used = np.zeros(ncls, np.bool_)
     for s in range(S):
