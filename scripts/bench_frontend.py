@@ -171,7 +171,7 @@ def main() -> None:
     n_win = max(diag.num_windows, 1)
     print(f"front end: {wall:.2f} s wall, {cpu:.2f} s CPU -> {len(events) / wall:,.0f} events/s, "
           f"{wall / n_win * 1e3:.1f} ms wall ({cpu / n_win * 1e3:.1f} ms CPU) per 20 ms window")
-    print("  per stage (s, wall): " + ", ".join(f"{k} {v:.3f}" for k, v in diag.timings_s.items()))
+    print("  per stage (s, wall; normal_flow and clusters summed over the worker threads): " + ", ".join(f"{k} {v:.3f}" for k, v in diag.timings_s.items()))
     print(f"  windows {diag.num_windows}: complete {diag.num_complete} (prior {diag.num_grids_from_prior}), "
           f"tracked {diag.num_tracked}, dropped {diag.num_dropped}; edge offset {diag.edge_offset_px} px")
     for m in diag.messages:

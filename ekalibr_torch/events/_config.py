@@ -224,7 +224,8 @@ class FrontEndDiagnostics:
         edge_offset_px: the edge offset used by the radial ellipse refinement (estimated or configured); None
             when no ellipse was refined.
         messages: human-readable warnings (empty stream, no board found, wrong board size suspected, ...).
-        timings_s: seconds spent per stage.
+        timings_s: wall seconds per stage; normal_flow and clusters run on the worker threads: their seconds are
+            summed over the threads (more than the wall time they took when threads > 1).
         images: intermediate results of every ``keep_images_every``-th window (``WindowImages.window`` is
             the window index) when ``keep_images`` was set, else None.
     """
