@@ -18,7 +18,8 @@ Prints events/s and CPU per 20 ms window, then one JSON line:
   edge_offset_px (the front end's estimate), threads (FrontEndConfig.threads, resolved), warmup_s (the first
   call, on 0.2 s of events: includes compiling the numba kernels when their cache is cold), and for the
   simulator the intrinsics calibrated from the extracted grids (ekalibr_torch.calib.intrinsics
-  .calibrate_intrinsics) against the truth: fx_err_pct, fy_err_pct, cx_err_px, cy_err_px (absolute errors; issue 6 acceptance on the 30 s scenario: 0.3 %, 1 px).
+  .calibrate_intrinsics) against the truth: fx_err_pct, fy_err_pct, cx_err_px, cy_err_px (absolute errors;
+  issue 6 acceptance on the 30 s scenario: 0.3 %, 1 px).
 
 Usage: python scripts/bench_frontend.py [--duration 30] [--source auto|sim|synthetic] [--seed 1]
                                        [--sim-angular-rate R] [--min-speed 100] [--cache DIR] [--ratio 0.6]
@@ -171,7 +172,8 @@ def main() -> None:
     n_win = max(diag.num_windows, 1)
     print(f"front end: {wall:.2f} s wall, {cpu:.2f} s CPU -> {len(events) / wall:,.0f} events/s, "
           f"{wall / n_win * 1e3:.1f} ms wall ({cpu / n_win * 1e3:.1f} ms CPU) per 20 ms window")
-    print("  per stage (s, wall; normal_flow and clusters summed over the worker threads): " + ", ".join(f"{k} {v:.3f}" for k, v in diag.timings_s.items()))
+    print("  per stage (s, wall; normal_flow and clusters summed over the worker threads): "
+          + ", ".join(f"{k} {v:.3f}" for k, v in diag.timings_s.items()))
     print(f"  windows {diag.num_windows}: complete {diag.num_complete} (prior {diag.num_grids_from_prior}), "
           f"tracked {diag.num_tracked}, dropped {diag.num_dropped}; edge offset {diag.edge_offset_px} px")
     for m in diag.messages:
