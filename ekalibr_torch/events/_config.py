@@ -79,8 +79,9 @@ class FrontEndConfig:
             (e.g. "cuda"): in the batched torch solver on that device.
         threads: worker threads of the compiled stages: window batches (normal flows, clusters, pairs: kernels that
             release the GIL) and the circle and ellipse fits (split over threads). None (default): the cores
-            available to the process (``ekalibr_torch._threads``). Results do not depend on it (the sequential
-            parts and the RANSAC draws run in batch order on the calling thread; each fit is independent).
+            available to the process (``ekalibr_torch._threads``). Results do not depend on it (the SAE updates run
+            in batch order on the calling thread, each batch's RANSAC draws come from its offset in the seeded
+            stream, each fit is independent).
             Callers running several front ends at once (one per camera) should divide the cores between them.
     """
 

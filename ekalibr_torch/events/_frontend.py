@@ -9,9 +9,9 @@ refinement of every grid circle -> ``GridDetections`` with centre, centre veloci
 
 Windows go through normal flows, clustering and pair events in batches of ``window_batch`` (their time surfaces
 stacked in one image); pairing runs per window. Those per-event and per-pixel loops are compiled (numba, nogil)
-and the batches run on ``FrontEndConfig.threads`` worker threads; the sequential parts (refractory rule, SAE
-updates, seed selection, RANSAC draws) run in batch order on the calling thread, so results do not depend on
-the thread count. The ellipse refinement models the edge offset between the
+and the batches run on ``FrontEndConfig.threads`` worker threads; only the SAE updates (with the refractory
+rule) run on the calling thread, in batch order, and each batch draws its RANSAC numbers at its offset in the
+seeded stream, so results do not depend on the thread count. The ellipse refinement models the edge offset between the
 leading and trailing arcs of a moving disc (``ekalibr_torch.events._fit``), estimated once per stream.
 """
 from __future__ import annotations

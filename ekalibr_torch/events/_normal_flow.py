@@ -17,8 +17,9 @@ deviation from eKalibr in this module. For eKalibr's 3x3 windows the passes run 
 Speed: several windows are processed at once by stacking their (trigger-relative) time surfaces in one image
 (``tile_period``). Seed selection and the per-seed RANSAC + least-squares refit are compiled loops
 (``ekalibr_torch._jit``, nogil: the front end runs window batches on threads); RANSAC draws its minimal samples
-(3x3 windows) from a table of the valid triples of each validity pattern, with uniforms drawn by the caller's
-generator in one call (so that the draws do not depend on which thread runs the batch).
+(3x3 windows) from a table of the valid triples of each validity pattern, with uniforms drawn beforehand
+(``ransac_uniforms``; ``ransac_uniforms_at`` jumps the seeded generator to a batch's offset, so that batches can
+draw on any thread and get the numbers of one generator drawing batch after batch).
 """
 from __future__ import annotations
 
