@@ -9,7 +9,7 @@ g = (-A, -B) s/px and the normal flow nf = g / |g|^2 px/s.
 Seed selection. eKalibr scans pixels in raster order and makes an eligible pixel (active, with enough active
 neighbours, off the border) a seed unless a seed already lies within +-(2 ws - 1). That greedy scan is
 sequential; here the same *kind* of set (a maximal set of eligible pixels with Chebyshev spacing
-> neighbour distance) is built in (nd + 1)^2 vectorised passes, one per lattice parity class
+> neighbour distance) is built in (nd + 1)^2 passes, one per lattice parity class
 (pixels of one class are nd + 1 apart, so they never suppress each other). The seeds differ from the raster
 scan's in position (by at most a pixel) but have the same spacing and coverage; this is the one deliberate
 deviation from eKalibr in this module. For eKalibr's 3x3 windows the passes run on the four parity sub-lattices.
