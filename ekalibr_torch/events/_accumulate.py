@@ -256,14 +256,23 @@ def pattern_image(edges: np.ndarray, cfg: AccumulateConfig) -> np.ndarray | None
     ok = length >= int(cfg.min_boundary_px)
     ia, ib, w = key[ok] // (m + 1), key[ok] % (m + 1), length[ok]
     colour = _two_colour(m, ia, ib, w)
-    dark = colour[nearest] == 0
-    d_dark = cv2.distanceTransform((~dark).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    d_light = cv2.distanceTransform(dark.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    # signed distance to the dark/light boundary (+-0.5 px at the pixels next to it): the 0.5 level of the
-    # ramp is the boundary, with sub-pixel placement after a slight blur
-    sd = np.where(dark, -(d_light - 0.5), d_dark - 0.5).astype(np.float32)
+    # The dark/light boundary is the ridge's midline: the locus equidistant from the dark and the light
+    # regions' pixels (the ridge pixels themselves excluded). Distances to the regions, not to the
+    # ridge-pixel labels: giving every ridge pixel to one region rounds the boundary to whole pixels, with
+    # the distance transform's raster-order ties always going to the same side (measured: a 0.08, 0.18 px
+    # shift in x, y of every disc centre of an ideal edge image, 0.27 px RMS).
+    lab_c = colour[regions]
+    d_dark = _distance_to(regions > 0, lab_c == 0)
+    d_light = _distance_to(regions > 0, lab_c == 1)
+    sd = (0.5 * (d_dark - d_light)).astype(np.float32)  # signed distance to the midline, < 0 on the dark side
     sd = cv2.GaussianBlur(sd, (0, 0), 0.7)
     return np.clip(127.5 + 60.0 * sd, 0, 255).astype(np.uint8)
+
+
+def _distance_to(labelled: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(H, W) float32 exact Euclidean distance of every pixel to the nearest pixel of ``labelled & sel``."""
+    src = (~(labelled & sel)).astype(np.uint8)  # zero pixels are the targets
+    return cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
 
 
 def _nearest_label(regions: np.ndarray):
