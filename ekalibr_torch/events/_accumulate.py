@@ -47,6 +47,7 @@ one direction gives open regions, and its board is not found (the summary says h
 """
 from __future__ import annotations
 
+import heapq
 import math
 from dataclasses import dataclass, field
 
@@ -54,6 +55,7 @@ import cv2
 import numpy as np
 import torch
 
+from ekalibr_torch._jit import njit
 from ekalibr_torch.data import BoardType, CalibrationBoard, EventStream, GridDetections, ImuSamples
 from ekalibr_torch.errors import ConfigError
 from ekalibr_torch.lie.so3 import quat_to_matrix
@@ -256,17 +258,95 @@ def pattern_image(edges: np.ndarray, cfg: AccumulateConfig) -> np.ndarray | None
     ok = length >= int(cfg.min_boundary_px)
     ia, ib, w = key[ok] // (m + 1), key[ok] % (m + 1), length[ok]
     colour = _two_colour(m, ia, ib, w)
-    # The dark/light boundary is the ridge's midline: the locus equidistant from the dark and the light
-    # regions' pixels (the ridge pixels themselves excluded). Distances to the regions, not to the
-    # ridge-pixel labels: giving every ridge pixel to one region rounds the boundary to whole pixels, with
-    # the distance transform's raster-order ties always going to the same side (measured: a 0.08, 0.18 px
-    # shift in x, y of every disc centre of an ideal edge image, 0.27 px RMS).
-    lab_c = colour[regions]
-    d_dark = _distance_to(regions > 0, lab_c == 0)
-    d_light = _distance_to(regions > 0, lab_c == 1)
-    sd = (0.5 * (d_dark - d_light)).astype(np.float32)  # signed distance to the midline, < 0 on the dark side
+    # The dark/light boundary runs along the ridges' crests: a watershed of the edge image from the regions
+    # gives every ridge pixel to the region on its side of the crest, and the pixels next to the boundary
+    # then take their sub-pixel distance to the crest (:func:`_subpixel_crest`). Measured on the simulator
+    # (scripts/bench_accumulate.py, docs/recording.md section 4), against the two simpler boundaries:
+    # * each ridge pixel to its nearest region (distance-transform labels): raster-order ties always go to the
+    #   same side, 0.08, 0.18 px of shift in x, y of every disc centre of an ideal edge image;
+    # * the midline of the thresholded ridge: where two edges are closer than the ridges are wide (outer discs
+    #   next to the paper's edge) the ridges merge and the midline moves outwards by up to 0.4 px: the
+    #   intrinsics come out 1.7 % long in fx (4 % from ideal edges).
+    ws = watershed_crest(edges.astype(np.float32), regions.astype(np.int64))
+    lab_c = colour[ws]
+    d_dark = _distance_to(ws > 0, lab_c == 0)
+    d_light = _distance_to(ws > 0, lab_c == 1)
+    sd = (0.5 * (d_dark - d_light)).astype(np.float32)  # signed distance to the boundary, < 0 on the dark side
+    sd = _subpixel_crest(edges.astype(np.float32), sd)
     sd = cv2.GaussianBlur(sd, (0, 0), 0.7)
     return np.clip(127.5 + 60.0 * sd, 0, 255).astype(np.uint8)
+
+
+def _subpixel_crest(edges: np.ndarray, sd: np.ndarray) -> np.ndarray:
+    """``sd`` (H, W) float32, the signed distance to a pixel-quantised boundary, with the pixels within 1 px of
+    it given their signed distance to the edge image's crest: the vertex of the parabola through the edge
+    image at -1, 0, +1 px along the boundary normal (bilinear samples), where that vertex is a maximum
+    within 1 px."""
+    g = cv2.GaussianBlur(sd, (0, 0), 1.0)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    nrm = np.sqrt(gx * gx + gy * gy)
+    near = (np.abs(sd) <= 1.0) & (nrm > 1e-6)
+    yy, xx = np.nonzero(near)
+    nx, ny = gx[near] / nrm[near], gy[near] / nrm[near]  # unit normal, dark -> light
+
+    def sample(px, py):
+        return cv2.remap(edges, px.astype(np.float32)[None], py.astype(np.float32)[None], cv2.INTER_LINEAR)[0]
+
+    e0 = edges[near]
+    ep, em = sample(xx + nx, yy + ny), sample(xx - nx, yy - ny)
+    den = ep - 2.0 * e0 + em
+    peak = den < 0
+    o = np.full(e0.shape, np.nan, np.float32)
+    o[peak] = -0.5 * (ep[peak] - em[peak]) / den[peak]  # the crest is at p + o n
+    ok = np.abs(o) <= 1.0  # False for nan
+    out = sd.copy()
+    out[yy[ok], xx[ok]] = -o[ok]
+    return out
+
+
+@njit
+def watershed_crest(elevation: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """Labels of every pixel by a priority flood (Meyer's watershed, 4-neighbours) from ``markers``.
+
+    Args:
+        elevation: (H, W) float32, the edge image: the flood crosses its ridges last, so the borders between
+            the labels run along the ridges' crests.
+        markers: (H, W) int64, > 0 the seed regions, 0 the pixels to label.
+
+    Returns:
+        (H, W) int64 labels (0 only where no seed reaches).
+    """
+    H, W = markers.shape
+    lab = markers.copy()
+    heap = [(np.float32(0.0), np.int64(0), np.int64(0))]
+    heap.pop()
+    order = np.int64(0)  # FIFO among equal elevations: plateaus are split half-way
+    for y in range(H):
+        for x in range(W):
+            if lab[y, x] > 0:
+                for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                    yy, xx = y + dy, x + dx
+                    if 0 <= yy < H and 0 <= xx < W and lab[yy, xx] == 0:
+                        heapq.heappush(heap, (elevation[yy, xx], order, np.int64(yy * W + xx)))
+                        order += 1
+    while len(heap) > 0:
+        _, _, i = heapq.heappop(heap)
+        y, x = i // W, i % W
+        if lab[y, x] > 0:
+            continue
+        best, best_e = np.int64(0), np.float32(np.inf)
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):  # the label of the lowest labelled neighbour
+            yy, xx = y + dy, x + dx
+            if 0 <= yy < H and 0 <= xx < W and lab[yy, xx] > 0 and elevation[yy, xx] < best_e:
+                best, best_e = lab[yy, xx], elevation[yy, xx]
+        lab[y, x] = best
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            yy, xx = y + dy, x + dx
+            if 0 <= yy < H and 0 <= xx < W and lab[yy, xx] == 0:
+                heapq.heappush(heap, (max(elevation[yy, xx], elevation[y, x]), order, np.int64(yy * W + xx)))
+                order += 1
+    return lab
 
 
 def _distance_to(labelled: np.ndarray, sel: np.ndarray) -> np.ndarray:

@@ -101,7 +101,8 @@ def test_gyro_rotation_integrates_a_constant_rate():
 
 def test_pattern_image_recolours_a_chessboard_edge_map():
     """Edges of a synthetic chessboard (its gradient magnitude) -> a two-coloured image equal to the board up to
-    the global sign."""
+    the global sign (colours of the binarised image), its corners on the squares' corners to 0.05 px (the
+    boundary on the ridges' crests, sub-pixel)."""
     import cv2
 
     img = np.full((120, 160), 200, np.uint8)
@@ -113,8 +114,9 @@ def test_pattern_image_recolours_a_chessboard_edge_map():
     f = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
     edges = np.hypot(cv2.Sobel(f, cv2.CV_32F, 1, 0), cv2.Sobel(f, cv2.CV_32F, 0, 1))
     pat = pattern_image(edges, AccumulateConfig()).astype(np.float32)
-    agree = np.corrcoef(pat[15:100, 20:130].ravel(), img[15:100, 20:130].astype(np.float32).ravel())[0, 1]
-    assert abs(agree) > 0.9, agree
+    two = (pat > 127.5).astype(np.float32)
+    agree = np.corrcoef(two[15:100, 20:130].ravel(), img[15:100, 20:130].astype(np.float32).ravel())[0, 1]
+    assert abs(agree) > 0.95, agree
     board = CalibrationBoard(BoardType.CHESSBOARD, 6, 4, 0.03)
     from ekalibr_torch.frames import detect_points
 
@@ -122,7 +124,7 @@ def test_pattern_image_recolours_a_chessboard_edge_map():
     assert got is not None
     truth = np.stack(np.meshgrid(25 + s * np.arange(1, 7) - 0.5, 20 + s * np.arange(1, 5) - 0.5), -1).reshape(-1, 2)
     d = np.linalg.norm(got[0][:, None] - truth[None], axis=2).min(axis=1)
-    assert d.max() < 0.35, d.max()
+    assert d.max() < 0.05, d.max()
 
 
 def test_outlier_point_rejection():
