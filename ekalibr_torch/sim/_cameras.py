@@ -9,6 +9,7 @@ import torch
 from ekalibr_torch.data.detections import GridDetections
 from ekalibr_torch.data.events import EventStream
 from ekalibr_torch.data.frames import Frames
+from ekalibr_torch.sim._aprilgrid_texture import board_points_w
 from ekalibr_torch.sim._config import CameraSpec, Scenario
 from ekalibr_torch.sim._events import EventGenerator, assemble_stream, noise_events
 from ekalibr_torch.sim._geometry import (circle_boundary, paper_outline, pixel_areas, pixel_rays, project_np,
@@ -268,7 +269,7 @@ def true_detections(cam: CameraRig, sc: Scenario, n_boundary: int = 32, t_offset
     n = int(math.floor(float(sc.duration_s) * float(sc.detection_rate_hz))) + 1
     t = t0 + np.arange(n) / float(sc.detection_rate_hz)
     t = t[t <= t0 + float(sc.duration_s)]
-    pts = board.points()
+    pts = board_points_w(board)
     if board.is_circle_grid:
         ring = circle_boundary(board, n_boundary)  # (P, nb, 3)
     else:
@@ -284,7 +285,7 @@ def true_detections(cam: CameraRig, sc: Scenario, n_boundary: int = 32, t_offset
     centres = np.where(valid[..., None], centres, -1.0)
     proj_c = np.where(valid[..., None], proj_c, -1.0)
     t_ns = np.rint(t * 1e9).astype(np.int64) + np.int64(t_offset_ns)
-    det = GridDetections(t_ns, centres, valid, pts, cam.W, cam.H, cam.spec.name, valid.all(axis=1), vel, None)
+    det = GridDetections(t_ns, centres, valid, board.points(), cam.W, cam.H, cam.spec.name, valid.all(axis=1), vel, None)
     return det, proj_c
 
 

@@ -358,8 +358,9 @@ def validate_scenario(sc: Scenario) -> None:
     """
     if not isinstance(sc.board, CalibrationBoard):
         raise ConfigError(f"board: expected a CalibrationBoard, got {type(sc.board).__name__}")
-    if sc.board.partial_views:
-        raise ConfigError(f"board: the simulator renders circle grids and chessboards, not {sc.board.type.value!r}")
+    if sc.board.type == BoardType.CHARUCO:
+        raise ConfigError(f"board: the simulator renders circle grids, chessboards and AprilGrids, not "
+                          f"{sc.board.type.value!r}")
     _finite("duration_s", sc.duration_s, lo=0, lo_strict=True)
     _finite("start_s", sc.start_s, lo=0, lo_strict=True)
     _finite("board_margin_m", sc.board_margin_m, lo=0, lo_strict=True)
@@ -525,6 +526,8 @@ def scenario_to_dict(sc: Scenario) -> dict:
     d = _plain(sc)
     d["board"] = {"type": sc.board.type.value, "cols": int(sc.board.cols), "rows": int(sc.board.rows),
                   "spacing": float(sc.board.spacing), "radius_rate": float(sc.board.radius_rate)}
+    if sc.board.type == BoardType.APRILGRID:
+        d["board"]["tag_spacing"] = float(sc.board.tag_spacing)
     return d
 
 
@@ -578,7 +581,7 @@ def scenario_from_dict(d: Any) -> Scenario:
         else:
             if not hasattr(board, "keys"):
                 raise ConfigError("board: expected a mapping with type, cols, rows, spacing, radius_rate")
-            allowed = {"type", "cols", "rows", "spacing", "radius_rate"}
+            allowed = {"type", "cols", "rows", "spacing", "radius_rate", "tag_spacing"}
             for k in board:
                 if k not in allowed:
                     raise ConfigError(f"board.{k}: unknown field; expected one of {sorted(allowed)}")

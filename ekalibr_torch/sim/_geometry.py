@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ekalibr_torch.data.board import CalibrationBoard
+from ekalibr_torch.data.board import BoardType, CalibrationBoard
 from ekalibr_torch.sensors.camera import KannalaBrandt4, PinholeRadtan, undistort_kb4, undistort_radtan
 
 
@@ -94,6 +94,10 @@ def pixel_areas(xy: np.ndarray, ok: np.ndarray, width: int, height: int, fx: flo
 
 def board_paper(board: CalibrationBoard, margin: float) -> tuple[np.ndarray, np.ndarray]:
     """(lo (2,), hi (2,)) corners of the white paper in the board plane, metres."""
+    if board.type == BoardType.APRILGRID:
+        from ekalibr_torch.sim._aprilgrid_texture import paper_extent
+
+        return paper_extent(board, margin)
     pts = board.points()[:, :2]
     if board.is_circle_grid:
         return pts.min(0) - margin, pts.max(0) + margin

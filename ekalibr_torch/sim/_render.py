@@ -113,6 +113,10 @@ def render_intensity(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Ten
     paper = _paper_cov(scene, X, Y, inv_fp).masked_fill_(~front, 0.0)
     if b.type == BoardType.CHESSBOARD:
         dark = _chess_dark(scene, X, Y, inv_fp, s)
+    elif b.type == BoardType.APRILGRID:
+        from ekalibr_torch.sim._aprilgrid_texture import aprilgrid_dark
+
+        dark = aprilgrid_dark(scene, X, Y, inv_fp)
     else:
         cx, cy, ok = _nearest_circle(b, X, Y)
         dark = _disc_cov(b, X, Y, cx, cy, inv_fp).masked_fill_(~ok, 0.0)
@@ -206,6 +210,9 @@ def edge_band(scene: BoardScene, rays_xy: torch.Tensor, ray_ok: torch.Tensor, A_
     X, Y, inv_fp, front = X[0], Y[0], inv_fp[0], front[0]
     b = scene.board
     near = (_paper_sd(scene, X, Y) * inv_fp).abs() < band_px
+    if b.type == BoardType.APRILGRID:  # edges everywhere on the paper: the paper and its border band
+        idx = torch.nonzero((near | (_paper_sd(scene, X, Y) < 0)) & front).flatten()
+        return EdgeBand(idx.numpy(), None, None, None)
     if b.type == BoardType.CHESSBOARD:
         s = float(b.spacing)
         fx_ = X / s - torch.round(X / s)
