@@ -12,16 +12,20 @@ front end -> intrinsics (estimated) -> init -> batch three times on it:
 * ``accumulate_no_comp``: the same frames without motion compensation.
 
 With ``--chessboard`` the same trajectory is simulated with a 7 x 6-corner chessboard (60 mm squares), which
-the circle front end cannot extract, and the accumulate mode runs on it (``accumulate_chessboard``).
+the circle front end cannot extract, and the accumulate mode runs on it (``accumulate_chessboard``); with
+``--aprilgrid`` with a Kalibr AprilGrid (4 x 3 tags of 13 cm, 36h11, 2-bit border: ``accumulate_aprilgrid``),
+plus the AprilGrid detector on rendered frames of the same camera against the projected corners
+(``aprilgrid_frames``: tags per frame, corner error median / RMS in px).
 
 Prints the errors of the event camera against the simulator truth and ends with one JSON line
     {"circles": {rot_err_deg, p_err_mm, dt_err_ms, fx_err_pct, cx_err_px, views, frontend_s}, "accumulate": {...},
-     "accumulate_no_comp": {...}[, "accumulate_chessboard": {...}], "duration_s", "seed"}
+     "accumulate_no_comp": {...}[, "accumulate_chessboard": {...}][, "accumulate_aprilgrid": {...},
+     "aprilgrid_frames": {...}], "duration_s", "seed"}
 
 ``accumulate_true_intrinsics`` (``--variants``) runs ``accumulate`` with the simulator's intrinsics fixed
 (``data.intrinsics=truth``): the front end's camera-IMU accuracy apart from the intrinsics it gives.
 
-Usage: python scripts/bench_accumulate.py [--duration 10] [--seed 0] [--chessboard] [--window-ms 15]
+Usage: python scripts/bench_accumulate.py [--duration 10] [--seed 0] [--chessboard] [--aprilgrid] [--window-ms 15]
                                          [--variants circles,accumulate,...]
 """
 from __future__ import annotations
@@ -38,16 +42,64 @@ ROOT = Path(__file__).resolve().parents[1]
 CAMERA = "cam_left"
 
 
-def _scenario_file(tmp: Path, duration: float, chessboard: bool) -> Path:
+#: the other boards on the same trajectory: a 7 x 6-corner chessboard, and a Kalibr AprilGrid whose bits are
+#: ~4 px at the 1 m viewing distance (13 cm tags: Kalibr's 88 mm tags give 2.6 px bits on a 346 x 260 sensor)
+BOARDS = {"chessboard": {"type": "chessboard", "cols": 7, "rows": 6, "spacing": 0.06},
+          "aprilgrid": {"type": "aprilgrid", "cols": 4, "rows": 3, "spacing": 0.13, "tag_spacing": 0.3}}
+
+
+#: the AprilGrid's bits are only ~4 px wide: thin ridges (less blur, a higher threshold, no closing) keep the
+#: bit regions between them, and small regions are kept (docs/recording.md, section 4)
+APRILGRID_OVERRIDES = ["++stages.frontend.accumulate.edge_sigma_px=0.4", "++stages.frontend.accumulate.edge_threshold=0.15",
+                       "++stages.frontend.accumulate.close_px=0", "++stages.frontend.accumulate.min_region_px=2"]
+
+
+def _scenario_dict(duration: float, board: str | None = None) -> dict:
     d = yaml.safe_load((ROOT / "configs" / "sim" / "event_frame.yaml").read_text())
     d["cameras"] = [c for c in d["cameras"] if c.get("kind") == "event"]
     d["duration_s"] = float(duration)
-    if chessboard:
-        d["board"] = {"type": "chessboard", "cols": 7, "rows": 6, "spacing": 0.06}
-        d["name"] += "_chessboard"
-    p = tmp / ("accumulate_chessboard.yaml" if chessboard else "accumulate.yaml")
-    p.write_text(yaml.safe_dump(d, sort_keys=False))
+    if board:
+        d["board"] = dict(BOARDS[board])
+        d["name"] += "_" + board
+    return d
+
+
+def _scenario_file(tmp: Path, duration: float, board: str | None = None) -> Path:
+    p = tmp / (f"accumulate_{board}.yaml" if board else "accumulate.yaml")
+    p.write_text(yaml.safe_dump(_scenario_dict(duration, board), sort_keys=False))
     return p
+
+
+def frame_corner_errors(duration: float, seed: int, n: int = 20) -> dict:
+    """The AprilGrid detector on rendered frames of the event camera (same rig, trajectory and board) against
+    the projected corners: the detector's own error on this sensor, apart from the event frames."""
+    import numpy as np
+
+    import ekalibr_torch.sim as sim
+    from ekalibr_torch.frames import detect_points
+    from ekalibr_torch.sim._aprilgrid_texture import board_points_w
+    from ekalibr_torch.sim._geometry import project_np, to_camera
+
+    sc = sim.scenario_from_dict(_scenario_dict(duration, "aprilgrid"))
+    _, cams, _ = sim.prepare(sc, seed)
+    cam = cams[CAMERA]
+    errs, tags = [], []
+    for t in float(sc.start_s) + np.linspace(0.05, 0.95, n) * float(sc.duration_s):
+        img = cam.render(np.array([t]))[0].numpy().reshape(cam.H, cam.W)
+        got = detect_points(np.clip(255 * img, 0, 255).astype(np.uint8), sc.board, min_tags=1)
+        if got is None:
+            tags.append(0)
+            continue
+        R, p = cam.pose(np.array([t]))
+        uv = project_np(cam.model, to_camera(R, p, board_points_w(sc.board)))[0][0]
+        errs.append(np.linalg.norm(got[0][got[1]] - uv[got[1]], axis=1))
+        tags.append(int(got[1].sum()) // 4)
+    e = np.concatenate(errs) if errs else np.zeros(0)
+    res = {"frames": n, "tags_per_frame": round(float(np.mean(tags)), 2), "tags_total": sc.board.cols * sc.board.rows,
+           "corner_err_median_px": round(float(np.median(e)), 4) if e.size else None,
+           "corner_err_rms_px": round(float(np.sqrt(np.mean(e ** 2))), 4) if e.size else None}
+    print(f"aprilgrid on rendered frames of {CAMERA}: {res}", flush=True)
+    return res
 
 
 def _memoise_simulation() -> None:
@@ -108,9 +160,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--window-ms", type=float, default=None, help="stages.frontend.accumulate.window_ms")
     ap.add_argument("--chessboard", action="store_true", help="also: accumulate on a chessboard recording")
+    ap.add_argument("--aprilgrid", action="store_true", help="also: accumulate on a Kalibr AprilGrid recording, and the "
+                                                           "AprilGrid detector on rendered frames")
     ap.add_argument("--variants", default=None,
                     help="comma-separated subset of circles, accumulate, accumulate_no_comp, "
-                         "accumulate_true_intrinsics, accumulate_chessboard")
+                         "accumulate_true_intrinsics, accumulate_chessboard, accumulate_aprilgrid")
     args = ap.parse_args()
     import torch
 
@@ -124,13 +178,17 @@ def main() -> None:
                 "accumulate_no_comp": (sc, acc + ["++stages.frontend.accumulate.compensation=none"]),
                 # the front end's camera-IMU accuracy apart from its intrinsics (the simulator's true ones)
                 "accumulate_true_intrinsics": (sc, acc + ["data.intrinsics=truth"]),
-                "accumulate_chessboard": (_scenario_file(tmp, args.duration, True), acc)}
+                "accumulate_chessboard": (_scenario_file(tmp, args.duration, "chessboard"), acc),
+                "accumulate_aprilgrid": (_scenario_file(tmp, args.duration, "aprilgrid"), acc + APRILGRID_OVERRIDES)}
     chosen = args.variants.split(",") if args.variants else \
-        ["circles", "accumulate", "accumulate_no_comp"] + (["accumulate_chessboard"] if args.chessboard else [])
+        ["circles", "accumulate", "accumulate_no_comp"] + (["accumulate_chessboard"] if args.chessboard else []) + \
+        (["accumulate_aprilgrid"] if args.aprilgrid else [])
     unknown = sorted(set(chosen) - set(variants))
     if unknown:
         raise SystemExit(f"bench_accumulate: unknown --variants {unknown}; choose from {sorted(variants)}")
     out = {v: _run(*variants[v][:1], args, variants[v][1], v) for v in chosen}
+    if args.aprilgrid or "accumulate_aprilgrid" in chosen:
+        out["aprilgrid_frames"] = frame_corner_errors(args.duration, args.seed)
     out.update(duration_s=args.duration, seed=args.seed)
     print(json.dumps(out))
 

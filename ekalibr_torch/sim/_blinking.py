@@ -45,7 +45,7 @@ class BlinkingScenario:
         name="cam0", width=240, height=180, fx=210.0, fy=209.0, cx=121.3, cy=88.6, dist=(-0.28, 0.09, 0.0005,
                                                                                         -0.0003, 0.0)))
     board: CalibrationBoard = field(default_factory=lambda: CalibrationBoard(BoardType.CHESSBOARD, 9, 6, 0.03))
-    views: int = 24
+    views: int = 150  # the fewest that meet fx, fy 0.3 %, cx, cy 0.5 px on seeds 0-3 (configs/sim/blinking.yaml)
     periods_per_view: int = 3
     blink_hz: float = 15.0
     gap_s: float = 0.2
