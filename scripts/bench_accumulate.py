@@ -70,6 +70,14 @@ def _scenario_file(tmp: Path, duration: float, board: str | None = None) -> Path
     return p
 
 
+def _known_intrinsics(duration: float) -> list[str]:
+    """Overrides giving the event camera's true intrinsics to the pipeline and to the accumulate front end."""
+    cam = [c for c in _scenario_dict(duration)["cameras"] if c["name"] == CAMERA][0]
+    k = [cam["fx"], cam["fy"], cam["cx"], cam["cy"]]
+    return ["data.intrinsics=truth", f"++stages.frontend.accumulate.intrinsics=[{','.join(map(str, k))}]",
+            f"++stages.frontend.accumulate.dist=[{','.join(map(str, cam['dist']))}]"]
+
+
 def frame_corner_errors(duration: float, seed: int, n: int = 20) -> dict:
     """The AprilGrid detector on rendered frames of the event camera (same rig, trajectory and board) against
     the projected corners: the detector's own error on this sensor, apart from the event frames."""
@@ -179,7 +187,10 @@ def main() -> None:
                 # the front end's camera-IMU accuracy apart from its intrinsics (the simulator's true ones)
                 "accumulate_true_intrinsics": (sc, acc + ["data.intrinsics=truth"]),
                 "accumulate_chessboard": (_scenario_file(tmp, args.duration, "chessboard"), acc),
-                "accumulate_aprilgrid": (_scenario_file(tmp, args.duration, "aprilgrid"), acc + APRILGRID_OVERRIDES)}
+                # the intrinsics known (a blinking-board run; the intrinsics stage needs complete views, which a
+                # partly seen AprilGrid rarely gives): the front end's camera-IMU accuracy on the AprilGrid
+                "accumulate_aprilgrid": (_scenario_file(tmp, args.duration, "aprilgrid"),
+                                         acc + APRILGRID_OVERRIDES + _known_intrinsics(args.duration))}
     chosen = args.variants.split(",") if args.variants else \
         ["circles", "accumulate", "accumulate_no_comp"] + (["accumulate_chessboard"] if args.chessboard else []) + \
         (["accumulate_aprilgrid"] if args.aprilgrid else [])

@@ -58,6 +58,7 @@ import torch
 from ekalibr_torch._jit import njit
 from ekalibr_torch.data import BoardType, CalibrationBoard, EventStream, GridDetections, ImuSamples
 from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.events._disc_offset import fit_disc_offsets, offset_free_centres
 from ekalibr_torch.lie.so3 import quat_to_matrix
 
 COMPENSATION = ("auto", "gyro", "none")
@@ -86,6 +87,7 @@ class AccumulateConfig:
         max_point_residual_px: a point further than this from the affine prediction of its board neighbours
             is dropped (``complete = False``); more than 20 % dropped drops the frame (0: off).
         min_pass_detections: the first pass needs this many detections to estimate R_c_i / intrinsics.
+        polarity_offset: circle grids: centres without the OFF / ON edge offset (events._disc_offset).
         keep_images: keep the pattern images (uint8) in the diagnostics.
     """
 
@@ -106,6 +108,7 @@ class AccumulateConfig:
     min_tags: int = 4
     max_point_residual_px: float = 1.0
     min_pass_detections: int = 8
+    polarity_offset: bool = True
     keep_images: bool = False
 
     def __post_init__(self) -> None:
@@ -138,6 +141,7 @@ class AccumulateDiagnostics:
     R_c_i: np.ndarray | None = None
     K: np.ndarray | None = None
     first_pass_detections: int = 0
+    edge_offset_px: float | None = None
     found: list = field(default_factory=list)  # per frame: "complete", "partial n points" or "not found"
     images: list = field(default_factory=list)
     messages: list = field(default_factory=list)
@@ -456,9 +460,11 @@ def _frame_slice(events: EventStream, t_ref: int, cfg: AccumulateConfig) -> slic
 
 
 def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateConfig, warper: EventWarper | None = None,
-                      gyro: GyroRotation | None = None, R_c_i: np.ndarray | None = None):
+                      gyro: GyroRotation | None = None, R_c_i: np.ndarray | None = None,
+                      events_out: list | None = None):
     """Edge images (K, H, W) float32 of the events around each reference time, warped to it by the gyro rotation
-    when ``warper``, ``gyro`` and ``R_c_i`` are given (module docstring, steps 1-3)."""
+    when ``warper``, ``gyro`` and ``R_c_i`` are given (module docstring, steps 1-3). ``events_out``: a list that
+    gets each frame's (warped pixels (N, 2), OFF mask (N,))."""
     W, H = int(events.width), int(events.height)
     out = np.zeros((len(t_ref), H, W), np.float32)
     dt_i = int(round(float(cfg.dt_c_to_i_s) * 1e9))
@@ -466,6 +472,8 @@ def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateCon
         s = _frame_slice(events, int(tr), cfg)
         x, y, t = events.x[s], events.y[s], events.t_ns[s]
         if len(t) == 0:
+            if events_out is not None:
+                events_out.append((np.zeros((0, 2)), np.zeros(0, bool)))
             continue
         if gyro is None or warper is None or R_c_i is None:
             uv = np.stack([x, y], 1).astype(np.float64)
@@ -478,6 +486,8 @@ def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateCon
             R_ck_c = R_c_i @ np.einsum("ji,njk->nik", R_ref, R_i) @ R_c_i.T
             uv = warper.warp(x, y, R_ck_c[b])
         out[k] = splat(uv, W, H)
+        if events_out is not None:
+            events_out.append((uv, ~events.polarity[s]))
     if cfg.edge_sigma_px > 0:
         for k in range(len(out)):
             out[k] = cv2.GaussianBlur(out[k], (0, 0), float(cfg.edge_sigma_px))
@@ -488,9 +498,12 @@ def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
     P = board.num_points
     ts, pix, val, found, images = [], [], [], [], []
     edges = None
+    discs = cfg.polarity_offset and board.is_circle_grid
+    fits, frame_events = [], []
     for k, tr in enumerate(t_ref):
         if k % 16 == 0:  # 16 frames at a time: bounded memory on large sensors and long recordings
-            edges = accumulate_frames(events, t_ref[k:k + 16], cfg, **warp)
+            frame_events = [] if discs else None
+            edges = accumulate_frames(events, t_ref[k:k + 16], cfg, events_out=frame_events, **warp)
         pat = pattern_image(edges[k % 16], cfg)
         got = None if pat is None else _detect(pat, board, cfg)
         if got is not None and cfg.max_point_residual_px > 0:
@@ -507,6 +520,10 @@ def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
             ts.append(int(tr))
             pix.append(got[0])
             val.append(got[1])
+            if discs:
+                fits.append(fit_disc_offsets(*frame_events[k % 16], got[0], got[1]))
+    if discs and ts:
+        pix, val = _without_polarity_offset(pix, val, fits, diag)
     if board.type in (BoardType.CHESSBOARD, BoardType.SYMMETRIC_GRID):
         pix, val = consistent_labelling(pix, val)
     valid = np.stack(val) if ts else np.zeros((0, P), bool)
@@ -515,6 +532,28 @@ def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
     if diag is not None:
         diag.found, diag.images = found, images
     return det
+
+
+def _without_polarity_offset(pix: list, val: list, fits: list, diag, min_discs: int = 50):
+    """The circle centres moved to their offset-free fits at the recording's median polarity edge offset
+    (:mod:`ekalibr_torch.events._disc_offset`); discs whose fit failed are dropped from their view."""
+    ok_all = np.concatenate([f[3] for f in fits])
+    if ok_all.sum() < min_discs:
+        if diag is not None:
+            diag.messages.append(f"polarity edge offset not estimated: {int(ok_all.sum())} disc fits, need "
+                                 f"{min_discs}; centres as detected")
+        return pix, val
+    e = float(np.median(np.concatenate([f[1][f[3]] for f in fits])))
+    out_p, out_v = [], []
+    for p, v, (c_free, e_free, J, ok) in zip(pix, val, fits):
+        v = v & ok
+        out_p.append(np.where(v[:, None], offset_free_centres(c_free, e_free, J, e), -1.0))
+        out_v.append(v)
+    if diag is not None:
+        diag.edge_offset_px = e
+        diag.messages.append(f"polarity edge offset {e:+.3f} px (median of {int(ok_all.sum())} disc fits; OFF edges "
+                             "fire deeper in the dark): centres corrected")
+    return out_p, out_v
 
 
 def consistent_labelling(pix: list, val: list) -> tuple[list, list]:
