@@ -22,21 +22,30 @@ an AprilGrid, a circle grid whose extraction fails): turn the events into images
 4. **Pattern image**: the detectors need filled squares, discs and tags, not edges. Every board pattern is
    two-coloured, and every edge separates a dark and a light region, so: threshold the edge image
    (``edge_threshold`` x its 99th percentile; a closing of radius ``close_px`` bridges short gaps), label the
-   connected regions between the ridges (dropping
-   regions under ``min_region_px``), give every ridge pixel to its nearest region (distance transform), build
-   the region adjacency (shared boundary >= ``min_boundary_px``: squares meeting at a corner only are not
-   neighbours) and two-colour it along the longest shared boundaries first (a maximum spanning tree, so a
-   leak through a missing edge flips as little as possible). The image is then a smooth ramp
-   ``d_dark / (d_dark + d_light)`` of the distances to the two colours (its 0.5 level is the ridge midline,
-   with sub-pixel precision). The global sign is unknown: the detectors run on the image and its inverse.
+   connected regions between the ridges (dropping regions under ``min_region_px``), build the region
+   adjacency (shared boundary >= ``min_boundary_px``: squares meeting at a corner only are not neighbours)
+   and two-colour it along the longest shared boundaries first (a maximum spanning tree, so a leak through a
+   missing edge flips as little as possible). The dark/light boundary runs along the ridges' *crests*: a
+   watershed of the edge image from the regions gives every ridge pixel to the region on its side of the
+   crest, and the pixels next to the boundary take their sub-pixel distance to the crest (parabola across
+   it); the image is a ramp of that signed distance. The global sign is unknown: the detectors run on the
+   image and its inverse.
 5. **Detection**: ``frames.detect_points`` (OpenCV circle grids / chessboards with sub-pixel refinement, the
    ``aprilgrid`` package) on the pattern image upsampled to ``min_detect_size`` pixels; a point off the affine
    prediction of its board neighbours by more than ``max_point_residual_px`` is dropped (a leak through a
    missing edge moves one disc's centroid by pixels).
+6. **Circle centres without the polarity edge offset** (circle grids, ``polarity_offset``): a dark-going
+   edge's events fire deeper in the dark than a bright-going edge's, which shifts every disc against its
+   motion; each centre is refitted to the frame's events with the OFF and ON arcs at ``r - e`` and ``r + e``
+   (:mod:`ekalibr_torch.events._disc_offset`, ``e`` the recording's median).
 
-Measured (scripts/bench_accumulate.py, docs/recording.md section 4): the points of a frame match the board
-0.5-1 ms before ``t_k`` (a log-intensity sensor fires a dark-going edge's events late in the crossing), and
-the intrinsics from these frames come out 1.3-2.8 % long in fx; give the intrinsics where known.
+Measured on the simulator's 10 s recording (scripts/bench_accumulate.py, docs/recording.md section 4), with the
+true intrinsics and camera-IMU rotation, points against the projected circle centres at ``t_k``: the earlier
+boundaries (each ridge pixel to its nearest region; then the midline of the thresholded ridge) left
+0.215 / 0.137 px RMS and fx 1.7 % long (ridges of the outer discs merge with the paper edge's and move the
+midline outwards), the crest boundary 0.115 px and fx -0.2 %; the remaining error was a shift of 0.09 px
+against the image motion whatever the speed (not a time lag: regressed on the velocity, the lag is 0.00 ms),
+read as a 0.5 ms time offset; the disc refit leaves 0.043 px RMS, 0.025 px against the motion.
 
 Chessboards and symmetric grids are 180-degree symmetric, and an event frame has no absolute colour:
 their labelling is kept consistent from frame to frame (:func:`consistent_labelling`).

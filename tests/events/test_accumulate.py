@@ -164,3 +164,50 @@ def test_accumulate_config_errors():
     with pytest.raises(ConfigError, match="has no IMU"):
         extract_accumulated(ev, CalibrationBoard(BoardType.CHESSBOARD, 5, 4, 0.03),
                             AccumulateConfig(compensation="gyro"), None)
+
+
+def _flood_reference(elev, markers):
+    """Plain-Python priority flood (4-neighbours, FIFO among equal priorities): the reference of watershed_crest."""
+    import heapq
+
+    H, W = markers.shape
+    lab = markers.copy()
+    heap, order = [], 0
+    nb = ((-1, 0), (1, 0), (0, -1), (0, 1))
+    for y in range(H):
+        for x in range(W):
+            if lab[y, x] > 0:
+                for dy, dx in nb:
+                    if 0 <= y + dy < H and 0 <= x + dx < W and lab[y + dy, x + dx] == 0:
+                        heapq.heappush(heap, (elev[y + dy, x + dx], order, (y + dy) * W + x + dx))
+                        order += 1
+    while heap:
+        _, _, i = heapq.heappop(heap)
+        y, x = divmod(i, W)
+        if lab[y, x] > 0:
+            continue
+        cand = [(elev[y + dy, x + dx], lab[y + dy, x + dx]) for dy, dx in nb
+                if 0 <= y + dy < H and 0 <= x + dx < W and lab[y + dy, x + dx] > 0]
+        lab[y, x] = min(cand, key=lambda c: c[0])[1]
+        for dy, dx in nb:
+            if 0 <= y + dy < H and 0 <= x + dx < W and lab[y + dy, x + dx] == 0:
+                heapq.heappush(heap, (max(elev[y + dy, x + dx], elev[y, x]), order, (y + dy) * W + x + dx))
+                order += 1
+    return lab
+
+
+def test_watershed_kernel_matches_reference_and_splits_at_the_crest():
+    from ekalibr_torch.events._accumulate import watershed_crest
+
+    rng = np.random.default_rng(0)
+    elev = rng.random((12, 15)).astype(np.float32)
+    markers = np.zeros((12, 15), np.int64)
+    markers[1, 1], markers[10, 13], markers[6, 7] = 1, 2, 3
+    np.testing.assert_array_equal(watershed_crest(elev, markers), _flood_reference(elev, markers))
+    # a ridge whose crest is at column 9 (not the middle of the unlabelled band 3..12): the labels split there
+    x = np.arange(16)
+    elev = np.tile(np.exp(-0.5 * ((x - 9.2) / 2.0) ** 2), (6, 1)).astype(np.float32)
+    markers = np.zeros((6, 16), np.int64)
+    markers[:, :3], markers[:, 13:] = 1, 2
+    lab = watershed_crest(elev, markers)
+    assert (lab[:, :9] == 1).all() and (lab[:, 10:] == 2).all()
