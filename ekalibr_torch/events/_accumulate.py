@@ -56,6 +56,7 @@ one direction gives open regions, and its board is not found (the summary says h
 """
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import math
 from dataclasses import dataclass, field
@@ -700,7 +701,8 @@ def extract_accumulated(events: EventStream, board: CalibrationBoard, config: Ac
     gyro = GyroRotation(imu)
     dt_i = int(round(float(cfg.dt_c_to_i_s) * 1e9))
     if K is None or R_c_i is None:
-        first = _detect_frames(events, board, t_ref, cfg)
+        # guesses only: no polarity refit of the circle centres in this pass
+        first = _detect_frames(events, board, t_ref, dataclasses.replace(cfg, polarity_offset=False))
         diag.first_pass_detections = int(len(first))
         if K is None:
             got = _first_pass_intrinsics(first, W, H) if len(first) >= cfg.min_pass_detections else None

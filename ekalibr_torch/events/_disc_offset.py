@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ekalibr_torch._jit import njit
+
 MIN_EVENTS_PER_SIDE = 12
 
 
@@ -30,9 +32,9 @@ def fit_disc_offsets(uv: np.ndarray, off: np.ndarray, centres: np.ndarray, valid
         centres: (P, 2) detected disc centres, pixels. valid: (P,) bool.
 
     Returns:
-        (c_free (P, 2), e_free (P,), J (P, 2) = dc/de, ok (P,) bool); the events of a disc are those nearer to
-        its centre than 0.45 of the distance to the nearest other centre (the disc radius is ~0.28 of it on
-        eKalibr's asymmetric grid).
+        (c_free (P, 2), e_free (P,), J (P, 2) = dc/de, ok (P,) bool); the events of a disc are those nearest to
+        its centre and nearer than 0.45 of the distance to the nearest other centre (the disc radius is ~0.28
+        of it on eKalibr's asymmetric grid).
     """
     P = centres.shape[0]
     c_out, e_out, J_out, ok = np.zeros((P, 2)), np.zeros(P), np.zeros((P, 2)), np.zeros(P, bool)
@@ -43,47 +45,66 @@ def fit_disc_offsets(uv: np.ndarray, off: np.ndarray, centres: np.ndarray, valid
     d = np.linalg.norm(C[:, None] - C[None], axis=-1)
     np.fill_diagonal(d, np.inf)
     r_search = 0.45 * d.min(axis=1)
+    from scipy.spatial import cKDTree
+
+    # every event to its nearest centre (within that centre's search radius), grouped by centre
+    dist, j = cKDTree(C).query(uv, distance_upper_bound=float(r_search.max()))
+    inside = np.nonzero(j < len(C))[0]
+    inside = inside[dist[inside] < r_search[j[inside]]]
+    order = inside[np.argsort(j[inside], kind="stable")]
+    bounds = np.searchsorted(j[order], np.arange(len(C) + 1))
     s_all = np.where(off, 1.0, -1.0)
     for m, p in enumerate(idx):
-        near = np.nonzero(np.sum((uv - C[m]) ** 2, axis=1) < r_search[m] ** 2)[0]
+        near = order[bounds[m]:bounds[m + 1]]
         x, s = uv[near], s_all[near]
         if (s > 0).sum() < MIN_EVENTS_PER_SIDE or (s < 0).sum() < MIN_EVENTS_PER_SIDE:
             continue
-        got = _fit(x, s, C[m], iterations)
-        if got is not None:
-            c_out[p], e_out[p], J_out[p] = got
+        good, theta, J = _fit(np.ascontiguousarray(x, np.float64), s, C[m].astype(np.float64), int(iterations))
+        if good:
+            c_out[p], e_out[p], J_out[p] = theta[:2], theta[3], J
             ok[p] = True
     return c_out, e_out, J_out, ok
 
 
+@njit
 def _fit(x: np.ndarray, s: np.ndarray, c0: np.ndarray, iterations: int):
-    """Gauss-Newton of |x - c| = r - s e over (cx, cy, r, e), then once more without the outlying events."""
-    keep = np.ones(len(x), bool)
-    theta = np.array([c0[0], c0[1], 0.0, 0.0])
-    theta[2] = float(np.median(np.linalg.norm(x - c0, axis=1)))
+    """Gauss-Newton of |x - c| = r - s e over (cx, cy, r, e), then once more without the outlying events.
+
+    Returns (ok, theta (4,), J (2,) = dc/de with r re-optimised)."""
+    n = x.shape[0]
+    theta = np.zeros(4)
+    theta[0], theta[1] = c0[0], c0[1]
+    rho0 = np.sqrt((x[:, 0] - c0[0]) ** 2 + (x[:, 1] - c0[1]) ** 2)
+    theta[2] = np.median(rho0)
+    keep = np.ones(n, np.bool_)
+    H = np.eye(4)
     for rnd in range(2):
-        xs, ss = x[keep], s[keep]
+        idx = np.nonzero(keep)[0]
         for _ in range(iterations):
-            d = xs - theta[:2]
-            rho = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-            res = rho - theta[2] + ss * theta[3]
-            A = np.stack([-d[:, 0] / rho, -d[:, 1] / rho, -np.ones_like(rho), ss], axis=1)
-            H = A.T @ A
+            H = np.zeros((4, 4))
+            g = np.zeros(4)
+            for i in idx:
+                dx, dy = x[i, 0] - theta[0], x[i, 1] - theta[1]
+                rho = max(np.sqrt(dx * dx + dy * dy), 1e-9)
+                res = rho - theta[2] + s[i] * theta[3]
+                a = np.array([-dx / rho, -dy / rho, -1.0, s[i]])
+                H += np.outer(a, a)
+                g += a * res
             if np.linalg.cond(H) > 1e8:
-                return None
-            theta = theta - np.linalg.solve(H, A.T @ res)
+                return False, theta, np.zeros(2)
+            theta = theta - np.linalg.solve(H, g)
         if rnd == 0:
-            res_all = np.linalg.norm(x - theta[:2], axis=1) - theta[2] + s * theta[3]
-            mad = 1.4826 * float(np.median(np.abs(res_all - np.median(res_all))))
+            res_all = np.sqrt((x[:, 0] - theta[0]) ** 2 + (x[:, 1] - theta[1]) ** 2) - theta[2] + s * theta[3]
+            med = np.median(res_all)
+            mad = 1.4826 * np.median(np.abs(res_all - med))
             keep = np.abs(res_all) <= max(3.0 * mad, 0.3)
             if (s[keep] > 0).sum() < MIN_EVENTS_PER_SIDE or (s[keep] < 0).sum() < MIN_EVENTS_PER_SIDE:
-                return None
-    # dc/de at fixed r re-optimised: the (c, r) block against e of the normal equations
-    Hi = np.linalg.inv(H)
-    J = Hi[:2, 3] / Hi[3, 3]
+                return False, theta, np.zeros(2)
     if not np.all(np.isfinite(theta)) or theta[2] <= 0:
-        return None
-    return theta[:2].copy(), float(theta[3]), J
+        return False, theta, np.zeros(2)
+    # dc/de with (c, r) re-optimised at a fixed e: the regression of c on e of the inverse normal matrix
+    Hi = np.linalg.inv(H)
+    return True, theta, Hi[:2, 3] / Hi[3, 3]
 
 
 def offset_free_centres(c_free: np.ndarray, e_free: np.ndarray, J: np.ndarray, e: float) -> np.ndarray:
