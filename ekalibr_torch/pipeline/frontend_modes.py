@@ -66,6 +66,8 @@ def run_event_frontend(mode: str, own: dict, events, board, circles_config, prog
                    "complete": int(det.complete.sum()), "messages": list(diag.messages)}
         if diag.R_c_i is not None:
             summary["R_c_i_guess"] = np.round(diag.R_c_i, 6).tolist()
+        if diag.edge_offset_px is not None:  # circle grids: the polarity edge offset taken out of the centres
+            summary["edge_offset_px"] = round(float(diag.edge_offset_px), 4)
         imgs = list(diag.images)
         if imgs:  # (keep_images) what write_view_images marks
             summary["found"] = list(diag.found)
