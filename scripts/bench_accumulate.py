@@ -49,9 +49,13 @@ BOARDS = {"chessboard": {"type": "chessboard", "cols": 7, "rows": 6, "spacing": 
 
 
 #: the AprilGrid's bits are only ~4 px wide: thin ridges (less blur, a higher threshold, no closing) keep the
-#: bit regions between them, and small regions are kept (docs/recording.md, section 4)
-APRILGRID_OVERRIDES = ["++stages.frontend.accumulate.edge_sigma_px=0.4", "++stages.frontend.accumulate.edge_threshold=0.15",
-                       "++stages.frontend.accumulate.close_px=0", "++stages.frontend.accumulate.min_region_px=2"]
+#: bit regions between them, and small regions are kept; views of 2 tags, a looser neighbour check (a tag's
+#: corners are 0.25 px off, the detector's error at this size) and 40 frames/s: the views the init needs
+#: (docs/recording.md, section 4; measured with the true warp guesses on 10 s: 24 views with the defaults'
+#: min_tags 4 and 1 px, 55 with these at 20 Hz, 108 at 40 Hz)
+APRILGRID_OVERRIDES = [f"++stages.frontend.accumulate.{k}={v}" for k, v in
+                       (("edge_sigma_px", 0.4), ("edge_threshold", 0.15), ("close_px", 0), ("min_region_px", 2),
+                        ("min_tags", 2), ("max_point_residual_px", 2.0), ("rate_hz", 40.0))]
 
 
 def _scenario_dict(duration: float, board: str | None = None) -> dict:
