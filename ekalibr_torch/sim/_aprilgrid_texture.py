@@ -150,7 +150,8 @@ class AprilGridTexture:
         grid = torch.stack([gx, gy], -1)[None, None]  # (1, 1, M, 2)
         # the level whose texels are half the footprint: bilinear interpolation there is a tent one footprint
         # wide, about the box filter of the analytic paths (edges a pixel wide)
-        lam = (torch.log2((1.0 / inv_fp.reshape(-1).clamp_min(1e-12)) / self.texel) - 1.0).clamp(0.0, len(self.levels) - 1.0)
+        fp = 1.0 / inv_fp.reshape(-1).clamp_min(1e-12)
+        lam = (torch.log2(fp / self.texel) - 1.0).clamp(0.0, len(self.levels) - 1.0)
         lo = torch.floor(lam).clamp(max=len(self.levels) - 2 if len(self.levels) > 1 else 0)
         t = (lam - lo).to(torch.float32)
         out = torch.zeros_like(gx)
@@ -180,5 +181,5 @@ def aprilgrid_dark(scene, X: torch.Tensor, Y: torch.Tensor, inv_fp: torch.Tensor
     return aprilgrid_texture(scene.board, float(scene.margin)).dark(X, Y, inv_fp)
 
 
-__all__ = ["AprilGridTexture", "aprilgrid_dark", "aprilgrid_texture", "board_points_w", "kalibr_tag_bits", "paper_extent",
-           "tag_bit_cells"]
+__all__ = ["AprilGridTexture", "aprilgrid_dark", "aprilgrid_texture", "board_points_w", "kalibr_tag_bits",
+           "paper_extent", "tag_bit_cells"]
