@@ -179,8 +179,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--window-ms", type=float, default=None, help="stages.frontend.accumulate.window_ms")
     ap.add_argument("--chessboard", action="store_true", help="also: accumulate on a chessboard recording")
-    ap.add_argument("--aprilgrid", action="store_true", help="also: accumulate on a Kalibr AprilGrid recording, and the "
-                                                           "AprilGrid detector on rendered frames")
+    ap.add_argument("--aprilgrid", action="store_true",
+                    help="also: accumulate on a Kalibr AprilGrid recording, and the AprilGrid detector on rendered frames")
     ap.add_argument("--variants", default=None,
                     help="comma-separated subset of circles, accumulate, accumulate_no_comp, "
                          "accumulate_true_intrinsics, accumulate_chessboard, accumulate_aprilgrid")
