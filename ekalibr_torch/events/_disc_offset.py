@@ -67,42 +67,77 @@ def fit_disc_offsets(uv: np.ndarray, off: np.ndarray, centres: np.ndarray, valid
 
 
 @njit
-def _fit(x: np.ndarray, s: np.ndarray, c0: np.ndarray, iterations: int):
-    """Gauss-Newton of |x - c| = r - s e over (cx, cy, r, e), then once more without the outlying events.
+def _gauss_newton(x: np.ndarray, s: np.ndarray, theta0: np.ndarray, keep: np.ndarray, iterations: int):
+    """Gauss-Newton of ``|x - c| = r - s e`` over theta = (cx, cy, r, e) on the kept events.
 
-    Returns (ok, theta (4,), J (2,) = dc/de with r re-optimised)."""
-    n = x.shape[0]
-    theta = np.zeros(4)
-    theta[0], theta[1] = c0[0], c0[1]
-    rho0 = np.sqrt((x[:, 0] - c0[0]) ** 2 + (x[:, 1] - c0[1]) ** 2)
-    theta[2] = np.median(rho0)
-    keep = np.ones(n, np.bool_)
-    H = np.eye(4)
-    for rnd in range(2):
-        idx = np.nonzero(keep)[0]
-        for _ in range(iterations):
-            H = np.zeros((4, 4))
-            g = np.zeros(4)
-            for i in idx:
-                dx, dy = x[i, 0] - theta[0], x[i, 1] - theta[1]
+    Returns (theta (4,), normal matrix H (4, 4) at the last step, ok): not ok where a step's normal matrix is
+    not positive definite (its Cholesky factorisation, written out: numba compiles loops fast, LAPACK slowly)."""
+    theta = theta0.copy()
+    H = np.zeros((4, 4))
+    L = np.zeros((4, 4))
+    g = np.zeros(4)
+    a = np.zeros(4)
+    z = np.zeros(4)
+    for _ in range(iterations):
+        H[:, :] = 0.0
+        g[:] = 0.0
+        for i in range(x.shape[0]):
+            if keep[i]:
+                dx = x[i, 0] - theta[0]
+                dy = x[i, 1] - theta[1]
                 rho = max(np.sqrt(dx * dx + dy * dy), 1e-9)
                 res = rho - theta[2] + s[i] * theta[3]
-                a = np.array([-dx / rho, -dy / rho, -1.0, s[i]])
-                H += np.outer(a, a)
-                g += a * res
-            if np.linalg.cond(H) > 1e8:
-                return False, theta, np.zeros(2)
-            theta = theta - np.linalg.solve(H, g)
+                a[0] = -dx / rho
+                a[1] = -dy / rho
+                a[2] = -1.0
+                a[3] = s[i]
+                for u in range(4):
+                    g[u] += a[u] * res
+                    for v in range(4):
+                        H[u, v] += a[u] * a[v]
+        tol = 1e-12 * (H[0, 0] + H[1, 1] + H[2, 2] + H[3, 3])
+        for u in range(4):  # H = L L^T
+            for v in range(u + 1):
+                acc = H[u, v]
+                for k in range(v):
+                    acc -= L[u, k] * L[v, k]
+                if u == v:
+                    if acc <= tol:
+                        return theta, H, False
+                    L[u, u] = np.sqrt(acc)
+                else:
+                    L[u, v] = acc / L[v, v]
+        for u in range(4):  # L z = g, then L^T step = z
+            acc = g[u]
+            for k in range(u):
+                acc -= L[u, k] * z[k]
+            z[u] = acc / L[u, u]
+        for u in range(3, -1, -1):
+            acc = z[u]
+            for k in range(u + 1, 4):
+                acc -= L[k, u] * z[k]
+            z[u] = acc / L[u, u]
+        for u in range(4):
+            theta[u] -= z[u]
+    return theta, H, True
+
+
+def _fit(x: np.ndarray, s: np.ndarray, c0: np.ndarray, iterations: int):
+    """Gauss-Newton of |x - c| = r - s e over (cx, cy, r, e), then once more without the events off by more
+    than 3 robust sigmas. Returns (ok, theta (4,), J (2,) = dc/de with (c, r) re-optimised at a fixed e)."""
+    theta = np.array([c0[0], c0[1], float(np.median(np.linalg.norm(x - c0, axis=1))), 0.0])
+    keep = np.ones(len(x), bool)
+    for rnd in range(2):
+        theta, H, good = _gauss_newton(x, s, theta, keep, iterations)
+        if not good or not np.all(np.isfinite(theta)) or theta[2] <= 0 or np.linalg.cond(H) > 1e8:
+            return False, theta, np.zeros(2)
         if rnd == 0:
-            res_all = np.sqrt((x[:, 0] - theta[0]) ** 2 + (x[:, 1] - theta[1]) ** 2) - theta[2] + s * theta[3]
-            med = np.median(res_all)
-            mad = 1.4826 * np.median(np.abs(res_all - med))
-            keep = np.abs(res_all) <= max(3.0 * mad, 0.3)
+            res = np.linalg.norm(x - theta[:2], axis=1) - theta[2] + s * theta[3]
+            mad = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+            keep = np.abs(res) <= max(3.0 * mad, 0.3)
             if (s[keep] > 0).sum() < MIN_EVENTS_PER_SIDE or (s[keep] < 0).sum() < MIN_EVENTS_PER_SIDE:
                 return False, theta, np.zeros(2)
-    if not np.all(np.isfinite(theta)) or theta[2] <= 0:
-        return False, theta, np.zeros(2)
-    # dc/de with (c, r) re-optimised at a fixed e: the regression of c on e of the inverse normal matrix
+    # the regression of c on e of the inverse normal matrix: dc/de with (c, r) re-optimised at a fixed e
     Hi = np.linalg.inv(H)
     return True, theta, Hi[:2, 3] / Hi[3, 3]
 
