@@ -63,8 +63,10 @@ def test_compensated_frames_match_truth_at_reference_time(tiny_rig):
     assert "gyro-compensated" in msgs[0]
     assert len(det) >= 10 and len(det) >= len(plain)  # the gyro warp sharpens the frames
     err = np.linalg.norm(det.pixels - _truth_pixels(res, det.t_ns), axis=2)[det.valid]
-    # the pattern's centroids are the imaged-ellipse centres (a few 0.1 px from the projected circle centres)
-    assert np.median(err) < 0.4 and np.percentile(err, 95) < 1.0, (np.median(err), np.percentile(err, 95))
+    # centres refitted to the events without the polarity edge offset (OFF edges deeper in the dark: e > 0;
+    # measured here +0.04 px, median error 0.13 px against 0.15 px without the refit)
+    assert 0.0 < summary["edge_offset_px"] < 0.3, summary["edge_offset_px"]
+    assert np.median(err) < 0.2 and np.percentile(err, 95) < 1.0, (np.median(err), np.percentile(err, 95))
 
 
 def test_camera_imu_rotation_from_pnp_and_gyro(tiny_rig):
