@@ -66,3 +66,29 @@ def test_texture_edges_at_the_board_geometry():
         # the gap square left of tag 0's origin: x in [-gap, 0], y in [-gap, 0]; its lower edge y = -gap
         d = tex.dark(torch.full((3,), -0.5 * gap), y_w(-gap + off), inv)
         assert torch.allclose(d, torch.tensor([0.0, 0.5, 1.0]), atol=1e-3), (fp, d)
+
+
+def test_simulated_frame_camera_detections_match_the_truth():
+    """simulate() with a frame camera and an AprilGrid: the detector's views of the rendered (motion-blurred)
+    frames agree with the simulator's true detections (point k = Kalibr's point k) at the same stamps."""
+    pytest.importorskip("aprilgrid")
+    from ekalibr_torch.frames import detect_grids
+    from ekalibr_torch.sim import CameraSpec, FrameSpec, Scenario, TrajectorySpec, simulate
+
+    cam = CameraSpec(name="cam0", kind="frame", width=346, height=260, fx=300.0, fy=299.5, cx=172.8, cy=129.6,
+                     frames=FrameSpec(rate_hz=20.0, exposure_s=0.002))
+    sc = Scenario(name="aprilgrid_frame_camera", duration_s=1.0, imus=[], cameras=[cam], detection_rate_hz=20.0,
+                  board=CalibrationBoard(BoardType.APRILGRID, 4, 3, 0.13, tag_spacing=0.3), board_margin_m=0.03,
+                  trajectory=TrajectorySpec(distance_m=1.0, view="full", angular_rate_rms=0.3))
+    res = simulate(sc, seed=1)
+    det = detect_grids(res.rig.frames["cam0"], sc.board)
+    truth = res.truth.detections["cam0"]
+    assert len(det) >= 15
+    errs = []
+    for g in range(len(det)):
+        k = int(np.argmin(np.abs(truth.t_ns - det.t_ns[g])))
+        v = det.valid[g] & truth.valid[k]
+        if abs(int(truth.t_ns[k]) - int(det.t_ns[g])) < 1_000_000 and v.any():
+            errs.append(np.linalg.norm(det.pixels[g][v] - truth.pixels[k][v], axis=1))
+    e = np.concatenate(errs)
+    assert len(errs) >= 10 and np.median(e) < 0.3 and np.percentile(e, 95) < 0.6, (len(errs), np.median(e))
