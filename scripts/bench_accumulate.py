@@ -75,18 +75,12 @@ def _scenario_file(tmp: Path, duration: float, board: str | None = None) -> Path
 
 
 def _known_intrinsics(duration: float) -> list[str]:
-    """Overrides giving the event camera's true intrinsics to the pipeline, and them, the camera-IMU rotation and
-    the time offset as the accumulate front end's warp guesses (the calibration still estimates the extrinsics)."""
-    d = _scenario_dict(duration)
-    cam = [c for c in d["cameras"] if c["name"] == CAMERA][0]
-    imu = d["imus"][0]
-    assert imu["q_br_bi_wxyz"] == [1.0, 0.0, 0.0, 0.0], "the IMU is the reference frame br"
+    """Overrides giving the event camera's true intrinsics to the pipeline and to the accumulate front end's warp
+    (R_c_i and the time offset of the warp still come from its uncompensated first pass)."""
+    cam = [c for c in _scenario_dict(duration)["cameras"] if c["name"] == CAMERA][0]
     k = [cam["fx"], cam["fy"], cam["cx"], cam["cy"]]
-    w, x, y, z = cam["q_br_cj_wxyz"]  # q_c_i = q_br_cj^-1 (i = br)
     return ["data.intrinsics=truth", f"++stages.frontend.accumulate.intrinsics=[{','.join(map(str, k))}]",
-            f"++stages.frontend.accumulate.dist=[{','.join(map(str, cam['dist']))}]",
-            f"++stages.frontend.accumulate.q_c_i_wxyz=[{w},{-x},{-y},{-z}]",
-            f"++stages.frontend.accumulate.dt_c_to_i_s={cam['dt_cj_to_br'] - imu['dt_bi_to_br']}"]
+            f"++stages.frontend.accumulate.dist=[{','.join(map(str, cam['dist']))}]"]
 
 
 def frame_corner_errors(duration: float, seed: int, n: int = 20) -> dict:
@@ -198,9 +192,8 @@ def main() -> None:
                 # the front end's camera-IMU accuracy apart from its intrinsics (the simulator's true ones)
                 "accumulate_true_intrinsics": (sc, acc + ["data.intrinsics=truth"]),
                 "accumulate_chessboard": (_scenario_file(tmp, args.duration, "chessboard"), acc),
-                # the intrinsics known (a blinking-board run; the intrinsics stage needs complete views, which a
-                # partly seen AprilGrid rarely gives) and the warp's guesses: too few frames of the uncompensated
-                # first pass find the tags for its R_c_i (measured: 14 of 200, R_c_i 3.6 deg off)
+                # the intrinsics known (a blinking-board run): the intrinsics stage needs complete views, which a
+                # partly seen AprilGrid rarely gives
                 "accumulate_aprilgrid": (_scenario_file(tmp, args.duration, "aprilgrid"),
                                          acc + APRILGRID_OVERRIDES + _known_intrinsics(args.duration))}
     chosen = args.variants.split(",") if args.variants else \
