@@ -9,6 +9,8 @@ import torch
 from ekalibr_torch.data.detections import GridDetections
 from ekalibr_torch.data.events import EventStream
 from ekalibr_torch.data.frames import Frames
+from ekalibr_torch.data.board import BoardType
+from ekalibr_torch.sim._band_kernels import band_constants, band_log_intensity, edge_band_circles, is_compiled_board
 from ekalibr_torch.sim._config import CameraSpec, Scenario
 from ekalibr_torch.sim._events import EventGenerator, assemble_stream, noise_events
 from ekalibr_torch.sim._geometry import (circle_boundary, paper_outline, pixel_areas, pixel_rays, project_np,
@@ -162,6 +164,17 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
     cum = np.concatenate([[0.0], np.cumsum(motion)])
     R_all, p_all = cam.pose(times)
     outline_uv, outline_ok = cam.project_world(None, cam.outline, (R_all, p_all))
+    compiled = is_compiled_board(cam.scene.board)
+    if compiled:  # every pose's plane homography at once (batch-independent: the same values as per chunk)
+        A_all = homography_inv(R_all, p_all)
+        A32_all = A_all.astype(np.float32)
+        det_all = torch.linalg.det(torch.as_tensor(A_all)).abs().clamp_min(1e-30).numpy()
+        kern = (xy_all.numpy(), ok_all.numpy(), area_all.numpy(), float(cam.spec.fx * cam.spec.fy),
+                band_constants(cam.scene))
+        board = cam.scene.board
+        asym = board.type == BoardType.ASYMMETRIC_GRID
+        eps32 = np.float32(eps)
+        bg32 = np.float32(cam.scene.background)
     i = 1
     n_rendered = 0
     n_chunks = 0
@@ -172,27 +185,41 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
         tk = times[i:j]
         chunk_motion = float(cum[j - 1] - cum[i - 1])
         box = cam.bbox_of(outline_uv[i - 1:j], outline_ok[i - 1:j])
-        if box is not None:
+        if box is None:
+            gen.advance(tk)
+            n_chunks += 1
+            i = j
+            continue
+        # the middle pose in motion: every step of the chunk is within chunk_motion of it
+        m = int(np.searchsorted(cum, 0.5 * (cum[i - 1] + cum[j - 1]))) if j - 1 > i - 1 else i - 1
+        m = int(np.clip(m, i - 1, j - 1))
+        band_px = 0.5 * chunk_motion + 1.5
+        if compiled:
+            xy_n, ok_n, area_n, fxfy, const = kern
+            band_pix, cx, cy, has = edge_band_circles(np.asarray(box, np.int64), cam.W, A32_all[m], det_all[m],
+                                                      xy_n, ok_n, area_n, fxfy, const, asym, board.rows,
+                                                      board.cols, np.float32(band_px))
+            if band_pix.size:
+                L = band_log_intensity(A32_all[i:j], det_all[i:j], xy_n, ok_n, area_n, fxfy, const, bg32, eps32,
+                                       band_pix, cx, cy, has)
+        else:
             x0, y0, x1, y1 = box
             xs = np.arange(x0, x1)
             ys = np.arange(y0, y1)
             pix = (ys[:, None] * cam.W + xs[None, :]).ravel()
             pt = torch.as_tensor(pix)
             xy, ok, area = xy_all[pt], ok_all[pt], area_all[pt]
-            # the middle pose in motion: every step of the chunk is within chunk_motion of it
-            m = int(np.searchsorted(cum, 0.5 * (cum[i - 1] + cum[j - 1]))) if j - 1 > i - 1 else i - 1
-            m = int(np.clip(m, i - 1, j - 1))
             band = edge_band(cam.scene, xy, ok, homography_inv(R_all[m:m + 1], p_all[m:m + 1]), cam.spec.fx,
-                             cam.spec.fy, 0.5 * chunk_motion + 1.5, area)
+                             cam.spec.fy, band_px, area)
+            band_pix = pix[band.index]
             if band.index.size:
                 bi = torch.as_tensor(band.index)
                 I = render_band(cam.scene, xy[bi], ok[bi], homography_inv(R_all[i:j], p_all[i:j]), cam.spec.fx,
                                 cam.spec.fy, band, area[bi])
                 L = I.add_(eps).log_().numpy()
-                gen.feed(tk, pix[band.index], L)
-                n_rendered += L.size
-            else:
-                gen.advance(tk)
+        if band_pix.size:
+            gen.feed(tk, band_pix, L)
+            n_rendered += L.size
         else:
             gen.advance(tk)
         n_chunks += 1

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ekalibr_torch._jit import njit
 from ekalibr_torch.data.events import EventStream
 from ekalibr_torch.sim._config import EventSpec
 
@@ -62,78 +63,24 @@ class EventGenerator:
         after the previous chunk.
         """
         t_s = np.asarray(t_s, dtype=np.float64)
-        L = np.asarray(L, dtype=np.float32)
         if t_s.shape[0] == 0:
             return
-        prev = self.L_prev[pix]
-        ref = self.ref[pix]
-        cp = self.cp[pix]
-        cn = self.cn[pix]
-        hi = np.maximum(L.max(axis=0), prev)
-        lo = np.minimum(L.min(axis=0), prev)
-        cand = ((hi - ref >= cp) | (ref - lo >= cn)).nonzero()[0]
-        if cand.size:
-            self._run(t_s, pix[cand], np.concatenate([prev[cand][None], L[:, cand]], axis=0),
-                      ref[cand], cp[cand], cn[cand])
-        self.L_prev[pix] = L[-1]
+        ts = np.empty(t_s.shape[0] + 1)
+        ts[0] = self.t_prev
+        ts[1:] = t_s
+        idx, t, p = _level_crossings(ts, np.ascontiguousarray(pix, dtype=np.int64),
+                                     np.ascontiguousarray(L, dtype=np.float32), self.L_prev, self.ref, self.cp,
+                                     self.cn, self.last_t, float(self.spec.refractory_s))
+        if idx.size:
+            self._idx.append(idx)
+            self._t.append(t)
+            self._p.append(p)
         self.t_prev = float(t_s[-1])
 
     def advance(self, t_s: np.ndarray) -> None:
         """Steps in which no pixel changed."""
         if len(t_s):
             self.t_prev = float(np.asarray(t_s)[-1])
-
-    def _run(self, t_s, pix, Lc, ref, cp, cn) -> None:
-        refr = float(self.spec.refractory_s)
-        last = self.last_t[pix]
-        ts = np.concatenate([[self.t_prev], t_s])
-        n0 = len(self._t)
-        for k in range(1, Lc.shape[0]):
-            d = Lc[k] - ref
-            pos = d >= cp
-            fire = (pos | (d <= -cn)).nonzero()[0]
-            if fire.size == 0:
-                continue
-            pol = pos[fire]
-            c = np.where(pol, cp[fire], cn[fire])
-            cnt = np.maximum(np.floor(np.abs(d[fire]) / c), 1).astype(np.int64)
-            step = np.where(pol, c, -c).astype(np.float64)
-            l0 = Lc[k - 1, fire].astype(np.float64)
-            dl = Lc[k, fire].astype(np.float64) - l0
-            dl = np.where(dl == 0, 1e-30, dl)
-            r0 = ref[fire].astype(np.float64)
-            dt = ts[k] - ts[k - 1]
-            nmax = int(cnt.max())
-            # the i-th crossing of every pixel that crosses at least i levels; the arrays shrink with i (most
-            # pixels cross one level per step), and events are appended in (i, pixel) order
-            j, pl, r, st, a, b, cnt_i = fire, pol, r0, step, l0, dl, cnt
-            for i in range(1, nmax + 1):
-                if i > 1:
-                    keep = (cnt_i >= i).nonzero()[0]
-                    j, pl, r, st, a, b, cnt_i = j[keep], pl[keep], r[keep], st[keep], a[keep], b[keep], cnt_i[keep]
-                level = r + i * st
-                frac = np.minimum(np.maximum((level - a) / b, 0.0), 1.0)
-                te = ts[k - 1] + frac * dt
-                if refr > 0:
-                    ok = te - last[j] >= refr
-                    jj, te, pp = j[ok], te[ok], pl[ok]
-                else:
-                    jj, pp = j, pl
-                last[jj] = te
-                self._idx.append(pix[jj])
-                self._t.append(te)
-                self._p.append(pp)
-            ref[fire] = (r0 + cnt * step).astype(np.float32)
-        self.ref[pix] = ref
-        self.last_t[pix] = last
-        if len(self._t) > n0:  # keep the output sorted chunk by chunk (chunks do not overlap in time)
-            idx = np.concatenate(self._idx[n0:])
-            t = np.concatenate(self._t[n0:])
-            p = np.concatenate(self._p[n0:])
-            o = np.argsort(t, kind="stable")
-            self._idx[n0:] = [idx[o]]
-            self._t[n0:] = [t[o]]
-            self._p[n0:] = [p[o]]
 
     def result(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(x int16, y int16, t_s float64, polarity bool) of every emitted event, unsorted."""
@@ -144,6 +91,155 @@ class EventGenerator:
         t = np.concatenate(self._t)
         p = np.concatenate(self._p)
         return (idx % self.width).astype(np.int16), (idx // self.width).astype(np.int16), t, p
+
+
+
+@njit
+def _level_crossings(ts, pix, L, L_prev, ref_all, cp_all, cn_all, last_all, refractory_s):
+    """Level crossings of one chunk: K steps ts[k-1] -> ts[k] (ts (K+1,), ts[0] the previous chunk's last
+    time) of the pixels ``pix`` (N,) with log intensities L (K, N) float32. Updates the per-pixel state
+    (L_prev, ref, last event time; indexed by pixel) in place and returns the chunk's events (pixel index int64,
+    t_s float64, polarity bool) stably sorted by time.
+
+    Only pixels whose log intensity reaches one of their thresholds in the chunk take part in the step loop.
+    In a step, each firing pixel emits ``max(floor(|L - ref| / C), 1)`` crossings at the linearly interpolated
+    times of the levels ``ref +- i C`` and its reference moves by as many thresholds; events emitted within
+    ``refractory_s`` of the pixel's previous emitted event are dropped. Events are emitted in (step, level i,
+    pixel) order, then sorted stably by time (sorting step by step is the same permutation when the steps'
+    times do not overlap; otherwise the whole chunk is sorted).
+    """
+    K, N = L.shape
+    # candidates: the chunk's log-intensity range reaches a threshold
+    cand = np.empty(N, np.int64)
+    nc = 0
+    for j in range(N):
+        n = pix[j]
+        prev = L_prev[n]
+        hi = prev
+        lo = prev
+        for k in range(K):
+            v = L[k, j]
+            if v > hi:
+                hi = v
+            if v < lo:
+                lo = v
+        r = ref_all[n]
+        if hi - r >= cp_all[n] or r - lo >= cn_all[n]:
+            cand[nc] = j
+            nc += 1
+    cap = 4 * nc + 64
+    out_i = np.empty(cap, np.int64)
+    out_t = np.empty(cap, np.float64)
+    out_p = np.empty(cap, np.bool_)
+    step_start = np.zeros(K + 1, np.int64)
+    ne = 0
+    if nc:
+        ref = np.empty(nc, np.float32)
+        last = np.empty(nc, np.float64)
+        l_prev = np.empty(nc, np.float32)
+        for c in range(nc):
+            n = pix[cand[c]]
+            ref[c] = ref_all[n]
+            last[c] = last_all[n]
+            l_prev[c] = L_prev[n]
+        f_c = np.empty(nc, np.int64)
+        f_cnt = np.empty(nc, np.int64)
+        f_pol = np.empty(nc, np.bool_)
+        f_step = np.empty(nc, np.float64)
+        f_l0 = np.empty(nc, np.float64)
+        f_dl = np.empty(nc, np.float64)
+        f_r0 = np.empty(nc, np.float64)
+        for k in range(K):
+            step_start[k] = ne
+            t_a = ts[k]
+            dt = ts[k + 1] - ts[k]
+            nf = 0
+            nmax = 0
+            total = 0
+            for c in range(nc):
+                lk = L[k, cand[c]]
+                d = lk - ref[c]
+                cp = cp_all[pix[cand[c]]]
+                cn = cn_all[pix[cand[c]]]
+                if d >= cp:
+                    pol = True
+                    th = cp
+                elif d <= -cn:
+                    pol = False
+                    th = cn
+                else:
+                    continue
+                cnt = np.floor(np.abs(d) / th)
+                cnt_i = int(cnt) if cnt > 1 else 1
+                l0 = np.float64(l_prev[c] if k == 0 else L[k - 1, cand[c]])
+                dl = np.float64(lk) - l0
+                f_c[nf] = c
+                f_cnt[nf] = cnt_i
+                f_pol[nf] = pol
+                f_step[nf] = np.float64(th) if pol else -np.float64(th)
+                f_l0[nf] = l0
+                f_dl[nf] = 1e-30 if dl == 0 else dl
+                f_r0[nf] = np.float64(ref[c])
+                nf += 1
+                total += cnt_i
+                if cnt_i > nmax:
+                    nmax = cnt_i
+            if nf == 0:
+                continue
+            if ne + total > cap:
+                cap = 2 * (ne + total)
+                out_i = _grow(out_i, cap, ne)
+                out_t = _grow(out_t, cap, ne)
+                out_p = _grow(out_p, cap, ne)
+            for i in range(1, nmax + 1):
+                for f in range(nf):
+                    if f_cnt[f] < i:
+                        continue
+                    level = f_r0[f] + i * f_step[f]
+                    frac = (level - f_l0[f]) / f_dl[f]
+                    frac = min(max(frac, 0.0), 1.0)
+                    te = t_a + frac * dt
+                    c = f_c[f]
+                    if refractory_s > 0 and not te - last[c] >= refractory_s:
+                        continue
+                    last[c] = te
+                    out_i[ne] = pix[cand[c]]
+                    out_t[ne] = te
+                    out_p[ne] = f_pol[f]
+                    ne += 1
+            for f in range(nf):
+                ref[f_c[f]] = np.float32(f_r0[f] + f_cnt[f] * f_step[f])
+        for c in range(nc):
+            n = pix[cand[c]]
+            ref_all[n] = ref[c]
+            last_all[n] = last[c]
+    step_start[K] = ne
+    for j in range(N):
+        L_prev[pix[j]] = L[K - 1, j]
+    order = _stable_time_order(out_t[:ne], step_start)
+    return out_i[:ne][order], out_t[:ne][order], out_p[:ne][order]
+
+
+@njit
+def _grow(a, cap, n):
+    b = np.empty(cap, a.dtype)
+    b[:n] = a[:n]
+    return b
+
+
+@njit
+def _stable_time_order(t, step_start):
+    """Stable argsort of t, computed step by step (the steps' events are in increasing time blocks)."""
+    n = t.shape[0]
+    order = np.empty(n, np.int64)
+    for k in range(step_start.shape[0] - 1):
+        a, b = step_start[k], step_start[k + 1]
+        if b > a:
+            order[a:b] = a + np.argsort(t[a:b], kind="mergesort")
+    for m in range(1, n):
+        if t[order[m]] < t[order[m - 1]]:  # the steps overlap in time (not expected): sort the whole chunk
+            return np.argsort(t, kind="mergesort")
+    return order
 
 
 def noise_events(width: int, height: int, spec: EventSpec, t0_s: float, t1_s: float,

@@ -1,0 +1,231 @@
+"""Compiled edge-band render of a circle-grid board: the event simulator's inner loop (numba).
+
+Same maths, operation for operation, as the torch path of :mod:`ekalibr_torch.sim._render` (``edge_band`` and
+``render_band`` for circle grids): every product and sum is done in float32 in the same order, without fused
+multiply-adds (numba does not contract without ``fastmath``), the per-pixel footprint scale in float64 rounded to
+float32 once, so a pixel's intensity is bit-identical to the torch path's. What changes is the memory traffic:
+the torch path makes ~30 passes over (K, N) temporaries per chunk, these kernels one pass, and the band's pixels
+are found in the bounding box without building index arrays first.
+
+Kernels take numpy arrays (rays (H*W, 2) float32, validity (H*W,) bool, pixel areas (H*W,) float64) and the
+scene's constants as float32 scalars (:func:`band_constants`), as the torch path rounds Python scalars.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ekalibr_torch._jit import njit
+from ekalibr_torch.data.board import BoardType
+
+_F32 = np.float32
+_W_MIN = np.float32(1e-9)
+
+
+def band_constants(scene) -> np.ndarray:
+    """(9,) float32: paper centre x, y, paper half-size x, y, 1 / spacing, spacing, radius, white - black,
+    white - background (the scalars of the torch path, rounded to float32 as torch rounds them)."""
+    b = scene.board
+    s = float(b.spacing)
+    return np.array([float(scene.paper_c[0]), float(scene.paper_c[1]), float(scene.paper_h[0]),
+                     float(scene.paper_h[1]), 1.0 / s, s, float(b.radius), float(scene.white) - float(scene.black),
+                     float(scene.white) - float(scene.background)], dtype=np.float32)
+
+
+def is_compiled_board(board) -> bool:
+    """Whether the compiled band kernels render this board (circle grids; others take the torch path)."""
+    return board.type in (BoardType.ASYMMETRIC_GRID, BoardType.SYMMETRIC_GRID)
+
+
+@njit
+def _coords(a, x, y, ok, scale):
+    """(X, Y, inv_fp, front) of one pixel ray under the float32 inverse homography ``a`` (3, 3)."""
+    w = a[2, 0] * x
+    w = w + a[2, 1] * y
+    w = w + a[2, 2]
+    front = ok and w > _W_MIN
+    if not front:
+        w = _F32(1.0)
+    iw = _F32(1.0) / w
+    X = a[0, 0] * x
+    X = X + a[0, 1] * y
+    X = (X + a[0, 2]) * iw
+    Y = a[1, 0] * x
+    Y = Y + a[1, 1] * y
+    Y = (Y + a[1, 2]) * iw
+    inv_fp = _F32(np.sqrt(w)) * w * scale  # (sqrt in float64 rounded to float32 = the float32 sqrt)
+    return X, Y, inv_fp, front
+
+
+@njit
+def _scale(det_a, area, n, fxfy):
+    """1 / footprint scale, float64 rounded to float32: ``rsqrt(|det A| area)``, pinhole ``sqrt(fx fy / |det A|)``."""
+    if area.shape[0] == 0:  # torch evaluates ``fx fy / det`` as ``reciprocal(det) * fx fy``
+        return _F32(np.sqrt((1.0 / det_a) * fxfy))
+    return _F32(1.0 / np.sqrt(det_a * area[n]))
+
+
+@njit
+def _clamp01(v):
+    if v < _F32(0.0):
+        return _F32(0.0)
+    if v > _F32(1.0):
+        return _F32(1.0)
+    return v
+
+
+@njit
+def _fmax(a, b):
+    return a if a >= b else b
+
+
+@njit
+def _paper_sd(X, Y, c):
+    dx = np.abs(X - c[0]) - c[2]
+    dy = np.abs(Y - c[1]) - c[3]
+    return _fmax(dx, dy)
+
+
+@njit
+def _mod2(v):
+    """torch.remainder(v, 2) for integer-valued floats: the sign of the divisor, in [0, 2)."""
+    m = np.fmod(v, _F32(2.0))
+    if m < _F32(0.0):
+        m = m + _F32(2.0)
+    return m
+
+
+@njit
+def _nearest_circle(X, Y, c, asymmetric, rows, cols):
+    """(cx, cy, is a circle of the grid): nearest lattice point, as ``_render._nearest_circle``."""
+    a = X * c[4]
+    b = Y * c[4]
+    ri = np.rint(a)
+    rj = np.rint(b)
+    if asymmetric:
+        da = a - ri
+        db = b - rj
+        if _mod2(ri + rj) > _F32(0.5):
+            if np.abs(da) > np.abs(db):
+                ri = ri + np.sign(da)
+            else:
+                rj = rj + np.sign(db)
+        col2 = ri - _mod2(rj)
+        ok = rj >= _F32(0.0) and rj <= _F32(rows - 1) and col2 >= _F32(0.0) and col2 <= _F32(2 * (cols - 1))
+    else:
+        ok = rj >= _F32(0.0) and rj <= _F32(rows - 1) and ri >= _F32(0.0) and ri <= _F32(cols - 1)
+    return ri * c[5], rj * c[5], ok
+
+
+@njit
+def edge_band_circles(box, width, a, det_a, rays, ray_ok, area, fxfy, c, asymmetric, rows, cols, band_px):
+    """Pixels of the box (x0, y0, x1, y1) within ``band_px`` (float32) of the paper edge or a circle's edge at
+    the pose ``a`` (3, 3) float32 (|det| ``det_a``): (pixel index (M,) int64 in row-major box order, circle
+    centre cx, cy (M,) float32, has-circle (M,) bool), as ``_render.edge_band``."""
+    x0, y0, x1, y1 = box[0], box[1], box[2], box[3]
+    n_box = (x1 - x0) * (y1 - y0)
+    idx = np.empty(n_box, np.int64)
+    cxs = np.empty(n_box, np.float32)
+    cys = np.empty(n_box, np.float32)
+    has = np.empty(n_box, np.bool_)
+    m = 0
+    for yy in range(y0, y1):
+        for xx in range(x0, x1):
+            n = yy * width + xx
+            X, Y, inv_fp, front = _coords(a, rays[n, 0], rays[n, 1], ray_ok[n], _scale(det_a, area, n, fxfy))
+            if not front:
+                continue
+            near = np.abs(_paper_sd(X, Y, c) * inv_fp) < band_px
+            cx, cy, ok = _nearest_circle(X, Y, c, asymmetric, rows, cols)
+            dx = X - cx
+            dy = Y - cy
+            dist = _F32(np.sqrt(dx * dx + dy * dy))
+            near_c = ok and np.abs((dist - c[6]) * inv_fp) < band_px
+            if near or near_c:
+                idx[m] = n
+                cxs[m] = cx
+                cys[m] = cy
+                has[m] = ok
+                m += 1
+    return idx[:m], cxs[:m], cys[:m], has[:m]
+
+
+@njit
+def _plane_w(a, x, y, ok):
+    """(w with 1 where the ray misses the plane's front, front) of one pixel ray."""
+    w = a[2, 0] * x
+    w = w + a[2, 1] * y
+    w = w + a[2, 2]
+    front = ok and w > _W_MIN
+    return (w if front else _F32(1.0)), front
+
+
+@njit
+def band_w(a, rays, ray_ok, pix):
+    """(K, M) float32 plane depth w of the band pixels at the K poses (1 off the plane's front); torch takes
+    its square root next (torch's float32 sqrt is not the correctly rounded one numba would give)."""
+    K = a.shape[0]
+    M = pix.shape[0]
+    out = np.empty((K, M), np.float32)
+    for k in range(K):
+        ak = a[k]
+        for j in range(M):
+            n = pix[j]
+            out[k, j] = _plane_w(ak, rays[n, 0], rays[n, 1], ray_ok[n])[0]
+    return out
+
+
+@njit
+def band_coverage(a, det_a, rays, ray_ok, area, fxfy, c, pix, cx, cy, sqrt_w):
+    """Paper coverage, 1 / footprint and squared distance to the pixel's circle centre, each (K, M) float32,
+    from the torch square roots ``sqrt_w`` of :func:`band_w`; torch takes the distance's square root next."""
+    K = a.shape[0]
+    M = pix.shape[0]
+    paper = np.empty((K, M), np.float32)
+    inv_fp = np.empty((K, M), np.float32)
+    d2 = np.empty((K, M), np.float32)
+    for k in range(K):
+        ak = a[k]
+        for j in range(M):
+            n = pix[j]
+            x, y = rays[n, 0], rays[n, 1]
+            w, front = _plane_w(ak, x, y, ray_ok[n])
+            iw = _F32(1.0) / w
+            X = ak[0, 0] * x
+            X = X + ak[0, 1] * y
+            X = (X + ak[0, 2]) * iw
+            Y = ak[1, 0] * x
+            Y = Y + ak[1, 1] * y
+            Y = (Y + ak[1, 2]) * iw
+            f = sqrt_w[k, j] * w * _scale(det_a[k], area, n, fxfy)
+            inv_fp[k, j] = f
+            paper[k, j] = _clamp01(_F32(0.5) - _paper_sd(X, Y, c) * f) if front else _F32(0.0)
+            dx = X - cx[j]
+            dy = Y - cy[j]
+            d2[k, j] = dx * dx + dy * dy
+    return paper, inv_fp, d2
+
+
+@njit
+def band_intensity(c, background, eps, has, paper, inv_fp, dist):
+    """(K, M) float32 ``intensity + eps`` from :func:`band_coverage`'s outputs and the torch distances ``dist``
+    (written into ``dist``)."""
+    K, M = dist.shape
+    for k in range(K):
+        for j in range(M):
+            dark = _F32(0.0)
+            if has[j]:
+                dark = _clamp01(_F32(0.5) - (dist[k, j] - c[6]) * inv_fp[k, j])
+            dist[k, j] = ((c[8] - dark * c[7]) * paper[k, j] + background) + eps
+    return dist
+
+
+def band_log_intensity(a, det_a, rays, ray_ok, area, fxfy, c, background, eps, pix, cx, cy, has) -> np.ndarray:
+    """(K, M) float32 log(intensity + eps) of the band pixels ``pix`` (M,) with their circles (cx, cy, has) at
+    the K poses ``a`` (K, 3, 3) float32 (|det| ``det_a`` (K,) float64): ``_render.render_band``, then
+    ``log(I + eps)``, bit for bit. The square roots and the log are torch's (as in the torch path), the rest is
+    compiled."""
+    sqrt_w = torch.from_numpy(band_w(a, rays, ray_ok, pix)).sqrt_().numpy()
+    paper, inv_fp, d2 = band_coverage(a, det_a, rays, ray_ok, area, fxfy, c, pix, cx, cy, sqrt_w)
+    dist = torch.from_numpy(d2).sqrt_().numpy()
+    return torch.from_numpy(band_intensity(c, background, eps, has, paper, inv_fp, dist)).log_().numpy()
