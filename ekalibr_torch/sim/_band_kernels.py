@@ -161,43 +161,41 @@ def _plane_w(a, x, y, ok):
 
 
 @njit
-def band_w(a, rays, ray_ok, pix):
-    """(K, M) float32 plane depth w of the band pixels at the K poses (1 off the plane's front); torch takes
-    its square root next (torch's float32 sqrt is not the correctly rounded one numba would give)."""
+def band_w(a, x, y, ray_ok):
+    """(K, M) float32 plane depth w of the M band pixels' rays (x, y, ray_ok) at the K poses (1 off the plane's
+    front); torch takes its square root next (torch's float32 sqrt is not the correctly rounded one numba gives)."""
     K = a.shape[0]
-    M = pix.shape[0]
+    M = x.shape[0]
     out = np.empty((K, M), np.float32)
     for k in range(K):
         ak = a[k]
         for j in range(M):
-            n = pix[j]
-            out[k, j] = _plane_w(ak, rays[n, 0], rays[n, 1], ray_ok[n])[0]
+            out[k, j] = _plane_w(ak, x[j], y[j], ray_ok[j])[0]
     return out
 
 
 @njit
-def band_coverage(a, det_a, rays, ray_ok, area, fxfy, c, pix, cx, cy, sqrt_w):
+def band_coverage(a, det_a, x, y, ray_ok, area, fxfy, c, cx, cy, sqrt_w):
     """Paper coverage, 1 / footprint and squared distance to the pixel's circle centre, each (K, M) float32,
     from the torch square roots ``sqrt_w`` of :func:`band_w`; torch takes the distance's square root next."""
     K = a.shape[0]
-    M = pix.shape[0]
+    M = x.shape[0]
     paper = np.empty((K, M), np.float32)
     inv_fp = np.empty((K, M), np.float32)
     d2 = np.empty((K, M), np.float32)
     for k in range(K):
         ak = a[k]
         for j in range(M):
-            n = pix[j]
-            x, y = rays[n, 0], rays[n, 1]
-            w, front = _plane_w(ak, x, y, ray_ok[n])
+            xj, yj = x[j], y[j]
+            w, front = _plane_w(ak, xj, yj, ray_ok[j])
             iw = _F32(1.0) / w
-            X = ak[0, 0] * x
-            X = X + ak[0, 1] * y
+            X = ak[0, 0] * xj
+            X = X + ak[0, 1] * yj
             X = (X + ak[0, 2]) * iw
-            Y = ak[1, 0] * x
-            Y = Y + ak[1, 1] * y
+            Y = ak[1, 0] * xj
+            Y = Y + ak[1, 1] * yj
             Y = (Y + ak[1, 2]) * iw
-            f = sqrt_w[k, j] * w * _scale(det_a[k], area, n, fxfy)
+            f = sqrt_w[k, j] * w * _scale(det_a[k], area, j, fxfy)
             inv_fp[k, j] = f
             paper[k, j] = _clamp01(_F32(0.5) - _paper_sd(X, Y, c) * f) if front else _F32(0.0)
             dx = X - cx[j]
@@ -225,7 +223,9 @@ def band_log_intensity(a, det_a, rays, ray_ok, area, fxfy, c, background, eps, p
     the K poses ``a`` (K, 3, 3) float32 (|det| ``det_a`` (K,) float64): ``_render.render_band``, then
     ``log(I + eps)``, bit for bit. The square roots and the log are torch's (as in the torch path), the rest is
     compiled."""
-    sqrt_w = torch.from_numpy(band_w(a, rays, ray_ok, pix)).sqrt_().numpy()
-    paper, inv_fp, d2 = band_coverage(a, det_a, rays, ray_ok, area, fxfy, c, pix, cx, cy, sqrt_w)
+    x, y, ok = np.ascontiguousarray(rays[pix, 0]), np.ascontiguousarray(rays[pix, 1]), ray_ok[pix]
+    area = area[pix] if area.shape[0] else area
+    sqrt_w = torch.from_numpy(band_w(a, x, y, ok)).sqrt_().numpy()
+    paper, inv_fp, d2 = band_coverage(a, det_a, x, y, ok, area, fxfy, c, cx, cy, sqrt_w)
     dist = torch.from_numpy(d2).sqrt_().numpy()
     return torch.from_numpy(band_intensity(c, background, eps, has, paper, inv_fp, dist)).log_().numpy()

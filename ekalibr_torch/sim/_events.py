@@ -109,22 +109,23 @@ def _level_crossings(ts, pix, L, L_prev, ref_all, cp_all, cn_all, last_all, refr
     times do not overlap; otherwise the whole chunk is sorted).
     """
     K, N = L.shape
-    # candidates: the chunk's log-intensity range reaches a threshold
+    # candidates: the chunk's log-intensity range reaches a threshold (row-major passes over L)
+    hi = np.empty(N, np.float32)
+    lo = np.empty(N, np.float32)
+    for j in range(N):
+        hi[j] = L_prev[pix[j]]
+        lo[j] = hi[j]
+    for k in range(K):
+        for j in range(N):
+            v = L[k, j]
+            hi[j] = max(hi[j], v)
+            lo[j] = min(lo[j], v)
     cand = np.empty(N, np.int64)
     nc = 0
     for j in range(N):
         n = pix[j]
-        prev = L_prev[n]
-        hi = prev
-        lo = prev
-        for k in range(K):
-            v = L[k, j]
-            if v > hi:
-                hi = v
-            if v < lo:
-                lo = v
         r = ref_all[n]
-        if hi - r >= cp_all[n] or r - lo >= cn_all[n]:
+        if hi[j] - r >= cp_all[n] or r - lo[j] >= cn_all[n]:
             cand[nc] = j
             nc += 1
     cap = 4 * nc + 64
@@ -137,11 +138,15 @@ def _level_crossings(ts, pix, L, L_prev, ref_all, cp_all, cn_all, last_all, refr
         ref = np.empty(nc, np.float32)
         last = np.empty(nc, np.float64)
         l_prev = np.empty(nc, np.float32)
+        cpc = np.empty(nc, np.float32)
+        cnc = np.empty(nc, np.float32)
         for c in range(nc):
             n = pix[cand[c]]
             ref[c] = ref_all[n]
             last[c] = last_all[n]
             l_prev[c] = L_prev[n]
+            cpc[c] = cp_all[n]
+            cnc[c] = cn_all[n]
         f_c = np.empty(nc, np.int64)
         f_cnt = np.empty(nc, np.int64)
         f_pol = np.empty(nc, np.bool_)
@@ -159,8 +164,8 @@ def _level_crossings(ts, pix, L, L_prev, ref_all, cp_all, cn_all, last_all, refr
             for c in range(nc):
                 lk = L[k, cand[c]]
                 d = lk - ref[c]
-                cp = cp_all[pix[cand[c]]]
-                cn = cn_all[pix[cand[c]]]
+                cp = cpc[c]
+                cn = cnc[c]
                 if d >= cp:
                     pol = True
                     th = cp
@@ -232,14 +237,60 @@ def _stable_time_order(t, step_start):
     """Stable argsort of t, computed step by step (the steps' events are in increasing time blocks)."""
     n = t.shape[0]
     order = np.empty(n, np.int64)
+    buf = np.empty(n, np.int64)
     for k in range(step_start.shape[0] - 1):
-        a, b = step_start[k], step_start[k + 1]
-        if b > a:
-            order[a:b] = a + np.argsort(t[a:b], kind="mergesort")
+        _argsort_stable(t, order, buf, step_start[k], step_start[k + 1])
     for m in range(1, n):
         if t[order[m]] < t[order[m - 1]]:  # the steps overlap in time (not expected): sort the whole chunk
-            return np.argsort(t, kind="mergesort")
+            _argsort_stable(t, order, buf, 0, n)
+            break
     return order
+
+
+@njit
+def _argsort_stable(t, order, buf, a, b):
+    """order[a:b] = a + the stable argsort of t[a:b]: insertion sort of runs of 16, then bottom-up merges
+    (``buf`` is scratch space; no allocation, which dominates numpy's sort for the ~100 events of a step)."""
+    run = 16
+    for i in range(a, b):
+        order[i] = i
+    for s in range(a, b, run):
+        e = min(s + run, b)
+        for i in range(s + 1, e):
+            v = order[i]
+            tv = t[v]
+            m = i
+            while m > s and t[order[m - 1]] > tv:
+                order[m] = order[m - 1]
+                m -= 1
+            order[m] = v
+    width = run
+    src, dst = order, buf
+    while width < b - a:
+        for s in range(a, b, 2 * width):
+            mid = min(s + width, b)
+            e = min(s + 2 * width, b)
+            i, j, o = s, mid, s
+            while i < mid and j < e:
+                if t[src[j]] < t[src[i]]:
+                    dst[o] = src[j]
+                    j += 1
+                else:
+                    dst[o] = src[i]
+                    i += 1
+                o += 1
+            while i < mid:
+                dst[o] = src[i]
+                i += 1
+                o += 1
+            while j < e:
+                dst[o] = src[j]
+                j += 1
+                o += 1
+        src, dst = dst, src
+        width *= 2
+    if src is not order:
+        order[a:b] = src[a:b]
 
 
 def noise_events(width: int, height: int, spec: EventSpec, t0_s: float, t1_s: float,
