@@ -316,12 +316,62 @@ def noise_events(width: int, height: int, spec: EventSpec, t0_s: float, t1_s: fl
 def assemble_stream(parts, width: int, height: int, name: str, t_offset_ns: int = 0) -> EventStream:
     """Merge (x, y, t_s, p) parts into one time-sorted EventStream (stamps rounded to ns).
 
-    Each part should be sorted already: the stable merge sort then only merges runs (linear time).
+    Each part should be sorted already: the parts are then merged (linear time, stable: on equal stamps the
+    earlier part first, as a stable sort of their concatenation); unsorted parts are sorted.
     """
     x = np.concatenate([q[0] for q in parts]) if parts else np.zeros(0, np.int16)
     y = np.concatenate([q[1] for q in parts]) if parts else np.zeros(0, np.int16)
     t = np.concatenate([q[2] for q in parts]) if parts else np.zeros(0)
     p = np.concatenate([q[3] for q in parts]) if parts else np.zeros(0, bool)
     t_ns = np.rint(t * 1e9).astype(np.int64) + np.int64(t_offset_ns)
-    order = np.argsort(t_ns, kind="stable")
+    bounds = np.cumsum([0] + [len(q[2]) for q in parts]).astype(np.int64)
+    order = _merge_order(t_ns, bounds)
+    if order is None:
+        order = np.argsort(t_ns, kind="stable")
     return EventStream(x[order], y[order], t_ns[order], p[order], width, height, name)
+
+
+def _merge_order(t_ns: np.ndarray, bounds: np.ndarray):
+    """The stable argsort of ``t_ns`` made of the sorted runs ``t_ns[bounds[i]:bounds[i + 1]]`` (None when a
+    run is not sorted)."""
+    if not _runs_sorted(t_ns, bounds):
+        return None
+    return _merge_runs(t_ns, bounds)
+
+
+@njit
+def _runs_sorted(t, bounds):
+    for r in range(bounds.shape[0] - 1):
+        for m in range(bounds[r] + 1, bounds[r + 1]):
+            if t[m] < t[m - 1]:
+                return False
+    return True
+
+
+@njit
+def _merge_runs(t, bounds):
+    """Stable merge of sorted runs, one after the other into the merged prefix (ties: the earlier run)."""
+    n = t.shape[0]
+    order = np.arange(n)
+    buf = np.empty(n, np.int64)
+    for r in range(1, bounds.shape[0] - 1):
+        mid, e = bounds[r], bounds[r + 1]
+        i, j, o = 0, mid, 0
+        while i < mid and j < e:
+            if t[j] < t[order[i]]:
+                buf[o] = j
+                j += 1
+            else:
+                buf[o] = order[i]
+                i += 1
+            o += 1
+        while i < mid:
+            buf[o] = order[i]
+            i += 1
+            o += 1
+        while j < e:
+            buf[o] = j
+            j += 1
+            o += 1
+        order[:e] = buf[:e]
+    return order

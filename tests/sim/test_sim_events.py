@@ -133,8 +133,8 @@ def test_edge_band_rendering_equals_rendering_every_pixel(monkeypatch):
     _, cams, _ = prepare(sc, seed=0)
     cam = cams["ev"]
     a, sa = cams_mod.simulate_events(cam, sc, np.random.default_rng(1))
-    full = cams_mod.edge_band
-    monkeypatch.setattr(cams_mod, "edge_band", lambda *args: full(*args[:-1], 1e9))
+    full = cams_mod.edge_band_circles  # (the circle grid's compiled band; its last argument is the band width)
+    monkeypatch.setattr(cams_mod, "edge_band_circles", lambda *args: full(*args[:-1], np.float32(1e9)))
     b, sb = cams_mod.simulate_events(cam, sc, np.random.default_rng(1))
     assert sb["pixel_renders"] > sa["pixel_renders"] and len(a) > 1000
     for f in ("x", "y", "t_ns", "polarity"):
