@@ -222,7 +222,15 @@ def _level_crossings(ts, pix, L, L_prev, ref_all, cp_all, cn_all, last_all, refr
     for j in range(N):
         L_prev[pix[j]] = L[K - 1, j]
     order = _stable_time_order(out_t[:ne], step_start)
-    return out_i[:ne][order], out_t[:ne][order], out_p[:ne][order]
+    r_i = np.empty(ne, np.int64)
+    r_t = np.empty(ne, np.float64)
+    r_p = np.empty(ne, np.bool_)
+    for m in range(ne):  # (explicit gathers: numba's fancy indexing takes seconds to compile)
+        o = order[m]
+        r_i[m] = out_i[o]
+        r_t[m] = out_t[o]
+        r_p[m] = out_p[o]
+    return r_i, r_t, r_p
 
 
 @njit
@@ -265,32 +273,30 @@ def _argsort_stable(t, order, buf, a, b):
                 m -= 1
             order[m] = v
     width = run
-    src, dst = order, buf
     while width < b - a:
         for s in range(a, b, 2 * width):
             mid = min(s + width, b)
             e = min(s + 2 * width, b)
             i, j, o = s, mid, s
             while i < mid and j < e:
-                if t[src[j]] < t[src[i]]:
-                    dst[o] = src[j]
+                if t[order[j]] < t[order[i]]:
+                    buf[o] = order[j]
                     j += 1
                 else:
-                    dst[o] = src[i]
+                    buf[o] = order[i]
                     i += 1
                 o += 1
             while i < mid:
-                dst[o] = src[i]
+                buf[o] = order[i]
                 i += 1
                 o += 1
             while j < e:
-                dst[o] = src[j]
+                buf[o] = order[j]
                 j += 1
                 o += 1
-        src, dst = dst, src
+        for i in range(a, b):
+            order[i] = buf[i]
         width *= 2
-    if src is not order:
-        order[a:b] = src[a:b]
 
 
 def noise_events(width: int, height: int, spec: EventSpec, t0_s: float, t1_s: float,
