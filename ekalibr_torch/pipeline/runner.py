@@ -485,12 +485,12 @@ def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: 
         write_report(result, out_dir / "report.txt", truth)
     # viz (matplotlib, rerun) is imported only for the outputs that are asked for: seconds of start-up otherwise
     if o.get("report_html", True) or o.get("report_pdf", True):
-        from ekalibr_torch.viz.report_doc import write_report_html, write_report_pdf
+        from ekalibr_torch.viz.report_doc import write_reports
 
-        if o.get("report_html", True):
-            write_report_html(out_dir / "report.html", result, truth, extras, data.rig.detections)
-        if o.get("report_pdf", True):
-            write_report_pdf(out_dir / "report.pdf", result, truth, extras, data.rig.detections)
+        # one build of the figures for both documents
+        write_reports(out_dir / "report.html" if o.get("report_html", True) else None,
+                      out_dir / "report.pdf" if o.get("report_pdf", True) else None, result, truth, extras,
+                      data.rig.detections)
     for to in o.get("exports") or []:  # VIO configs (io.export) into export/<consumer>/
         export(result, out_dir / "export" / str(to), str(to))
     residuals = extras.get("residuals") or {}

@@ -57,11 +57,9 @@ def _table(head: list[str], rows: list[str], cls: str = "") -> str:
 
 
 def _figure_png(fig) -> str:
-    import matplotlib.pyplot as plt
-
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)
-    plt.close(fig)
+    _close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 
@@ -83,11 +81,17 @@ def _figures(result, extras: dict, detections: dict):
 
 
 def report_html(result, truth=None, extras: dict | None = None, detections: dict | None = None) -> str:
+    """The self-contained HTML report (figures as base64 PNG)."""
+    figs = [(sid, title, _figure_png(fig)) for sid, title, fig in _figures(result, extras or {}, detections or {})]
+    return _report_html(result, truth, report_verdicts(result, detections), figs, format_report(result, truth))
+
+
+def _report_html(result, truth, vs, figure_pngs, text: str) -> str:
+    """report.html from the verdicts ``vs``, [(section id, title, base64 PNG)] and the text report."""
     errs = parameter_errors(result, truth) if truth is not None else {}
     e = html.escape
     parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>ekalibr_torch calibration report</title>"
              f"<style>{_CSS}</style></head><body><h1>ekalibr_torch calibration report</h1>"]
-    vs = report_verdicts(result, detections)
     parts.append('<section id="verdicts"><h2>Verdicts</h2><ul>' + "".join(
         f'<li class="{v.level}"><b>{v.level}</b> {e(v.topic)}: {e(v.text)}</li>' for v in vs) + "</ul></section>")
     # extrinsics
@@ -158,42 +162,71 @@ def report_html(result, truth=None, extras: dict | None = None, detections: dict
               f'<td>{np.linalg.norm(d["std_if_known"]):.4g} {e(d["unit"])}</td></tr>' for d in lim]
         parts.append('<section id="limits"><h2>What limits each estimate</h2>' + _table(
             ["parameter", "1 sigma", "limited by", "correlation", "1 sigma if that were known"], lr) + "</section>")
-    for sid, title, fig in _figures(result, extras or {}, detections or {}):
+    for sid, title, png in figure_pngs:
         parts.append(f'<section id="{e(sid)}"><h2>{e(title)}</h2><img alt="{e(title)}" '
-                     f'src="data:image/png;base64,{_figure_png(fig)}"></section>')
-    parts.append('<section id="text"><h2>Text report</h2><pre>' + e(format_report(result, truth)) + "</pre></section>")
+                     f'src="data:image/png;base64,{png}"></section>')
+    parts.append('<section id="text"><h2>Text report</h2><pre>' + e(text) + "</pre></section>")
     parts.append("</body></html>\n")
     return "".join(parts)
 
 
 def write_report_html(path, result, truth=None, extras=None, detections=None, overwrite: bool = False) -> Path:
-    from ekalibr_torch._atomic import atomic_write_text
-
-    return atomic_write_text(path, report_html(result, truth, extras, detections), overwrite)
+    return write_reports(path, None, result, truth, extras, detections, overwrite)[0]
 
 
 def write_report_pdf(path, result, truth=None, extras=None, detections=None, overwrite: bool = False) -> Path:
     """Text pages (verdicts + the text report) then the figures, one per page."""
-    import matplotlib
+    return write_reports(None, path, result, truth, extras, detections, overwrite)[1]
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.backends.backend_pdf import PdfPages
 
-    from ekalibr_torch._atomic import atomic_write_bytes
+def write_reports(html_path, pdf_path, result, truth=None, extras=None, detections=None,
+                  overwrite: bool = False) -> tuple[Path | None, Path | None]:
+    """report.html and/or report.pdf (a path None: not written) from one build of the figures, verdicts and text
+    report: each figure is drawn once into the HTML's PNG and once onto the PDF's page. Returns both paths."""
+    from ekalibr_torch._atomic import atomic_write_bytes, atomic_write_text
 
-    lines = [str(v) for v in report_verdicts(result, detections)] + [""] + format_report(result, truth).splitlines()
-    buf = io.BytesIO()
-    with PdfPages(buf) as pdf:
+    vs = report_verdicts(result, detections)
+    text = format_report(result, truth)
+    figs = _figures(result, extras or {}, detections or {})
+    pngs = []
+    pdf_buf, pdf = None, None
+    if pdf_path is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from matplotlib.backends.backend_pdf import PdfPages
+
+        pdf_buf = io.BytesIO()
+        pdf = PdfPages(pdf_buf)
+        lines = [str(v) for v in vs] + [""] + text.splitlines()
         per_page = 70
         for k in range(0, len(lines), per_page):
-            fig = plt.figure(figsize=(8.27, 11.69))
-            fig.text(0.04, 0.97, "\n".join(ln[:150] for ln in lines[k:k + per_page]), family="monospace", fontsize=5.5,
-                     va="top")
-            pdf.savefig(fig)
-            plt.close(fig)
-        for _, title, fig in _figures(result, extras or {}, detections or {}):
-            fig.suptitle(title, fontsize=10)
-            pdf.savefig(fig)
-            plt.close(fig)
-    return atomic_write_bytes(path, buf.getvalue(), overwrite)
+            page = plt.figure(figsize=(8.27, 11.69))
+            page.text(0.04, 0.97, "\n".join(ln[:150] for ln in lines[k:k + per_page]), family="monospace",
+                      fontsize=5.5, va="top")
+            pdf.savefig(page)
+            plt.close(page)
+    try:
+        for sid, title, fig in figs:
+            if html_path is not None:
+                buf = io.BytesIO()
+                fig.savefig(buf, format="png", dpi=80)
+                pngs.append((sid, title, base64.b64encode(buf.getvalue()).decode("ascii")))
+            if pdf is not None:
+                fig.suptitle(title, fontsize=10)  # (after the PNG: the HTML section has the title)
+                pdf.savefig(fig)
+            _close(fig)
+    finally:
+        if pdf is not None:
+            pdf.close()
+    out_html = None if html_path is None else atomic_write_text(html_path, _report_html(result, truth, vs, pngs, text),
+                                                                overwrite)
+    out_pdf = None if pdf_path is None else atomic_write_bytes(pdf_path, pdf_buf.getvalue(), overwrite)
+    return out_html, out_pdf
+
+
+def _close(fig) -> None:
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)

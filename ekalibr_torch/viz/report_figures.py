@@ -1,6 +1,9 @@
 """Figures of report.html / report.pdf (matplotlib, Agg): per camera the reprojection-error scatter and
 histogram and the detections' coverage of the image; per IMU the gyro and accelerometer residuals over time;
-the IMU biases. Every function returns a matplotlib Figure (the caller saves / embeds and closes it)."""
+the IMU biases. Every function returns a matplotlib Figure (the caller saves / embeds and closes it).
+
+The point clouds (tens of thousands of residuals) are rasterized: in the PDF each is one image instead of one
+vector marker per point, which made writing the PDF slower than everything else in the outputs."""
 from __future__ import annotations
 
 import numpy as np
@@ -22,7 +25,7 @@ def camera_figure(name: str, residual_px: np.ndarray | None, pixels: np.ndarray 
     fig, ax = plt.subplots(1, 3, figsize=(12, 3.8))
     if residual_px is not None and len(residual_px):
         r = np.asarray(residual_px, dtype=float).reshape(-1, 2)
-        ax[0].plot(r[:, 0], r[:, 1], ".", ms=1.5, alpha=0.5)
+        ax[0].plot(r[:, 0], r[:, 1], ".", ms=1.5, alpha=0.5, rasterized=True)
         lim = max(float(np.percentile(np.abs(r), 99.5)), 1e-3) * 1.2
         ax[0].set_xlim(-lim, lim)
         ax[0].set_ylim(-lim, lim)
@@ -39,7 +42,7 @@ def camera_figure(name: str, residual_px: np.ndarray | None, pixels: np.ndarray 
     ax[1].set_xlabel("|e| [px]")
     if pixels is not None and len(pixels):
         p = np.asarray(pixels, dtype=float).reshape(-1, 2)
-        ax[2].plot(p[:, 0], p[:, 1], ".", ms=0.8, alpha=0.3)
+        ax[2].plot(p[:, 0], p[:, 1], ".", ms=0.8, alpha=0.3, rasterized=True)
     for k in range(1, grid):
         ax[2].axvline(width * k / grid, color="k", lw=0.5, ls=":")
         ax[2].axhline(height * k / grid, color="k", lw=0.5, ls=":")
@@ -62,7 +65,7 @@ def imu_figure(name: str, gyro: tuple | None, accel: tuple | None, sigmas: dict 
             t = (np.asarray(t) - np.asarray(t)[0]) * 1e-9 if np.asarray(t).dtype.kind in "iu" else np.asarray(t)
             v = np.asarray(v).reshape(len(t), -1)
             for k in range(v.shape[1]):
-                a.plot(t, v[:, k], ".", ms=1.0, label="xyz"[k] if v.shape[1] == 3 else None)
+                a.plot(t, v[:, k], ".", ms=1.0, label="xyz"[k] if v.shape[1] == 3 else None, rasterized=True)
             sig = (sigmas or {}).get(key)
             if sig:
                 a.axhline(3 * sig, color="k", lw=0.6, ls="--")

@@ -104,3 +104,29 @@ def test_verdicts_say_what_to_do():
     assert any(t.startswith("OK      reprojection cam0") for t in text)
     assert any("rotate more about the x axis" in t for t in text)
     assert any("top-right" in t and t.startswith("WARNING coverage cam0") for t in text)
+
+
+def test_html_and_pdf_share_one_build_of_the_figures(tmp_path, monkeypatch):
+    """write_reports draws each figure once for both documents; the HTML equals report_html's, the PDF has the
+    text page(s) and one page per figure."""
+    import ekalibr_torch.viz.report_figures as figs_mod
+    from ekalibr_torch.viz.report_doc import report_html, write_reports
+
+    rng = np.random.default_rng(1)
+    res = CalibrationResult("imu0", {"imu0": Extrinsic(), "cam0": Extrinsic()},
+                            {"cam0": CameraCalibration(100, 80, [90, 90, 50, 40], [0, 0, 0, 0, 0])},
+                            {"imu0": ImuCalibration()})
+    t_ns = np.arange(200) * 5_000_000
+    extras = {"residuals": {"reprojection cam0": (None, rng.normal(0, 0.2, (500, 2))),
+                            "gyro imu0": (t_ns, rng.normal(0, 1e-3, (200, 3))),
+                            "accel imu0": (t_ns, rng.normal(0, 1e-2, (200, 3)))},
+              "sigmas": {"reprojection cam0": 0.2}}
+    calls = []
+    for name in ("camera_figure", "imu_figure", "bias_figure"):
+        fn = getattr(figs_mod, name)
+        monkeypatch.setattr(figs_mod, name, lambda *a, _fn=fn, _n=name, **k: calls.append(_n) or _fn(*a, **k))
+    h, p = write_reports(tmp_path / "r.html", tmp_path / "r.pdf", res, None, extras, None)
+    assert sorted(calls) == ["bias_figure", "camera_figure", "imu_figure"]
+    assert h.read_text() == report_html(res, None, extras, None)
+    pdf = p.read_bytes()
+    assert pdf[:5] == b"%PDF-" and pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ") == 1 + 3
