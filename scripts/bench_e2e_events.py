@@ -12,10 +12,15 @@ Acceptance (issue 6): camera-IMU rotation < 0.05 deg, translation < 2 mm, time o
 the second IMU against the simulator truth); fx, fy within 0.3 %, cx, cy within 1 px.
 
 Usage: python scripts/bench_e2e_events.py [--duration 30] [--seed 0] [--seeds N] [--cache DIR] [--out DIR]
-                                         [--threads 1] [--override KEY=VALUE ...]
+                                         [--threads 1] [--cold-numba] [--override KEY=VALUE ...]
 Prints the parameter table and per-sensor errors, then one JSON line: rot_err_deg_max, p_err_mm_max,
 dt_err_ms_max, dt_err_ms (signed, per sensor), dt_z (time-offset error / reported sigma), dt_z_abs_max,
-fx_err_pct_max, cx_err_px_max, noise_scale, warnings, per-camera grid counts, timings, pass. With ``--seeds N``
+fx_err_pct_max, cx_err_px_max, noise_scale, warnings, per-camera grid counts, pass, and the timings: total_s (the
+whole run, simulation included), cpu_s (its user + system CPU, worker processes included: the figure to compare
+on a shared machine), simulate_s, timings_s (the runner's stages: load_s = simulate + checks, frontend_s with
+frontend_cpu_s (the cameras' front ends run concurrently), intrinsics_s, init_s, batch_s, outputs_s),
+frontend_wall_s per camera, numba_compile_s (this process's numba compilation; ``--cold-numba`` compiles every
+kernel, as the first run after an install does; numba_cache says which) and load_average_1min. With ``--seeds N``
 (seeds seed .. seed + N - 1, run one after the other) the line holds the maxima over the seeds, a per-seed list
 and ``pass`` = every seed passes and every time offset is within 3 reported sigma. Issue 14 acceptance (seed 0,
 30 s): dt_err_ms_max <= 0.02, rot_err_deg_max <= 0.02, p_err_mm_max <= 0.6; seeds 0-4 within 3 sigma.
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import pickle
 import tempfile
 import time
@@ -84,14 +90,15 @@ def _frontend_key(ev, board, config) -> str:
 
 
 def _install_frontend_probe(stats: dict, cache_dir: Path | None = None) -> None:
-    """Record the front end's per-camera diagnostics and wall/CPU time; with ``cache_dir``, keep its output
-    (keyed by the events, the config and the source of ekalibr_torch/events) so that reruns skip it."""
+    """Record the front end's per-camera diagnostics and wall time (the cameras run concurrently, so CPU time is
+    the stage's, in the runner's timings); with ``cache_dir``, keep its output (keyed by the events, the config
+    and the source of ekalibr_torch/events) so that reruns skip it."""
     import ekalibr_torch.events as events
 
     original = events.extract_grids
 
     def extract_grids(ev, board, config=None, **kw):
-        w0, c0 = time.perf_counter(), time.process_time()
+        w0 = time.perf_counter()
         key = None if cache_dir is None else cache_dir / f"e2e_frontend_{_frontend_key(ev, board, config)}.pkl"
         if key is not None and key.exists():
             with open(key, "rb") as f:
@@ -101,7 +108,7 @@ def _install_frontend_probe(stats: dict, cache_dir: Path | None = None) -> None:
             if key is not None:
                 pickle_atomic(key, (det, diag))
         stats.setdefault("frontend", {})[ev.name] = {
-            "events": len(ev), "wall_s": round(time.perf_counter() - w0, 2), "cpu_s": round(time.process_time() - c0, 2),
+            "events": len(ev), "wall_s": round(time.perf_counter() - w0, 2),
             "windows": diag.num_windows, "complete": diag.num_complete, "tracked": diag.num_tracked,
             "dropped": diag.num_dropped, "messages": list(diag.messages)}
         print(f"front end {ev.name}: {len(ev)} events, {diag.num_windows} windows, {diag.num_complete} complete, "
@@ -109,6 +116,43 @@ def _install_frontend_probe(stats: dict, cache_dir: Path | None = None) -> None:
         return det, diag
 
     events.extract_grids = extract_grids
+
+
+def _cpu_with_children() -> float:
+    """User + system CPU seconds of this process and its finished children (the simulator's workers)."""
+    import resource
+
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+class _CompileTimer:
+    """Wall seconds this process spends compiling numba kernels (the union of numba's compile events, so nested
+    and concurrent compilations count once). Worker processes (the simulator's) are not seen: with a cold
+    cache they compile the simulator's kernels in parallel, inside simulate_s."""
+
+    def __enter__(self):
+        from numba.core import event
+
+        self._rec = event.install_recorder("numba:compile")
+        self._buf = self._rec.__enter__()
+        self.seconds = 0.0
+        return self
+
+    def __exit__(self, *exc):
+        self._rec.__exit__(*exc)
+        spans, depth, start = [], 0, 0.0
+        for ts, ev in self._buf.buffer:
+            if ev.is_start:
+                if depth == 0:
+                    start = ts
+                depth += 1
+            else:
+                depth -= 1
+                if depth == 0:
+                    spans.append(ts - start)
+        self.seconds = float(sum(spans))
+        return False
 
 
 def _install_result_probe(stats: dict) -> None:
@@ -137,9 +181,11 @@ def _run_seed(args, seed: int, stats: dict) -> dict:
     stats.pop("frontend", None)
     out_dir = (args.out / f"seed{seed}" if len(args.seeds) > 1 else args.out) if args.out else \
         Path(tempfile.mkdtemp(prefix="e2e_events_"))
-    t0 = time.perf_counter()
-    summary = run_pipeline(cfg, out_dir)
+    t0, c0 = time.perf_counter(), _cpu_with_children()
+    with _CompileTimer() as compile_timer:
+        summary = run_pipeline(cfg, out_dir)
     total = time.perf_counter() - t0
+    cpu = _cpu_with_children() - c0
     err = summary.get("errors", {})
     result, truth = stats.get("result"), stats.get("truth")
 
@@ -173,9 +219,12 @@ def _run_seed(args, seed: int, stats: dict) -> dict:
         "noise_scale": (result.diagnostics.get("noise_scale") if result is not None else None),
         "warnings": (result.diagnostics.get("warnings", []) if result is not None else None),
         "grids": {c: {k: stats["frontend"][c][k] for k in ("windows", "complete", "tracked")} for c in cams},
-        "frontend_cpu_s": {c: stats["frontend"][c]["cpu_s"] for c in cams},
+        "frontend_wall_s": {c: stats["frontend"][c]["wall_s"] for c in cams},
         "simulate_s": round(stats.get("simulate_s", float("nan")), 1), "total_s": round(total, 1),
+        "cpu_s": round(cpu, 1),
         "timings_s": {k: round(v, 1) for k, v in summary.get("timings", {}).items()},
+        "numba_compile_s": round(compile_timer.seconds, 1), "numba_cache": args.numba_cache,
+        "load_average_1min": round(os.getloadavg()[0], 2),
     }
     ok = (ext and intr and res["rot_err_deg_max"] < 0.05 and res["p_err_mm_max"] < 2.0 and res["dt_err_ms_max"] < 0.1
           and res["fx_err_pct_max"] < 0.3 and res["cx_err_px_max"] < 1.0)
@@ -196,7 +245,12 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="run directory (default: a temporary folder)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core box)")
     ap.add_argument("--override", action="append", default=[], help="extra Hydra override, e.g. stages.batch.stages=2")
+    ap.add_argument("--cold-numba", action="store_true",
+                    help="compile every numba kernel (an empty NUMBA_CACHE_DIR): the first run after an install")
     args = ap.parse_args()
+    if args.cold_numba:  # before numba is imported
+        os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="e2e_numba_cache_")
+    args.numba_cache = "cold" if args.cold_numba else "warm"
     torch.set_num_threads(args.threads)
     args.seeds = [args.seed] if args.seeds is None else list(range(args.seed, args.seed + int(args.seeds)))
 

@@ -13,24 +13,26 @@ def set_quiet(quiet: bool) -> None:
     _QUIET = bool(quiet)
 
 
-def bar(desc: str, total: int | None = None, unit: str = "it"):
-    """A tqdm bar writing to the current stderr (so the console tee sees it)."""
+def bar(desc: str, total: int | None = None, unit: str = "it", position: int | None = None):
+    """A tqdm bar writing to the current stderr (so the console tee sees it); ``position``: its row when several
+    bars run at once (the front ends of several cameras)."""
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=_QUIET, dynamic_ncols=True,
-                mininterval=0.5, leave=True)
+                mininterval=0.5, leave=True, position=position)
 
 
 class WindowProgress:
     """``progress(done, total)`` callback of the event front end, drawn as a bar."""
 
-    def __init__(self, camera: str):
+    def __init__(self, camera: str, position: int | None = None):
         self.camera = camera
+        self.position = position
         self._bar = None
 
     def __call__(self, done: int, total: int) -> None:
         if self._bar is None:
-            self._bar = bar(f"frontend {self.camera}", total, "win")
+            self._bar = bar(f"frontend {self.camera}", total, "win", self.position)
         self._bar.update(done - self._bar.n)
 
     def close(self) -> None:

@@ -18,7 +18,9 @@ import dataclasses
 import gzip
 import io as _io
 import json
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -324,33 +326,32 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
             raise ConfigError(f"cameras {todo} need the calibration board to extract it from their events/frames "
                               "(data.board: type, cols, rows, spacing, radius_rate)")
         fcfg = _frontend_config(cfg, bool(cfg.output.get("rerun")) or cfg.output.get("viz") == "rerun")
-        t0 = time.perf_counter()
-        for n in todo:
-            tic = time.perf_counter()
-            if n in rig.events:
-                mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
-                bar = WindowProgress(n) if mode == "circles" else None
-                try:
-                    imu = rig.imus.get(rig.reference_imu) or next(iter(rig.imus.values()), None)
-                    det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg,
-                                                                     progress=bar, imu=imu)
-                finally:
-                    if bar is not None:
-                        bar.close()
-                if imgs and mode == "circles":
-                    images[n] = imgs
-                elif imgs:
-                    write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summary[n].get("found"))
-                _say(f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)")
-                for m in msgs[1:]:
-                    _say(f"frontend {n}: {m}")
-            else:
-                det = detect_grids(rig.frames[n], board)
-                summary[n] = {"kind": "frames", "frames": int(len(rig.frames[n].t_ns)), "complete": int(len(det))}
-                _say(f"frontend {n}: board found in {len(det)} of {len(rig.frames[n].t_ns)} frames "
-                     f"({time.perf_counter() - tic:.1f} s)")
+        t0, c0 = time.perf_counter(), time.process_time()
+        mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
+        imu = rig.imus.get(rig.reference_imu) or next(iter(rig.imus.values()), None)
+
+        # the cameras' front ends are independent: one thread each (the front end's kernels and torch release
+        # the GIL), the output does not depend on it; the console lines come in camera order
+        workers = min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else
+                      (os.cpu_count() or 1))
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as pool:
+                futures = [pool.submit(_camera_frontend, rig, n, k, board, mode, own, fcfg, imu)
+                           for k, n in enumerate(todo)]
+                outs = [f.result() for f in futures]
+        else:
+            outs = [_camera_frontend(rig, n, 0, board, mode, own, fcfg, imu) for n in todo]
+        for n, (det, summ, imgs, lines) in zip(todo, outs):
+            summary[n] = summ
+            if imgs and n in rig.events and mode == "circles":
+                images[n] = imgs
+            elif imgs:
+                write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summ.get("found"))
+            for line in lines:
+                _say(line)
             dets[n] = det
             _write_frontend_outputs(stage_dir, n, det)
+        timings["frontend_cpu_s"] = time.process_time() - c0  # (every thread's CPU: the cameras overlap)
         timings["frontend_s"] = time.perf_counter() - t0
         atomic_write_text(stage_dir / "summary.yaml", yaml.safe_dump(summary, sort_keys=False))
     empty = [n for n in todo if len(dets[n]) == 0]
@@ -361,6 +362,25 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
     data.rig = RigData(imus=rig.imus, events=rig.events, frames=rig.frames, detections=dets,
                        reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
     data.extra["frontend_images"] = images
+
+
+def _camera_frontend(rig, n: str, k: int, board, mode: str, own: dict, fcfg, imu):
+    """(detections, summary, images, console lines) of camera n: its event front end (progress bar in row k) or
+    the frame detector."""
+    tic = time.perf_counter()
+    if n not in rig.events:
+        det = detect_grids(rig.frames[n], board)
+        return det, {"kind": "frames", "frames": int(len(rig.frames[n].t_ns)), "complete": int(len(det))}, [], \
+            [f"frontend {n}: board found in {len(det)} of {len(rig.frames[n].t_ns)} frames "
+             f"({time.perf_counter() - tic:.1f} s)"]
+    bar_ = WindowProgress(n, position=k) if mode == "circles" else None
+    try:
+        det, summ, imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg, progress=bar_, imu=imu)
+    finally:
+        if bar_ is not None:
+            bar_.close()
+    return det, summ, imgs, [f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)"] + \
+        [f"frontend {n}: {m}" for m in msgs[1:]]
 
 
 def _write_frontend_outputs(stage_dir: Path, name: str, det) -> None:
