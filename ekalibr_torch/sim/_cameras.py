@@ -150,7 +150,9 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
 
     Render steps are grouped into chunks over which the board moves by at most ``chunk_motion_px``; in each
     chunk only the pixels within that distance (+1.5 px) of an edge at the chunk's middle pose are rendered
-    (:class:`~ekalibr_torch.sim._render.EdgeBand`); all other pixels keep their intensity exactly.
+    (:class:`~ekalibr_torch.sim._render.EdgeBand`); all other pixels keep their intensity exactly. Circle grids
+    are rendered by the compiled kernels of :mod:`~ekalibr_torch.sim._band_kernels` (the same values as the torch
+    render, which renders the other boards).
     """
     spec = cam.spec.events
     t0 = float(sc.start_s)
@@ -159,22 +161,10 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
     eps = float(spec.log_eps)
     L0 = torch.log(cam.render(times[:1]) + eps)[0].numpy()
     gen = EventGenerator(cam.W, cam.H, spec, rng, L0, t0)
-    xy_all, ok_all = cam.rays
-    area_all = cam.pixel_area
     cum = np.concatenate([[0.0], np.cumsum(motion)])
     R_all, p_all = cam.pose(times)
     outline_uv, outline_ok = cam.project_world(None, cam.outline, (R_all, p_all))
-    compiled = is_compiled_board(cam.scene.board)
-    if compiled:  # every pose's plane homography at once (batch-independent: the same values as per chunk)
-        A_all = homography_inv(R_all, p_all)
-        A32_all = A_all.astype(np.float32)
-        det_all = torch.linalg.det(torch.as_tensor(A_all)).abs().clamp_min(1e-30).numpy()
-        kern = (xy_all.numpy(), ok_all.numpy(), area_all.numpy(), float(cam.spec.fx * cam.spec.fy),
-                band_constants(cam.scene))
-        board = cam.scene.board
-        asym = board.type == BoardType.ASYMMETRIC_GRID
-        eps32 = np.float32(eps)
-        bg32 = np.float32(cam.scene.background)
+    band_render = (_CompiledBand if is_compiled_board(cam.scene.board) else _TorchBand)(cam, R_all, p_all, eps)
     i = 1
     n_rendered = 0
     n_chunks = 0
@@ -185,39 +175,13 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
         tk = times[i:j]
         chunk_motion = float(cum[j - 1] - cum[i - 1])
         box = cam.bbox_of(outline_uv[i - 1:j], outline_ok[i - 1:j])
-        if box is None:
-            gen.advance(tk)
-            n_chunks += 1
-            i = j
-            continue
-        # the middle pose in motion: every step of the chunk is within chunk_motion of it
-        m = int(np.searchsorted(cum, 0.5 * (cum[i - 1] + cum[j - 1]))) if j - 1 > i - 1 else i - 1
-        m = int(np.clip(m, i - 1, j - 1))
-        band_px = 0.5 * chunk_motion + 1.5
-        if compiled:
-            xy_n, ok_n, area_n, fxfy, const = kern
-            band_pix, cx, cy, has = edge_band_circles(np.asarray(box, np.int64), cam.W, A32_all[m], det_all[m],
-                                                      xy_n, ok_n, area_n, fxfy, const, asym, board.rows,
-                                                      board.cols, np.float32(band_px))
-            if band_pix.size:
-                L = band_log_intensity(A32_all[i:j], det_all[i:j], xy_n, ok_n, area_n, fxfy, const, bg32, eps32,
-                                       band_pix, cx, cy, has)
-        else:
-            x0, y0, x1, y1 = box
-            xs = np.arange(x0, x1)
-            ys = np.arange(y0, y1)
-            pix = (ys[:, None] * cam.W + xs[None, :]).ravel()
-            pt = torch.as_tensor(pix)
-            xy, ok, area = xy_all[pt], ok_all[pt], area_all[pt]
-            band = edge_band(cam.scene, xy, ok, homography_inv(R_all[m:m + 1], p_all[m:m + 1]), cam.spec.fx,
-                             cam.spec.fy, band_px, area)
-            band_pix = pix[band.index]
-            if band.index.size:
-                bi = torch.as_tensor(band.index)
-                I = render_band(cam.scene, xy[bi], ok[bi], homography_inv(R_all[i:j], p_all[i:j]), cam.spec.fx,
-                                cam.spec.fy, band, area[bi])
-                L = I.add_(eps).log_().numpy()
-        if band_pix.size:
+        band_pix = None
+        if box is not None:
+            # the middle pose in motion: every step of the chunk is within chunk_motion of it
+            m = int(np.searchsorted(cum, 0.5 * (cum[i - 1] + cum[j - 1]))) if j - 1 > i - 1 else i - 1
+            m = int(np.clip(m, i - 1, j - 1))
+            band_pix, L = band_render(box, m, i, j, 0.5 * chunk_motion + 1.5)
+        if band_pix is not None and band_pix.size:
             gen.feed(tk, band_pix, L)
             n_rendered += L.size
         else:
@@ -228,6 +192,57 @@ def simulate_events(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_of
     stream = assemble_stream(parts, cam.W, cam.H, cam.spec.name, t_offset_ns)
     return stream, {"render_steps": int(len(times) - 1), "chunks": n_chunks, "pixel_renders": int(n_rendered),
                     "events": int(len(stream)), "signal_events": int(len(parts[0][0]))}
+
+
+
+class _TorchBand:
+    """Edge band and its log intensities for one chunk, by the torch render of ``_render`` (any board)."""
+
+    def __init__(self, cam: CameraRig, R_all: np.ndarray, p_all: np.ndarray, eps: float):
+        self.cam, self.R_all, self.p_all, self.eps = cam, R_all, p_all, eps
+
+    def __call__(self, box, m: int, i: int, j: int, band_px: float):
+        """(band pixel indices (M,), log intensities (j - i, M) at poses i..j-1) of the pixels of ``box`` within
+        ``band_px`` of an edge at pose m."""
+        cam = self.cam
+        xy_all, ok_all = cam.rays
+        x0, y0, x1, y1 = box
+        pix = (np.arange(y0, y1)[:, None] * cam.W + np.arange(x0, x1)[None, :]).ravel()
+        pt = torch.as_tensor(pix)
+        xy, ok, area = xy_all[pt], ok_all[pt], cam.pixel_area[pt]
+        band = edge_band(cam.scene, xy, ok, homography_inv(self.R_all[m:m + 1], self.p_all[m:m + 1]), cam.spec.fx,
+                         cam.spec.fy, band_px, area)
+        if not band.index.size:
+            return pix[band.index], None
+        bi = torch.as_tensor(band.index)
+        I = render_band(cam.scene, xy[bi], ok[bi], homography_inv(self.R_all[i:j], self.p_all[i:j]), cam.spec.fx,
+                        cam.spec.fy, band, area[bi])
+        return pix[band.index], I.add_(self.eps).log_().numpy()
+
+
+class _CompiledBand(_TorchBand):
+    """The same for circle grids by the compiled kernels of ``_band_kernels`` (bit-identical values)."""
+
+    def __init__(self, cam: CameraRig, R_all: np.ndarray, p_all: np.ndarray, eps: float):
+        super().__init__(cam, R_all, p_all, eps)
+        # every pose's plane homography at once (batch-independent: the values a chunk would get)
+        A_all = homography_inv(R_all, p_all)
+        self.A32 = A_all.astype(np.float32)
+        self.det = torch.linalg.det(torch.as_tensor(A_all)).abs().clamp_min(1e-30).numpy()
+        xy, ok = cam.rays
+        self.rays = (xy.numpy(), ok.numpy(), cam.pixel_area.numpy(), float(cam.spec.fx * cam.spec.fy),
+                     band_constants(cam.scene))
+        b = cam.scene.board
+        self.grid = (b.type == BoardType.ASYMMETRIC_GRID, int(b.rows), int(b.cols))
+        self.eps32, self.bg32 = np.float32(eps), np.float32(cam.scene.background)
+
+    def __call__(self, box, m: int, i: int, j: int, band_px: float):
+        pix, cx, cy, has = edge_band_circles(np.asarray(box, np.int64), self.cam.W, self.A32[m], self.det[m],
+                                             *self.rays, *self.grid, np.float32(band_px))
+        if not pix.size:
+            return pix, None
+        return pix, band_log_intensity(self.A32[i:j], self.det[i:j], *self.rays, self.bg32, self.eps32, pix, cx,
+                                       cy, has)
 
 
 def simulate_frames(cam: CameraRig, sc: Scenario, rng: np.random.Generator, t_offset_ns: int = 0) -> Frames:

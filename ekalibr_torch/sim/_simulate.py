@@ -185,7 +185,7 @@ def _camera_job(sc: Scenario, seed: int, name: str, num_threads: int | None, ren
 
 
 def simulate(scenario: Scenario, seed: int = 0, *, num_threads: int | None = 1, workers: int = 1,
-             render: bool = True) -> SimResult:
+             render: bool = True, parallel: str = "threads") -> SimResult:
     """Simulate a scenario: IMU samples, event streams, frames and ground-truth detections.
 
     Args:
@@ -193,8 +193,9 @@ def simulate(scenario: Scenario, seed: int = 0, *, num_threads: int | None = 1, 
         seed: random seed; the same seed gives bit-identical output, every stream has its own generator.
         num_threads: torch threads during rendering (1 is fastest on a shared 2-core machine; None keeps
             the current setting).
-        workers: processes simulating cameras in parallel (forked on Linux, else spawned; each rebuilds the
-            same splines). The output does not depend on it.
+        workers: cameras simulated in parallel. The output does not depend on it.
+        parallel: how: ``"threads"`` (default: the compiled kernels release the GIL) or ``"processes"``
+            (forked on Linux, else spawned; each rebuilds the same splines).
         render: False skips rendering events and frames (the rig then has IMUs and detections only, the
             same ones as with rendering): for calibrating from the simulator's detections.
 
@@ -203,6 +204,8 @@ def simulate(scenario: Scenario, seed: int = 0, *, num_threads: int | None = 1, 
         detection_noise_px) noise) and ``truth`` (GroundTruth).
     """
     sc = scenario
+    if parallel not in ("threads", "processes"):
+        raise ConfigError(f"simulate: parallel must be 'threads' or 'processes', got {parallel!r}")
     t_start = time.perf_counter()
     with _torch_threads(num_threads):
         (so3, pos), cams, stats = prepare(sc, seed)
@@ -220,7 +223,15 @@ def simulate(scenario: Scenario, seed: int = 0, *, num_threads: int | None = 1, 
         events, frames, dets = {}, {}, {}
         per_cam = {}
         names = [c.name for c in sc.cameras]
-        if int(workers) > 1 and len(names) > 1:
+        if int(workers) > 1 and len(names) > 1 and parallel == "threads":
+            from concurrent.futures import ThreadPoolExecutor
+
+            # the compiled band kernels, numpy and torch release the GIL: threads share the prepared rigs
+            # (no second prepare, no transfer of the streams between processes)
+            with ThreadPoolExecutor(min(int(workers), len(names))) as pool:
+                futures = {n: pool.submit(_camera_outputs, sc, seed, cams[n], render) for n in names}
+                outputs = {n: f.result() for n, f in futures.items()}
+        elif int(workers) > 1 and len(names) > 1:
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 

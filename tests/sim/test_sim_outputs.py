@@ -57,10 +57,11 @@ def test_same_seed_is_bit_identical_and_other_seeds_differ(small_result):
 
 @pytest.mark.slow
 def test_parallel_cameras_give_the_same_output(small_result):
-    par = _streams(simulate(_scenario(duration=0.1), seed=4, workers=2))
     ser = _streams(simulate(_scenario(duration=0.1), seed=4, workers=1))
-    for k in ser:
-        assert np.array_equal(ser[k], par[k]), k
+    for parallel in ("threads", "processes"):
+        par = _streams(simulate(_scenario(duration=0.1), seed=4, workers=2, parallel=parallel))
+        for k in ser:
+            assert np.array_equal(ser[k], par[k]), (parallel, k)
 
 
 def test_output_containers(small_result):
