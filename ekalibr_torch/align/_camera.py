@@ -85,6 +85,7 @@ def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms
     Args:
         detections: GridDetections of one camera. camera: a sensors.camera model (PinholeRadtan or
             KannalaBrandt4) with its intrinsics. max_rms_px: drop poses whose reprojection RMS exceeds it.
+    Returns the poses on the camera's device (where the batched refinement runs; OpenCV's PnP on the host).
     """
     import cv2
 
@@ -98,12 +99,13 @@ def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms
     if len(g_idx) < 2:
         raise UnobservableError(f"board_poses[{detections.name}]: only {len(g_idx)} usable board observations",
                                 {"num_poses": len(g_idx)})
-    gi = torch.as_tensor(np.array(g_idx))
-    obj = torch.as_tensor(detections.board_points, dtype=torch.float64)
-    uv = torch.as_tensor(detections.pixels[g_idx], dtype=torch.float64)
-    mask = torch.as_tensor(detections.valid[g_idx])
-    R, t, rms, hmat = refine_poses(camera, obj, uv, mask, torch.as_tensor(np.array(R0)),
-                                   torch.as_tensor(np.array(t0)), refine_iterations, return_hessian=True)
+    dev = camera.intrinsics.device
+    gi = torch.as_tensor(np.array(g_idx), device=dev)
+    obj = torch.as_tensor(detections.board_points, dtype=torch.float64, device=dev)
+    uv = torch.as_tensor(detections.pixels[g_idx], dtype=torch.float64, device=dev)
+    mask = torch.as_tensor(detections.valid[g_idx], device=dev)
+    R, t, rms, hmat = refine_poses(camera, obj, uv, mask, torch.as_tensor(np.array(R0), device=dev),
+                                   torch.as_tensor(np.array(t0), device=dev), refine_iterations, return_hessian=True)
     ok = rms <= max_rms_px
     R_w_c = R.transpose(-1, -2)[ok]
     p_w_c = -(R_w_c @ t[ok][..., None])[..., 0]
@@ -111,8 +113,8 @@ def board_poses(detections: GridDetections, camera, min_points: int = 8, max_rms
     if int(ok.sum()) < 2:
         raise UnobservableError(f"board_poses[{detections.name}]: only {int(ok.sum())} poses with reprojection RMS "
                                 f"<= {max_rms_px} px", {"num_poses": int(ok.sum())})
-    return CameraPoses(torch.as_tensor(detections.t_ns)[gi[ok]], R_w_c, p_w_c, detections.name, rms[ok], p_cov,
-                       R_cov)
+    return CameraPoses(torch.as_tensor(detections.t_ns, device=dev)[gi[ok]], R_w_c, p_w_c, detections.name, rms[ok],
+                       p_cov, R_cov)
 
 
 def _pose_covariances(R_c_w: Tensor, t_c_w: Tensor, hmat: Tensor, rms: Tensor, n_points: Tensor):
@@ -124,7 +126,7 @@ def _pose_covariances(R_c_w: Tensor, t_c_w: Tensor, hmat: Tensor, rms: Tensor, n
     """
     dof = (2 * n_points - 6).clamp_min(1).to(rms.dtype)
     sig2 = (rms ** 2 * n_points.to(rms.dtype) / dof).clamp_min(1e-12)
-    cov6 = torch.linalg.inv(hmat + 1e-12 * torch.eye(6, dtype=hmat.dtype)) * sig2[:, None, None]
+    cov6 = torch.linalg.inv(hmat + 1e-12 * torch.eye(6, dtype=hmat.dtype, device=hmat.device)) * sig2[:, None, None]
     rt = R_c_w.transpose(-1, -2)
     jac = torch.cat([-rt @ hat(t_c_w), -rt], dim=-1)  # (G, 3, 6)
     cov = jac @ cov6 @ jac.transpose(-1, -2)
@@ -180,14 +182,14 @@ def refine_poses(camera, obj: Tensor, uv: Tensor, mask: Tensor, R_c_w: Tensor, t
             r = (proj(pc) - uv) * w
             jp = []
             for a in range(3):
-                d = torch.zeros(3, dtype=obj.dtype)
+                d = torch.zeros(3, dtype=obj.dtype, device=obj.device)
                 d[a] = h * torch.clamp(pc[..., 2].abs().mean(), min=1e-3)
                 jp.append((proj(pc + d) - proj(pc)) / d[a])
             jpc = torch.stack(jp, dim=-1) * w[..., None]  # (G, P, 2, 3)
             jac = torch.cat([-jpc @ hat(rx), jpc], dim=-1)  # d p_c / d phi = -hat(R p_w)
             hmat = torch.einsum("gpki,gpkj->gij", jac, jac)
             gvec = torch.einsum("gpki,gpk->gi", jac, r)
-            dx = -torch.linalg.solve(hmat + 1e-9 * torch.eye(6, dtype=obj.dtype), gvec)
+            dx = -torch.linalg.solve(hmat + 1e-9 * torch.eye(6, dtype=obj.dtype, device=obj.device), gvec)
             R = so3_exp(dx[:, :3]) @ R
             t = t + dx[:, 3:]
             if float(dx.abs().max()) < 1e-10:
@@ -222,8 +224,8 @@ def make_pairs(t_ns: Tensor, step: int, min_dt_s: float = 1e-3, max_dt_s: float 
     """(Q, 2) index pairs (i, i + step) with min_dt <= t_e - t_s <= max_dt (eKalibr: step 5, [1 ms, 0.5 s])."""
     n = t_ns.shape[0]
     if n <= step:
-        return torch.zeros(0, 2, dtype=torch.int64)
-    i = torch.arange(n - step)
+        return torch.zeros(0, 2, dtype=torch.int64, device=t_ns.device)
+    i = torch.arange(n - step, device=t_ns.device)
     dt = (t_ns[step:] - t_ns[:-step]).double() * 1e-9
     ok = (dt >= min_dt_s) & (dt <= max_dt_s)
     return torch.stack([i[ok], i[ok] + step], dim=-1)
@@ -371,7 +373,7 @@ class _HandEyeProblem:
             R_c_rel, rp = self.R_c_rel, self.rp
             cs, ce = self.poses.R_cov[rp[:, 0]].to(R_c_rel.dtype), self.poses.R_cov[rp[:, 1]].to(R_c_rel.dtype)
             cov = cs + R_c_rel @ ce @ R_c_rel.transpose(-1, -2)
-            cov = m @ cov @ m.transpose(-1, -2) + spline_rotation_sigma ** 2 * torch.eye(3, dtype=cov.dtype)
+            cov = m @ cov @ m.transpose(-1, -2) + spline_rotation_sigma ** 2 * torch.eye(3, dtype=cov.dtype, device=cov.device)
             self.wmat = torch.linalg.inv(torch.linalg.cholesky(0.5 * (cov + cov.transpose(-1, -2))))
 
     def eval_at(self, dt_0):
@@ -404,7 +406,7 @@ class _HandEyeProblem:
         R_rel = R_s.transpose(-1, -2) @ R_e
         m = R0.T @ R_rel.transpose(-1, -2) @ R0
         jl = so3_left_jacobian_inv(r)
-        cols = [jl @ (m - torch.eye(3, dtype=m.dtype))]
+        cols = [jl @ (m - torch.eye(3, dtype=m.dtype, device=m.device))]
         if self.estimate_time_offset:
             u = (R_rel @ w_e[..., None])[..., 0] - w_s
             cols.append(-(jl @ m @ (R0.T @ u[..., None])))
@@ -415,8 +417,9 @@ class _HandEyeProblem:
 
     def gauss_newton(self, R_it: Tensor, dt0: float, iterations: int):
         """(R, dt, bias or None, iterations done) of Gauss-Newton from (R_it, dt0, 0), without gradients."""
-        dt_it = torch.tensor(dt0, dtype=torch.float64)
-        b_it = torch.zeros(3, dtype=torch.float64) if self.estimate_gyro_bias else None
+        dev = self.R_c_rel.device
+        dt_it = torch.tensor(dt0, dtype=torch.float64, device=dev)
+        b_it = torch.zeros(3, dtype=torch.float64, device=dev) if self.estimate_gyro_bias else None
         ib = self.ib
         it = 0
         for it in range(1, iterations + 1):
@@ -473,10 +476,10 @@ def _rotation_integral(spline: SO3Spline, ts: Tensor, te: Tensor, n_gauss: int =
     x, w = np.polynomial.legendre.leggauss(n_gauss)
     half = 0.5 * (te - ts)
     mid = 0.5 * (te + ts)
-    tq = (mid[:, None] + half[:, None] * torch.as_tensor(x)[None]).reshape(-1)
+    tq = (mid[:, None] + half[:, None] * torch.as_tensor(x, device=ts.device)[None]).reshape(-1)
     r_q = spline.rotation(tq).reshape(ts.shape[0], n_gauss, 3, 3)
     r_e = spline.rotation(te)
-    k = torch.einsum("pji,pgjk,g->pik", r_e, r_q, torch.as_tensor(w, dtype=r_q.dtype))
+    k = torch.einsum("pji,pgjk,g->pik", r_e, r_q, torch.as_tensor(w, dtype=r_q.dtype, device=r_q.device))
     return k * half[:, None, None]
 
 
@@ -534,8 +537,8 @@ def refine_world_spline(spline: SO3Spline, t_ns: Tensor, gyro: Tensor, cams: lis
             else:
                 rg = spline.evaluate(t_g, derivatives=1).omega_b - g
                 rc, _ = rot_fn(spline)
-            w = torch.cat([torch.full((rg.shape[0],), 1.0 / sigma_gyro ** 2, dtype=g.dtype),
-                           torch.full((rc.shape[0],), 1.0 / sigma_rot ** 2, dtype=g.dtype)])
+            w = torch.cat([torch.full((rg.shape[0],), 1.0 / sigma_gyro ** 2, dtype=g.dtype, device=g.device),
+                           torch.full((rc.shape[0],), 1.0 / sigma_rot ** 2, dtype=g.dtype, device=g.device)])
             dx = solve_banded_normal_equations(torch.cat([jg, jc]), torch.cat([rg, rc]), torch.cat([sg, sc]),
                                                spline.num_knots, 3, weights=w, prior=1e-9)
             spline.delta.copy_(dx)

@@ -131,7 +131,7 @@ def fit_gyro_spline(t_ns: Tensor, gyro: Tensor, dt_ns: int = 50_000_000, t_start
         # starting knots: the integrated gyro at each knot's peak time (within O(dt^2) of the fit)
         t_s = (t_ns - t0).double() * 1e-9
         q_int = integrate_gyro(t_s, gyro)
-        kt = (spline.knot_times_ns() - t0).double().to(t_s.device) * 1e-9
+        kt = (spline.knot_times_ns(t_s.device) - t0).double() * 1e-9
         idx = torch.searchsorted(t_s.contiguous(), kt.contiguous()).clamp(0, t_s.shape[0] - 1)
         if init is not None and init.num_knots == spline.num_knots and init.t0_ns == spline.t0_ns:
             spline.set_knots(init.knot_quaternions().detach())
@@ -187,7 +187,7 @@ def angular_speed_on_grid(spline: SO3Spline, step_s: float = 0.002, pad_s: float
     """(t_s (G,), |omega_b| (G,)) of the spline on a uniform grid over its valid range."""
     t0 = spline.t_min_ns * 1e-9 + pad_s
     t1 = spline.t_max_ns * 1e-9 - pad_s - 1e-9
-    t = torch.arange(t0, t1, step_s, dtype=torch.float64)
+    t = torch.arange(t0, t1, step_s, dtype=torch.float64, device=spline.q_ref.device)
     with torch.no_grad():
         w = spline.evaluate(t, derivatives=1).omega_b
     return t, w.norm(dim=-1)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import math
 import time
 from dataclasses import dataclass, field, fields
 from functools import partial
@@ -37,7 +38,7 @@ from ekalibr_torch.data.result import CalibrationResult, Extrinsic, ImuCalibrati
 from ekalibr_torch.calib.segments import gap_bridges, segment_batch_inputs
 from ekalibr_torch.calib.unobservable import ObservabilityBounds, batch_verdicts, format_verdicts, weak_imu_maps
 from ekalibr_torch.data import RigData
-from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
+from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError, UnobservableError
 from ekalibr_torch.optim import (AccelCost, AutoDiffCost, BiasRandomWalk, GyroCost, HuberLoss, KnotRegularization,
                                  PositionCost, Problem, RnKnots, S2Var, SO3Knots, SO3Var, SolverConfig, TimeOffsetVar,
                                  VectorVar, VisualProjectionCost, batch_covariance, bias_interpolation,
@@ -245,15 +246,15 @@ def estimate_to_result(est, rig: RigData, cameras: dict) -> CalibrationResult:
     ref = rig.reference_imu
     ex, imus, cams = {}, {}, {}
     for n, s in rig.imus.items():
-        ex[n] = Extrinsic(to_numpy(est.R_br_bi.get(n, torch.eye(3))), to_numpy(est.p_br_bi.get(n, torch.zeros(3))),
+        ex[n] = Extrinsic(to_numpy(est.R_br_bi.get(n, np.eye(3))), to_numpy(est.p_br_bi.get(n, np.zeros(3))),
                           float(est.dt_bi_to_br.get(n, 0.0)))
-        imus[n] = ImuCalibration(gyro_bias=to_numpy(est.gyro_bias.get(n, torch.zeros(3))),
-                                 accel_bias=to_numpy(est.accel_bias.get(n, torch.zeros(3))),
+        imus[n] = ImuCalibration(gyro_bias=to_numpy(est.gyro_bias.get(n, np.zeros(3))),
+                                 accel_bias=to_numpy(est.accel_bias.get(n, np.zeros(3))),
                                  gyro_noise_density=s.gyro_noise_density, accel_noise_density=s.accel_noise_density,
                                  gyro_random_walk=s.gyro_random_walk, accel_random_walk=s.accel_random_walk,
                                  rate_hz=s.rate_hz)
     for c in rig.detections:
-        ex[c] = Extrinsic(to_numpy(est.R_br_cj[c]), to_numpy(est.p_br_cj.get(c, torch.zeros(3))), float(est.dt_cj_to_br[c]))
+        ex[c] = Extrinsic(to_numpy(est.R_br_cj[c]), to_numpy(est.p_br_cj.get(c, np.zeros(3))), float(est.dt_cj_to_br[c]))
         if cameras.get(c) is not None:
             cams[c] = camera_calibration(cameras[c])
     g = None if est.gravity_w is None else to_numpy(est.gravity_w)
@@ -293,12 +294,13 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     """eKalibr's initialisation (ekalibr_torch.align.initialize) on a rig with detections; ``poses``: PnP board
     poses (align.CameraPoses) already computed for some cameras, used instead of their detections.
 
-    ``device`` is checked (a ConfigError for CUDA without a GPU) but the initialiser itself runs on the CPU:
-    it is a chain of small sequential solves (3x3 to ~100x100 systems, OpenCV PnP per frame) whose kernel
-    launches and host syncs would cost more than they compute on a GPU; its result is numbers (and a spline
-    that :func:`batch_optimize` moves to its device).
+    ``device`` (None: CPU; a ConfigError for CUDA without a GPU): where the gyro spline fit, the alignments and
+    the PnP pose refinement run (the cross-correlations and OpenCV's PnP stay on the host). The initialiser is
+    a chain of small sequential solves (3x3 to ~100x100 systems), so a GPU gains little here
+    (``scripts/bench_device.py`` prints both); the result is numbers, the estimate (spline, poses) lives on the
+    device, where :func:`batch_optimize` uses it.
     """
-    resolve_device(device, "initialize: device")
+    dev = resolve_device(device, "initialize: device")
     cfg = cfg or CameraImuConfig()
     missing = [c for c in rig.detections if cameras.get(c) is None]
     if missing:
@@ -306,7 +308,7 @@ def initialize(rig: RigData, cameras: dict, cfg: CameraImuConfig | None = None, 
     knot_dt, choice = resolve_knot_spacing(rig, cfg)
     icfg = InitConfig(knot_dt_s=knot_dt, quadrature=cfg.quadrature, optimize_time_offsets=cfg.optimize_time_offsets,
                       time_offset_padding_s=cfg.time_offset_padding_s, gravity_norm=float(cfg.gravity_norm))
-    est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras)
+    est = align_initialize(rig, {**rig.detections, **(poses or {})} if poses else None, icfg, cameras, device=dev)
     result = estimate_to_result(est, rig, cameras)
     if choice is not None:
         result.diagnostics = {"knot_spacing": choice, **(result.diagnostics or {})}
@@ -677,6 +679,24 @@ def _stage_variables(inp: _BatchInputs, cur: BatchState, stage: int, frozen_maps
     return V
 
 
+def _bias_walk_density(inp: _BatchInputs, n: str, kind: str) -> float | None:
+    """Random-walk density of the ``kind`` ("gyro" / "accel") bias knots of IMU ``n`` as the batch estimates
+    them (rad/s^2/sqrt(Hz) or m/s^3/sqrt(Hz)), or None when that bias is held (no walk factor).
+
+    With a camera every IMU's bias is its own, so its own density q_n. Without one (calib.multi_imu) the splines
+    absorb the reference IMU's bias, which is held, and the other IMUs' biases are estimated relative to it:
+    b_n - R_bn_br b_ref (gyro; the accelerometer's likewise), the difference of two independent random walks, whose
+    density is sqrt(q_n^2 + q_ref^2) (a rotation keeps an isotropic density).
+    """
+    fld = "bg" if kind == "gyro" else "ba"
+    if (n, fld) in inp.held:
+        return None
+    q = float(getattr(inp.rig.imus[n], f"{kind}_random_walk"))
+    if (inp.ref, fld) in inp.held and n != inp.ref:
+        q = math.hypot(q, float(getattr(inp.rig.imus[inp.ref], f"{kind}_random_walk")))
+    return q
+
+
 def _stage_costs(inp: _BatchInputs, V: BatchState, stage: int) -> tuple[list, dict]:
     """(costs, {cost: noise group}) of one stage: gyro and accelerometer factors per IMU (+ bias random walks),
     reprojection per camera, priors, knot regularisation and the segments' gap bridges."""
@@ -692,9 +712,10 @@ def _stage_costs(inp: _BatchInputs, V: BatchState, stage: int) -> tuple[list, di
         costs += [gyro, accel]
         groups[gyro], groups[accel] = f"gyro {n}", f"accel {n}"
         if bw is not None and stage >= 1:
-            r = inp.rig.imus[n]
-            costs.append(BiasRandomWalk(b.bg, r.gyro_random_walk, inp.bias_dt[n], name=f"gyro bias walk {n}"))
-            costs.append(BiasRandomWalk(b.ba, r.accel_random_walk, inp.bias_dt[n], name=f"accel bias walk {n}"))
+            for f, var in (("gyro", b.bg), ("accel", b.ba)):
+                q = _bias_walk_density(inp, n, f)
+                if q is not None:
+                    costs.append(BiasRandomWalk(var, q, inp.bias_dt[n], name=f"{f} bias walk {n}"))
     for c in inp.cam_names:
         o, b = inp.obs[c], V.cameras[c]
         wsc = o.weight_scale.to(dev) if torch.is_tensor(o.weight_scale) else o.weight_scale
@@ -702,6 +723,12 @@ def _stage_costs(inp: _BatchInputs, V: BatchState, stage: int) -> tuple[list, di
                                     projector(inp.cameras[c]), b.R, b.p, b.dt,
                                     weight=wsc / sig[f"reprojection {c}"], loss=HuberLoss(cfg.huber_px),
                                     name=f"reprojection {c}")
+        if cost.num_residuals == 0:  # its extrinsic and time offset would be solved from nothing
+            raise UnobservableError(
+                f"batch: camera {c!r} has no board observation inside the spline's time range "
+                f"[{V.so3.t_min_s:.3f}, {V.so3.t_max_s:.3f}) s (of the recording's segments); its "
+                f"extrinsic and time offset are unobservable: drop the camera or record it seeing the board",
+                {"camera": c, "num_observations": int(o.t_ns.shape[0])})
         costs.append(cost)
         groups[cost] = f"reprojection {c}"
     costs += _prior_costs(cfg.priors, V, inp.ref)
@@ -881,6 +908,9 @@ def batch_optimize(rig: RigData, cameras: dict, init: InitialState, cfg: CameraI
     """
     cfg = cfg or CameraImuConfig()
     _check_covariance(cfg)
+    if dtype != torch.float64:  # measured: float32 fails inside the solver (float64 stamps and PnP inputs)
+        raise ConfigError(f"batch_optimize: dtype {dtype} is not supported; the batch runs in float64 only "
+                          "(dtype=float64, the default)")
     say = progress or (lambda m: None)
     est, res0 = init.estimate, init.result
     if est is None or getattr(est, "spline", None) is None:
