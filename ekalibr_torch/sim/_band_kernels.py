@@ -118,6 +118,15 @@ def _nearest_circle(X, Y, c, asymmetric, rows, cols):
 
 
 @njit
+def _head(a, m):
+    """Copy of a[:m] (a loop: numba's slicing takes seconds to compile)."""
+    out = np.empty(m, a.dtype)
+    for i in range(m):
+        out[i] = a[i]
+    return out
+
+
+@njit
 def edge_band_circles(box, width, a, det_a, rays, ray_ok, area, fxfy, c, asymmetric, rows, cols, band_px):
     """Pixels of the box (x0, y0, x1, y1) within ``band_px`` (float32) of the paper edge or a circle's edge at
     the pose ``a`` (3, 3) float32 (|det| ``det_a``): (pixel index (M,) int64 in row-major box order, circle
@@ -147,7 +156,7 @@ def edge_band_circles(box, width, a, det_a, rays, ray_ok, area, fxfy, c, asymmet
                 cys[m] = cy
                 has[m] = ok
                 m += 1
-    return idx[:m], cxs[:m], cys[:m], has[:m]
+    return _head(idx, m), _head(cxs, m), _head(cys, m), _head(has, m)
 
 
 @njit

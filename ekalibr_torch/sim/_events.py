@@ -221,7 +221,7 @@ def _level_crossings(ts, pix, L, L_prev, ref_all, cp_all, cn_all, last_all, refr
     step_start[K] = ne
     for j in range(N):
         L_prev[pix[j]] = L[K - 1, j]
-    order = _stable_time_order(out_t[:ne], step_start)
+    order = _stable_time_order(out_t, ne, step_start)
     r_i = np.empty(ne, np.int64)
     r_t = np.empty(ne, np.float64)
     r_p = np.empty(ne, np.bool_)
@@ -236,14 +236,14 @@ def _level_crossings(ts, pix, L, L_prev, ref_all, cp_all, cn_all, last_all, refr
 @njit
 def _grow(a, cap, n):
     b = np.empty(cap, a.dtype)
-    b[:n] = a[:n]
+    for m in range(n):  # (a loop: slice assignment takes seconds to compile)
+        b[m] = a[m]
     return b
 
 
 @njit
-def _stable_time_order(t, step_start):
-    """Stable argsort of t, computed step by step (the steps' events are in increasing time blocks)."""
-    n = t.shape[0]
+def _stable_time_order(t, n, step_start):
+    """Stable argsort of t[:n], computed step by step (the steps' events are in increasing time blocks)."""
     order = np.empty(n, np.int64)
     buf = np.empty(n, np.int64)
     for k in range(step_start.shape[0] - 1):
@@ -379,5 +379,6 @@ def _merge_runs(t, bounds):
             buf[o] = j
             j += 1
             o += 1
-        order[:e] = buf[:e]
+        for m in range(e):  # (a loop: slice assignment takes seconds to compile)
+            order[m] = buf[m]
     return order
