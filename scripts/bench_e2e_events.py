@@ -17,7 +17,7 @@ Prints the parameter table and per-sensor errors, then one JSON line: rot_err_de
 dt_err_ms_max, dt_err_ms (signed, per sensor), dt_z (time-offset error / reported sigma), dt_z_abs_max,
 fx_err_pct_max, cx_err_px_max, noise_scale, warnings, per-camera grid counts, pass, and the timings: total_s (the
 whole run, simulation included), cpu_s (its user + system CPU, worker processes included: the figure to compare
-on a shared machine), simulate_s, timings_s (the runner's stages: load_s = simulate + checks, frontend_s with
+on a shared machine), simulate_s, timings_s (the runner's stages: load_s = simulate, input_check_s, frontend_s with
 frontend_cpu_s (the cameras' front ends run concurrently), intrinsics_s, init_s, batch_s, outputs_s),
 frontend_wall_s per camera, numba_compile_s (this process's numba compilation; ``--cold-numba`` compiles every
 kernel, as the first run after an install does; numba_cache says which) and load_average_1min. With ``--seeds N``

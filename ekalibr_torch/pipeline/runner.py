@@ -131,8 +131,10 @@ def _load_data_stage(cfg, timings: dict) -> LoadedData:
     for m in data.extra.get("messages", []):
         _say(m)
     timings["load_s"] = time.perf_counter() - t_start
+    t_check = time.perf_counter()
     data.extra["input_check"] = check_loaded(data, cfg.data.source, dict(cfg.data.get("topics") or {}),
                                              float(cfg.data.get("max_drop_fraction") or 0.05), _say)
+    timings["input_check_s"] = time.perf_counter() - t_check
     board = data.board
     if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
         raise ConfigError(
@@ -301,7 +303,8 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
     frame front end (``frontend`` in stages.run) or load a previous run's (``resume_from``). Writes
     ``stages/frontend/<camera>_detections.npz`` (lossless, the cache) and ``.csv.gz`` (t_ns,point_id,u,v) plus
     ``board_points.csv`` and ``summary.yaml``. Replaces ``data.rig``; the front end's intermediate images (for the
-    rerun recording) go to ``data.extra["frontend_images"]`` = {camera: [WindowImages]}."""
+    rerun recording) go to ``data.extra["frontend_images"]`` = {camera: [WindowImages]}. The cameras run
+    concurrently (one thread each); ``timings``: frontend_s (wall) and frontend_cpu_s (every thread's CPU)."""
     rig = data.rig
     todo = [n for n in sorted(set(rig.events) | set(rig.frames)) if n not in rig.detections]
     if not todo:
