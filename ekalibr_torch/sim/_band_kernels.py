@@ -37,6 +37,32 @@ def is_compiled_board(board) -> bool:
     return board.type in (BoardType.ASYMMETRIC_GRID, BoardType.SYMMETRIC_GRID)
 
 
+@njit(inline="always")
+def _coefficients(a):
+    """The 9 coefficients of a (3, 3) float32 homography as scalars (hoisted out of the pixel loops)."""
+    return (a[0, 0], a[0, 1], a[0, 2], a[1, 0], a[1, 1], a[1, 2], a[2, 0], a[2, 1], a[2, 2])
+
+
+@njit(inline="always")
+def _plane_point(h, x, y, ok):
+    """(X, Y, w, front) of one pixel ray (x, y) under the coefficients ``h`` of :func:`_coefficients`: the
+    board point ``(h0 x + h1 y + h2, h3 x + h4 y + h5) / w``, ``w = h6 x + h7 y + h8`` (1 off the plane's
+    front), each product and sum in float32 in the torch path's order."""
+    w = h[6] * x
+    w = w + h[7] * y
+    w = w + h[8]
+    front = ok and w > _W_MIN
+    w = w if front else _F32(1.0)
+    iw = _F32(1.0) / w
+    X = h[0] * x
+    X = X + h[1] * y
+    X = (X + h[2]) * iw
+    Y = h[3] * x
+    Y = Y + h[4] * y
+    Y = (Y + h[5]) * iw
+    return X, Y, w, front
+
+
 @njit
 def _scale(det_a, area, n, fxfy):
     """1 / footprint scale, float64 rounded to float32: ``rsqrt(|det A| area)``, pinhole ``sqrt(fx fy / |det A|)``."""
@@ -113,9 +139,7 @@ def edge_band_circles(box, width, a, det_a, rays, ray_ok, area, fxfy, c, asymmet
     row_cx = np.empty(nx, np.float32)
     row_cy = np.empty(nx, np.float32)
     row_ok = np.empty(nx, np.bool_)
-    a00, a01, a02 = a[0, 0], a[0, 1], a[0, 2]
-    a10, a11, a12 = a[1, 0], a[1, 1], a[1, 2]
-    a20, a21, a22 = a[2, 0], a[2, 1], a[2, 2]
+    h = _coefficients(a)
     one = _F32(1.0)
     pinhole = area.shape[0] == 0
     s_pin = _scale(det_a, area, 0, fxfy) if pinhole else one
@@ -124,20 +148,7 @@ def edge_band_circles(box, width, a, det_a, rays, ray_ok, area, fxfy, c, asymmet
         base = yy * width + x0
         for q in range(nx):
             n = base + q
-            xj = rays[n, 0]
-            yj = rays[n, 1]
-            w = a20 * xj
-            w = w + a21 * yj
-            w = w + a22
-            front = ray_ok[n] and w > _W_MIN
-            w = w if front else one
-            iw = one / w
-            X = a00 * xj
-            X = X + a01 * yj
-            X = (X + a02) * iw
-            Y = a10 * xj
-            Y = Y + a11 * yj
-            Y = (Y + a12) * iw
+            X, Y, w, front = _plane_point(h, rays[n, 0], rays[n, 1], ray_ok[n])
             inv_fp = _F32(np.sqrt(w)) * w * (s_pin if pinhole else _F32(1.0 / np.sqrt(det_a * area[n])))
             near = np.abs(_paper_sd(X, Y, c) * inv_fp) < band_px
             cx, cy, ok = _nearest_circle(X, Y, c, asymmetric, rows, cols)
@@ -194,27 +205,12 @@ def band_coverage(a, det_a, x, y, ray_ok, area, fxfy, c, cx, cy, sqrt_w):
     zero, one, half = _F32(0.0), _F32(1.0), _F32(0.5)
     pinhole = area.shape[0] == 0
     for k in range(K):
-        a00, a01, a02 = a[k, 0, 0], a[k, 0, 1], a[k, 0, 2]
-        a10, a11, a12 = a[k, 1, 0], a[k, 1, 1], a[k, 1, 2]
-        a20, a21, a22 = a[k, 2, 0], a[k, 2, 1], a[k, 2, 2]
+        h = _coefficients(a[k])
         dk = det_a[k]
         s_pin = _scale(dk, area, 0, fxfy) if pinhole else one
         sw, pk, fk, dd = sqrt_w[k], paper[k], inv_fp[k], d2[k]
         for j in range(M):
-            xj = x[j]
-            yj = y[j]
-            w = a20 * xj
-            w = w + a21 * yj
-            w = w + a22
-            front = ray_ok[j] and w > _W_MIN
-            w = w if front else one
-            iw = one / w
-            X = a00 * xj
-            X = X + a01 * yj
-            X = (X + a02) * iw
-            Y = a10 * xj
-            Y = Y + a11 * yj
-            Y = (Y + a12) * iw
+            X, Y, w, front = _plane_point(h, x[j], y[j], ray_ok[j])
             f = sw[j] * w * (s_pin if pinhole else _F32(1.0 / np.sqrt(dk * area[j])))
             fk[j] = f
             sx = np.abs(X - c0) - c2

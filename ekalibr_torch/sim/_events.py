@@ -275,28 +275,32 @@ def _argsort_stable(t, order, buf, a, b):
     width = run
     while width < b - a:
         for s in range(a, b, 2 * width):
-            mid = min(s + width, b)
-            e = min(s + 2 * width, b)
-            i, j, o = s, mid, s
-            while i < mid and j < e:
-                if t[order[j]] < t[order[i]]:
-                    buf[o] = order[j]
-                    j += 1
-                else:
-                    buf[o] = order[i]
-                    i += 1
-                o += 1
-            while i < mid:
-                buf[o] = order[i]
-                i += 1
-                o += 1
-            while j < e:
-                buf[o] = order[j]
-                j += 1
-                o += 1
+            _merge_into(t, order, buf, s, min(s + width, b), min(s + 2 * width, b))
         for i in range(a, b):
             order[i] = buf[i]
         width *= 2
+
+
+@njit
+def _merge_into(t, src, dst, s, mid, e):
+    """dst[s:e] = the stable merge by t of the sorted index runs src[s:mid] and src[mid:e] (ties: the left)."""
+    i, j, o = s, mid, s
+    while i < mid and j < e:
+        if t[src[j]] < t[src[i]]:
+            dst[o] = src[j]
+            j += 1
+        else:
+            dst[o] = src[i]
+            i += 1
+        o += 1
+    while i < mid:
+        dst[o] = src[i]
+        i += 1
+        o += 1
+    while j < e:
+        dst[o] = src[j]
+        j += 1
+        o += 1
 
 
 def noise_events(width: int, height: int, spec: EventSpec, t0_s: float, t1_s: float,
@@ -360,25 +364,9 @@ def _merge_runs(t, bounds):
     n = t.shape[0]
     order = np.arange(n)
     buf = np.empty(n, np.int64)
-    for r in range(1, bounds.shape[0] - 1):
+    for r in range(1, bounds.shape[0] - 1):  # order[mid:e] is still the run's own (sorted) indices
         mid, e = bounds[r], bounds[r + 1]
-        i, j, o = 0, mid, 0
-        while i < mid and j < e:
-            if t[j] < t[order[i]]:
-                buf[o] = j
-                j += 1
-            else:
-                buf[o] = order[i]
-                i += 1
-            o += 1
-        while i < mid:
-            buf[o] = order[i]
-            i += 1
-            o += 1
-        while j < e:
-            buf[o] = j
-            j += 1
-            o += 1
+        _merge_into(t, order, buf, 0, mid, e)
         for m in range(e):  # (a loop: slice assignment takes seconds to compile)
             order[m] = buf[m]
     return order
