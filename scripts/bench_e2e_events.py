@@ -4,8 +4,8 @@ init -> batch, through the pipeline itself (``data.detections=events data.intrin
 ``frontend`` stage runs ``ekalibr_torch.events.extract_grids`` with its default ``FrontEndConfig`` on every
 simulated event camera, then ``runner.run_pipeline`` runs the other three stages).
 
-Too slow for CI: the default scenario (30 s, 2 event cameras of ~1.4 M events/s each, 2 IMUs) takes minutes to
-simulate and about a minute of front end per camera. ``--duration`` gives a shorter (different) recording;
+Too slow for CI: the default scenario (30 s, 2 event cameras of ~1.3 M events/s each, 2 IMUs) takes about a minute
+on 2 cores (half of it simulation). ``--duration`` gives a shorter (different) recording;
 ``--cache DIR`` keeps the simulation (pickle, ~1 GB for 30 s) so that reruns skip it.
 
 Acceptance (issue 6): camera-IMU rotation < 0.05 deg, translation < 2 mm, time offset < 0.1 ms (every camera and

@@ -1,6 +1,7 @@
 """Time the default simulated scenario (DAVIS346-like: 2 event cameras 346x260, 2 IMUs at 200 Hz, 30 s).
 
-    python scripts/bench_sim.py [--duration S] [--seed N] [--threads T] [--workers W] [--out DIR]
+    python scripts/bench_sim.py [--duration S] [--seed N] [--threads T] [--workers W] [--parallel threads|processes]
+                                [--out DIR]
 
 Prints per-camera figures (render steps, events, events per second of recording) and ends with one JSON
 line: {"seconds", "cpu_s", "events_total", "events_per_second_generated", "imu_samples_total", ...}, where
@@ -29,7 +30,9 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads while rendering")
-    ap.add_argument("--workers", type=int, default=2, help="processes simulating cameras in parallel")
+    ap.add_argument("--workers", type=int, default=2, help="cameras simulated in parallel")
+    ap.add_argument("--parallel", choices=("threads", "processes"), default="threads",
+                    help="how the cameras run in parallel (simulate's parallel argument)")
     ap.add_argument("--out", default=None, help="also write the scenario (npz) into this new folder")
     args = ap.parse_args()
 
@@ -37,7 +40,7 @@ def main() -> int:
 
     sc = default_scenario(args.duration)
     t0, c0 = time.perf_counter(), _cpu_with_workers()
-    res = simulate(sc, seed=args.seed, num_threads=args.threads, workers=args.workers)
+    res = simulate(sc, seed=args.seed, num_threads=args.threads, workers=args.workers, parallel=args.parallel)
     seconds = time.perf_counter() - t0
     cpu_s = _cpu_with_workers() - c0
     st = res.stats
@@ -59,6 +62,7 @@ def main() -> int:
         "duration_s": args.duration,
         "events_per_second_of_recording": round(st["events_total"] / args.duration, 1),
         "workers": args.workers,
+        "parallel": args.parallel,
         "cpu_seconds_main_process": round(time.process_time(), 1),
         "cpu_s": round(cpu_s, 1),  # user + system CPU of simulate, its worker processes included
         "load_average_1min": round(os.getloadavg()[0], 2),

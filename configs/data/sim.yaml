@@ -2,7 +2,7 @@
 source: sim                # data source: the built-in simulator
 scenario: ${oc.select:sim,default}  # default | a name in configs/sim (or sim=NAME) | a scenario YAML path
 duration_s: ${oc.select:sim.duration_s,30.0}  # seconds simulated (sim=NAME: that scenario's length)
-detections: events         # events: run the event front end on the simulated events (default, ~3 min for 30 s);
+detections: events         # events: run the event front end on the simulated events (default, ~1 min for 30 s);
                            # truth: the simulator's true imaged-ellipse centres + detection_noise_px (fast)
 detection_noise_px: 0.2    # pixel noise of data.detections=truth (and the reprojection sigma)
 intrinsics: estimate       # estimate: run the intrinsics stage (default); truth: start from and keep the true intrinsics

@@ -157,7 +157,7 @@ def help_text(root: Path, version: str) -> str:
         left = f"    stages.frontend.{key}={value}"
         lines.append(f"{left:<52} {doc}")
     lines += ["", "Examples:",
-              "  ekalibr-torch                                   # simulated stereo event rig, 2 IMUs (~3 min)",
+              "  ekalibr-torch                                   # simulated stereo event rig, 2 IMUs (~1 min)",
               "  ekalibr-torch data.detections=truth data.intrinsics=truth   # skip the front end (fast)",
               "  ekalibr-torch data=euroc_april                  # EuRoC AprilGrid detections + IMU",
               "  ekalibr-torch quiet=true                        # console quiet; <run>/app.log keeps everything",
