@@ -87,10 +87,8 @@ class EventGenerator:
         if not self._idx:
             e = np.zeros(0)
             return e.astype(np.int16), e.astype(np.int16), e, e.astype(bool)
-        idx = np.concatenate(self._idx)
-        t = np.concatenate(self._t)
-        p = np.concatenate(self._p)
-        return (idx % self.width).astype(np.int16), (idx // self.width).astype(np.int16), t, p
+        x, y = _pixel_xy(np.concatenate(self._idx), self.width)
+        return x, y, np.concatenate(self._t), np.concatenate(self._p)
 
 
 
@@ -329,44 +327,57 @@ def assemble_stream(parts, width: int, height: int, name: str, t_offset_ns: int 
     Each part should be sorted already: the parts are then merged (linear time, stable: on equal stamps the
     earlier part first, as a stable sort of their concatenation); unsorted parts are sorted.
     """
-    x = np.concatenate([q[0] for q in parts]) if parts else np.zeros(0, np.int16)
-    y = np.concatenate([q[1] for q in parts]) if parts else np.zeros(0, np.int16)
-    t = np.concatenate([q[2] for q in parts]) if parts else np.zeros(0)
-    p = np.concatenate([q[3] for q in parts]) if parts else np.zeros(0, bool)
-    t_ns = np.rint(t * 1e9).astype(np.int64) + np.int64(t_offset_ns)
-    bounds = np.cumsum([0] + [len(q[2]) for q in parts]).astype(np.int64)
-    order = _merge_order(t_ns, bounds)
-    if order is None:
-        order = np.argsort(t_ns, kind="stable")
+    if not parts:
+        return EventStream(np.zeros(0, np.int16), np.zeros(0, np.int16), np.zeros(0, np.int64), np.zeros(0, bool),
+                           width, height, name)
+    runs = [(np.asarray(q[0], np.int16), np.asarray(q[1], np.int16),
+             np.rint(np.asarray(q[2], np.float64) * 1e9).astype(np.int64) + np.int64(t_offset_ns),
+             np.asarray(q[3], bool)) for q in parts]
+    if all(_is_sorted(r[2]) for r in runs):
+        x, y, t_ns, p = runs[0]
+        for r in runs[1:]:
+            x, y, t_ns, p = _merge_two(x, y, t_ns, p, *r)
+        return EventStream(x, y, t_ns, p, width, height, name)
+    x, y, t_ns, p = (np.concatenate([r[k] for r in runs]) for k in range(4))
+    order = np.argsort(t_ns, kind="stable")
     return EventStream(x[order], y[order], t_ns[order], p[order], width, height, name)
 
 
-def _merge_order(t_ns: np.ndarray, bounds: np.ndarray):
-    """The stable argsort of ``t_ns`` made of the sorted runs ``t_ns[bounds[i]:bounds[i + 1]]`` (None when a
-    run is not sorted)."""
-    if not _runs_sorted(t_ns, bounds):
-        return None
-    return _merge_runs(t_ns, bounds)
+@njit
+def _pixel_xy(idx, width):
+    """(x, y) int16 of row-major pixel indices."""
+    n = idx.shape[0]
+    x = np.empty(n, np.int16)
+    y = np.empty(n, np.int16)
+    for m in range(n):
+        q = idx[m] // width
+        y[m] = q
+        x[m] = idx[m] - q * width
+    return x, y
 
 
 @njit
-def _runs_sorted(t, bounds):
-    for r in range(bounds.shape[0] - 1):
-        for m in range(bounds[r] + 1, bounds[r + 1]):
-            if t[m] < t[m - 1]:
-                return False
+def _is_sorted(t):
+    for m in range(1, t.shape[0]):
+        if t[m] < t[m - 1]:
+            return False
     return True
 
 
 @njit
-def _merge_runs(t, bounds):
-    """Stable merge of sorted runs, one after the other into the merged prefix (ties: the earlier run)."""
-    n = t.shape[0]
-    order = np.arange(n)
-    buf = np.empty(n, np.int64)
-    for r in range(1, bounds.shape[0] - 1):  # order[mid:e] is still the run's own (sorted) indices
-        mid, e = bounds[r], bounds[r + 1]
-        _merge_into(t, order, buf, 0, mid, e)
-        for m in range(e):  # (a loop: slice assignment takes seconds to compile)
-            order[m] = buf[m]
-    return order
+def _merge_two(xa, ya, ta, pa, xb, yb, tb, pb):
+    """Stable merge of two time-sorted event runs (on equal stamps the first run's events first)."""
+    na, nb = ta.shape[0], tb.shape[0]
+    x = np.empty(na + nb, np.int16)
+    y = np.empty(na + nb, np.int16)
+    t = np.empty(na + nb, np.int64)
+    p = np.empty(na + nb, np.bool_)
+    i, j = 0, 0
+    for o in range(na + nb):
+        if j >= nb or (i < na and ta[i] <= tb[j]):
+            x[o], y[o], t[o], p[o] = xa[i], ya[i], ta[i], pa[i]
+            i += 1
+        else:
+            x[o], y[o], t[o], p[o] = xb[j], yb[j], tb[j], pb[j]
+            j += 1
+    return x, y, t, p
