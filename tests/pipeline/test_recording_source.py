@@ -121,3 +121,37 @@ def test_wrong_board_size_is_reported_not_a_crash(bag, tmp_path):
     with pytest.raises(UnobservableError, match=r"no board observation for camera\(s\) \['/dvs/left/events'\]"):
         run_pipeline(_compose("data=recording", f"data.path={path}", TOPICS, "data.board.rows=9"), tmp_path / "w")
     assert "windows" in (tmp_path / "w" / "stages" / "frontend" / "summary.yaml").read_text()
+
+
+def test_frontend_stage_runs_the_cameras_concurrently_with_the_same_detections(tmp_path, monkeypatch):
+    """Two event cameras: their front ends overlap in time (one thread each, on >= 2 cores) and give exactly
+    the detections of the front end called on each stream alone."""
+    import os
+    import threading
+    import types
+
+    import ekalibr_torch.events as events
+    from ekalibr_torch.pipeline.runner import _frontend_stage
+
+    seqs = [generate_sequence(duration_s=0.3, seed=s, name=f"cam{s}") for s in (2, 3)]
+    direct = {q.events.name: extract_grids(q.events, q.board)[0] for q in seqs}
+    concurrent = len(os.sched_getaffinity(0)) >= 2
+    barrier = threading.Barrier(2, timeout=60)
+    orig = events.extract_grids
+
+    def meeting(*a, **k):  # both cameras must be inside the front end at the same time
+        if concurrent:
+            barrier.wait()
+        return orig(*a, **k)
+
+    monkeypatch.setattr(events, "extract_grids", meeting)
+    rig = RigData(events={q.events.name: q.events for q in seqs})
+    data = types.SimpleNamespace(rig=rig, board=seqs[0].board, extra={})
+    timings = {}
+    _frontend_stage(_compose("output.rerun=false"), tmp_path, data, ["frontend"], timings)
+    assert timings["frontend_s"] > 0 and timings["frontend_cpu_s"] > 0
+    for name, det in direct.items():
+        got = data.rig.detections[name]
+        assert len(det) > 5
+        np.testing.assert_array_equal(got.t_ns, det.t_ns)
+        np.testing.assert_array_equal(got.pixels, det.pixels)
