@@ -244,19 +244,62 @@ def _stable_time_order(t, n, step_start):
     """Stable argsort of t[:n], computed step by step (the steps' events are in increasing time blocks)."""
     order = np.empty(n, np.int64)
     buf = np.empty(n, np.int64)
+    counts = np.empty(n + 2, np.int64)
     for k in range(step_start.shape[0] - 1):
-        _argsort_stable(t, order, buf, step_start[k], step_start[k + 1])
+        _argsort_stable(t, order, buf, counts, step_start[k], step_start[k + 1])
     for m in range(1, n):
         if t[order[m]] < t[order[m - 1]]:  # the steps overlap in time (not expected): sort the whole chunk
-            _argsort_stable(t, order, buf, 0, n)
+            _argsort_stable(t, order, buf, counts, 0, n)
             break
     return order
 
 
 @njit
-def _argsort_stable(t, order, buf, a, b):
-    """order[a:b] = a + the stable argsort of t[a:b]: insertion sort of runs of 16, then bottom-up merges
-    (``buf`` is scratch space; no allocation, which dominates numpy's sort for the ~100 events of a step)."""
+def _argsort_stable(t, order, buf, counts, a, b):
+    """order[a:b] = a + the stable argsort of t[a:b] (``buf``, ``counts``: scratch space, no allocation).
+
+    A stable counting sort into b - a buckets of equal time width (the bucket is non-decreasing in t, so
+    events of an earlier bucket never come later), then an insertion sort that only moves events within their
+    bucket: linear for the spread-out times of a step's events. Clustered times (more than 8 moves per event)
+    fall back to a merge sort."""
+    n = b - a
+    if n > 32:
+        lo, hi = t[a], t[a]
+        for m in range(a, b):
+            lo = min(lo, t[m])
+            hi = max(hi, t[m])
+        if hi > lo:
+            scale = n / (hi - lo)
+            for q in range(n + 1):
+                counts[q] = 0
+            for m in range(a, b):
+                buf[m] = min(int((t[m] - lo) * scale), n - 1)
+                counts[buf[m] + 1] += 1
+            for q in range(1, n + 1):
+                counts[q] += counts[q - 1]
+            for m in range(a, b):  # in index order: stable
+                order[a + counts[buf[m]]] = m
+                counts[buf[m]] += 1
+            moves = 0
+            for i in range(a + 1, b):
+                v = order[i]
+                tv = t[v]
+                m = i
+                while m > a and t[order[m - 1]] > tv:
+                    order[m] = order[m - 1]
+                    m -= 1
+                moves += i - m
+                order[m] = v
+                if moves > 8 * n:
+                    break
+            if moves <= 8 * n:
+                return
+    _merge_argsort(t, order, buf, a, b)
+
+
+@njit
+def _merge_argsort(t, order, buf, a, b):
+    """order[a:b] = a + the stable argsort of t[a:b]: insertion sort of runs of 16, then bottom-up merges."""
     run = 16
     for i in range(a, b):
         order[i] = i

@@ -152,3 +152,20 @@ def test_compiled_event_simulation_equals_the_torch_path(monkeypatch):
     assert len(a) > 1000
     for f in ("x", "y", "t_ns", "polarity"):
         assert np.array_equal(getattr(a, f), getattr(b, f))
+
+
+def test_step_sort_equals_numpy_stable_argsort():
+    """The events' per-step stable sort (buckets + insertion, merge-sort fallback for clustered times) equals
+    numpy's stable argsort: spread-out times, many ties, a tight cluster, tiny and empty steps."""
+    from ekalibr_torch.sim._events import _stable_time_order
+
+    rng = np.random.default_rng(7)
+    steps = [rng.uniform(0.0, 1.0, 500), np.round(rng.uniform(1.0, 2.0, 300), 2),
+             np.r_[2.0 + 1e-9 * rng.random(400), rng.uniform(2.0, 3.0, 5)], rng.uniform(3.0, 4.0, 7), np.zeros(0),
+             np.full(50, 4.5)]
+    t = np.concatenate(steps)
+    start = np.cumsum([0] + [len(x) for x in steps]).astype(np.int64)
+    order = _stable_time_order(t, t.size, start)
+    assert np.array_equal(order, np.argsort(t, kind="stable"))
+    t2 = t[::-1].copy()  # steps overlapping in time: the whole chunk is sorted
+    assert np.array_equal(_stable_time_order(t2, t2.size, start), np.argsort(t2, kind="stable"))
