@@ -3,9 +3,11 @@
 Same maths, operation for operation, as the torch path of :mod:`ekalibr_torch.sim._render` (``edge_band`` and
 ``render_band`` for circle grids): every product and sum is done in float32 in the same order, without fused
 multiply-adds (numba does not contract without ``fastmath``), the per-pixel footprint scale in float64 rounded to
-float32 once, so a pixel's intensity is bit-identical to the torch path's. What changes is the memory traffic:
-the torch path makes ~30 passes over (K, N) temporaries per chunk, these kernels one pass, and the band's pixels
-are found in the bounding box without building index arrays first.
+float32 once; the square roots and the log are left to torch (:func:`band_log_intensity`), because torch's
+float32 ``sqrt`` is not the correctly rounded one. So a pixel's intensity is bit-identical to the torch path's
+(tests/sim/test_sim_kernels.py). What changes is the memory traffic: the torch path makes ~30 passes over (K, N)
+temporaries per chunk, these kernels three (plus torch's two square roots and log), and the band's pixels are
+found in the bounding box without building index arrays first.
 
 Kernels take numpy arrays (rays (H*W, 2) float32, validity (H*W,) bool, pixel areas (H*W,) float64) and the
 scene's constants as float32 scalars (:func:`band_constants`), as the torch path rounds Python scalars.

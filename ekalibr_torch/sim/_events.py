@@ -11,7 +11,8 @@ the reference still moves (the pixel "misses" that level; it does not fire late)
 
 Speed: the generator is fed chunks of K render steps over the N pixels of a region; a pixel takes part in the
 per-step loop only if its log intensity reaches one of its thresholds somewhere in the chunk, so the loop
-runs over the few pixels on moving edges.
+runs over the few pixels on moving edges. The loop is one compiled kernel (:func:`_level_crossings`, numba),
+checked against a numpy reference in tests/sim/test_sim_kernels.py.
 """
 from __future__ import annotations
 
