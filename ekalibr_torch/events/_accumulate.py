@@ -22,21 +22,30 @@ an AprilGrid, a circle grid whose extraction fails): turn the events into images
 4. **Pattern image**: the detectors need filled squares, discs and tags, not edges. Every board pattern is
    two-coloured, and every edge separates a dark and a light region, so: threshold the edge image
    (``edge_threshold`` x its 99th percentile; a closing of radius ``close_px`` bridges short gaps), label the
-   connected regions between the ridges (dropping
-   regions under ``min_region_px``), give every ridge pixel to its nearest region (distance transform), build
-   the region adjacency (shared boundary >= ``min_boundary_px``: squares meeting at a corner only are not
-   neighbours) and two-colour it along the longest shared boundaries first (a maximum spanning tree, so a
-   leak through a missing edge flips as little as possible). The image is then a smooth ramp
-   ``d_dark / (d_dark + d_light)`` of the distances to the two colours (its 0.5 level is the ridge midline,
-   with sub-pixel precision). The global sign is unknown: the detectors run on the image and its inverse.
+   connected regions between the ridges (dropping regions under ``min_region_px``), build the region
+   adjacency (shared boundary >= ``min_boundary_px``: squares meeting at a corner only are not neighbours)
+   and two-colour it along the longest shared boundaries first (a maximum spanning tree, so a leak through a
+   missing edge flips as little as possible). The dark/light boundary runs along the ridges' *crests*: a
+   watershed of the edge image from the regions gives every ridge pixel to the region on its side of the
+   crest, and the pixels next to the boundary take their sub-pixel distance to the crest (parabola across
+   it); the image is a ramp of that signed distance. The global sign is unknown: the detectors run on the
+   image and its inverse.
 5. **Detection**: ``frames.detect_points`` (OpenCV circle grids / chessboards with sub-pixel refinement, the
    ``aprilgrid`` package) on the pattern image upsampled to ``min_detect_size`` pixels; a point off the affine
    prediction of its board neighbours by more than ``max_point_residual_px`` is dropped (a leak through a
    missing edge moves one disc's centroid by pixels).
+6. **Circle centres without the polarity edge offset** (circle grids, ``polarity_offset``): a dark-going
+   edge's events fire deeper in the dark than a bright-going edge's, which shifts every disc against its
+   motion; each centre is refitted to the frame's events with the OFF and ON arcs at ``r - e`` and ``r + e``
+   (:mod:`ekalibr_torch.events._disc_offset`, ``e`` the recording's median).
 
-Measured (scripts/bench_accumulate.py, docs/recording.md section 4): the points of a frame match the board
-0.5-1 ms before ``t_k`` (a log-intensity sensor fires a dark-going edge's events late in the crossing), and
-the intrinsics from these frames come out 1.3-2.8 % long in fx; give the intrinsics where known.
+Measured on the simulator's 10 s recording (scripts/bench_accumulate.py, docs/recording.md section 4), with the
+true intrinsics and camera-IMU rotation, points against the projected circle centres at ``t_k``: the earlier
+boundaries (each ridge pixel to its nearest region; then the midline of the thresholded ridge) left
+0.215 / 0.137 px RMS and fx 1.7 % long (ridges of the outer discs merge with the paper edge's and move the
+midline outwards), the crest boundary 0.115 px and fx -0.2 %; the remaining error was a shift of 0.09 px
+against the image motion whatever the speed (not a time lag: regressed on the velocity, the lag is 0.00 ms),
+read as a 0.5 ms time offset; the disc refit leaves 0.043 px RMS, 0.025 px against the motion.
 
 Chessboards and symmetric grids are 180-degree symmetric, and an event frame has no absolute colour:
 their labelling is kept consistent from frame to frame (:func:`consistent_labelling`).
@@ -47,6 +56,8 @@ one direction gives open regions, and its board is not found (the summary says h
 """
 from __future__ import annotations
 
+import dataclasses
+import heapq
 import math
 from dataclasses import dataclass, field
 
@@ -54,8 +65,10 @@ import cv2
 import numpy as np
 import torch
 
+from ekalibr_torch._jit import njit
 from ekalibr_torch.data import BoardType, CalibrationBoard, EventStream, GridDetections, ImuSamples
 from ekalibr_torch.errors import ConfigError
+from ekalibr_torch.events._disc_offset import fit_disc_offsets, offset_free_centres
 from ekalibr_torch.lie.so3 import quat_to_matrix
 
 COMPENSATION = ("auto", "gyro", "none")
@@ -84,6 +97,7 @@ class AccumulateConfig:
         max_point_residual_px: a point further than this from the affine prediction of its board neighbours
             is dropped (``complete = False``); more than 20 % dropped drops the frame (0: off).
         min_pass_detections: the first pass needs this many detections to estimate R_c_i / intrinsics.
+        polarity_offset: circle grids: centres without the OFF / ON edge offset (events._disc_offset).
         keep_images: keep the pattern images (uint8) in the diagnostics.
     """
 
@@ -104,6 +118,7 @@ class AccumulateConfig:
     min_tags: int = 4
     max_point_residual_px: float = 1.0
     min_pass_detections: int = 8
+    polarity_offset: bool = True
     keep_images: bool = False
 
     def __post_init__(self) -> None:
@@ -136,6 +151,7 @@ class AccumulateDiagnostics:
     R_c_i: np.ndarray | None = None
     K: np.ndarray | None = None
     first_pass_detections: int = 0
+    edge_offset_px: float | None = None
     found: list = field(default_factory=list)  # per frame: "complete", "partial n points" or "not found"
     images: list = field(default_factory=list)
     messages: list = field(default_factory=list)
@@ -256,14 +272,101 @@ def pattern_image(edges: np.ndarray, cfg: AccumulateConfig) -> np.ndarray | None
     ok = length >= int(cfg.min_boundary_px)
     ia, ib, w = key[ok] // (m + 1), key[ok] % (m + 1), length[ok]
     colour = _two_colour(m, ia, ib, w)
-    dark = colour[nearest] == 0
-    d_dark = cv2.distanceTransform((~dark).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    d_light = cv2.distanceTransform(dark.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    # signed distance to the dark/light boundary (+-0.5 px at the pixels next to it): the 0.5 level of the
-    # ramp is the boundary, with sub-pixel placement after a slight blur
-    sd = np.where(dark, -(d_light - 0.5), d_dark - 0.5).astype(np.float32)
+    # The dark/light boundary runs along the ridges' crests: a watershed of the edge image from the regions
+    # gives every ridge pixel to the region on its side of the crest, and the pixels next to the boundary
+    # then take their sub-pixel distance to the crest (:func:`_subpixel_crest`). Measured on the simulator
+    # (scripts/bench_accumulate.py, docs/recording.md section 4), against the two simpler boundaries:
+    # * each ridge pixel to its nearest region (distance-transform labels): raster-order ties always go to the
+    #   same side, 0.08, 0.18 px of shift in x, y of every disc centre of an ideal edge image;
+    # * the midline of the thresholded ridge: where two edges are closer than the ridges are wide (outer discs
+    #   next to the paper's edge) the ridges merge and the midline moves outwards by up to 0.4 px: the
+    #   intrinsics come out 1.7 % long in fx (4 % from ideal edges).
+    ws = watershed_crest(edges.astype(np.float32), regions.astype(np.int64))
+    lab_c = colour[ws]
+    d_dark = _distance_to(ws > 0, lab_c == 0)
+    d_light = _distance_to(ws > 0, lab_c == 1)
+    sd = (0.5 * (d_dark - d_light)).astype(np.float32)  # signed distance to the boundary, < 0 on the dark side
+    sd = _subpixel_crest(edges.astype(np.float32), sd)
     sd = cv2.GaussianBlur(sd, (0, 0), 0.7)
     return np.clip(127.5 + 60.0 * sd, 0, 255).astype(np.uint8)
+
+
+def _subpixel_crest(edges: np.ndarray, sd: np.ndarray) -> np.ndarray:
+    """``sd`` (H, W) float32, the signed distance to a pixel-quantised boundary, with the pixels within 1 px of
+    it given their signed distance to the edge image's crest: the vertex of the parabola through the edge
+    image at -1, 0, +1 px along the boundary normal (bilinear samples), where that vertex is a maximum
+    within 1 px."""
+    g = cv2.GaussianBlur(sd, (0, 0), 1.0)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    nrm = np.sqrt(gx * gx + gy * gy)
+    near = (np.abs(sd) <= 1.0) & (nrm > 1e-6)
+    yy, xx = np.nonzero(near)
+    nx, ny = gx[near] / nrm[near], gy[near] / nrm[near]  # unit normal, dark -> light
+
+    def sample(px, py):
+        return cv2.remap(edges, px.astype(np.float32)[None], py.astype(np.float32)[None], cv2.INTER_LINEAR)[0]
+
+    e0 = edges[near]
+    ep, em = sample(xx + nx, yy + ny), sample(xx - nx, yy - ny)
+    den = ep - 2.0 * e0 + em
+    peak = den < 0
+    o = np.full(e0.shape, np.nan, np.float32)
+    o[peak] = -0.5 * (ep[peak] - em[peak]) / den[peak]  # the crest is at p + o n
+    ok = np.abs(o) <= 1.0  # False for nan
+    out = sd.copy()
+    out[yy[ok], xx[ok]] = -o[ok]
+    return out
+
+
+@njit
+def watershed_crest(elevation: np.ndarray, markers: np.ndarray) -> np.ndarray:
+    """Labels of every pixel by a priority flood (Meyer's watershed, 4-neighbours) from ``markers``.
+
+    Args:
+        elevation: (H, W) float32, the edge image: the flood crosses its ridges last, so the borders between
+            the labels run along the ridges' crests.
+        markers: (H, W) int64, > 0 the seed regions, 0 the pixels to label.
+
+    Returns:
+        (H, W) int64 labels (0 only where no seed reaches).
+    """
+    H, W = markers.shape
+    lab = markers.copy()
+    heap = [(np.float32(0.0), np.int64(0), np.int64(0))]
+    heap.pop()
+    order = np.int64(0)  # FIFO among equal elevations: plateaus are split half-way
+    for y in range(H):
+        for x in range(W):
+            if lab[y, x] > 0:
+                for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+                    yy, xx = y + dy, x + dx
+                    if 0 <= yy < H and 0 <= xx < W and lab[yy, xx] == 0:
+                        heapq.heappush(heap, (elevation[yy, xx], order, np.int64(yy * W + xx)))
+                        order += 1
+    while len(heap) > 0:
+        _, _, i = heapq.heappop(heap)
+        y, x = i // W, i % W
+        if lab[y, x] > 0:
+            continue
+        best, best_e = np.int64(0), np.float32(np.inf)
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):  # the label of the lowest labelled neighbour
+            yy, xx = y + dy, x + dx
+            if 0 <= yy < H and 0 <= xx < W and lab[yy, xx] > 0 and elevation[yy, xx] < best_e:
+                best, best_e = lab[yy, xx], elevation[yy, xx]
+        lab[y, x] = best
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            yy, xx = y + dy, x + dx
+            if 0 <= yy < H and 0 <= xx < W and lab[yy, xx] == 0:
+                heapq.heappush(heap, (max(elevation[yy, xx], elevation[y, x]), order, np.int64(yy * W + xx)))
+                order += 1
+    return lab
+
+
+def _distance_to(labelled: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(H, W) float32 exact Euclidean distance of every pixel to the nearest pixel of ``labelled & sel``."""
+    src = (~(labelled & sel)).astype(np.uint8)  # zero pixels are the targets
+    return cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
 
 
 def _nearest_label(regions: np.ndarray):
@@ -367,9 +470,11 @@ def _frame_slice(events: EventStream, t_ref: int, cfg: AccumulateConfig) -> slic
 
 
 def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateConfig, warper: EventWarper | None = None,
-                      gyro: GyroRotation | None = None, R_c_i: np.ndarray | None = None):
+                      gyro: GyroRotation | None = None, R_c_i: np.ndarray | None = None,
+                      events_out: list | None = None):
     """Edge images (K, H, W) float32 of the events around each reference time, warped to it by the gyro rotation
-    when ``warper``, ``gyro`` and ``R_c_i`` are given (module docstring, steps 1-3)."""
+    when ``warper``, ``gyro`` and ``R_c_i`` are given (module docstring, steps 1-3). ``events_out``: a list that
+    gets each frame's (warped pixels (N, 2), OFF mask (N,))."""
     W, H = int(events.width), int(events.height)
     out = np.zeros((len(t_ref), H, W), np.float32)
     dt_i = int(round(float(cfg.dt_c_to_i_s) * 1e9))
@@ -377,6 +482,8 @@ def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateCon
         s = _frame_slice(events, int(tr), cfg)
         x, y, t = events.x[s], events.y[s], events.t_ns[s]
         if len(t) == 0:
+            if events_out is not None:
+                events_out.append((np.zeros((0, 2)), np.zeros(0, bool)))
             continue
         if gyro is None or warper is None or R_c_i is None:
             uv = np.stack([x, y], 1).astype(np.float64)
@@ -389,6 +496,8 @@ def accumulate_frames(events: EventStream, t_ref: np.ndarray, cfg: AccumulateCon
             R_ck_c = R_c_i @ np.einsum("ji,njk->nik", R_ref, R_i) @ R_c_i.T
             uv = warper.warp(x, y, R_ck_c[b])
         out[k] = splat(uv, W, H)
+        if events_out is not None:
+            events_out.append((uv, ~events.polarity[s]))
     if cfg.edge_sigma_px > 0:
         for k in range(len(out)):
             out[k] = cv2.GaussianBlur(out[k], (0, 0), float(cfg.edge_sigma_px))
@@ -399,9 +508,12 @@ def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
     P = board.num_points
     ts, pix, val, found, images = [], [], [], [], []
     edges = None
+    discs = cfg.polarity_offset and board.is_circle_grid
+    fits, frame_events = [], []
     for k, tr in enumerate(t_ref):
         if k % 16 == 0:  # 16 frames at a time: bounded memory on large sensors and long recordings
-            edges = accumulate_frames(events, t_ref[k:k + 16], cfg, **warp)
+            frame_events = [] if discs else None
+            edges = accumulate_frames(events, t_ref[k:k + 16], cfg, events_out=frame_events, **warp)
         pat = pattern_image(edges[k % 16], cfg)
         got = None if pat is None else _detect(pat, board, cfg)
         if got is not None and cfg.max_point_residual_px > 0:
@@ -418,6 +530,10 @@ def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
             ts.append(int(tr))
             pix.append(got[0])
             val.append(got[1])
+            if discs:
+                fits.append(fit_disc_offsets(*frame_events[k % 16], got[0], got[1]))
+    if discs and ts:
+        pix, val = _without_polarity_offset(pix, val, fits, diag)
     if board.type in (BoardType.CHESSBOARD, BoardType.SYMMETRIC_GRID):
         pix, val = consistent_labelling(pix, val)
     valid = np.stack(val) if ts else np.zeros((0, P), bool)
@@ -426,6 +542,28 @@ def _detect_frames(events, board, t_ref, cfg, diag=None, **warp):
     if diag is not None:
         diag.found, diag.images = found, images
     return det
+
+
+def _without_polarity_offset(pix: list, val: list, fits: list, diag, min_discs: int = 50):
+    """The circle centres moved to their offset-free fits at the recording's median polarity edge offset
+    (:mod:`ekalibr_torch.events._disc_offset`); discs whose fit failed are dropped from their view."""
+    ok_all = np.concatenate([f[3] for f in fits])
+    if ok_all.sum() < min_discs:
+        if diag is not None:
+            diag.messages.append(f"polarity edge offset not estimated: {int(ok_all.sum())} disc fits, need "
+                                 f"{min_discs}; centres as detected")
+        return pix, val
+    e = float(np.median(np.concatenate([f[1][f[3]] for f in fits])))
+    out_p, out_v = [], []
+    for p, v, (c_free, e_free, J, ok) in zip(pix, val, fits):
+        v = v & ok
+        out_p.append(np.where(v[:, None], offset_free_centres(c_free, e_free, J, e), -1.0))
+        out_v.append(v)
+    if diag is not None:
+        diag.edge_offset_px = e
+        diag.messages.append(f"polarity edge offset {e:+.3f} px (median of {int(ok_all.sum())} disc fits; OFF edges "
+                             "fire deeper in the dark): centres corrected")
+    return out_p, out_v
 
 
 def consistent_labelling(pix: list, val: list) -> tuple[list, list]:
@@ -563,7 +701,8 @@ def extract_accumulated(events: EventStream, board: CalibrationBoard, config: Ac
     gyro = GyroRotation(imu)
     dt_i = int(round(float(cfg.dt_c_to_i_s) * 1e9))
     if K is None or R_c_i is None:
-        first = _detect_frames(events, board, t_ref, cfg)
+        # guesses only: no polarity refit of the circle centres in this pass
+        first = _detect_frames(events, board, t_ref, dataclasses.replace(cfg, polarity_offset=False))
         diag.first_pass_detections = int(len(first))
         if K is None:
             got = _first_pass_intrinsics(first, W, H) if len(first) >= cfg.min_pass_detections else None

@@ -10,6 +10,7 @@ from ekalibr_torch.data.detections import GridDetections
 from ekalibr_torch.data.events import EventStream
 from ekalibr_torch.data.frames import Frames
 from ekalibr_torch.data.board import BoardType
+from ekalibr_torch.sim._aprilgrid_texture import board_points_w
 from ekalibr_torch.sim._band_kernels import band_constants, band_log_intensity, edge_band_circles, is_compiled_board
 from ekalibr_torch.sim._config import CameraSpec, Scenario
 from ekalibr_torch.sim._events import EventGenerator, assemble_stream, noise_events
@@ -310,7 +311,7 @@ def true_detections(cam: CameraRig, sc: Scenario, n_boundary: int = 32, t_offset
     n = int(math.floor(float(sc.duration_s) * float(sc.detection_rate_hz))) + 1
     t = t0 + np.arange(n) / float(sc.detection_rate_hz)
     t = t[t <= t0 + float(sc.duration_s)]
-    pts = board.points()
+    pts = board_points_w(board)
     if board.is_circle_grid:
         ring = circle_boundary(board, n_boundary)  # (P, nb, 3)
     else:
@@ -326,7 +327,7 @@ def true_detections(cam: CameraRig, sc: Scenario, n_boundary: int = 32, t_offset
     centres = np.where(valid[..., None], centres, -1.0)
     proj_c = np.where(valid[..., None], proj_c, -1.0)
     t_ns = np.rint(t * 1e9).astype(np.int64) + np.int64(t_offset_ns)
-    det = GridDetections(t_ns, centres, valid, pts, cam.W, cam.H, cam.spec.name, valid.all(axis=1), vel, None)
+    det = GridDetections(t_ns, centres, valid, board.points(), cam.W, cam.H, cam.spec.name, valid.all(axis=1), vel, None)
     return det, proj_c
 
 

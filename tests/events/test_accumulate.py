@@ -63,8 +63,10 @@ def test_compensated_frames_match_truth_at_reference_time(tiny_rig):
     assert "gyro-compensated" in msgs[0]
     assert len(det) >= 10 and len(det) >= len(plain)  # the gyro warp sharpens the frames
     err = np.linalg.norm(det.pixels - _truth_pixels(res, det.t_ns), axis=2)[det.valid]
-    # the pattern's centroids are the imaged-ellipse centres (a few 0.1 px from the projected circle centres)
-    assert np.median(err) < 0.4 and np.percentile(err, 95) < 1.0, (np.median(err), np.percentile(err, 95))
+    # centres refitted to the events without the polarity edge offset (OFF edges deeper in the dark: e > 0;
+    # measured here +0.04 px, median error 0.13 px against 0.15 px without the refit)
+    assert 0.0 < summary["edge_offset_px"] < 0.3, summary["edge_offset_px"]
+    assert np.median(err) < 0.2 and np.percentile(err, 95) < 1.0, (np.median(err), np.percentile(err, 95))
 
 
 def test_camera_imu_rotation_from_pnp_and_gyro(tiny_rig):
@@ -101,7 +103,8 @@ def test_gyro_rotation_integrates_a_constant_rate():
 
 def test_pattern_image_recolours_a_chessboard_edge_map():
     """Edges of a synthetic chessboard (its gradient magnitude) -> a two-coloured image equal to the board up to
-    the global sign."""
+    the global sign (colours of the binarised image), its corners on the squares' corners to 0.05 px (the
+    boundary on the ridges' crests, sub-pixel)."""
     import cv2
 
     img = np.full((120, 160), 200, np.uint8)
@@ -113,8 +116,9 @@ def test_pattern_image_recolours_a_chessboard_edge_map():
     f = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 0.7)
     edges = np.hypot(cv2.Sobel(f, cv2.CV_32F, 1, 0), cv2.Sobel(f, cv2.CV_32F, 0, 1))
     pat = pattern_image(edges, AccumulateConfig()).astype(np.float32)
-    agree = np.corrcoef(pat[15:100, 20:130].ravel(), img[15:100, 20:130].astype(np.float32).ravel())[0, 1]
-    assert abs(agree) > 0.9, agree
+    two = (pat > 127.5).astype(np.float32)
+    agree = np.corrcoef(two[15:100, 20:130].ravel(), img[15:100, 20:130].astype(np.float32).ravel())[0, 1]
+    assert abs(agree) > 0.95, agree
     board = CalibrationBoard(BoardType.CHESSBOARD, 6, 4, 0.03)
     from ekalibr_torch.frames import detect_points
 
@@ -122,7 +126,7 @@ def test_pattern_image_recolours_a_chessboard_edge_map():
     assert got is not None
     truth = np.stack(np.meshgrid(25 + s * np.arange(1, 7) - 0.5, 20 + s * np.arange(1, 5) - 0.5), -1).reshape(-1, 2)
     d = np.linalg.norm(got[0][:, None] - truth[None], axis=2).min(axis=1)
-    assert d.max() < 0.35, d.max()
+    assert d.max() < 0.05, d.max()
 
 
 def test_outlier_point_rejection():
@@ -162,3 +166,50 @@ def test_accumulate_config_errors():
     with pytest.raises(ConfigError, match="has no IMU"):
         extract_accumulated(ev, CalibrationBoard(BoardType.CHESSBOARD, 5, 4, 0.03),
                             AccumulateConfig(compensation="gyro"), None)
+
+
+def _flood_reference(elev, markers):
+    """Plain-Python priority flood (4-neighbours, FIFO among equal priorities): the reference of watershed_crest."""
+    import heapq
+
+    H, W = markers.shape
+    lab = markers.copy()
+    heap, order = [], 0
+    nb = ((-1, 0), (1, 0), (0, -1), (0, 1))
+    for y in range(H):
+        for x in range(W):
+            if lab[y, x] > 0:
+                for dy, dx in nb:
+                    if 0 <= y + dy < H and 0 <= x + dx < W and lab[y + dy, x + dx] == 0:
+                        heapq.heappush(heap, (elev[y + dy, x + dx], order, (y + dy) * W + x + dx))
+                        order += 1
+    while heap:
+        _, _, i = heapq.heappop(heap)
+        y, x = divmod(i, W)
+        if lab[y, x] > 0:
+            continue
+        cand = [(elev[y + dy, x + dx], lab[y + dy, x + dx]) for dy, dx in nb
+                if 0 <= y + dy < H and 0 <= x + dx < W and lab[y + dy, x + dx] > 0]
+        lab[y, x] = min(cand, key=lambda c: c[0])[1]
+        for dy, dx in nb:
+            if 0 <= y + dy < H and 0 <= x + dx < W and lab[y + dy, x + dx] == 0:
+                heapq.heappush(heap, (max(elev[y + dy, x + dx], elev[y, x]), order, (y + dy) * W + x + dx))
+                order += 1
+    return lab
+
+
+def test_watershed_kernel_matches_reference_and_splits_at_the_crest():
+    from ekalibr_torch.events._accumulate import watershed_crest
+
+    rng = np.random.default_rng(0)
+    elev = rng.random((12, 15)).astype(np.float32)
+    markers = np.zeros((12, 15), np.int64)
+    markers[1, 1], markers[10, 13], markers[6, 7] = 1, 2, 3
+    np.testing.assert_array_equal(watershed_crest(elev, markers), _flood_reference(elev, markers))
+    # a ridge whose crest is at column 9 (not the middle of the unlabelled band 3..12): the labels split there
+    x = np.arange(16)
+    elev = np.tile(np.exp(-0.5 * ((x - 9.2) / 2.0) ** 2), (6, 1)).astype(np.float32)
+    markers = np.zeros((6, 16), np.int64)
+    markers[:, :3], markers[:, 13:] = 1, 2
+    lab = watershed_crest(elev, markers)
+    assert (lab[:, :9] == 1).all() and (lab[:, 10:] == 2).all()
