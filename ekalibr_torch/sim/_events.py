@@ -281,21 +281,28 @@ def _argsort_stable(t, order, buf, counts, a, b):
             for m in range(a, b):  # in index order: stable
                 order[a + counts[buf[m]]] = m
                 counts[buf[m]] += 1
-            moves = 0
-            for i in range(a + 1, b):
-                v = order[i]
-                tv = t[v]
-                m = i
-                while m > a and t[order[m - 1]] > tv:
-                    order[m] = order[m - 1]
-                    m -= 1
-                moves += i - m
-                order[m] = v
-                if moves > 8 * n:
-                    break
-            if moves <= 8 * n:
+            if _insertion_sort(t, order, a, b, 8 * n):
                 return
     _merge_argsort(t, order, buf, a, b)
+
+
+@njit
+def _insertion_sort(t, order, s, e, max_moves):
+    """Stable insertion sort of order[s:e] by t in place; False (order[s:e] left permuted) once it has moved
+    elements more than ``max_moves`` places."""
+    moves = 0
+    for i in range(s + 1, e):
+        v = order[i]
+        tv = t[v]
+        m = i
+        while m > s and t[order[m - 1]] > tv:
+            order[m] = order[m - 1]
+            m -= 1
+        order[m] = v
+        moves += i - m
+        if moves > max_moves:
+            return False
+    return True
 
 
 @njit
@@ -305,15 +312,7 @@ def _merge_argsort(t, order, buf, a, b):
     for i in range(a, b):
         order[i] = i
     for s in range(a, b, run):
-        e = min(s + run, b)
-        for i in range(s + 1, e):
-            v = order[i]
-            tv = t[v]
-            m = i
-            while m > s and t[order[m - 1]] > tv:
-                order[m] = order[m - 1]
-                m -= 1
-            order[m] = v
+        _insertion_sort(t, order, s, min(s + run, b), run * run)
     width = run
     while width < b - a:
         for s in range(a, b, 2 * width):
