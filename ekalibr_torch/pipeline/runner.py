@@ -18,7 +18,9 @@ import dataclasses
 import gzip
 import io as _io
 import json
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -129,8 +131,10 @@ def _load_data_stage(cfg, timings: dict) -> LoadedData:
     for m in data.extra.get("messages", []):
         _say(m)
     timings["load_s"] = time.perf_counter() - t_start
+    t_check = time.perf_counter()
     data.extra["input_check"] = check_loaded(data, cfg.data.source, dict(cfg.data.get("topics") or {}),
                                              float(cfg.data.get("max_drop_fraction") or 0.05), _say)
+    timings["input_check_s"] = time.perf_counter() - t_check
     board = data.board
     if board is not None and board.type == BoardType.SYMMETRIC_GRID and r.imus and cams:
         raise ConfigError(
@@ -299,7 +303,8 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
     frame front end (``frontend`` in stages.run) or load a previous run's (``resume_from``). Writes
     ``stages/frontend/<camera>_detections.npz`` (lossless, the cache) and ``.csv.gz`` (t_ns,point_id,u,v) plus
     ``board_points.csv`` and ``summary.yaml``. Replaces ``data.rig``; the front end's intermediate images (for the
-    rerun recording) go to ``data.extra["frontend_images"]`` = {camera: [WindowImages]}."""
+    rerun recording) go to ``data.extra["frontend_images"]`` = {camera: [WindowImages]}. The cameras run
+    concurrently (one thread each); ``timings``: frontend_s (wall) and frontend_cpu_s (every thread's CPU)."""
     rig = data.rig
     todo = [n for n in sorted(set(rig.events) | set(rig.frames)) if n not in rig.detections]
     if not todo:
@@ -325,33 +330,32 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
             raise ConfigError(f"cameras {todo} need the calibration board to extract it from their events/frames "
                               "(data.board: type, cols, rows, spacing, radius_rate)")
         fcfg = _frontend_config(cfg, bool(cfg.output.get("rerun")) or cfg.output.get("viz") == "rerun")
-        t0 = time.perf_counter()
-        for n in todo:
-            tic = time.perf_counter()
-            if n in rig.events:
-                mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
-                bar = WindowProgress(n) if mode == "circles" else None
-                try:
-                    imu = rig.imus.get(rig.reference_imu) or next(iter(rig.imus.values()), None)
-                    det, summary[n], imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg,
-                                                                     progress=bar, imu=imu)
-                finally:
-                    if bar is not None:
-                        bar.close()
-                if imgs and mode == "circles":
-                    images[n] = imgs
-                elif imgs:
-                    write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summary[n].get("found"))
-                _say(f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)")
-                for m in msgs[1:]:
-                    _say(f"frontend {n}: {m}")
-            else:
-                det = detect_grids(rig.frames[n], board)
-                summary[n] = {"kind": "frames", "frames": int(len(rig.frames[n].t_ns)), "complete": int(len(det))}
-                _say(f"frontend {n}: board found in {len(det)} of {len(rig.frames[n].t_ns)} frames "
-                     f"({time.perf_counter() - tic:.1f} s)")
+        t0, c0 = time.perf_counter(), time.process_time()
+        mode, _, own = split_frontend_config(cfg.stages.get("frontend") or {})
+        imu = rig.imus.get(rig.reference_imu) or next(iter(rig.imus.values()), None)
+
+        # the cameras' front ends are independent: one thread each (the front end's kernels and torch release
+        # the GIL), the output does not depend on it; the console lines come in camera order
+        workers = min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else
+                      (os.cpu_count() or 1))
+        if workers > 1:
+            with ThreadPoolExecutor(workers) as pool:
+                futures = [pool.submit(_camera_frontend, rig, n, k, board, mode, own, fcfg, imu)
+                           for k, n in enumerate(todo)]
+                outs = [f.result() for f in futures]
+        else:
+            outs = [_camera_frontend(rig, n, 0, board, mode, own, fcfg, imu) for n in todo]
+        for n, (det, summ, imgs, lines) in zip(todo, outs):
+            summary[n] = summ
+            if imgs and n in rig.events and mode == "circles":
+                images[n] = imgs
+            elif imgs:
+                write_view_images(stage_dir / f"{file_stem(n)}_views", imgs, det, summ.get("found"))
+            for line in lines:
+                _say(line)
             dets[n] = det
             _write_frontend_outputs(stage_dir, n, det)
+        timings["frontend_cpu_s"] = time.process_time() - c0  # (every thread's CPU: the cameras overlap)
         timings["frontend_s"] = time.perf_counter() - t0
         atomic_write_text(stage_dir / "summary.yaml", yaml.safe_dump(summary, sort_keys=False))
     empty = [n for n in todo if len(dets[n]) == 0]
@@ -362,6 +366,25 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
     data.rig = RigData(imus=rig.imus, events=rig.events, frames=rig.frames, detections=dets,
                        reference_imu=rig.reference_imu, time_origin_ns=rig.time_origin_ns)
     data.extra["frontend_images"] = images
+
+
+def _camera_frontend(rig, n: str, k: int, board, mode: str, own: dict, fcfg, imu):
+    """(detections, summary, images, console lines) of camera n: its event front end (progress bar in row k) or
+    the frame detector."""
+    tic = time.perf_counter()
+    if n not in rig.events:
+        det = detect_grids(rig.frames[n], board)
+        return det, {"kind": "frames", "frames": int(len(rig.frames[n].t_ns)), "complete": int(len(det))}, [], \
+            [f"frontend {n}: board found in {len(det)} of {len(rig.frames[n].t_ns)} frames "
+             f"({time.perf_counter() - tic:.1f} s)"]
+    bar_ = WindowProgress(n, position=k) if mode == "circles" else None
+    try:
+        det, summ, imgs, msgs = run_event_frontend(mode, own, rig.events[n], board, fcfg, progress=bar_, imu=imu)
+    finally:
+        if bar_ is not None:
+            bar_.close()
+    return det, summ, imgs, [f"frontend {n} ({mode}): {msgs[0]} ({time.perf_counter() - tic:.1f} s)"] + \
+        [f"frontend {n}: {m}" for m in msgs[1:]]
 
 
 def _write_frontend_outputs(stage_dir: Path, name: str, det) -> None:
@@ -486,12 +509,12 @@ def _write_outputs(cfg, out_dir: Path, result: CalibrationResult, data, extras: 
         write_report(result, out_dir / "report.txt", truth)
     # viz (matplotlib, rerun) is imported only for the outputs that are asked for: seconds of start-up otherwise
     if o.get("report_html", True) or o.get("report_pdf", True):
-        from ekalibr_torch.viz.report_doc import write_report_html, write_report_pdf
+        from ekalibr_torch.viz.report_doc import write_reports
 
-        if o.get("report_html", True):
-            write_report_html(out_dir / "report.html", result, truth, extras, data.rig.detections)
-        if o.get("report_pdf", True):
-            write_report_pdf(out_dir / "report.pdf", result, truth, extras, data.rig.detections)
+        # one build of the figures for both documents
+        write_reports(out_dir / "report.html" if o.get("report_html", True) else None,
+                      out_dir / "report.pdf" if o.get("report_pdf", True) else None, result, truth, extras,
+                      data.rig.detections)
     for to in o.get("exports") or []:  # VIO configs (io.export) into export/<consumer>/
         export(result, out_dir / "export" / str(to), str(to))
     residuals = extras.get("residuals") or {}
