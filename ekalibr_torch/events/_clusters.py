@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from ekalibr_torch._jit import njit
+from ekalibr_torch._sort import merge_argsort
 from ekalibr_torch.events._normal_flow import NormalFlows
 
 RUN, CHASE, OTHER = 0, 1, 2
@@ -563,51 +564,10 @@ def _gather_kernel(wx, wy, wt, inl, flow_cluster, pairs, K, width):
                 seg[ns] = r
                 tseg[ns] = wt[smp_f[r], smp_i[r]]
                 ns += 1
-        _stable_argsort(tseg, ns, idx, tmp)
+        merge_argsort(tseg, idx, tmp, 0, ns)  # idx[:ns]: stable time order of the pair's samples
         for a in range(ns):
             r = seg[idx[a]]
             s, i = smp_f[r], smp_i[r]
             P[o], X[o], Y[o], T[o], Sd[o] = q, wx[s, i], wy[s, i], tseg[idx[a]], smp_b[r] - 2 * q
             o += 1
     return P, X, Y, T, Sd
-
-
-@njit
-def _stable_argsort(v, n, idx, tmp):
-    """Stable argsort of ``v[:n]`` into ``idx[:n]`` (``tmp``: scratch, >= n): insertion sort of short runs, then
-    bottom-up merges, written out (numba's own sorts cost seconds of compilation and are not stable or slower)."""
-    for a in range(n):
-        idx[a] = a
-    # insertion-sorted runs of 16 first (stable: strict comparison), then merges: ~3x fewer passes
-    for lo in range(0, n, 16):
-        for a in range(lo + 1, min(lo + 16, n)):
-            u = idx[a]
-            b = a - 1
-            while b >= lo and v[u] < v[idx[b]]:
-                idx[b + 1] = idx[b]
-                b -= 1
-            idx[b + 1] = u
-    width = 16
-    while width < n:
-        for lo in range(0, n, 2 * width):
-            mid, hi = min(lo + width, n), min(lo + 2 * width, n)
-            i, j, k = lo, mid, lo
-            while i < mid and j < hi:
-                if v[idx[j]] < v[idx[i]]:
-                    tmp[k] = idx[j]
-                    j += 1
-                else:
-                    tmp[k] = idx[i]
-                    i += 1
-                k += 1
-            while i < mid:
-                tmp[k] = idx[i]
-                i += 1
-                k += 1
-            while j < hi:
-                tmp[k] = idx[j]
-                j += 1
-                k += 1
-        for a in range(n):
-            idx[a] = tmp[a]
-        width *= 2
