@@ -18,7 +18,6 @@ import dataclasses
 import gzip
 import io as _io
 import json
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -29,6 +28,7 @@ import yaml
 
 from ekalibr_torch._atomic import atomic_write_bytes, atomic_write_text, file_stem
 from ekalibr_torch._device import resolve_device
+from ekalibr_torch._threads import available_cores
 from ekalibr_torch.calib import camera_imu, multi_imu
 from ekalibr_torch.calib.intrinsics import IntrinsicsConfig, calibrate_intrinsics
 from ekalibr_torch.calib.multi_camera import MultiCameraConfig, calibrate_multi_camera, relative_to
@@ -336,9 +336,10 @@ def _frontend_stage(cfg, out_dir: Path, data, run: list, timings: dict) -> None:
 
         # the cameras' front ends are independent: one thread each (the front end's kernels and torch release
         # the GIL), the output does not depend on it; the console lines come in camera order
-        workers = min(len(todo), len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else
-                      (os.cpu_count() or 1))
+        workers = min(len(todo), available_cores())
         if workers > 1:
+            if fcfg.threads is None:  # share the cores between the cameras rather than oversubscribe them
+                fcfg = dataclasses.replace(fcfg, threads=max(1, available_cores() // workers))
             with ThreadPoolExecutor(workers) as pool:
                 futures = [pool.submit(_camera_frontend, rig, n, k, board, mode, own, fcfg, imu)
                            for k, n in enumerate(todo)]
