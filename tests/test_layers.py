@@ -17,7 +17,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "ekalibr_torch"
 LAYERS: dict[str, int] = {
     # 0: plain utilities every layer may use (errors, device/thread policy, atomic files, torch.func helpers)
     "<root>": 0, "errors": 0, "_device": 0, "_threads": 0, "_functorch": 0, "_atomic": 0, "_deprecated": 0,
-    "_jit": 0,
+    "_jit": 0, "_sort": 0,
     "lie": 1,
     "spline": 2,
     "sensors": 3, "data": 3,
