@@ -6,7 +6,6 @@ the starting camera models, and, for the simulator, the ground truth as a Calibr
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import numpy as np
 import yaml
 
 from ekalibr_torch.data.result import CalibrationResult, CameraCalibration, Extrinsic, ImuCalibration
+from ekalibr_torch._threads import available_cores
 from ekalibr_torch.data import RigData
 from ekalibr_torch.errors import ConfigError, DataFormatError, EkalibrError
 from ekalibr_torch.sensors import PinholeRadtan
@@ -139,8 +139,8 @@ def load_sim(cfg, seed: int) -> LoadedData:
     if cfg.detections not in ("events", "truth"):
         raise ConfigError(f"data.detections: expected 'events' or 'truth', got {cfg.detections!r}")
     use_events = cfg.detections == "events"
-    # one process per camera (the output does not depend on it): rendering the events is most of the run
-    workers = max(1, min(len(scen.cameras), os.cpu_count() or 1)) if use_events else 1
+    # the cameras on parallel threads (the output does not depend on it): rendering the events is most of the run
+    workers = max(1, min(len(scen.cameras), available_cores())) if use_events else 1
     res = simulate(scen, seed=seed, workers=workers, **({} if use_events else _no_render_kwargs()))
     rig = res.rig
     if use_events:  # the frontend stage extracts the grids from the simulated events

@@ -56,11 +56,17 @@ def _table(head: list[str], rows: list[str], cls: str = "") -> str:
             + "</tr>" + "".join(rows) + "</table>")
 
 
-def _figure_png(fig) -> str:
+def _png_base64(fig) -> str:
+    """The figure as a base64 PNG (80 dpi); the figure stays open."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=80)
-    _close(fig)
     return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _figure_png(fig) -> str:
+    png = _png_base64(fig)
+    _close(fig)
+    return png
 
 
 def _figures(result, extras: dict, detections: dict):
@@ -210,9 +216,7 @@ def write_reports(html_path, pdf_path, result, truth=None, extras=None, detectio
     try:
         for sid, title, fig in figs:
             if html_path is not None:
-                buf = io.BytesIO()
-                fig.savefig(buf, format="png", dpi=80)
-                pngs.append((sid, title, base64.b64encode(buf.getvalue()).decode("ascii")))
+                pngs.append((sid, title, _png_base64(fig)))
             if pdf is not None:
                 fig.suptitle(title, fontsize=10)  # (after the PNG: the HTML section has the title)
                 pdf.savefig(fig)
